@@ -1,0 +1,391 @@
+"""An agent's swarm radio: the client side of the shim, and the link budget.
+
+Owns what an agent (leader or follower) calls to use the swarm radio:
+
+- :class:`RadioProtocol`, pure: frames out (payload fragments, the UAV's own state,
+  heartbeats, each on its own rate timer) and events in (neighbour states, reassembled
+  payloads), with counters. No sockets, so agents and tests can drive it with any clock.
+- :class:`RadioLink`, the thin socket shell around it: one UDP socket connected to the shim.
+- :func:`link_budget`: bytes per second the default traffic puts on the air, computed from
+  the real frames this module emits.
+
+The state broadcast is LOCAL_POSITION_NED (id 32) from the UAV's own system id, component
+191 (companion computer). It carries exactly what a neighbour needs, NED position and
+velocity in metres and m/s plus a time stamp, in 28 bytes; our whole stack is local NED, so
+GLOBAL_POSITION_INT would add a lat/lon round trip and centimetre integers for nothing. The
+sender is the frame's system id, which every MAVLink parser reports. ``time_boot_ms`` holds
+the simulation time in milliseconds (it wraps after 49 days).
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from comms.framing import encode_payload_frames
+from comms.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
+from comms.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
+
+__all__ = [
+    "COMPANION_COMPID",
+    "RadioConfig",
+    "UavState",
+    "NeighbourState",
+    "RadioStats",
+    "RadioProtocol",
+    "RadioLink",
+    "LinkBudget",
+    "link_budget",
+]
+
+COMPANION_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """How an agent uses the swarm radio."""
+
+    compid: int = COMPANION_COMPID
+    state_rate_hz: float = 10.0
+    """Own-state broadcast rate; the formation policy steps at 10 Hz (MPE dt 0.1 s)."""
+    heartbeat_rate_hz: float = 1.0
+    """Heartbeats keep the agent registered at the shim and visible to ground stations."""
+    header_copies: int = 2
+    """Payload header copies per image (first and last frame), so one loss costs no image."""
+    max_datagram_bytes: int = 1472
+    """A payload burst is sent as few datagrams up to this size (whole frames only)."""
+    reassembly: ReassemblyConfig = field(default_factory=ReassemblyConfig)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.compid <= 255:
+            raise ValueError(f"compid must be 1..255, got {self.compid}")
+        if not (self.state_rate_hz >= 0 and self.heartbeat_rate_hz >= 0):
+            raise ValueError("state_rate_hz and heartbeat_rate_hz must be >= 0 (0 = off)")
+        if not 1 <= self.header_copies <= 4:
+            raise ValueError(f"header_copies must be 1..4, got {self.header_copies}")
+        if not 300 <= self.max_datagram_bytes <= 65507:
+            raise ValueError("max_datagram_bytes must be in 300..65507")
+
+
+@dataclass(frozen=True)
+class UavState:
+    """What a UAV tells its neighbours: NED position and velocity at a (simulation) time."""
+
+    time_s: float
+    pos_ned_m: tuple[float, float, float]
+    vel_ned_m_s: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class NeighbourState:
+    """A neighbour's state broadcast as received (values are float32 on the wire)."""
+
+    sysid: int
+    state: UavState
+    received_s: float
+
+
+@dataclass
+class RadioStats:
+    datagrams_in: int = 0
+    frames_in: int = 0
+    bad_frames: int = 0
+    states_in: int = 0
+    heartbeats_in: int = 0
+    handshakes_in: int = 0
+    other_in: int = 0
+    frames_out: int = 0
+    bytes_out: int = 0
+    send_errors: int = 0
+
+
+def _period_s(rate_hz: float) -> float:
+    return 1.0 / rate_hz if rate_hz > 0 else float("inf")
+
+
+class _Timer:
+    """Fires at a fixed rate; tolerant of a loop that ticks at the same rate with jitter."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period_s = _period_s(rate_hz)
+        self.next_s: float | None = None
+
+    def due(self, now_s: float) -> bool:
+        if self.period_s == float("inf"):
+            return False
+        if self.next_s is None or now_s >= self.next_s - 0.1 * self.period_s:
+            base = now_s if self.next_s is None or now_s - self.next_s > self.period_s else self.next_s
+            self.next_s = base + self.period_s
+            return True
+        return False
+
+
+class RadioProtocol:
+    """The radio without a socket: :meth:`due_frames` and :meth:`encode_payload` give bytes to
+    send, :meth:`receive` turns received datagrams into events, :meth:`poll_timeouts` delivers
+    images whose fragments stopped coming."""
+
+    def __init__(self, sysid: int, config: RadioConfig = RadioConfig()) -> None:
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"sysid must be 1..255, got {sysid}")
+        self.sysid = sysid
+        self.config = config
+        self.stats = RadioStats()
+        self.reassembler = Reassembler(config.reassembly)
+        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=config.compid)
+        self._parser = self._new_parser()
+        self._state_timer = _Timer(config.state_rate_hz)
+        self._heartbeat_timer = _Timer(config.heartbeat_rate_hz)
+
+    @staticmethod
+    def _new_parser() -> mavlink2.MAVLink:
+        p = mavlink2.MAVLink(None)
+        p.robust_parsing = True
+        return p
+
+    def _pack(self, msg) -> bytes:
+        frame = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return frame
+
+    # ---- out -----------------------------------------------------------------------------
+
+    def encode_payload(self, payload: Payload) -> list[bytes]:
+        return encode_payload_frames(payload, self._mav, header_copies=self.config.header_copies)
+
+    def encode_state(self, state: UavState) -> bytes:
+        n, e, d = state.pos_ned_m
+        vn, ve, vd = state.vel_ned_m_s
+        t_ms = int(round(state.time_s * 1000.0)) & 0xFFFFFFFF
+        return self._pack(mavlink2.MAVLink_local_position_ned_message(t_ms, n, e, d, vn, ve, vd))
+
+    def encode_heartbeat(self) -> bytes:
+        return self._pack(mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+            mavlink2.MAV_STATE_ACTIVE, 3))
+
+    def due_frames(self, now_s: float, own_state: UavState | None) -> list[bytes]:
+        """Heartbeat and own state, each when its rate says so (state only if known)."""
+        out = []
+        if self._heartbeat_timer.due(now_s):
+            out.append(self.encode_heartbeat())
+        if own_state is not None and self._state_timer.due(now_s):
+            out.append(self.encode_state(own_state))
+        return out
+
+    # ---- in ------------------------------------------------------------------------------
+
+    def receive(self, datagram: bytes, now_s: float) -> list[NeighbourState | ReceivedPayload]:
+        """Events in one datagram from the shim; bad frames are counted, never raised."""
+        self.stats.datagrams_in += 1
+        try:
+            msgs = self._parser.parse_buffer(datagram) or []
+        except Exception:  # pymavlink's robust mode still raises on a few malformed inputs
+            msgs = []
+            self.stats.bad_frames += 1
+            self._parser = self._new_parser()
+        if self._parser.buf_len():
+            self.stats.bad_frames += 1  # truncated frame at the end of the datagram
+            self._parser = self._new_parser()
+        events: list[NeighbourState | ReceivedPayload] = []
+        for msg in msgs:
+            if isinstance(msg, mavlink2.MAVLink_bad_data):
+                self.stats.bad_frames += 1
+                continue
+            sysid = msg.get_srcSystem()
+            if sysid == self.sysid:
+                continue
+            self.stats.frames_in += 1
+            msgid = msg.get_msgId()
+            if msgid == mavlink2.MAVLINK_MSG_ID_ENCAPSULATED_DATA:
+                events.extend(self.reassembler.push(sysid, bytes(msg.data), now_s))
+            elif msgid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                self.stats.states_in += 1
+                events.append(NeighbourState(sysid, UavState(
+                    msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)),
+                    now_s))
+            elif msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+                self.stats.heartbeats_in += 1
+            elif msgid == mavlink2.MAVLINK_MSG_ID_DATA_TRANSMISSION_HANDSHAKE:
+                self.stats.handshakes_in += 1  # fragments name their image; nothing to do
+            else:
+                self.stats.other_in += 1
+        return events
+
+    def poll_timeouts(self, now_s: float) -> list[ReceivedPayload]:
+        return self.reassembler.poll(now_s)
+
+
+def _coalesce(frames: list[bytes], limit: int) -> list[bytes]:
+    out, buf, size = [], [], 0
+    for f in frames:
+        if buf and size + len(f) > limit:
+            out.append(b"".join(buf))
+            buf, size = [], 0
+        buf.append(f)
+        size += len(f)
+    if buf:
+        out.append(b"".join(buf))
+    return out
+
+
+class RadioLink:
+    """An agent's connection to the shim: one UDP socket, events out of :meth:`poll`.
+
+    Typical agent loop::
+
+        radio = RadioLink("127.0.0.1", 14600, sysid=3)
+        while flying:
+            for ev in radio.poll(own_state=UavState(t, pos, vel)):   # sends state when due
+                if isinstance(ev, NeighbourState): ...               # ev.sysid, ev.state
+                elif isinstance(ev, ReceivedPayload): ...            # ev.values, ev.received_mask
+            radio.send_payload(payload)                              # leader only
+    """
+
+    def __init__(self, shim_host: str, shim_port: int, *, sysid: int,
+                 config: RadioConfig = RadioConfig(),
+                 clock: Callable[[], float] = time.monotonic, bind_host: str = "127.0.0.1") -> None:
+        self.protocol = RadioProtocol(sysid, config)
+        self.config = config
+        self._clock = clock
+        self._own_state: UavState | None = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self._sock.bind((bind_host, 0))
+        self._sock.connect((shim_host, shim_port))  # only the shim's datagrams reach us
+        self._sock.setblocking(False)
+        # register at the shim now, so we hear others before our first state is due
+        self._send_frames(self.protocol.due_frames(clock(), None))
+
+    @property
+    def sysid(self) -> int:
+        return self.protocol.sysid
+
+    @property
+    def stats(self) -> RadioStats:
+        return self.protocol.stats
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self._sock.getsockname()
+
+    def _send_frames(self, frames: list[bytes]) -> int:
+        for datagram in _coalesce(frames, self.config.max_datagram_bytes):
+            try:
+                self._sock.send(datagram)
+                self.protocol.stats.bytes_out += len(datagram)
+            except OSError:  # shim not up yet (ICMP refused) or buffer full: that send is lost
+                self.protocol.stats.send_errors += 1
+        self.protocol.stats.frames_out += len(frames)
+        return len(frames)
+
+    def send_payload(self, payload: Payload) -> int:
+        """Broadcast one image's payload; returns the number of MAVLink frames sent."""
+        return self._send_frames(self.protocol.encode_payload(payload))
+
+    def send_state(self, state: UavState) -> None:
+        """Broadcast a state now (normally :meth:`poll` does it at ``state_rate_hz``)."""
+        self._own_state = state
+        self._send_frames([self.protocol.encode_state(state)])
+
+    def poll(self, timeout_s: float = 0.0, *,
+             own_state: UavState | None = None) -> list[NeighbourState | ReceivedPayload]:
+        """Send what is due (heartbeat; ``own_state`` at its rate), then return every event
+        received, waiting up to ``timeout_s`` for the first datagram."""
+        if own_state is not None:
+            self._own_state = own_state
+        self._send_frames(self.protocol.due_frames(self._clock(), self._own_state))
+        events: list[NeighbourState | ReceivedPayload] = []
+        if timeout_s > 0:
+            select.select([self._sock], [], [], timeout_s)
+        while True:
+            try:
+                data = self._sock.recv(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP "refused" from an earlier send while the shim was down
+                self.protocol.stats.send_errors += 1
+                continue
+            events.extend(self.protocol.receive(data, self._clock()))
+        events.extend(self.protocol.poll_timeouts(self._clock()))
+        return events
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> "RadioLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class LinkBudget:
+    """Air bytes per second of one swarm's radio traffic (MAVLink 2 frames as sent)."""
+
+    n_uavs: int
+    image_rate_hz: float
+    symbol_count: int
+    bits_per_symbol: int
+    frames_per_image: int
+    bytes_per_image: int
+    state_frame_bytes: int
+    heartbeat_frame_bytes: int
+    payload_bytes_per_s: float
+    state_bytes_per_s: float
+    heartbeat_bytes_per_s: float
+    total_bytes_per_s: float
+    capacity_bytes_per_s: float
+
+    @property
+    def utilisation(self) -> float:
+        return self.total_bytes_per_s / self.capacity_bytes_per_s
+
+    @property
+    def fits(self) -> bool:
+        return self.total_bytes_per_s <= self.capacity_bytes_per_s
+
+    def describe(self) -> str:
+        return (f"{self.n_uavs} UAVs, {self.image_rate_hz:g} image/s of {self.symbol_count} "
+                f"symbols x {self.bits_per_symbol} bit: payload {self.payload_bytes_per_s:.0f} B/s "
+                f"({self.frames_per_image} frames, {self.bytes_per_image} B per image), states "
+                f"{self.state_bytes_per_s:.0f} B/s, heartbeats {self.heartbeat_bytes_per_s:.0f} B/s"
+                f" -> total {self.total_bytes_per_s:.0f} B/s = "
+                f"{8 * self.total_bytes_per_s / 1000:.1f} kbit/s of "
+                f"{8 * self.capacity_bytes_per_s / 1000:.1f} ({100 * self.utilisation:.0f} %)")
+
+
+def link_budget(*, n_uavs: int = 8, image_rate_hz: float = 2.0, symbol_count: int = 1024,
+                bits_per_symbol: int = 8, config: RadioConfig = RadioConfig(),
+                rate_bps: float = 57600.0, frame_overhead_bytes: int = 0) -> LinkBudget:
+    """Bytes/s that one leader's payload stream plus every UAV's state and heartbeat put on
+    the air. Defaults match the codec (64x64 image, 512 channel uses = 1024 reals at 8 bits,
+    two images per second) and the paper's analogue swarm of 8.
+
+    Frames are built for real, with codes and states that have no trailing zero bytes, so
+    MAVLink 2 truncation cannot make the figure optimistic.
+    """
+    import numpy as np
+
+    proto = RadioProtocol(1, config)
+    codes = np.full(symbol_count, (1 << bits_per_symbol) - 1, dtype=np.uint16)
+    header = PayloadHeader(image_id=1, capture_time_us=1, pose=LeaderPose(1, 1, -10, 1),
+                           footprint=Footprint(((1, 1), (1, 2), (2, 2), (2, 1))),
+                           scheme=Scheme.SEMANTIC, symbol_count=symbol_count,
+                           bits_per_symbol=bits_per_symbol, scale=3.0)
+    image_frames = proto.encode_payload(Payload(header, codes))
+    per_image = sum(len(f) + frame_overhead_bytes for f in image_frames)
+    state = len(proto.encode_state(UavState(1.0, (1.0, 1.0, -10.0), (0.5, 0.5, 0.5)))) + frame_overhead_bytes
+    heartbeat = len(proto.encode_heartbeat()) + frame_overhead_bytes
+    payload_s = per_image * image_rate_hz
+    state_s = state * config.state_rate_hz * n_uavs
+    heartbeat_s = heartbeat * config.heartbeat_rate_hz * n_uavs
+    return LinkBudget(n_uavs, image_rate_hz, symbol_count, bits_per_symbol, len(image_frames),
+                      per_image, state, heartbeat, payload_s, state_s, heartbeat_s,
+                      payload_s + state_s + heartbeat_s, rate_bps / 8.0)

@@ -1,0 +1,630 @@
+"""The swarm radio shim: the air between the UAVs, as one UDP process.
+
+Owns the ``comms-shim`` process. Every agent sends its MAVLink frames to the shim's single
+UDP port; the shim forwards each frame to every *other* agent it has heard from, through
+one shared model of the air:
+
+1. **Transmit queue** (:class:`comms.linkmodel.TxQueue`): a bit-rate cap with a FIFO and
+   tail drop, one for the whole air (``medium = "shared"``, a broadcast occupies the air
+   once) or one per sender.
+2. **Per link** (sender -> receiver): packet loss, then latency and jitter.
+3. **Physical layer for payload symbols**: the shim holds an image's ENCAPSULATED_DATA
+   fragments until all have arrived (or ``image_hold_s`` passes), then for each receiver
+   de-quantises the symbols, applies AWGN or Rayleigh (one fade per image and receiver) at
+   that link's SNR, re-quantises and re-frames them under the sender's system id. Header
+   fragments, handshakes and all other messages cross unchanged.
+
+:class:`ShimCore` is pure (datagrams and ``now_s`` in, datagrams out), so tests can drive it
+with a fake clock; :func:`serve` is the socket shell, on wall-clock time (``time.monotonic``):
+latency and bandwidth are real seconds. Every link draws from its own generator seeded from
+``(seed, sender sysid, receiver sysid)``, so a run is reproducible whatever order the OS
+delivers datagrams from different agents in. Bad input (garbage, bad CRCs, malformed
+fragments) is counted per sender and dropped; the shim never stops for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import os
+import select
+import signal
+import socket
+import sys
+import time
+from collections import Counter, defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from comms.framing import (DataFragment, HeaderFragment, build_data_fragment,
+                           encapsulated_frame, fragment_symbol_range, parse_fragment)
+from comms.linkmodel import (BandwidthConfig, ChannelConfig, LatencyConfig, LatencyModel,
+                             LossConfig, LossModel, SnrConfig, TxQueue, config_from_mapping,
+                             config_to_mapping)
+from comms.payload import PayloadError, PayloadHeader, pack_codes, unpack_codes
+
+__all__ = ["DEFAULT_PORT", "ShimConfig", "ShimCore", "load_config", "serve", "main"]
+
+DEFAULT_PORT = 14600
+_MSG_LOCAL_POSITION_NED = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_MSG_ENCAPSULATED_DATA = mavlink2.MAVLINK_MSG_ID_ENCAPSULATED_DATA
+_MAX_UDP_BYTES = 65507
+
+Addr = tuple[str, int]
+
+
+@dataclass(frozen=True)
+class ShimConfig:
+    """One shim run. Sub-tables ``[channel]``, ``[snr]``, ``[loss]``, ``[latency]``,
+    ``[bandwidth]`` in the config file; see :mod:`comms.linkmodel` for their keys."""
+
+    seed: int = 0
+    image_hold_s: float = 0.25
+    """How long the shim waits for the rest of an image's fragments before sending on what
+    it has; senders emit an image as one burst, so this only matters if frames go missing
+    on their way *into* the shim."""
+    endpoint_timeout_s: float = 10.0
+    """An agent silent this long is forgotten (agents send a heartbeat at 1 Hz)."""
+    max_datagram_bytes: int = 1472
+    """Frames due for the same agent at once share a datagram up to this size (Ethernet
+    MTU payload), which saves system calls without changing what arrives."""
+    stats_interval_s: float = 5.0
+    """Period of the statistics printout and JSONL record; 0 turns both off."""
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    snr: SnrConfig = field(default_factory=SnrConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)
+    bandwidth: BandwidthConfig = field(default_factory=BandwidthConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not (self.image_hold_s > 0 and self.endpoint_timeout_s > 0):
+            raise ValueError("image_hold_s and endpoint_timeout_s must be > 0 (seconds)")
+        if not 300 <= self.max_datagram_bytes <= _MAX_UDP_BYTES:
+            raise ValueError(f"max_datagram_bytes must be in 300..{_MAX_UDP_BYTES}")
+        if self.stats_interval_s < 0:
+            raise ValueError("stats_interval_s must be >= 0 (0 = off)")
+
+
+@dataclass
+class _LinkStats:
+    packets: int = 0
+    bytes: int = 0
+    drops_loss: int = 0
+    drops_queue: int = 0
+    images_noised: int = 0
+    snr_db_sum: float = 0.0
+    snr_db_last: float = math.nan
+    snr_fallbacks: int = 0
+    fade_db_sum: float = 0.0
+
+    def as_dict(self) -> dict:
+        n = self.images_noised
+        return {"packets": self.packets, "bytes": self.bytes, "drops_loss": self.drops_loss,
+                "drops_queue": self.drops_queue, "images_noised": n,
+                "snr_db_mean": self.snr_db_sum / n if n else None,
+                "snr_db_last": None if math.isnan(self.snr_db_last) else self.snr_db_last,
+                "snr_fallbacks": self.snr_fallbacks,
+                "fade_db_mean": self.fade_db_sum / n if n else None}
+
+
+@dataclass
+class _Endpoint:
+    addr: Addr
+    sysid: int
+    last_seen_s: float
+    packer: mavlink2.MAVLink
+    pos_ned_m: tuple[float, float, float] | None = None
+    datagrams: int = 0
+    frames: int = 0
+    bytes: int = 0
+    dropped: Counter = field(default_factory=Counter)
+    released: deque = field(default_factory=lambda: deque(maxlen=64))
+    queue: TxQueue | None = None
+
+
+@dataclass
+class _Link:
+    src: _Endpoint
+    dst: _Endpoint
+    loss: LossModel
+    latency: LatencyModel
+    channel_rng: np.random.Generator
+    stats: _LinkStats = field(default_factory=_LinkStats)
+
+
+@dataclass
+class _HeldImage:
+    first_s: float
+    header: PayloadHeader | None = None
+    # index -> (mavlink seq, seqnr, compid, fragment)
+    data: dict[int, tuple[int, int, int, DataFragment]] = field(default_factory=dict)
+    frame_bytes: dict[int, int] = field(default_factory=dict)
+
+
+class ShimCore:
+    """The shim without sockets: :meth:`ingest` datagrams, :meth:`poll_due` what to send."""
+
+    def __init__(self, config: ShimConfig) -> None:
+        from comms.channel import apply_channel_np  # noqa: F401  (fail at start, not mid-run)
+
+        self.config = config
+        self._parser = self._new_parser()
+        self._endpoints: dict[Addr, _Endpoint] = {}
+        self._links: dict[tuple[Addr, Addr], _Link] = {}
+        self._retired_links: list[tuple[int, int, _LinkStats]] = []
+        self._out_links: dict[Addr, list[_Link]] = {}
+        self._shared_queue = TxQueue(config.bandwidth)
+        self._heap: list[tuple[float, int, Addr, bytes]] = []
+        self._heap_counter = 0
+        self._outbox: dict[Addr, list[bytes]] = defaultdict(list)
+        self._held: dict[tuple[Addr, int], _HeldImage] = {}
+        self._last_expiry_s = -math.inf
+        self.garbage_unknown_source = 0
+        self.ingest_errors = 0
+
+    @staticmethod
+    def _new_parser() -> mavlink2.MAVLink:
+        p = mavlink2.MAVLink(None)
+        p.robust_parsing = True  # bad frames come back as MAVLink_bad_data, not exceptions
+        return p
+
+    # ---- ingress -------------------------------------------------------------------------
+
+    def ingest(self, datagram: bytes, addr: Addr, now_s: float) -> None:
+        """Take one datagram from ``addr``; nothing it contains can make this raise."""
+        ep = self._endpoints.get(addr)
+        known = ep is not None
+        if known:
+            ep.datagrams += 1
+            ep.bytes += len(datagram)
+            ep.last_seen_s = now_s
+        try:
+            msgs = self._parser.parse_buffer(datagram) or []
+        except Exception:  # pymavlink's robust mode still raises on a few malformed inputs
+            msgs = []
+            self._parser = self._new_parser()
+            self._count_bad(ep, "parse_error")
+        if self._parser.buf_len():
+            # a datagram holds whole frames; a partial one is truncated, not "to be continued"
+            self._parser = self._new_parser()
+            self._count_bad(ep, "truncated_frame")
+        for msg in msgs:
+            try:
+                ep = self._handle(msg, addr, ep, now_s)
+            except Exception:  # defensive: one bad message must never stop the air
+                self.ingest_errors += 1
+                self._count_bad(ep, "handler_error")
+        if not known and ep is not None:  # registered by this datagram
+            ep.datagrams, ep.bytes = 1, len(datagram)
+
+    def _count_bad(self, ep: _Endpoint | None, reason: str) -> None:
+        if ep is None:
+            self.garbage_unknown_source += 1
+        else:
+            ep.dropped[reason] += 1
+
+    def _handle(self, msg: Any, addr: Addr, ep: _Endpoint | None, now_s: float) -> _Endpoint | None:
+        if isinstance(msg, mavlink2.MAVLink_bad_data):
+            self._count_bad(ep, "bad_frame")
+            return ep
+        sysid = msg.get_srcSystem()
+        if ep is None:
+            ep = self._register(addr, sysid, now_s)
+        elif ep.sysid != sysid:
+            ep.dropped["sysid_changed"] += 1
+            ep.sysid = sysid
+        ep.frames += 1
+        msgid = msg.get_msgId()
+        frame = bytes(msg.get_msgbuf())
+        if msgid == _MSG_ENCAPSULATED_DATA and self.config.channel.kind != "none":
+            self._on_fragment(ep, msg, frame, now_s)
+            return ep
+        if msgid == _MSG_LOCAL_POSITION_NED:
+            ep.pos_ned_m = (float(msg.x), float(msg.y), float(msg.z))
+        elif msgid == _MSG_ENCAPSULATED_DATA:  # channel "none": still refuse malformed fragments
+            try:
+                parse_fragment(bytes(msg.data))
+            except PayloadError as err:
+                ep.dropped[err.reason] += 1
+                return ep
+        self._transmit(ep, frame, len(frame), now_s)
+        return ep
+
+    def _register(self, addr: Addr, sysid: int, now_s: float) -> _Endpoint:
+        ep = _Endpoint(addr=addr, sysid=sysid, last_seen_s=now_s,
+                       packer=mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=0))
+        if self.config.bandwidth.medium == "per_sender":
+            ep.queue = TxQueue(self.config.bandwidth)
+        self._endpoints[addr] = ep
+        self._rebuild_links()
+        return ep
+
+    def _rebuild_links(self) -> None:
+        seed = self.config.seed
+        self._out_links = {}
+        for a, src in self._endpoints.items():
+            links = []
+            for b, dst in self._endpoints.items():
+                if a == b:
+                    continue
+                link = self._links.get((a, b))
+                if link is None:
+                    # one stream per (sender, receiver, purpose): reproducible per link
+                    ss = np.random.SeedSequence([seed, src.sysid, dst.sysid])
+                    r_loss, r_lat, r_chan = (np.random.default_rng(s) for s in ss.spawn(3))
+                    link = _Link(src, dst, LossModel(self.config.loss, r_loss),
+                                 LatencyModel(self.config.latency, r_lat), r_chan)
+                    self._links[(a, b)] = link
+                links.append(link)
+            self._out_links[a] = links
+
+    # ---- payload fragments -----------------------------------------------------------------
+
+    def _on_fragment(self, ep: _Endpoint, msg: Any, frame: bytes, now_s: float) -> None:
+        try:
+            frag = parse_fragment(bytes(msg.data))
+        except PayloadError as err:
+            ep.dropped[err.reason] += 1
+            return
+        if frag.image_id in ep.released and isinstance(frag, DataFragment):
+            ep.dropped["stale"] += 1
+            return
+        key = (ep.addr, frag.image_id)
+        held = self._held.get(key)
+        if isinstance(frag, HeaderFragment):
+            if held is None and frag.image_id not in ep.released:
+                held = self._held[key] = _HeldImage(first_s=now_s)
+            if held is not None:
+                if held.header is None:
+                    held.header = frag.header
+                elif held.header != frag.header:
+                    ep.dropped["header_conflict"] += 1
+                    return
+            self._transmit(ep, frame, len(frame), now_s)  # headers cross unchanged
+        else:
+            if held is None:
+                held = self._held[key] = _HeldImage(first_s=now_s)
+            if frag.index in held.data:
+                ep.dropped["duplicate"] += 1
+                return
+            if len(held.data) >= 4096:
+                ep.dropped["no_header_overflow"] += 1
+                return
+            hdr = msg.get_header()
+            held.data[frag.index] = (hdr.seq, msg.seqnr, msg.get_srcComponent(), frag)
+            held.frame_bytes[frag.index] = len(frame)
+        if held is not None and held.header is not None and len(held.data) >= held.header.n_fragments:
+            self._release(key, now_s)
+
+    def _release(self, key: tuple[Addr, int], now_s: float) -> None:
+        held = self._held.pop(key)
+        ep = self._endpoints.get(key[0])
+        if ep is None:
+            return
+        ep.released.append(key[1])
+        h = held.header
+        if h is None:
+            ep.dropped["no_header"] += len(held.data)
+            return
+        good = []
+        for index in sorted(held.data):
+            frag = held.data[index][3]
+            if index >= h.n_fragments:
+                ep.dropped["bad_index"] += 1
+                continue
+            start, stop = fragment_symbol_range(index, h.symbol_count, h.bits_per_symbol)
+            if len(frag.body) != ((stop - start) * h.bits_per_symbol + 7) // 8:
+                ep.dropped["bad_length"] += 1
+                continue
+            good.append((index, start, stop))
+        if not good:
+            return
+        codes = np.concatenate([unpack_codes(held.data[i][3].body, h.bits_per_symbol, b - a)
+                                for i, a, b in good])
+        per_receiver = self._channel_per_receiver(ep, h, codes)
+        offsets = np.cumsum([0] + [b - a for _, a, b in good])
+        for k, (index, _, _) in enumerate(good):
+            seq, seqnr, compid, _frag = held.data[index]
+            frames = {}
+            for dst_addr, rx_codes in per_receiver.items():
+                body = pack_codes(rx_codes[offsets[k]:offsets[k + 1]], h.bits_per_symbol)
+                ep.packer.seq, ep.packer.srcComponent = seq, compid
+                frames[dst_addr] = encapsulated_frame(
+                    ep.packer, seqnr, build_data_fragment(h.image_id, index, body))
+            self._transmit(ep, frames, held.frame_bytes[index], now_s)
+
+    def _channel_per_receiver(self, ep: _Endpoint, h: PayloadHeader,
+                              codes: np.ndarray) -> dict[Addr, np.ndarray]:
+        from comms.channel import apply_channel_np, complex_to_real, real_to_complex
+        from comms.quantize import dequantize, quantize
+
+        z = real_to_complex(dequantize(codes, h.bits_per_symbol, h.scale))
+        out = {}
+        for link in self._out_links.get(ep.addr, []):
+            distance_m = None
+            if link.src.pos_ned_m is not None and link.dst.pos_ned_m is not None:
+                distance_m = math.dist(link.src.pos_ned_m, link.dst.pos_ned_m)
+            snr_db, modelled = self.config.snr.link_snr_db(receiver_sysid=link.dst.sysid,
+                                                           distance_m=distance_m)
+            y, fade = apply_channel_np(z, kind=self.config.channel.kind, snr_db=snr_db,
+                                       rng=link.channel_rng, csi=self.config.channel.csi)
+            out[link.dst.addr] = quantize(complex_to_real(y), h.bits_per_symbol, h.scale)
+            s = link.stats
+            s.images_noised += 1
+            s.snr_db_sum += snr_db
+            s.snr_db_last = snr_db
+            s.snr_fallbacks += not modelled
+            s.fade_db_sum += 10.0 * math.log10(max(abs(fade) ** 2, 1e-30))
+        return out
+
+    # ---- the air -------------------------------------------------------------------------
+
+    def _transmit(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
+                  now_s: float) -> None:
+        queue = ep.queue or self._shared_queue
+        links = self._out_links.get(ep.addr, [])
+        sent_s = queue.admit(now_s, air_bytes)
+        if sent_s is None:
+            ep.dropped["queue_full"] += 1
+            for link in links:
+                link.stats.drops_queue += 1
+            return
+        shared = frames if isinstance(frames, bytes) else None
+        for link in links:
+            if link.loss.lost():
+                link.stats.drops_loss += 1
+                continue
+            data = shared if shared is not None else frames.get(link.dst.addr)
+            if data is None:  # a receiver that joined between hold and release
+                continue
+            t = link.latency.delivery_s(sent_s)
+            link.stats.packets += 1
+            link.stats.bytes += len(data)
+            if t <= now_s:
+                self._outbox[link.dst.addr].append(data)
+            else:
+                self._heap_counter += 1
+                heapq.heappush(self._heap, (t, self._heap_counter, link.dst.addr, data))
+
+    # ---- egress --------------------------------------------------------------------------
+
+    def next_deadline_s(self) -> float | None:
+        """When :meth:`poll_due` next has work (a delivery or a held image's timeout)."""
+        times = [self._heap[0][0]] if self._heap else []
+        if self._held:
+            times.append(min(h.first_s for h in self._held.values()) + self.config.image_hold_s)
+        return min(times) if times else None
+
+    def poll_due(self, now_s: float) -> list[tuple[Addr, bytes]]:
+        """Datagrams to send now, frames to one agent coalesced up to ``max_datagram_bytes``."""
+        for key in [k for k, h in self._held.items()
+                    if now_s - h.first_s >= self.config.image_hold_s]:
+            self._release(key, now_s)
+        heap, outbox = self._heap, self._outbox
+        while heap and heap[0][0] <= now_s:
+            _, _, addr, data = heapq.heappop(heap)
+            outbox[addr].append(data)
+        if now_s - self._last_expiry_s >= 1.0:
+            self._expire(now_s)
+        if not outbox:
+            return []
+        out = []
+        limit = self.config.max_datagram_bytes
+        for addr, frames in outbox.items():
+            if addr not in self._endpoints:
+                continue
+            buf, size = [], 0
+            for f in frames:
+                if size + len(f) > limit and buf:
+                    out.append((addr, b"".join(buf)))
+                    buf, size = [], 0
+                buf.append(f)
+                size += len(f)
+            if buf:
+                out.append((addr, b"".join(buf)))
+        outbox.clear()
+        return out
+
+    def _expire(self, now_s: float) -> None:
+        self._last_expiry_s = now_s
+        gone = [a for a, ep in self._endpoints.items()
+                if now_s - ep.last_seen_s > self.config.endpoint_timeout_s]
+        if not gone:
+            return
+        for a in gone:
+            del self._endpoints[a]
+        for key in [k for k in self._links if k[0] in gone or k[1] in gone]:
+            link = self._links.pop(key)
+            self._retired_links.append((link.src.sysid, link.dst.sysid, link.stats))
+        self._rebuild_links()
+
+    # ---- statistics ----------------------------------------------------------------------
+
+    def stats(self) -> dict:
+        """Plain-data statistics: per endpoint (what it sent and what was refused) and per
+        link (``packets``/``bytes`` scheduled for delivery after loss, drops, SNR applied)."""
+        links = [{"src": l.src.sysid, "dst": l.dst.sysid, **l.stats.as_dict()}
+                 for l in self._links.values()]
+        links += [{"src": s, "dst": d, "retired": True, **st.as_dict()}
+                  for s, d, st in self._retired_links]
+        endpoints = [{"sysid": ep.sysid, "addr": f"{ep.addr[0]}:{ep.addr[1]}",
+                      "datagrams": ep.datagrams, "frames": ep.frames, "bytes": ep.bytes,
+                      "dropped": dict(ep.dropped)} for ep in self._endpoints.values()]
+        return {"endpoints": endpoints, "links": links,
+                "garbage_unknown_source": self.garbage_unknown_source,
+                "ingest_errors": self.ingest_errors,
+                "air_bytes": self._shared_queue.sent_bytes + sum(
+                    ep.queue.sent_bytes for ep in self._endpoints.values() if ep.queue),
+                "held_images": len(self._held), "queued_deliveries": len(self._heap)}
+
+
+def format_stats(stats: dict, elapsed_s: float) -> str:
+    """A compact human-readable table of :meth:`ShimCore.stats`."""
+    lines = [f"[comms-shim {elapsed_s:8.1f} s] endpoints {len(stats['endpoints'])}  "
+             f"air {stats['air_bytes']} B  garbage {stats['garbage_unknown_source']}  "
+             f"queued {stats['queued_deliveries']}"]
+    for ep in sorted(stats["endpoints"], key=lambda e: e["sysid"]):
+        dropped = " ".join(f"{k}={v}" for k, v in sorted(ep["dropped"].items())) or "-"
+        lines.append(f"  sys {ep['sysid']:3d} in: {ep['frames']} frames {ep['bytes']} B  "
+                     f"refused: {dropped}")
+    for l in sorted(stats["links"], key=lambda l: (l["src"], l["dst"])):
+        snr = "-" if l["snr_db_mean"] is None else f"{l['snr_db_mean']:.1f}"
+        lines.append(f"  link {l['src']:3d}->{l['dst']:<3d} pkts {l['packets']} bytes "
+                     f"{l['bytes']} drop_loss {l['drops_loss']} drop_queue {l['drops_queue']} "
+                     f"snr_db {snr}")
+    return "\n".join(lines)
+
+
+# ---- the process -------------------------------------------------------------------------
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text  # bare words such as rayleigh
+
+
+def load_config(path: str | os.PathLike | None = None,
+                overrides: Mapping[str, Any] | None = None) -> ShimConfig:
+    """A :class:`ShimConfig` from a TOML or JSON file plus dotted overrides
+    (``{"snr.snr_db": 5}``); unknown keys fail with the list of known ones."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        text = p.read_text()
+        if p.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import tomllib
+
+            data = tomllib.loads(text)
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return config_from_mapping(ShimConfig, data, "shim")
+
+
+def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
+          duration_s: float | None = None, stats_jsonl: str | None = None,
+          on_ready: Callable[[Addr], None] | None = None,
+          clock: Callable[[], float] = time.monotonic) -> dict:
+    """Run the shim on a UDP socket until SIGINT/SIGTERM or ``duration_s``; returns stats."""
+    core = ShimCore(config)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+        sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)  # bursts of 16 agents at full rate
+    sock.bind((host, port))
+    sock.setblocking(False)
+    bound = sock.getsockname()
+    running = [True]
+
+    def stop(*_: Any) -> None:
+        running[0] = False
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop)
+    if on_ready:
+        on_ready(bound)
+    stats_file = open(stats_jsonl, "a") if stats_jsonl else None
+    start = clock()
+    next_stats = start + config.stats_interval_s if config.stats_interval_s else math.inf
+    send_errors = 0
+
+    def report(now: float) -> None:
+        snap = core.stats() | {"elapsed_s": now - start, "send_errors": send_errors}
+        print(format_stats(snap, now - start), file=sys.stderr, flush=True)
+        if stats_file:
+            stats_file.write(json.dumps(snap) + "\n")
+            stats_file.flush()
+
+    try:
+        while running[0]:
+            now = clock()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            deadline = core.next_deadline_s()
+            wait = min(0.2, next_stats - now, math.inf if deadline is None else deadline - now)
+            if wait > 0:
+                try:
+                    select.select([sock], [], [], wait)
+                except InterruptedError:
+                    continue
+            for _ in range(4096):  # drain, but come up for air to deliver what is due
+                try:
+                    data, addr = sock.recvfrom(_MAX_UDP_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    send_errors += 1  # ICMP errors surface here on some systems
+                    continue
+                core.ingest(data, addr, clock())
+            for addr, datagram in core.poll_due(clock()):
+                try:
+                    sock.sendto(datagram, addr)
+                except OSError:
+                    send_errors += 1  # a full buffer or a vanished agent: that copy is lost
+            if clock() >= next_stats:
+                report(clock())
+                next_stats += config.stats_interval_s
+    finally:
+        final = core.stats() | {"elapsed_s": clock() - start, "send_errors": send_errors}
+        if config.stats_interval_s:
+            report(clock())
+        if stats_file:
+            stats_file.close()
+        sock.close()
+    return final
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="comms-shim",
+        description="Swarm radio shim: forwards every agent's MAVLink to every other agent "
+                    "through per-link loss, latency, bandwidth and (for payload symbols) "
+                    "an AWGN/Rayleigh channel. Ports and formats: comms/RADIO.md.")
+    ap.add_argument("--config", help="TOML or JSON file with ShimConfig keys")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=DEFAULT_PORT,
+                    help=f"UDP port agents send to (default {DEFAULT_PORT}; 0 = any free port)")
+    ap.add_argument("--seed", type=int, help="overrides the config's seed")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set snr.snr_db=5 --set channel.kind=rayleigh")
+    ap.add_argument("--stats-jsonl", help="append a statistics record per interval to this file")
+    ap.add_argument("--duration-s", type=float, help="exit after this many seconds")
+    args = ap.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set wants KEY=VALUE, got {item!r}")
+        overrides[key.strip()] = _parse_value(value.strip())
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    try:
+        config = load_config(args.config, overrides)
+    except (ValueError, OSError) as err:
+        print(f"comms-shim: bad configuration: {err}", file=sys.stderr)
+        return 2
+
+    def ready(addr: Addr) -> None:
+        print(f"comms-shim listening on {addr[0]}:{addr[1]}", flush=True)
+        print(f"comms-shim config {json.dumps(config_to_mapping(config))}", flush=True)
+
+    serve(config, host=args.host, port=args.port, duration_s=args.duration_s,
+          stats_jsonl=args.stats_jsonl, on_ready=ready)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
