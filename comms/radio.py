@@ -194,8 +194,8 @@ class RadioProtocol:
             self._parser = self._new_parser()
         events: list[NeighbourState | ReceivedPayload] = []
         for msg in msgs:
-            if isinstance(msg, mavlink2.MAVLink_bad_data):
-                self.stats.bad_frames += 1
+            if isinstance(msg, (mavlink2.MAVLink_bad_data, mavlink2.MAVLink_unknown)):
+                self.stats.bad_frames += 1  # unknown ids cannot be CRC-checked: treat as bad
                 continue
             sysid = msg.get_srcSystem()
             if sysid == self.sysid:

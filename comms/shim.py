@@ -167,7 +167,8 @@ class ShimCore:
         self._outbox: dict[Addr, list[bytes]] = defaultdict(list)
         self._held: dict[tuple[Addr, int], _HeldImage] = {}
         self._last_expiry_s = -math.inf
-        self.garbage_unknown_source = 0
+        self.garbage_unknown_source = 0  # datagrams from unregistered addresses with no valid frame
+        self.garbage_reasons: Counter = Counter()
         self.ingest_errors = 0
 
     @staticmethod
@@ -202,18 +203,23 @@ class ShimCore:
             except Exception:  # defensive: one bad message must never stop the air
                 self.ingest_errors += 1
                 self._count_bad(ep, "handler_error")
-        if not known and ep is not None:  # registered by this datagram
-            ep.datagrams, ep.bytes = 1, len(datagram)
+        if not known:
+            if ep is None:  # nothing valid in it: a stranger's garbage, never an agent
+                self.garbage_unknown_source += 1
+            else:  # registered by this datagram
+                ep.datagrams, ep.bytes = 1, len(datagram)
 
     def _count_bad(self, ep: _Endpoint | None, reason: str) -> None:
-        if ep is None:
-            self.garbage_unknown_source += 1
-        else:
-            ep.dropped[reason] += 1
+        (self.garbage_reasons if ep is None else ep.dropped)[reason] += 1
 
     def _handle(self, msg: Any, addr: Addr, ep: _Endpoint | None, now_s: float) -> _Endpoint | None:
         if isinstance(msg, mavlink2.MAVLink_bad_data):
             self._count_bad(ep, "bad_frame")
+            return ep
+        if isinstance(msg, mavlink2.MAVLink_unknown):
+            # an id outside the common dialect has no CRC_EXTRA to check it by: random bytes
+            # pass as such frames, so they neither register an agent nor go on air
+            self._count_bad(ep, "unknown_msgid")
             return ep
         sysid = msg.get_srcSystem()
         if ep is None:
@@ -460,6 +466,7 @@ class ShimCore:
                       "dropped": dict(ep.dropped)} for ep in self._endpoints.values()]
         return {"endpoints": endpoints, "links": links,
                 "garbage_unknown_source": self.garbage_unknown_source,
+                "garbage_reasons": dict(self.garbage_reasons),
                 "ingest_errors": self.ingest_errors,
                 "air_bytes": self._shared_queue.sent_bytes + sum(
                     ep.queue.sent_bytes for ep in self._endpoints.values() if ep.queue),
