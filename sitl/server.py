@@ -1,0 +1,439 @@
+"""The simulator process: N MAVLink vehicles on UDP, one world, one clock.
+
+Vehicle ``i`` (system id ``i + 1``, component 1) listens on ``base_port + i`` and answers
+every peer that has sent to it (pymavlink's ``udpin:`` semantics), so a client connects
+with ``udpout:127.0.0.1:<port>`` (pymavlink) or ``udp://:<port>`` style ground stations
+pointed at that port. Nothing is sent to a vehicle's link before a peer has spoken, except
+that nothing is lost: telemetry simply starts when the first peer appears.
+
+Clocks:
+
+- ``realtime``: physics at ``physics_hz`` simulated Hz, paced to wall time x ``speedup``.
+- ``lockstep``: simulated time advances by ``lockstep_period_s`` only once every armed
+  vehicle's controller has *answered* the telemetry of the current step (sent any message
+  after it; normally its setpoint), so runs are deterministic in simulated time and run as
+  fast as the controllers allow. A controller silent for ``lockstep_timeout_s`` (wall) does
+  not block the swarm: the step goes on and ``lockstep_stalls`` counts it.
+
+SYSTEM_TIME and TIMESYNC report simulated time; heartbeats go at 1 Hz of wall time, since
+that is what ground stations time out on.
+"""
+
+from __future__ import annotations
+
+import json
+import selectors
+import socket
+import struct
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from .camera import CameraModel, CameraPose, render_camera
+from .dynamics import AIRFRAMES, Command, WindConfig, detect_collisions, initial_state, step
+from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
+from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
+
+__all__ = ["ServerConfig", "SimServer", "png_with_pose", "read_png_pose", "CLOCKS"]
+
+CLOCKS = ("realtime", "lockstep")
+ENCAPSULATED_DATA_BYTES = 253
+_MAX_PEERS = 16
+_PEER_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    n_vehicles: int = 4
+    scenario: str = "sparse"
+    seed: int = 0
+    flavour: str = "ardupilot"
+    host: str = "127.0.0.1"
+    base_port: int = 14600
+    """Vehicle i listens on base_port + i."""
+    clock: str = "realtime"
+    speedup: float = 1.0
+    physics_hz: float = 50.0
+    lockstep_period_s: float = 0.1
+    """Simulated time per lockstep step: the controllers' period (10 Hz policy)."""
+    lockstep_timeout_s: float = 1.0
+    telemetry_hz: float = 10.0
+    """Rate of LOCAL_POSITION_NED and ATTITUDE (others keep their defaults)."""
+    camera_hz: float = 2.0
+    camera_vehicle: int = 0
+    """Index of the vehicle whose link receives camera frames (the leader); -1 for none."""
+    airframe: str = "quad_1kg"
+    setpoint_timeout_s: float = 1.0
+    link_timeout_s: float = 5.0
+    wind_gust_std_m_s: float = 0.0
+    truth_log: str = ""
+    """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_vehicles <= 250:
+            raise ValueError(f"n_vehicles must be in 1..250, got {self.n_vehicles}")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if self.airframe not in AIRFRAMES:
+            raise ValueError(f"airframe must be one of {sorted(AIRFRAMES)}, got {self.airframe!r}")
+        if not 1 <= self.base_port <= 65535 - self.n_vehicles:
+            raise ValueError(f"base_port {self.base_port} leaves no room for {self.n_vehicles} ports")
+        if not self.speedup > 0 or not self.physics_hz > 0 or not self.lockstep_period_s > 0:
+            raise ValueError("speedup, physics_hz and lockstep_period_s must be > 0")
+        if not -1 <= self.camera_vehicle < self.n_vehicles:
+            raise ValueError(f"camera_vehicle must be -1 or in 0..{self.n_vehicles - 1}")
+
+
+# ---- camera frames over MAVLink ---------------------------------------------------------------
+
+def png_with_pose(image_rgb: np.ndarray, pose: CameraPose, t_sim_s: float) -> bytes:
+    """PNG of the frame with a ``tEXt`` chunk ``sitl-pose`` (JSON: t_s, north/east/down m, yaw).
+
+    Standard decoders ignore the chunk; our agent reads the capture pose from it, so the
+    pose belongs to the exact moment of capture rather than to the nearest telemetry.
+    """
+    ok, buf = cv2.imencode(".png", image_rgb[:, :, ::-1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    data = bytes(buf)
+    text = b"sitl-pose\x00" + json.dumps({"t_s": round(t_sim_s, 4), "north_m": pose.north_m, "east_m": pose.east_m,
+                                          "down_m": pose.down_m, "yaw_rad": pose.yaw_rad}).encode()
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    return data[:33] + chunk + data[33:]  # after the 8-byte signature and the 25-byte IHDR chunk
+
+
+def read_png_pose(png: bytes) -> dict | None:
+    """The ``sitl-pose`` text of a PNG, or None."""
+    i = 8
+    while i + 8 <= len(png):
+        (n,) = struct.unpack(">I", png[i:i + 4])
+        kind = png[i + 4:i + 8]
+        if kind == b"tEXt" and png[i + 8:i + 8 + n].startswith(b"sitl-pose\x00"):
+            try:
+                return json.loads(png[i + 18:i + 8 + n])
+            except ValueError:
+                return None
+        if kind == b"IDAT":
+            return None
+        i += 12 + n
+    return None
+
+
+# ---- the server ---------------------------------------------------------------------------------
+
+@dataclass
+class _Peer:
+    parser: mavlink.MAVLink
+    last_seen_wall_s: float
+
+
+@dataclass
+class Stats:
+    steps: int = 0
+    late_ticks: int = 0
+    ticks: int = 0
+    lockstep_stalls: int = 0
+    datagrams_in: int = 0
+    datagrams_out: int = 0
+    bad_datagrams: int = 0
+    camera_frames: int = 0
+    collisions_obstacle: int = 0
+    collisions_uav: int = 0
+    collisions_bounds: int = 0
+    min_separation_m: float = float("inf")
+    extra: dict = field(default_factory=dict)
+
+
+class SimServer:
+    """N vehicles, one world. Call :meth:`run` (blocking) or drive it with :meth:`poll`."""
+
+    def __init__(self, cfg: ServerConfig, *, scenario: ScenarioConfig | None = None) -> None:
+        self.cfg = cfg
+        self.scenario = scenario or scenario_by_name(cfg.scenario)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.world = generate_worlds(self.scenario, 1, self.rng, n_uavs=cfg.n_vehicles)
+        self.airframe = AIRFRAMES[cfg.airframe]
+        starts = np.zeros((1, cfg.n_vehicles, 3))
+        starts[0, :, :2] = start_positions(self.scenario, cfg.n_vehicles)
+        self.state = initial_state(starts)
+        self.wind = WindConfig(gust_std_m_s=cfg.wind_gust_std_m_s)
+        self.camera = CameraModel()
+        self.t_sim_s = 0.0
+        self.start_wall_s = time.monotonic()
+        unix0 = time.time()
+        self.vehicles = [
+            MavVehicle(VehicleConfig(sysid=i + 1, flavour=cfg.flavour, setpoint_timeout_s=cfg.setpoint_timeout_s,
+                                     link_timeout_s=cfg.link_timeout_s, takeoff_alt_m=self.scenario.altitude_m),
+                       self.airframe, starts[0, i], start_wall_s=self.start_wall_s, unix_epoch_s=unix0)
+            for i in range(cfg.n_vehicles)]
+        for v in self.vehicles:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
+                v.intervals_s[msg_id] = 1.0 / cfg.telemetry_hz
+        self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
+        self.sel = selectors.DefaultSelector()
+        self.socks: list[socket.socket] = []
+        for i in range(cfg.n_vehicles):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            try:
+                s.bind((cfg.host, cfg.base_port + i))
+            except OSError as e:
+                for t in self.socks:
+                    t.close()
+                s.close()
+                raise OSError(f"cannot bind vehicle {i + 1} to {cfg.host}:{cfg.base_port + i} ({e.strerror}); "
+                              f"choose another --base-port") from None
+            s.setblocking(False)
+            self.sel.register(s, selectors.EVENT_READ, i)
+            self.socks.append(s)
+        self.stats = Stats()
+        self.collided_prev = np.zeros(cfg.n_vehicles, bool)
+        self.next_camera_s = 0.0
+        self.frame_id = 0
+        self.answered = [False] * cfg.n_vehicles
+        self.step_sent_wall_s = time.monotonic()
+        self.truth = open(cfg.truth_log, "w") if cfg.truth_log else None
+
+    # ---- I/O edge -------------------------------------------------------------------------
+
+    @property
+    def ports(self) -> list[int]:
+        return [self.cfg.base_port + i for i in range(self.cfg.n_vehicles)]
+
+    def close(self) -> None:
+        for s in self.socks:
+            self.sel.unregister(s)
+            s.close()
+        self.socks = []
+        if self.truth:
+            self.truth.close()
+
+    def kin(self, i: int) -> Kinematics:
+        s = self.state
+        return Kinematics(s.pos_ned_m[0, i], s.vel_ned_m_s[0, i], s.accel_ned_m_s2[0, i], float(s.yaw_rad[0, i]))
+
+    def _send(self, i: int, bufs: list[bytes], now_wall_s: float) -> None:
+        if not bufs:
+            return
+        peers = self.peers[i]
+        sock = self.socks[i]
+        for addr, peer in list(peers.items()):
+            if now_wall_s - peer.last_seen_wall_s > _PEER_TIMEOUT_S:
+                del peers[addr]
+                continue
+            for b in bufs:
+                try:
+                    sock.sendto(b, addr)
+                    self.stats.datagrams_out += 1
+                except (BlockingIOError, ConnectionRefusedError, OSError):
+                    pass  # a full buffer or a vanished peer must not stop the simulator
+
+    def poll(self, timeout_s: float) -> None:
+        """Receive and handle every datagram that arrives within ``timeout_s``."""
+        for key, _ in self.sel.select(max(timeout_s, 0.0)):
+            i = key.data
+            sock = key.fileobj
+            for _ in range(256):  # bounded, so one flooded link cannot starve the clock
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                self._datagram(i, data, addr)
+
+    def _datagram(self, i: int, data: bytes, addr) -> None:
+        now = time.monotonic()
+        self.stats.datagrams_in += 1
+        peers = self.peers[i]
+        peer = peers.get(addr)
+        if peer is None:
+            if len(peers) >= _MAX_PEERS:
+                oldest = min(peers, key=lambda a: peers[a].last_seen_wall_s)
+                del peers[oldest]
+            parser = mavlink.MAVLink(None, srcSystem=self.vehicles[i].cfg.sysid, srcComponent=1)
+            parser.robust_parsing = True
+            peer = peers[addr] = _Peer(parser, now)
+        try:
+            msgs = peer.parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises several types on malformed input
+            msgs = []
+            peer.parser.buf = bytearray()
+            peer.parser.buf_index = 0
+        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+        if len(good) < len(msgs) or not msgs:
+            self.stats.bad_datagrams += 1
+            self.vehicles[i].counters.bad_datagrams += 1
+        if not good:
+            return  # garbage keeps neither the link nor the lockstep alive
+        peer.last_seen_wall_s = now
+        v = self.vehicles[i]
+        kin = self.kin(i)
+        out: list[bytes] = []
+        for m in good:
+            try:
+                out += v.handle(m, self.t_sim_s, now, kin)
+            except Exception as e:  # a malformed field must never take the simulator down
+                v.counters.bad_datagrams += 1
+                self.stats.extra["handler_errors"] = self.stats.extra.get("handler_errors", 0) + 1
+                self.stats.extra["last_handler_error"] = f"{m.get_type()}: {e!r}"
+        self.answered[i] = True
+        self._send(i, out, now)
+
+    # ---- simulation -----------------------------------------------------------------------
+
+    def physics_step(self, dt: float) -> None:
+        rows: list[ControlRow] = []
+        now = time.monotonic()
+        for i, v in enumerate(self.vehicles):
+            rows.append(v.control(self.t_sim_s, now, self.kin(i)))
+        cmd = Command(np.array([[r.mode for r in rows]]), np.array([[r.pos_ned_m for r in rows]]),
+                      np.array([[r.vel_ned_m_s for r in rows]]), np.array([[r.accel_ned_m_s2 for r in rows]]),
+                      np.array([[r.yaw_rad for r in rows]]))
+        # vehicles share the airframe unless a parameter changed it: step each group in one batch
+        groups: dict = {}
+        for i, v in enumerate(self.vehicles):
+            groups.setdefault(v.airframe, []).append(i)
+        if len(groups) == 1:
+            self.state = step(self.state, cmd, self.vehicles[0].airframe, dt, wind=self.wind, rng=self.rng)
+        else:
+            new = self.state.copy()
+            for af, idx in groups.items():
+                res = step(self.state, cmd, af, dt, wind=self.wind, rng=self.rng)
+                for name in ("pos_ned_m", "vel_ned_m_s", "accel_ned_m_s2", "yaw_rad"):
+                    getattr(new, name)[0, idx] = getattr(res, name)[0, idx]
+                new.wind_ned_m_s = res.wind_ned_m_s
+            self.state = new
+        self.t_sim_s += dt
+        self.stats.steps += 1
+        self._collisions()
+        if self.truth:
+            self.truth.write(json.dumps({"t_s": round(self.t_sim_s, 4),
+                                         "pos_ned_m": np.round(self.state.pos_ned_m[0], 4).tolist(),
+                                         "armed": [v.armed for v in self.vehicles]}) + "\n")
+
+    def _collisions(self) -> None:
+        airborne = np.array([[v.airborne for v in self.vehicles]])
+        c = detect_collisions(self.state.pos_ned_m[..., :2], self.world, active=airborne,
+                              body_radius_m=self.airframe.body_radius_m)
+        if airborne.sum() >= 2:
+            self.stats.min_separation_m = min(self.stats.min_separation_m, float(c.min_separation_m[0]))
+        hit = c.any[0]
+        for i in np.flatnonzero(hit & ~self.collided_prev):
+            kind = "obstacle" if c.obstacle[0, i] else "uav" if c.uav[0, i] else "bounds"
+            counter = f"collisions_{kind}"
+            setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+            self.vehicles[i].collided = True
+            self.vehicles[i]._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Collision: {kind}")
+        self.collided_prev = hit
+
+    def emit_telemetry(self) -> None:
+        now = time.monotonic()
+        for i, v in enumerate(self.vehicles):
+            connected = bool(self.peers[i])
+            self._send(i, v.periodic(self.t_sim_s, now, self.kin(i), connected=connected), now)
+        self._camera(now)
+
+    def _camera(self, now_wall_s: float) -> None:
+        ci = self.cfg.camera_vehicle
+        if ci < 0 or self.cfg.camera_hz <= 0 or self.t_sim_s + 1e-9 < self.next_camera_s or not self.peers[ci]:
+            return
+        self.next_camera_s = max(self.next_camera_s + 1.0 / self.cfg.camera_hz, self.t_sim_s)
+        p = self.state.pos_ned_m[0, ci]
+        if -p[2] < 0.5:
+            return  # on the ground the nadir camera sees nothing useful
+        pose = CameraPose(float(p[0]), float(p[1]), float(p[2]), float(self.state.yaw_rad[0, ci]))
+        others = np.delete(self.state.pos_ned_m[0, :, :2], ci, axis=0)
+        obs, rad = self.world.obstacles(0)
+        img = render_camera(self.camera, pose, obs, rad, uav_ne_m=others, arena=self.scenario,
+                            texture_seed=self.cfg.seed, rng=self.rng)
+        self._send(ci, self.image_messages(self.vehicles[ci], png_with_pose(img, pose, self.t_sim_s)), now_wall_s)
+        self.stats.camera_frames += 1
+
+    @staticmethod
+    def image_messages(v: MavVehicle, png: bytes) -> list[bytes]:
+        """DATA_TRANSMISSION_HANDSHAKE then ENCAPSULATED_DATA fragments of one PNG frame."""
+        n = (len(png) + ENCAPSULATED_DATA_BYTES - 1) // ENCAPSULATED_DATA_BYTES
+        h, w = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED).shape[:2]
+        out = [v._pack(v.mav.data_transmission_handshake_encode(mavlink.MAVLINK_DATA_STREAM_IMG_PNG, len(png), w, h,
+                                                                n, ENCAPSULATED_DATA_BYTES, 100))]
+        for k in range(n):
+            chunk = png[k * ENCAPSULATED_DATA_BYTES:(k + 1) * ENCAPSULATED_DATA_BYTES]
+            out.append(v._pack(v.mav.encapsulated_data_encode(k, chunk.ljust(ENCAPSULATED_DATA_BYTES, b"\0"))))
+        return out
+
+    # ---- clocks ---------------------------------------------------------------------------
+
+    def _lockstep_ready(self, now: float) -> bool:
+        for i, v in enumerate(self.vehicles):
+            if not v.armed or self.answered[i]:
+                continue
+            heard = v.last_heard_wall_s
+            if heard is not None and now - heard < self.cfg.lockstep_timeout_s:
+                return False  # an armed vehicle with a live controller has not answered yet
+        return True
+
+    def run(self, *, duration_s: float | None = None, stop=None, status=None) -> Stats:
+        """Serve until ``stop()`` is true or ``duration_s`` of simulated time has passed.
+
+        ``status(server)`` is called about once per wall second (the CLI prints a line).
+        """
+        dt = 1.0 / self.cfg.physics_hz
+        next_status = time.monotonic() + 1.0
+        self.emit_telemetry()
+        next_tick = time.monotonic()
+        while not (stop and stop()) and (duration_s is None or self.t_sim_s < duration_s - 1e-9):
+            now = time.monotonic()
+            if self.cfg.clock == "realtime":
+                if now >= next_tick:
+                    self.stats.ticks += 1
+                    if now - next_tick > 0.5 * dt / self.cfg.speedup:
+                        self.stats.late_ticks += 1
+                    self.physics_step(dt)
+                    self.emit_telemetry()
+                    next_tick += dt / self.cfg.speedup
+                    if now - next_tick > 1.0:  # far behind (suspended?): resynchronise, do not spiral
+                        next_tick = now
+                    continue
+                self.poll(next_tick - now)
+            else:
+                if self._lockstep_ready(now) or now - self.step_sent_wall_s > self.cfg.lockstep_timeout_s:
+                    if not self._lockstep_ready(now):
+                        self.stats.lockstep_stalls += 1
+                    n_sub = max(1, int(round(self.cfg.lockstep_period_s / dt)))
+                    for _ in range(n_sub):
+                        self.physics_step(self.cfg.lockstep_period_s / n_sub)
+                    self.answered = [False] * len(self.vehicles)
+                    self.emit_telemetry()
+                    self.step_sent_wall_s = time.monotonic()
+                    self.poll(0.0)
+                    if not any(v.armed for v in self.vehicles):
+                        self.poll(0.01)  # nobody to wait for: do not spin the CPU
+                else:
+                    self.poll(0.002)
+            if status is not None and now >= next_status:
+                next_status = now + 1.0
+                status(self)
+        return self.stats
+
+    def status_line(self) -> str:
+        wall = time.monotonic() - self.start_wall_s
+        armed = sum(v.armed for v in self.vehicles)
+        air = sum(v.airborne for v in self.vehicles)
+        links = sum(bool(p) for p in self.peers)
+        s = self.stats
+        coll = s.collisions_obstacle + s.collisions_uav + s.collisions_bounds
+        return (f"t_sim {self.t_sim_s:8.2f} s  x{self.t_sim_s / max(wall, 1e-9):5.2f} real time  links {links}/"
+                f"{len(self.vehicles)}  armed {armed}  airborne {air}  collisions {coll}  in {s.datagrams_in}  "
+                f"out {s.datagrams_out}  bad {s.bad_datagrams}  late {s.late_ticks}/{s.ticks}  stalls {s.lockstep_stalls}")
+
+    def summary(self) -> dict:
+        d = asdict(self.stats)
+        d["t_sim_s"] = self.t_sim_s
+        d["vehicles"] = [{"sysid": v.cfg.sysid, "armed": v.armed, "mode": v.mode, "collided": v.collided,
+                          **asdict(v.counters)} for v in self.vehicles]
+        return d

@@ -1,0 +1,162 @@
+"""A small single-threaded pymavlink client for the tests: a ground station on one vehicle link."""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import time
+
+from pymavlink.dialects.v20 import common as mavlink
+
+
+def free_port_block(n: int) -> int:
+    """A base port with n consecutive free UDP ports (best effort, loopback only)."""
+    for _ in range(200):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        base = s.getsockname()[1]
+        s.close()
+        if base + n >= 65000:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free port block")
+
+
+def start_sitl(n: int, *args: str) -> tuple[subprocess.Popen, int]:
+    base = free_port_block(n)
+    p = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        if "ready" in line:
+            return p, base
+        if not line and p.poll() is not None:
+            break
+    p.kill()
+    raise RuntimeError("sitl did not start")
+
+
+def stop(p: subprocess.Popen) -> int:
+    p.terminate()
+    try:
+        return p.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return -9
+
+
+class Gcs:
+    """Ground station on one vehicle link: heartbeats at 1 Hz, commands with retries."""
+
+    def __init__(self, port: int, sysid: int = 255, compid: int = 190, target: int = 1):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.settimeout(0.05)
+        self.addr = ("127.0.0.1", port)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.target = target
+        self.next_hb = 0.0
+        self.seen: list = []
+        self.texts: list[str] = []
+        self.last: dict = {}
+        self.backlog: list = []  # messages received while waiting for something else
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sock.sendto(buf, self.addr)
+
+    def send_raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.addr)
+
+    def pump(self, duration_s: float = 0.0, *, heartbeat: bool = True) -> list:
+        """Receive for duration_s; returns the messages; keeps the link alive. Older messages
+        held for :meth:`wait` are dropped: time has moved on."""
+        self.backlog.clear()
+        return self._recv(duration_s, heartbeat)
+
+    def _recv(self, duration_s: float, heartbeat: bool = True) -> list:
+        out = []
+        end = time.monotonic() + duration_s
+        while True:
+            now = time.monotonic()
+            if heartbeat and now >= self.next_hb:
+                self.next_hb = now + 1.0
+                self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+            try:
+                data, _ = self.sock.recvfrom(65535)
+                for m in self.mav.parse_buffer(data) or []:
+                    if m.get_type() == "BAD_DATA":
+                        continue
+                    out.append(m)
+                    self.last[m.get_type()] = m
+                    if m.get_type() == "STATUSTEXT":
+                        self.texts.append(m.text)
+            except socket.timeout:
+                pass
+            if time.monotonic() >= end:
+                return out
+
+    def wait(self, mtype: str, cond=lambda m: True, timeout_s: float = 5.0, *, fresh: bool = False):
+        """First message of mtype meeting cond; from the backlog too unless ``fresh``."""
+        if not fresh:
+            for k, m in enumerate(self.backlog):
+                if m.get_type() == mtype and cond(m):
+                    del self.backlog[: k + 1]
+                    return m
+        self.backlog.clear()
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            msgs = self._recv(0.05)
+            for k, m in enumerate(msgs):
+                if m.get_type() == mtype and cond(m):
+                    self.backlog = msgs[k + 1:][-200:]
+                    return m
+        return None
+
+    def connect(self, timeout_s: float = 5.0):
+        return self.wait("HEARTBEAT", timeout_s=timeout_s)
+
+    def command(self, cmd: int, *params: float, retries: int = 3, use_int: bool = False):
+        p = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(retries + 1):
+            if use_int:
+                self.send(self.mav.command_int_encode(self.target, 1, 1, cmd, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6]))
+            else:
+                self.send(self.mav.command_long_encode(self.target, 1, cmd, confirmation, *p))
+            ack = self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s=0.5)
+            if ack is not None:
+                return ack
+        return None
+
+    def setpoint(self, type_mask: int, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), yaw=0.0,
+                 frame: int = mavlink.MAV_FRAME_LOCAL_NED) -> None:
+        self.send(self.mav.set_position_target_local_ned_encode(0, self.target, 1, frame, type_mask, *pos, *vel, *acc,
+                                                                 yaw, 0.0))
+
+    def take_off(self, flavour: str, alt_m: float = 3.0):
+        if flavour == "ardupilot":
+            assert self.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4).result == 0
+        assert self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+        alt = alt_m if flavour == "ardupilot" else math.nan
+        if flavour == "px4":
+            self.send(self.mav.param_set_encode(self.target, 1, b"MIS_TAKEOFF_ALT", alt_m, mavlink.MAV_PARAM_TYPE_REAL32))
+        assert self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt).result == 0
+        return self.wait("LOCAL_POSITION_NED", lambda m: m.z < -alt_m + 0.15, timeout_s=15)
