@@ -1,0 +1,532 @@
+"""Training of the obstacle detector (``detector-train``): data, degradations, targets, loss, loop.
+
+Owns the recipe that produced ``models/detector.pt``: seeded sitl camera renders (cached
+under ``/tmp``, never committed), geometric augmentation (the 8 flips/rotations of the
+square image), image degradations that resemble codec reconstructions (blur, down/up
+sampling, JPEG, colour shifts, contrast loss, noise), optionally real reconstructions
+through a shipped codec and channel (``--codec models/codec_ppo.pt``), the grid targets and
+loss, the validation metrics and the quality floor recorded in the manifest. The default
+:class:`TrainConfig` is the shipped one, so the manifest's command reproduces the file.
+
+Read top to bottom: config -> data -> targets and loss -> evaluation -> ``train`` -> CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from comms.weights import save_weights
+from sitl.camera import CameraModel, sample_training_views
+
+from .detector import (DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid, from_mapping,
+                       match_detections, split_ground_truth)
+
+__all__ = [
+    "TrainConfig",
+    "load_config",
+    "render_views",
+    "dihedral",
+    "degrade",
+    "CodecChannel",
+    "build_targets",
+    "detection_loss",
+    "evaluate_detections",
+    "train",
+    "main",
+]
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "configs" / "detector.toml"
+
+
+# --------------------------------------------------------------------------------------
+# config
+@dataclass(frozen=True)
+class TrainConfig:
+    """How the shipped detector is trained. Defaults are the shipped run."""
+
+    seed: int = 0
+    """Seeds the network init, batch order, augmentation and degradations."""
+    train_views: int = 16000
+    """Rendered training views (~5 ms each; cached). 16 k x 8 dihedral copies is plenty for ~0.1 M parameters."""
+    train_seed: int = 1001
+    """Seed of the training renders (disjoint from the validation and test seeds)."""
+    val_views: int = 2000
+    val_seed: int = 2002
+    floor_views: int = 200
+    """Size of the fixed set the shipped-detector test re-measures against the manifest's floor."""
+    floor_seed: int = 777
+    floor_margin: float = 0.03
+    """Floor = measured - margin: room for float differences across machines, not for regressions."""
+    epochs: int = 12
+    batch_size: int = 64
+    lr: float = 3e-3
+    """AdamW peak learning rate (one-cycle: warm-up then cosine)."""
+    weight_decay: float = 1e-4
+    clean_fraction: float = 0.35
+    """Share of training images left clean; the rest are degraded (or reconstructed by the codec)."""
+    codec_fraction: float = 0.5
+    """With a codec: share of the degraded images that are real codec reconstructions instead."""
+    codec_path: str = ""
+    """Shipped codec (``models/codec_ppo.pt``) to reconstruct through; empty = synthetic degradations only."""
+    snr_db: tuple[float, float] = (-5.0, 20.0)
+    """Codec training SNR range (Es/N0, uniform per image), both channels."""
+    channels: tuple[str, ...] = ("awgn", "rayleigh")
+    init_from: str = ""
+    """Start from these detector weights (fine-tuning); empty = random init."""
+    box_weight: float = 5.0
+    """Weight of the centre/radius regression against the objectness loss."""
+    cache_dir: str = "/tmp/det_cache"
+    out: str = "models/detector.pt"
+    threads: int = 1
+    """torch threads; the CPUs are shared, so one."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "snr_db", tuple(float(s) for s in self.snr_db))
+        object.__setattr__(self, "channels", tuple(self.channels))
+        for name in ("train_views", "val_views", "floor_views", "epochs", "batch_size", "threads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"train config: {name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("clean_fraction", "codec_fraction", "floor_margin"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"train config: {name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not self.lr > 0:
+            raise ValueError(f"train config: lr must be positive, got {self.lr}")
+        if len(self.snr_db) != 2 or self.snr_db[0] > self.snr_db[1]:
+            raise ValueError(f"train config: snr_db must be [min, max] in dB, got {self.snr_db}")
+        bad = [c for c in self.channels if c not in ("awgn", "rayleigh")]
+        if bad or not self.channels:
+            raise ValueError(f"train config: channels must be a non-empty subset of ['awgn', 'rayleigh'], got {self.channels}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+        return from_mapping(cls, d, "train config")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def load_config(path: str | Path | None) -> tuple[DetectorConfig, TrainConfig]:
+    """Read a TOML file with ``[detector]`` and ``[train]`` tables; missing tables = defaults."""
+    if path is None:
+        return DetectorConfig(), TrainConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as e:
+        raise SystemExit(f"cannot read detector config {p}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SystemExit(f"detector config {p} is not valid TOML: {e}") from None
+    unknown = sorted(set(data) - {"detector", "train"})
+    if unknown:
+        raise ValueError(f"{p}: unknown tables {unknown}; use [detector] and [train]")
+    return DetectorConfig.from_dict(data.get("detector", {})), TrainConfig.from_dict(data.get("train", {}))
+
+
+# --------------------------------------------------------------------------------------
+# data
+def render_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | None) -> tuple[np.ndarray, list[np.ndarray], list[dict]]:
+    """``n`` sitl views from ``sample_training_views(cam, n, default_rng(seed))``.
+
+    Returns images uint8 [n, H, W, 3], per-image in-view circles [k, 3] (u, v, r) in pixels,
+    and the per-image meta (pose etc.; empty dicts when read from the cache, which stores
+    only what training needs). Cached as ``views_seed{seed}_n{n}.npz`` for the default camera.
+    """
+    cache = None
+    if cache_dir and cam == CameraModel():
+        cache = Path(cache_dir) / f"views_seed{seed}_n{n}.npz"
+        if cache.exists():
+            with np.load(cache, allow_pickle=True) as z:
+                images, circles = z["images"], list(z["circles"])
+            return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+    images, meta = sample_training_views(cam, n, np.random.default_rng(seed))
+    circles = [m["circles_px"] for m in meta]
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        obj = np.empty(n, dtype=object)
+        obj[:] = circles
+        tmp = cache.with_name(cache.stem + ".tmp.npz")
+        np.savez_compressed(tmp, images=images, circles=obj)
+        tmp.replace(cache)
+    return images, circles, meta
+
+
+def dihedral(image: np.ndarray, circles: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the k-th (0..7) flip/rotation of the square image to it and its circles [m, 3]."""
+    s = image.shape[0]
+    u, v = circles[:, 0].copy(), circles[:, 1].copy()
+    img = image
+    if k & 4:  # transpose (swap u and v)
+        img = img.transpose(1, 0, 2)
+        u, v = v, u
+    if k & 1:  # horizontal flip
+        img = img[:, ::-1]
+        u = s - u
+    if k & 2:  # vertical flip
+        img = img[::-1]
+        v = s - v
+    return np.ascontiguousarray(img), np.stack((u, v, circles[:, 2]), axis=1)
+
+
+def degrade(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random codec-like degradation of one uint8 image (each stage applied at random).
+
+    The stages mimic what a low-SNR semantic reconstruction does to a frame: it loses fine
+    detail (blur, down/up sampling through the 8x8 latent), gets blocky (JPEG), shifts and
+    washes out colour (gain/offset, desaturation, contrast towards the mean) and is noisy.
+    """
+    x = image.astype(np.float32)
+    if rng.random() < 0.6:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.4, 1.6)))
+    if rng.random() < 0.3:
+        f = int(rng.choice([2, 4]))
+        small = cv2.resize(x, (x.shape[1] // f, x.shape[0] // f), interpolation=cv2.INTER_AREA)
+        x = cv2.resize(small, (x.shape[1], x.shape[0]), interpolation=cv2.INTER_LINEAR)
+    if rng.random() < 0.5:
+        grey = x.mean(axis=2, keepdims=True)
+        x = grey + rng.uniform(0.3, 1.0) * (x - grey)
+    if rng.random() < 0.6:
+        x = x * rng.uniform(0.8, 1.2, 3) + rng.uniform(-20, 20, 3)
+    if rng.random() < 0.5:
+        m = x.mean()
+        x = m + rng.uniform(0.55, 1.0) * (x - m)
+    if rng.random() < 0.5:
+        x = x + rng.normal(0.0, rng.uniform(2.0, 16.0), x.shape)
+    out = np.clip(np.rint(x), 0, 255).astype(np.uint8)
+    if rng.random() < 0.4:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(8, 60))])
+        out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return out
+
+
+class CodecChannel:
+    """Leader encoder -> transport quantisation -> channel -> follower decoder, batched.
+
+    The same path the SITL payload takes (the shim de-quantises, applies the channel at the
+    receiver's SNR, and the follower decodes with the decoder of its channel kind).
+    """
+
+    def __init__(self, codec_path: str | Path):
+        from comms.codec import load_codec  # the codec is optional for the detector
+
+        self.path = str(codec_path)
+        self.codec = load_codec(codec_path)
+        self.manifest = self.codec.manifest
+        self._receiver = {}
+        for kind in ("awgn", "rayleigh"):
+            names = [r.name for r in self.codec.config.receivers if r.channel == kind]
+            if names:
+                self._receiver[kind] = names[0]
+
+    def reconstruct(self, images: np.ndarray, *, channel: str, snr_db: np.ndarray,
+                    generator: torch.Generator) -> np.ndarray:
+        """uint8 [B,H,W,3] -> reconstructions uint8 [B,H,W,3], one SNR per image."""
+        from comms.channel import apply_channel_torch
+
+        if channel not in self._receiver:
+            raise ValueError(f"codec {self.path} has no decoder for channel {channel!r}; it has {sorted(self._receiver)}")
+        sym = self.codec.encode(images)
+        sym = self.codec.dequantize_payload(self.codec.quantize_payload(sym)).astype(np.float32)
+        with torch.no_grad():
+            y = apply_channel_torch(torch.from_numpy(sym), kind=channel,
+                                    snr_db=torch.as_tensor(np.asarray(snr_db, np.float32)), generator=generator)
+        return self.codec.decode(y.numpy(), receiver=self._receiver[channel])
+
+
+# --------------------------------------------------------------------------------------
+# targets and loss
+def build_targets(circles: list[np.ndarray], cfg: DetectorConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-image circles -> (objectness [B,G,G], weight [B,G,G], box targets [B,3,G,G]).
+
+    The cell holding a centre is the positive (offsets in cell units, log of r / prior);
+    if two centres share a cell the larger disc wins. An obstacle whose centre is outside
+    the image (cut by the border) gets weight 0 at its nearest in-image cell: whether to
+    fire there is ambiguous, so neither answer is penalised.
+    """
+    g, s = cfg.grid_size, cfg.stride_px
+    b = len(circles)
+    obj = np.zeros((b, g, g), np.float32)
+    weight = np.ones((b, g, g), np.float32)
+    box = np.zeros((b, 3, g, g), np.float32)
+    best_r = np.zeros((b, g, g), np.float32)
+    for i, c in enumerate(circles):
+        inside, cut = split_ground_truth(c, cfg.image_size_px)
+        for u, v, r in cut:
+            gx, gy = int(np.clip(u // s, 0, g - 1)), int(np.clip(v // s, 0, g - 1))
+            weight[i, gy, gx] = 0.0
+        for u, v, r in inside:
+            gx, gy = int(u // s), int(v // s)
+            if r <= best_r[i, gy, gx]:
+                continue
+            best_r[i, gy, gx] = r
+            obj[i, gy, gx], weight[i, gy, gx] = 1.0, 1.0
+            box[i, :, gy, gx] = (u / s - gx, v / s - gy, math.log(r / cfg.radius_prior_px))
+    return torch.from_numpy(obj), torch.from_numpy(weight), torch.from_numpy(box)
+
+
+def detection_loss(raw: torch.Tensor, obj: torch.Tensor, weight: torch.Tensor, box: torch.Tensor,
+                   cfg: DetectorConfig, box_weight: float) -> tuple[torch.Tensor, dict]:
+    """Objectness BCE over all weighted cells + smooth-L1 on offsets and log-radius at positives.
+
+    Both terms are summed per image and averaged over the batch, so a crowded image weighs
+    more than an empty one (it has more to get right).
+    """
+    b = raw.shape[0]
+    l_obj = (F.binary_cross_entropy_with_logits(raw[:, 0], obj, reduction="none") * weight).sum() / b
+    pos = obj > 0.5
+    if pos.any():
+        scale = 1.0 + 2.0 * 0.1
+        off = torch.sigmoid(raw[:, 1:3]) * scale - 0.1  # same mapping as decode_grid
+        pred = torch.cat((off, raw[:, 3:4]), dim=1).permute(0, 2, 3, 1)[pos]
+        tgt = box.permute(0, 2, 3, 1)[pos]
+        l_box = F.smooth_l1_loss(pred, tgt, beta=0.1, reduction="sum") / b
+    else:
+        l_box = raw.sum() * 0.0
+    return l_obj + box_weight * l_box, {"obj": float(l_obj.detach()), "box": float(l_box.detach())}
+
+
+# --------------------------------------------------------------------------------------
+# evaluation
+def evaluate_detections(dets: list[np.ndarray], circles: list[np.ndarray], size_px: int) -> dict:
+    """Precision, recall and centre/radius errors (pixels) of detections against in-view circles."""
+    tp = fp = n_gt = 0
+    du, dr = [], []
+    for d, c in zip(dets, circles):
+        inside, cut = split_ground_truth(c, size_px)
+        res = match_detections(d, inside, cut)
+        tp, fp, n_gt = tp + res.n_tp, fp + len(res.false_positive), n_gt + len(inside)
+        if res.n_tp:
+            di, gi = res.pairs[:, 0], res.pairs[:, 1]
+            du.append(d[di, :2] - inside[gi, :2])
+            dr.append(d[di, 2] - inside[gi, 2])
+    du_a = np.concatenate(du) if du else np.zeros((0, 2))
+    dr_a = np.concatenate(dr) if dr else np.zeros(0)
+    dist = np.hypot(du_a[:, 0], du_a[:, 1])
+    return {
+        "precision": tp / max(tp + fp, 1),
+        "recall": tp / max(n_gt, 1),
+        "n_ground_truth": int(n_gt),
+        "n_true_positive": int(tp),
+        "n_false_positive": int(fp),
+        "centre_error_mean_px": float(dist.mean()) if len(dist) else 0.0,
+        "centre_error_p95_px": float(np.percentile(dist, 95)) if len(dist) else 0.0,
+        "centre_error_std_px": float(np.sqrt(np.mean(du_a ** 2))) if len(du_a) else 0.0,
+        "centre_bias_px": [float(x) for x in du_a.mean(axis=0)] if len(du_a) else [0.0, 0.0],
+        "radius_error_std_px": float(np.sqrt(np.mean(dr_a ** 2))) if len(dr_a) else 0.0,
+        "radius_bias_px": float(dr_a.mean()) if len(dr_a) else 0.0,
+    }
+
+
+def _degraded_copy(images: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.stack([degrade(im, rng) for im in images])
+
+
+def _candidates(net: DetectorNet, images: np.ndarray, cfg: DetectorConfig, batch: int = 256) -> np.ndarray:
+    from .detector import images_to_input
+
+    out = []
+    net.eval()
+    with torch.inference_mode():
+        for i in range(0, len(images), batch):
+            out.append(decode_grid(net(images_to_input(images[i:i + batch], cfg.image_size_px)), cfg).numpy())
+    return np.concatenate(out)
+
+
+def _pick_threshold(cands: np.ndarray, circles: list[np.ndarray], cfg: DetectorConfig) -> tuple[float, float]:
+    """Score threshold maximising F1 on the validation candidates (clean + degraded)."""
+    from .detector import nms_circles
+
+    best = (0.0, cfg.score_threshold)
+    for thr in np.round(np.arange(0.25, 0.81, 0.05), 2):
+        c = dataclasses.replace(cfg, score_threshold=float(thr))
+        m = evaluate_detections([nms_circles(x, c) for x in cands], circles, cfg.image_size_px)
+        f1 = 2 * m["precision"] * m["recall"] / max(m["precision"] + m["recall"], 1e-9)
+        if f1 > best[0] + 1e-9:
+            best = (f1, float(thr))
+    return best[1], best[0]
+
+
+# --------------------------------------------------------------------------------------
+# training
+def _batch(images, circles, idx, tcfg, rng, codec, tgen):
+    """Augmented, degraded / reconstructed uint8 batch and its circles."""
+    imgs, circ = [], []
+    for i in idx:
+        im, c = dihedral(images[i], circles[i], int(rng.integers(8)))
+        imgs.append(im)
+        circ.append(c)
+    imgs = np.stack(imgs)
+    kind = rng.random(len(idx))  # < clean: clean; else codec or synthetic
+    use_codec = np.zeros(len(idx), bool)
+    if codec is not None:
+        use_codec = kind >= tcfg.clean_fraction + (1 - tcfg.clean_fraction) * (1 - tcfg.codec_fraction)
+    for j in np.flatnonzero((kind >= tcfg.clean_fraction) & ~use_codec):
+        imgs[j] = degrade(imgs[j], rng)
+    if use_codec.any():
+        sel = np.flatnonzero(use_codec)
+        chans = rng.choice(np.array(tcfg.channels), len(sel))
+        snr = rng.uniform(*tcfg.snr_db, len(sel))
+        for ch in set(chans.tolist()):
+            s = sel[chans == ch]
+            imgs[s] = codec.reconstruct(imgs[s], channel=ch, snr_db=snr[chans == ch], generator=tgen)
+    return imgs, circ
+
+
+def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -> dict:
+    """Train, pick the score threshold, measure, and write ``tcfg.out`` + manifest. Returns the manifest."""
+    torch.set_num_threads(tcfg.threads)
+    t0 = time.time()
+    cam = CameraModel()
+    if cam.width_px != dcfg.image_size_px or cam.height_px != dcfg.image_size_px:
+        raise ValueError(f"detector input {dcfg.image_size_px} px differs from the camera's "
+                         f"{cam.width_px}x{cam.height_px}; set [detector] image_size_px")
+    tr_img, tr_circ, _ = render_views(cam, tcfg.train_views, tcfg.train_seed, tcfg.cache_dir)
+    va_img, va_circ, _ = render_views(cam, tcfg.val_views, tcfg.val_seed, tcfg.cache_dir)
+    log(f"data: {len(tr_img)} train / {len(va_img)} val views ready after {time.time() - t0:.0f} s")
+    codec = CodecChannel(tcfg.codec_path) if tcfg.codec_path else None
+
+    torch.manual_seed(tcfg.seed)  # module init draws from the default generator; seed it here
+    net = DetectorNet(dcfg)
+    if tcfg.init_from:
+        init = load_detector_net(tcfg.init_from, dcfg)
+        net.load_state_dict(init.state_dict())
+    rng = np.random.default_rng(tcfg.seed)
+    tgen = torch.Generator().manual_seed(tcfg.seed)
+    steps_per_epoch = max(1, len(tr_img) // tcfg.batch_size)
+    total = steps_per_epoch * tcfg.epochs
+    opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tcfg.lr, total_steps=total, pct_start=0.15)
+    from .detector import images_to_input
+
+    step = 0
+    for epoch in range(tcfg.epochs):
+        net.train()
+        order = rng.permutation(len(tr_img))
+        sums = {"obj": 0.0, "box": 0.0}
+        for k in range(steps_per_epoch):
+            idx = order[k * tcfg.batch_size:(k + 1) * tcfg.batch_size]
+            imgs, circ = _batch(tr_img, tr_circ, idx, tcfg, rng, codec, tgen)
+            obj, w, box = build_targets(circ, dcfg)
+            loss, parts = detection_loss(net(images_to_input(imgs, dcfg.image_size_px)), obj, w, box, dcfg,
+                                         tcfg.box_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            for key in sums:
+                sums[key] += parts[key]
+        log(f"epoch {epoch + 1}/{tcfg.epochs}: obj {sums['obj'] / steps_per_epoch:.3f} "
+            f"box {sums['box'] / steps_per_epoch:.4f} ({time.time() - t0:.0f} s)")
+
+    # threshold on clean + synthetic-degraded validation views, then measure
+    va_deg = _degraded_copy(va_img, tcfg.val_seed + 1)
+    cands = np.concatenate((_candidates(net, va_img, dcfg), _candidates(net, va_deg, dcfg)))
+    thr, f1 = _pick_threshold(cands, va_circ + va_circ, dcfg)
+    dcfg = dataclasses.replace(dcfg, score_threshold=thr)
+    det = Detector(dcfg, net)
+    metrics: dict[str, Any] = {"score_threshold_f1": f1}
+    metrics["validation"] = evaluate_detections(det.detect_batch(va_img), va_circ, dcfg.image_size_px)
+    metrics["validation_degraded"] = evaluate_detections(det.detect_batch(va_deg), va_circ, dcfg.image_size_px)
+    if codec is not None:
+        g = torch.Generator().manual_seed(tcfg.val_seed)
+        for ch in tcfg.channels:
+            for snr in (0.0, 10.0):
+                rec = codec.reconstruct(va_img[:500], channel=ch, snr_db=np.full(500, snr), generator=g)
+                metrics[f"validation_codec_{ch}_{snr:g}dB"] = evaluate_detections(
+                    det.detect_batch(rec), va_circ[:500], dcfg.image_size_px)
+    fl_img, fl_circ, _ = render_views(cam, tcfg.floor_views, tcfg.floor_seed, None)
+    floor_m = evaluate_detections(det.detect_batch(fl_img), fl_circ, dcfg.image_size_px)
+    metrics["quality_floor"] = {
+        "views": tcfg.floor_views, "seed": tcfg.floor_seed,
+        "measured_precision": floor_m["precision"], "measured_recall": floor_m["recall"],
+        "measured_centre_error_mean_px": floor_m["centre_error_mean_px"],
+        "precision": floor_m["precision"] - tcfg.floor_margin,
+        "recall": floor_m["recall"] - tcfg.floor_margin,
+        "centre_error_mean_px": floor_m["centre_error_mean_px"] + 0.25,
+    }
+    metrics["n_parameters"] = det.n_parameters
+    metrics["train_wall_s"] = round(time.time() - t0, 1)
+    for key in ("validation", "validation_degraded"):
+        m = metrics[key]
+        log(f"{key}: precision {m['precision']:.3f} recall {m['recall']:.3f} "
+            f"centre err mean {m['centre_error_mean_px']:.2f} px p95 {m['centre_error_p95_px']:.2f} px")
+
+    recipe = {
+        "renderer": "sitl.camera.sample_training_views(CameraModel(), n, np.random.default_rng(seed))",
+        "scenarios": ["sparse", "dense", "corridor", "empty"],
+        "train": {"views": tcfg.train_views, "seed": tcfg.train_seed},
+        "validation": {"views": tcfg.val_views, "seed": tcfg.val_seed},
+        "augmentation": "random dihedral (8 flips/rotations) per image",
+        "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.train_detector.degrade "
+                        "(Gaussian blur, 2x/4x down-up sampling, desaturation, colour gain/offset, "
+                        "contrast loss, Gaussian noise, JPEG q8-60, each at random)"),
+        "codec": (None if codec is None else {
+            "path": tcfg.codec_path, "sha256": codec.manifest.get("sha256"),
+            "share_of_degraded": tcfg.codec_fraction, "snr_db": list(tcfg.snr_db),
+            "channels": list(tcfg.channels), "path_through": "encode -> quantise -> dequantise -> channel -> decode"}),
+    }
+    return save_weights(tcfg.out, kind=DETECTOR_KIND, config={"detector": dcfg.to_dict()},
+                        state_dicts=det.state_dicts(), metrics=metrics,
+                        extra_manifest={"seed": tcfg.seed, "command": command, "data_recipe": recipe,
+                                        "train_config": tcfg.to_dict()})
+
+
+def load_detector_net(path: str, dcfg: DetectorConfig) -> DetectorNet:
+    from .detector import load_detector
+
+    det = load_detector(path, expect={"widths": dcfg.widths, "image_size_px": dcfg.image_size_px})
+    return det.net
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="detector-train", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default=None, help="TOML with [detector] and [train] tables (default: built-in defaults = shipped run)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a [train] field, e.g. --set epochs=1 --set train_views=64 (JSON values)")
+    ap.add_argument("--codec", default=None, help="shipped codec to reconstruct through, e.g. models/codec_ppo.pt")
+    ap.add_argument("--init", default=None, help="fine-tune from these detector weights")
+    ap.add_argument("--out", default=None, help="where to write the weights (default models/detector.pt)")
+    args = ap.parse_args(argv)
+    dcfg, tcfg = load_config(args.config)
+    over: dict[str, Any] = {}
+    for item in args.set:
+        if "=" not in item:
+            ap.error(f"--set wants KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            over[k] = json.loads(v)
+        except json.JSONDecodeError:
+            over[k] = v
+    if args.codec is not None:
+        over["codec_path"] = args.codec
+    if args.init is not None:
+        over["init_from"] = args.init
+    if args.out is not None:
+        over["out"] = args.out
+    try:
+        tcfg = TrainConfig.from_dict({**tcfg.to_dict(), **over})
+    except (ValueError, TypeError) as e:
+        ap.error(str(e))
+    command = "detector-train " + " ".join(sys.argv[1:] if argv is None else argv)
+    man = train(dcfg, tcfg, command=command.strip())
+    print(json.dumps({"out": tcfg.out, "sha256": man["sha256"], "validation": man["metrics"]["validation"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

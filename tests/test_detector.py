@@ -1,0 +1,159 @@
+"""Detector pieces: targets <-> decoding round trip, augmentation geometry, NMS, matching,
+loader errors, and a smoke run of the trainer CLI with a tiny budget."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from autonomy.detector import (Detector, DetectorConfig, decode_grid, load_detector, match_detections,
+                               nms_circles, split_ground_truth)
+from autonomy.train_detector import (TrainConfig, build_targets, degrade, detection_loss, dihedral,
+                                     evaluate_detections, main)
+from comms.weights import WeightsError, manifest_path, save_weights
+
+CFG = DetectorConfig()
+
+
+def _raw_from_targets(obj, box):
+    """Invert decode_grid: logits that decode exactly to the target circles."""
+    off = ((box[:, :2] + 0.1) / 1.2).clamp(1e-6, 1 - 1e-6)
+    return torch.cat((torch.where(obj[:, None] > 0, 12.0, -12.0), torch.logit(off), box[:, 2:3]), dim=1)
+
+
+def test_targets_decode_back_to_circles():
+    circles = [np.array([[10.3, 20.9, 4.2], [40.0, 41.5, 5.5], [-2.0, 30.0, 5.0]]), np.zeros((0, 3))]
+    obj, w, box = build_targets(circles, CFG)
+    assert obj.shape == (2, 16, 16) and obj.sum() == 2
+    # the disc cut by the border is ignored at its nearest in-image cell, not a negative
+    assert w[0, 30 // 4, 0] == 0.0
+    cand = decode_grid(_raw_from_targets(obj, box), CFG).numpy()
+    got = nms_circles(cand[0], CFG)
+    got = got[np.argsort(got[:, 0])]
+    np.testing.assert_allclose(got[:, :3], circles[0][:2], atol=1e-4)
+    assert len(nms_circles(cand[1], CFG)) == 0
+    loss, parts = detection_loss(_raw_from_targets(obj, box), obj, w, box, CFG, 5.0)
+    assert parts["box"] < 1e-6 and parts["obj"] < 1e-2
+
+
+def test_dihedral_moves_circles_with_pixels():
+    img = np.zeros((64, 64, 3), np.uint8)
+    yy, xx = np.mgrid[0:64, 0:64] + 0.5
+    img[(xx - 12.5) ** 2 + (yy - 40.5) ** 2 < 16] = 255  # disc centred (12.5, 40.5)
+    circ = np.array([[12.5, 40.5, 4.0]])
+    for k in range(8):
+        im2, c2 = dihedral(img, circ, k)
+        mask = im2[..., 0] > 0
+        np.testing.assert_allclose([xx[mask].mean(), yy[mask].mean()], c2[0, :2], atol=1e-9)
+        assert c2[0, 2] == 4.0
+
+
+def test_nms_drops_duplicate_and_keeps_neighbours():
+    c = np.array([[20, 20, 5, 0.9], [21, 20, 5, 0.8], [40, 20, 5, 0.7], [50, 50, 5, 0.1]], np.float32)
+    out = nms_circles(c, CFG)
+    np.testing.assert_allclose(out[:, :2], [[20, 20], [40, 20]])
+
+
+def test_match_detections_one_to_one_and_ignore():
+    gt = np.array([[10, 10, 4], [20, 10, 4]], float)
+    det = np.array([[11, 10, 4, 0.9], [12, 10, 4, 0.8], [19, 11, 4, 0.9], [60, 60, 4, 0.9], [1, 1, 3, 0.9]])
+    res = match_detections(det, gt, ignore_uvr=np.array([[-1.0, 0.0, 4.0]]))
+    assert sorted(map(tuple, res.pairs)) == [(0, 0), (2, 1)]
+    assert res.false_positive.tolist() == [1, 3]  # det 4 lies on the ignored (border) disc
+    assert res.missed.size == 0
+    m = evaluate_detections([det], [np.concatenate((gt, [[-1.0, 0.0, 4.0]]))], 64)
+    assert m["precision"] == pytest.approx(2 / 4) and m["recall"] == 1.0
+
+
+def test_evaluate_perfect_detections():
+    circles = [np.array([[10.0, 10.0, 4.0], [30.0, 50.0, 5.0]]), np.zeros((0, 3))]
+    dets = [np.concatenate((circles[0], np.ones((2, 1))), axis=1), np.zeros((0, 4))]
+    m = evaluate_detections(dets, circles, 64)
+    assert m["precision"] == 1.0 and m["recall"] == 1.0 and m["centre_error_p95_px"] == 0.0
+
+
+def test_split_ground_truth():
+    inside, cut = split_ground_truth(np.array([[5, 5, 3], [-1, 5, 3], [63.9, 0, 2], [64, 3, 2]]), 64)
+    assert len(inside) == 2 and len(cut) == 2
+
+
+def test_degrade_is_seeded_and_changes_image():
+    img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    a = [degrade(img, np.random.default_rng(5)) for _ in range(2)]
+    np.testing.assert_array_equal(a[0], a[1])
+    outs = [degrade(img, np.random.default_rng(s)) for s in range(5)]
+    assert all(o.shape == img.shape and o.dtype == np.uint8 for o in outs)
+    assert any(np.abs(o.astype(int) - img).mean() > 3 for o in outs)
+
+
+def test_configs_refuse_unknown_and_bad_values():
+    with pytest.raises(ValueError, match="unknown keys"):
+        DetectorConfig.from_dict({"widht": [8, 8, 8]})
+    with pytest.raises(ValueError, match="score_threshold"):
+        DetectorConfig(score_threshold=1.5)
+    with pytest.raises(ValueError, match="unknown keys"):
+        TrainConfig.from_dict({"epoch": 3})
+    with pytest.raises(ValueError, match="channels"):
+        TrainConfig(channels=("wifi",))
+
+
+def test_detect_input_checks():
+    det = Detector(CFG)
+    with pytest.raises(ValueError, match="64, 64, 3"):
+        det.detect(np.zeros((32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        det.detect(np.full((64, 64, 3), 2.0, np.float32))
+    out = det.detect(np.zeros((64, 64, 3), np.float32))
+    assert out.ndim == 2 and out.shape[1] == 4
+
+
+def test_loader_refuses_corrupt_and_mismatched_files(tmp_path):
+    det = Detector(CFG)
+    p = tmp_path / "d.pt"
+    extra = {"seed": 0, "command": "detector-train", "data_recipe": "test"}
+    save_weights(p, kind="detector", config={"detector": CFG.to_dict()}, state_dicts=det.state_dicts(),
+                 metrics={}, extra_manifest=extra)
+    loaded = load_detector(p)
+    x = torch.rand(2, 3, 64, 64)
+    torch.testing.assert_close(loaded.net(x), det.net.eval()(x))
+    with pytest.raises(WeightsError, match="image_size_px"):
+        load_detector(p, expect={"image_size_px": 32})
+    q = tmp_path / "w.pt"  # wrong kind
+    save_weights(q, kind="codec_ppo", config={"detector": CFG.to_dict()}, state_dicts=det.state_dicts(),
+                 metrics={}, extra_manifest=extra)
+    with pytest.raises(WeightsError, match="detector"):
+        load_detector(q)
+    r = tmp_path / "s.pt"  # tensors that do not fit the config
+    small = Detector(DetectorConfig(widths=(8, 8, 8)))
+    save_weights(r, kind="detector", config={"detector": CFG.to_dict()}, state_dicts=small.state_dicts(),
+                 metrics={}, extra_manifest=extra)
+    with pytest.raises(WeightsError, match="do not fit"):
+        load_detector(r)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    with pytest.raises(WeightsError, match="sha256"):
+        load_detector(p)
+
+
+def test_trainer_cli_smoke(tmp_path):
+    out = tmp_path / "det.pt"
+    rc = main(["--set", "epochs=1", "--set", "train_views=48", "--set", "val_views=16", "--set", "floor_views=8",
+               "--set", "batch_size=16", "--set", f"cache_dir={json.dumps(str(tmp_path))}", "--out", str(out)])
+    assert rc == 0
+    man = json.loads(manifest_path(out).read_text())
+    assert man["kind"] == "detector" and man["command"].startswith("detector-train")
+    assert set(man["metrics"]["quality_floor"]) >= {"precision", "recall", "seed", "views"}
+    assert load_detector(out).n_parameters == man["metrics"]["n_parameters"]
+    with pytest.raises(SystemExit):
+        main(["--set", "epochz=1", "--out", str(out)])
+
+
+def test_config_file_is_the_shipped_defaults():
+    from pathlib import Path
+
+    from autonomy.train_detector import load_config
+
+    d, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector.toml")
+    assert d == DetectorConfig() and t == TrainConfig()
