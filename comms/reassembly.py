@@ -14,7 +14,7 @@ Pure: time comes in as ``now_s`` (any monotonic clock, wall or simulated).
 
 from __future__ import annotations
 
-from collections import Counter, OrderedDict, deque
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -116,7 +116,8 @@ class _Image:
 class _Source:
     newest_id: int | None = None
     images: OrderedDict = field(default_factory=OrderedDict)  # image_id -> _Image, by arrival
-    recent: deque = field(default_factory=deque)  # delivered or expired ids
+    # delivered or expired ids -> their header (None if it never came), oldest first
+    recent: OrderedDict = field(default_factory=OrderedDict)
 
 
 class Reassembler:
@@ -139,8 +140,11 @@ class Reassembler:
         out: list[ReceivedPayload] = []
         image_id = frag.image_id
         behind = 0 if src.newest_id is None else -serial_diff(image_id, src.newest_id)
-        if behind > self.config.restart_gap:
-            # far behind the newest id: the sender restarted its count; flush what we hold
+        restarted = (isinstance(frag, HeaderFragment) and src.recent.get(image_id) is not None
+                     and src.recent[image_id] != frag.header)
+        if behind > self.config.restart_gap or restarted:
+            # far behind the newest id, or a new header under a delivered id: the sender
+            # restarted its count; flush what we hold and start afresh
             out.extend(self._flush_source(source_sysid, src, now_s))
             src.recent.clear()
             src.newest_id, behind = None, 0
@@ -219,10 +223,10 @@ class Reassembler:
     def _finish(self, sysid: int, src: _Source, image_id: int,
                 now_s: float) -> list[ReceivedPayload]:
         img = src.images.pop(image_id)
-        src.recent.append(image_id)
-        while len(src.recent) > self.config.recent_window:
-            src.recent.popleft()
         h = img.header
+        src.recent[image_id] = h
+        while len(src.recent) > self.config.recent_window:
+            src.recent.popitem(last=False)
         if h is None:
             self.stats.images_lost_header += 1
             return []

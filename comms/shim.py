@@ -34,7 +34,7 @@ import signal
 import socket
 import sys
 import time
-from collections import Counter, defaultdict, deque
+from collections import Counter, OrderedDict, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -126,7 +126,8 @@ class _Endpoint:
     frames: int = 0
     bytes: int = 0
     dropped: Counter = field(default_factory=Counter)
-    released: deque = field(default_factory=lambda: deque(maxlen=64))
+    # image ids already sent on -> their header (None if none came), the last 64
+    released: OrderedDict = field(default_factory=OrderedDict)
     queue: TxQueue | None = None
 
 
@@ -280,13 +281,17 @@ class ShimCore:
         except PayloadError as err:
             ep.dropped[err.reason] += 1
             return
-        if frag.image_id in ep.released and isinstance(frag, DataFragment):
+        released = ep.released.get(frag.image_id, False)
+        if isinstance(frag, HeaderFragment) and released and released != frag.header:
+            del ep.released[frag.image_id]  # a new image under an old id: the sender restarted
+            released = False
+        if released is not False and isinstance(frag, DataFragment):
             ep.dropped["stale"] += 1
             return
         key = (ep.addr, frag.image_id)
         held = self._held.get(key)
         if isinstance(frag, HeaderFragment):
-            if held is None and frag.image_id not in ep.released:
+            if held is None and released is False:
                 held = self._held[key] = _HeldImage(first_s=now_s)
             if held is not None:
                 if held.header is None:
@@ -315,8 +320,10 @@ class ShimCore:
         ep = self._endpoints.get(key[0])
         if ep is None:
             return
-        ep.released.append(key[1])
         h = held.header
+        ep.released[key[1]] = h
+        while len(ep.released) > 64:
+            ep.released.popitem(last=False)
         if h is None:
             ep.dropped["no_header"] += len(held.data)
             return

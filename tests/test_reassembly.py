@@ -166,3 +166,13 @@ def test_header_fragment_for_a_different_header_is_a_conflict():
     r.push(1, fragment_payload(p)[0], 0.0)
     r.push(1, fragment_payload(other)[0], 0.0)
     assert r.stats.dropped["header_conflict"] == 1
+
+
+def test_a_new_header_under_a_delivered_id_is_a_restart():
+    first = make_payload(n=1024, image_id=3)
+    again = Payload(make_header(image_id=3, capture_time_us=1), first.codes[::-1].copy())
+    r = Reassembler()
+    assert len(_deliver_all(r, [(1, f) for f in fragment_payload(first)], t_end=0.0)) == 1
+    got = _deliver_all(r, [(1, f) for f in fragment_payload(again)], t_end=0.0)
+    assert len(got) == 1 and got[0].header.capture_time_us == 1
+    assert np.array_equal(got[0].codes, again.codes)

@@ -329,3 +329,16 @@ def test_bandwidth_and_latency_over_real_udp(tmp_path):
     # causality makes the lower bounds firm; the upper bounds only allow for a busy machine
     assert latency_s + frame_s - 0.005 <= first_delay <= latency_s + frame_s + 0.25
     assert (n - 1) * frame_s * 0.9 <= span <= (n - 1) * frame_s * 1.5
+
+
+def test_sender_restart_reusing_image_ids_still_gets_through():
+    sw = Swarm([1, 2], **NO_AIR)
+    v = unit_power_values(512, 0)
+    sw.send(1, sw.protos[1].encode_payload(payload_of(v, 0)))
+    sw.protos[1] = RadioProtocol(1)  # the leader restarts and counts from image 0 again
+    restarted = Payload.from_values(v, image_id=0, capture_time_us=7, pose=LeaderPose(0, 0, -10, 0),
+                                    footprint=FOOTPRINT, bits_per_symbol=12, scale=4.0)
+    sw.send(1, sw.protos[1].encode_payload(restarted))
+    sw.run_until(0.01)
+    assert [g.header.capture_time_us for g in sw.payloads(2)] == [0, 7]
+    assert all(g.complete for g in sw.payloads(2))
