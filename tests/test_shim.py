@@ -342,3 +342,11 @@ def test_sender_restart_reusing_image_ids_still_gets_through():
     sw.run_until(0.01)
     assert [g.header.capture_time_us for g in sw.payloads(2)] == [0, 7]
     assert all(g.complete for g in sw.payloads(2))
+
+
+def test_cli_refuses_a_bad_config_with_the_known_keys():
+    out = subprocess.run([sys.executable, "-m", "comms.shim", "--set", "lossy.kind=none"],
+                         cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "unknown config key(s) ['lossy']" in out.stderr and "known keys" in out.stderr
