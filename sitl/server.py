@@ -9,11 +9,12 @@ that nothing is lost: telemetry simply starts when the first peer appears.
 Clocks:
 
 - ``realtime``: physics at ``physics_hz`` simulated Hz, paced to wall time x ``speedup``.
-- ``lockstep``: simulated time advances by ``lockstep_period_s`` only once every armed
-  vehicle's controller has *answered* the telemetry of the current step (sent any message
-  after it; normally its setpoint), so runs are deterministic in simulated time and run as
-  fast as the controllers allow. A controller silent for ``lockstep_timeout_s`` (wall) does
-  not block the swarm: the step goes on and ``lockstep_stalls`` counts it.
+- ``lockstep``: simulated time advances by ``lockstep_period_s`` only once every vehicle
+  with a live controller has *answered* the telemetry of the current step (sent any
+  message after it; normally its setpoint), so runs are deterministic in simulated time
+  and run as fast as the controllers allow. A controller silent for ``lockstep_timeout_s``
+  (wall) does not block the swarm: the step goes on and ``lockstep_stalls`` counts it.
+  With no controller connected at all, time runs at real-time pace.
 
 SYSTEM_TIME and TIMESYNC report simulated time; heartbeats go at 1 Hz of wall time, since
 that is what ground stations time out on.
@@ -312,7 +313,7 @@ class SimServer:
         self.stats.steps += 1
         self._collisions()
         if self.truth:
-            self.truth.write(json.dumps({"t_s": round(self.t_sim_s, 4),
+            self.truth.write(json.dumps({"t_s": round(self.t_sim_s, 4), "wall_s": round(time.monotonic(), 4),
                                          "pos_ned_m": np.round(self.state.pos_ned_m[0], 4).tolist(),
                                          "armed": [v.armed for v in self.vehicles]}) + "\n")
 
@@ -369,13 +370,16 @@ class SimServer:
     # ---- clocks ---------------------------------------------------------------------------
 
     def _lockstep_ready(self, now: float) -> bool:
+        """Every vehicle with a live controller (heard within the lockstep timeout) has answered."""
         for i, v in enumerate(self.vehicles):
-            if not v.armed or self.answered[i]:
-                continue
             heard = v.last_heard_wall_s
-            if heard is not None and now - heard < self.cfg.lockstep_timeout_s:
-                return False  # an armed vehicle with a live controller has not answered yet
+            if not self.answered[i] and heard is not None and now - heard < self.cfg.lockstep_timeout_s:
+                return False
         return True
+
+    def _any_controller(self, now: float) -> bool:
+        return any(v.last_heard_wall_s is not None and now - v.last_heard_wall_s < self.cfg.lockstep_timeout_s
+                   for v in self.vehicles)
 
     def run(self, *, duration_s: float | None = None, stop=None, status=None) -> Stats:
         """Serve until ``stop()`` is true or ``duration_s`` of simulated time has passed.
@@ -401,20 +405,24 @@ class SimServer:
                     continue
                 self.poll(next_tick - now)
             else:
-                if self._lockstep_ready(now) or now - self.step_sent_wall_s > self.cfg.lockstep_timeout_s:
-                    if not self._lockstep_ready(now):
+                period = self.cfg.lockstep_period_s
+                idle = not self._any_controller(now)
+                due = (now - self.step_sent_wall_s >= period) if idle else (
+                    self._lockstep_ready(now) or now - self.step_sent_wall_s > self.cfg.lockstep_timeout_s)
+                if due:
+                    # with no controller connected, time runs at real-time pace rather than racing ahead
+                    if not idle and not self._lockstep_ready(now):
                         self.stats.lockstep_stalls += 1
-                    n_sub = max(1, int(round(self.cfg.lockstep_period_s / dt)))
+                    n_sub = max(1, int(round(period / dt)))
                     for _ in range(n_sub):
-                        self.physics_step(self.cfg.lockstep_period_s / n_sub)
+                        self.physics_step(period / n_sub)
                     self.answered = [False] * len(self.vehicles)
                     self.emit_telemetry()
                     self.step_sent_wall_s = time.monotonic()
                     self.poll(0.0)
-                    if not any(v.armed for v in self.vehicles):
-                        self.poll(0.01)  # nobody to wait for: do not spin the CPU
                 else:
-                    self.poll(0.002)
+                    wait = period - (now - self.step_sent_wall_s) if idle else 0.002
+                    self.poll(min(max(wait, 0.0), 0.01))
             if status is not None and now >= next_status:
                 next_status = now + 1.0
                 status(self)

@@ -156,7 +156,7 @@ def load_scenario(path: str | Path) -> ScenarioConfig:
     if base is not None:
         if base not in SCENARIOS:
             raise ScenarioError(f"scenario file {path}: base must be one of {sorted(SCENARIOS)}, got {base!r}")
-        data = {**SCENARIOS[base].to_dict(), **data}
+        data = {**SCENARIOS[base].to_dict(), "name": path.stem, **data}
     data.setdefault("name", path.stem)
     return ScenarioConfig.from_dict(data, source=f"scenario file {path}")
 
