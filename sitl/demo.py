@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--base-port", type=int, default=14600)
+    ap.add_argument("--base-port", type=int, default=15760)
     ap.add_argument("--alt", type=float, default=3.0)
     ap.add_argument("--waypoints", default="2,0;2,2;0,2;0,0", help="box relative to each start, metres")
     ap.add_argument("--timeout", type=float, default=120.0, help="wall seconds per controller")

@@ -4,7 +4,7 @@ It is what a simple offboard program looks like (GUIDED on ArduPilot, OFFBOARD o
 used by the scripted-flight demo and the lockstep benchmark, and a reference for how a
 controller answers each lockstep step: one velocity setpoint per LOCAL_POSITION_NED.
 
-    python -m sitl.scripted --port 14600 --flavour ardupilot --waypoints "3,0;3,3;0,3;0,0"
+    python -m sitl.scripted --port 15760 --flavour ardupilot --waypoints "3,0;3,3;0,3;0,0"
 """
 
 from __future__ import annotations

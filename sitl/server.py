@@ -54,7 +54,7 @@ class ServerConfig:
     seed: int = 0
     flavour: str = "ardupilot"
     host: str = "127.0.0.1"
-    base_port: int = 14600
+    base_port: int = 15760
     """Vehicle i listens on base_port + i."""
     clock: str = "realtime"
     speedup: float = 1.0
