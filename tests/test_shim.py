@@ -350,3 +350,39 @@ def test_cli_refuses_a_bad_config_with_the_known_keys():
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "unknown config key(s) ['lossy']" in out.stderr and "known keys" in out.stderr
+
+
+def test_agent_side_survives_garbage_and_mutated_datagrams():
+    rx = RadioProtocol(2)
+    tx = RadioProtocol(1)
+    good = b"".join(tx.encode_payload(payload_of(unit_power_values(1024, 1), 4)))
+    good += tx.encode_state(UavState(1.0, (1, 2, 3), (0, 0, 0)))
+    rng = np.random.default_rng(7)
+    for k in range(1500):
+        d = bytearray(good if k % 3 else rng.bytes(int(rng.integers(0, 600))))
+        for _ in range(int(rng.integers(0, 4))):
+            if d:
+                d[int(rng.integers(len(d)))] = int(rng.integers(256))
+        d = d[: int(rng.integers(0, len(d) + 1))] if k % 5 == 0 else d
+        rx.receive(bytes(d), k * 0.01)
+        rx.poll_timeouts(k * 0.01)
+    assert rx.stats.bad_frames > 100
+    # and it still works afterwards
+    fresh = RadioProtocol(1)
+    events = rx.receive(b"".join(fresh.encode_payload(payload_of(unit_power_values(512, 2), 999))),
+                        20.0)
+    assert any(isinstance(e, ReceivedPayload) and e.header.image_id == 999 for e in events)
+
+
+def test_digital_scheme_crosses_the_same_channel():
+    from comms.payload import Scheme
+
+    sw = Swarm([1, 2], **NO_AIR, **{"snr.snr_db": 30.0})
+    v = unit_power_values(1024, 3)
+    p = Payload.from_values(v, image_id=1, capture_time_us=0, pose=LeaderPose(0, 0, -10, 0),
+                            footprint=FOOTPRINT, bits_per_symbol=10, scale=4.0,
+                            scheme=Scheme.DIGITAL)
+    sw.send(1, sw.protos[1].encode_payload(p))
+    (g,) = sw.payloads(2)
+    assert g.header.scheme is Scheme.DIGITAL
+    assert measured_snr_db(g, v) == pytest.approx(30.0, abs=1.0)
