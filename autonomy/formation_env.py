@@ -1,0 +1,477 @@
+"""The batched formation environment: B worlds x N UAVs on the ``sitl`` world and dynamics.
+
+Owns: the environment config (:class:`EnvConfig` and its parts), the obstacle sources the
+policy sees (``global``: ground truth through :class:`PerceptionErrorModel`; ``local``:
+true obstacles within a sensing radius, the DecAF baseline), the adaptive-formation error
+(Hausdorff distance between the centred swarm and a ring template scaled to N), the reward,
+the episode end rules, and the critic's agent-specific global state.
+
+Physics is ``sitl.dynamics.step`` in ``MODE_ACCEL`` at the scenario's flight altitude and
+``sitl.dynamics.detect_collisions``; worlds come from ``sitl.world.generate_worlds`` and the
+start cluster from ``sitl.world.start_positions``: the same code the MAVLink simulator runs.
+The observation is :func:`autonomy.observation.build_observation`, the same function the
+flying agent calls. The policy acts at ``dt_s`` = 0.1 s (10 Hz).
+
+Arrays are batch first: ``[B, N, ...]``. The action is a horizontal acceleration setpoint
+``accel_ne_m_s2`` ``[B, N, 2]`` (the dynamics clip it to the airframe's limit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from sitl.dynamics import AIRFRAMES, MODE_ACCEL, Command, detect_collisions, initial_state, step
+from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
+
+from .observation import ObservationConfig, build_observation
+
+__all__ = [
+    "OBSTACLE_SOURCES",
+    "EnvConfigError",
+    "PerceptionErrorModel",
+    "RewardConfig",
+    "EnvConfig",
+    "StepResult",
+    "WorldPool",
+    "FormationEnv",
+    "ring_radius_m",
+    "formation_error",
+    "proximity_penalty",
+    "GLOBAL_EXTRA_DIM",
+]
+
+OBSTACLE_SOURCES = ("global", "local", "none")
+GLOBAL_EXTRA_DIM = 8
+
+
+class EnvConfigError(ValueError):
+    """The environment config is invalid; the message names the field and what is allowed."""
+
+
+def _from_dict(cls, data: dict, where: str):
+    allowed = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise EnvConfigError(f"{where}: unknown field(s) {unknown}; allowed fields are {sorted(allowed)}")
+    return cls(**data)
+
+
+def _positive(obj, names, *, allow_zero=False):
+    for n in names:
+        v = getattr(obj, n)
+        ok = isinstance(v, (int, float)) and np.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+        if not ok:
+            raise EnvConfigError(f"{type(obj).__name__}.{n} must be a finite {'non-negative' if allow_zero else 'positive'} "
+                                 f"number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class PerceptionErrorModel:
+    """Error of the obstacle list a follower gets from the leader's broadcast (``global`` source).
+
+    Until the perception work measures its error, plain noise: Gaussian centre error with
+    ``position_std_m`` per axis and a per-obstacle miss probability. Drop the measured values
+    in here (same names) when they exist. Redrawn every policy step, one draw per world and
+    obstacle: every follower decodes the same broadcast.
+    """
+
+    position_std_m: float = 0.1
+    """Std of the obstacle centre error per axis (placeholder until perception measures it)."""
+    radius_std_m: float = 0.0
+    """Std of the obstacle radius error."""
+    miss_probability: float = 0.02
+    """Probability that an obstacle is missing from the list at a step."""
+
+    def __post_init__(self) -> None:
+        _positive(self, ("position_std_m", "radius_std_m"), allow_zero=True)
+        if not (0.0 <= self.miss_probability < 1.0):
+            raise EnvConfigError(f"PerceptionErrorModel.miss_probability must be in [0, 1), got {self.miss_probability!r}")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Per-agent reward terms (weights and shapes start from the analogues in NOTES.md)."""
+
+    navigation_weight: float = 4.0
+    """Per metre of progress toward the ring of radius R(N) around the target (analogue weight 4);
+    ~0.4 per step at full speed."""
+    formation_weight: float = 1.0
+    """Per step per metre of formation error (mean of swarm Hausdorff and own template distance)."""
+    proximity_weight: float = 1.0
+    """Scale of the piecewise proximity penalty (analogue shape, not its weight 100: our terms are per step)."""
+    safety_distance_m: float = 0.2
+    """Minimum safety distance (UAV-UAV centres; UAV centre to obstacle surface)."""
+    warning_distance_m: float = 0.5
+    """Warning distance: the penalty starts here."""
+    hit_slope: float = 24.0
+    """Penalty below the safety distance: hit_slope * (safety - d) + hit_offset (analogue 24, 3)."""
+    hit_offset: float = 3.0
+    warn_slope: float = 8.0
+    """Penalty in the warning band: warn_slope * (warning - d) + warn_offset (analogue 8, 1)."""
+    warn_offset: float = 1.0
+    collision_penalty: float = 10.0
+    """One-off penalty to an agent that collides (obstacle, UAV or arena bounds)."""
+    success_bonus: float = 10.0
+    """One-off bonus to every agent when the swarm succeeds."""
+
+    def __post_init__(self) -> None:
+        _positive(self, ("navigation_weight", "formation_weight", "proximity_weight", "hit_slope", "hit_offset",
+                         "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
+        _positive(self, ("safety_distance_m", "warning_distance_m"))
+        if self.warning_distance_m <= self.safety_distance_m:
+            raise EnvConfigError("RewardConfig.warning_distance_m must exceed safety_distance_m")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """One batched environment: B worlds of one scenario, N UAVs each."""
+
+    n_uavs: int = 8
+    """Swarm size N (the template is scaled to it)."""
+    batch_size: int = 64
+    """Number of parallel worlds B."""
+    scenario: str = "sparse"
+    """A name in sitl.world.SCENARIOS or a .toml/.json scenario file."""
+    target_jitter_m: float | None = None
+    """Override of the scenario's target jitter (training diversity); None keeps the scenario's."""
+    obstacle_source: str = "global"
+    """'global' (leader broadcast: truth + perception error), 'local' (DecAF: sensing radius), 'none'."""
+    sensing_radius_m: float = 1.5
+    """Local sensing range (obstacle surface distance) of the 'local' source."""
+    perception: PerceptionErrorModel = field(default_factory=PerceptionErrorModel)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    airframe: str = "quad_1kg"
+    """Name in sitl.dynamics.AIRFRAMES."""
+    dt_s: float = 0.1
+    """Policy step (10 Hz, the MAVLink agents' rate)."""
+    substeps: int = 1
+    """Dynamics sub-steps per policy step."""
+    max_steps: int = 400
+    """Timeout in policy steps (40 s; the 18 m route takes about 20 s at 1 m/s)."""
+    end_on_collision: bool = True
+    """End the episode at the first collision (else only penalise and count it)."""
+    formation_spacing_m: float = 0.8
+    """Neighbour spacing on the ring template (> warning distance, so a formed swarm is penalty free)."""
+    success_radius_m: float = 1.0
+    """Success needs the swarm centroid within this distance of the target ..."""
+    formation_tolerance_m: float = 0.5
+    """... and the formation error (Hausdorff) at most this."""
+    start_jitter_m: float = 0.1
+    """Uniform jitter of each start position (keeps > 0.2 m spacing on the 0.8 m grid)."""
+    world_pool_size: int = 0
+    """Worlds drawn once and re-used on reset (0: a fresh draw at every reset, exact seeding)."""
+    autoreset: bool = True
+    """Reset finished worlds inside step (training); else they freeze until reset (evaluation)."""
+
+    def __post_init__(self) -> None:
+        for name, typ in (("perception", PerceptionErrorModel), ("reward", RewardConfig), ("observation", ObservationConfig)):
+            v = getattr(self, name)
+            if isinstance(v, dict):
+                object.__setattr__(self, name, _from_dict(typ, v, f"EnvConfig.{name}"))
+            elif not isinstance(v, typ):
+                raise EnvConfigError(f"EnvConfig.{name} must be a {typ.__name__} or a dict, got {type(v).__name__}")
+        if not (isinstance(self.n_uavs, int) and 2 <= self.n_uavs <= 64):
+            raise EnvConfigError(f"EnvConfig.n_uavs must be an integer in 2..64, got {self.n_uavs!r}")
+        for n in ("batch_size", "substeps", "max_steps"):
+            if not (isinstance(getattr(self, n), int) and getattr(self, n) >= 1):
+                raise EnvConfigError(f"EnvConfig.{n} must be a positive integer, got {getattr(self, n)!r}")
+        if not (isinstance(self.world_pool_size, int) and self.world_pool_size >= 0):
+            raise EnvConfigError(f"EnvConfig.world_pool_size must be an integer >= 0, got {self.world_pool_size!r}")
+        if self.obstacle_source not in OBSTACLE_SOURCES:
+            raise EnvConfigError(f"EnvConfig.obstacle_source must be one of {OBSTACLE_SOURCES}, got {self.obstacle_source!r} "
+                                 "(the live perception map is fed to build_observation by the flying agent)")
+        if self.airframe not in AIRFRAMES:
+            raise EnvConfigError(f"EnvConfig.airframe must be one of {sorted(AIRFRAMES)}, got {self.airframe!r}")
+        _positive(self, ("sensing_radius_m", "dt_s", "formation_spacing_m", "success_radius_m", "formation_tolerance_m"))
+        _positive(self, ("start_jitter_m",), allow_zero=True)
+        if self.target_jitter_m is not None:
+            _positive(self, ("target_jitter_m",), allow_zero=True)
+        if not isinstance(self.scenario, str):
+            raise EnvConfigError(f"EnvConfig.scenario must be a scenario name or file path, got {self.scenario!r}")
+        sc = self.scenario_config  # raises ScenarioError for an unknown name
+        if self.start_jitter_m * 2 >= sc.start_spacing_m - self.reward.safety_distance_m:
+            raise EnvConfigError(f"EnvConfig.start_jitter_m {self.start_jitter_m} would let start positions come "
+                                 f"within the safety distance; keep it below {(sc.start_spacing_m - self.reward.safety_distance_m) / 2:.2f} m")
+
+    @property
+    def scenario_config(self) -> ScenarioConfig:
+        sc = scenario_by_name(self.scenario)
+        if self.target_jitter_m is not None:
+            sc = replace(sc, target_jitter_m=float(self.target_jitter_m))
+        return sc
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "EnvConfig":
+        return _from_dict(cls, dict(data), "EnvConfig")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---- pure pieces ---------------------------------------------------------------------------
+
+def ring_radius_m(n_uavs: int | np.ndarray, spacing_m: float) -> np.ndarray:
+    """Radius of the ring template whose N points are ``spacing_m`` apart (chord)."""
+    n = np.asarray(n_uavs, dtype=np.float64)
+    return spacing_m / (2.0 * np.sin(np.pi / n))
+
+
+def formation_error(pos_ne_m: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hausdorff distance between the centred swarm and the ring template scaled to N.
+
+    ``pos_ne_m`` ``[..., N, 2]``. Returns ``(hausdorff_m [...], own_m [..., N])`` where
+    ``own_m`` is each UAV's distance to its nearest template point (the directed part). The
+    template has no fixed slots: its rotation is the swarm's N-fold circular mean angle,
+    the rotation that lines an N-fold symmetric ring up with the UAVs' bearings (one
+    closed form instead of a search over rotations).
+    """
+    p = np.asarray(pos_ne_m, dtype=np.float64)
+    n = p.shape[-2]
+    c = p - p.mean(axis=-2, keepdims=True)
+    bearing = np.arctan2(c[..., 1], c[..., 0])
+    phase = np.arctan2(np.sin(n * bearing).sum(-1), np.cos(n * bearing).sum(-1)) / n
+    ang = phase[..., None] + 2.0 * np.pi * np.arange(n) / n
+    r = ring_radius_m(n, spacing_m)
+    tn, te = r * np.cos(ang), r * np.sin(ang)
+    dn = c[..., :, None, 0] - tn[..., None, :]
+    de = c[..., :, None, 1] - te[..., None, :]
+    d = np.sqrt(dn * dn + de * de)  # [..., N uav, N template]
+    own = d.min(-1)
+    return np.maximum(own.max(-1), d.min(-2).max(-1)), own
+
+
+def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig) -> np.ndarray:
+    """Piecewise penalty (>= 0): steep below the safety distance, mild in the warning band."""
+    d = np.asarray(distance_m)
+    hit = rc.hit_slope * (rc.safety_distance_m - d) + rc.hit_offset
+    warn = rc.warn_slope * (rc.warning_distance_m - d) + rc.warn_offset
+    return np.where(d < rc.safety_distance_m, hit, np.where(d < rc.warning_distance_m, warn, 0.0))
+
+
+class WorldPool:
+    """Worlds drawn once (clear of a 16-UAV start cluster) and sampled on reset: a rejection-
+    sampled dense world costs milliseconds of Python, too slow to draw at every reset."""
+
+    def __init__(self, scenario: ScenarioConfig, size: int, rng: np.random.Generator, *, n_uavs_clear: int = 16):
+        w = generate_worlds(scenario, size, rng, n_uavs=n_uavs_clear)
+        self.target_ne_m, self.obstacle_ne_m = w.target_ne_m, w.obstacle_ne_m
+        self.obstacle_radius_m, self.obstacle_valid = w.obstacle_radius_m, w.obstacle_valid
+
+    def draw(self, count: int, rng: np.random.Generator):
+        i = rng.integers(0, len(self.target_ne_m), count)
+        return self.target_ne_m[i], self.obstacle_ne_m[i], self.obstacle_radius_m[i], self.obstacle_valid[i]
+
+
+@dataclass
+class StepResult:
+    """What one environment step returns. ``obs`` is the next observation (after any reset)."""
+
+    obs: np.ndarray           # [B, N, obs_dim] float32
+    reward: np.ndarray        # [B, N]
+    done: np.ndarray          # [B] episode ended at this step (success | collision | timeout)
+    success: np.ndarray       # [B]
+    collision: np.ndarray     # [B] a collision happened at this step
+    timeout: np.ndarray       # [B]
+    episode_steps: np.ndarray  # [B] length of the episode that just ended (or runs)
+    formation_error_m: np.ndarray  # [B] Hausdorff formation error at this step (before reset)
+    target_distance_m: np.ndarray  # [B] centroid distance to target at this step (before reset)
+
+
+class FormationEnv:
+    """B worlds x N UAVs. ``reset()`` then ``step(accel_ne_m_s2)``; ``global_state()`` for the critic."""
+
+    def __init__(self, cfg: EnvConfig, rng: np.random.Generator, *, pool: WorldPool | None = None):
+        if not isinstance(cfg, EnvConfig):
+            raise EnvConfigError(f"FormationEnv needs an EnvConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.rng = rng
+        self.scenario = cfg.scenario_config
+        self.airframe = AIRFRAMES[cfg.airframe]
+        self.obs_cfg = cfg.observation
+        if pool is None and cfg.world_pool_size > 0:
+            pool = WorldPool(self.scenario, cfg.world_pool_size, rng)
+        self.pool = pool
+        b, n, k = cfg.batch_size, cfg.n_uavs, self.scenario.n_obstacles
+        self.n, self.b, self.k = n, b, k
+        self.ring_r = float(ring_radius_m(n, cfg.formation_spacing_m))
+        self.altitude_ned_m = -self.scenario.altitude_m
+        self._home = start_positions(self.scenario, n)
+        self._not_self = ~np.eye(n, dtype=bool)
+        self.target_ne_m = np.zeros((b, 2))
+        self.obstacle_ne_m = np.zeros((b, k, 2))
+        self.obstacle_radius_m = np.zeros((b, k))
+        self.obstacle_valid = np.zeros((b, k), bool)
+        self.state = initial_state(np.zeros((b, n, 3)))
+        self.steps = np.zeros(b, np.int64)
+        self.finished = np.zeros(b, bool)
+        self._accel_cmd = np.zeros((b, n, 3))
+
+    # -- worlds and resets -----------------------------------------------------------------
+    def _draw_worlds(self, count: int):
+        if self.pool is not None:
+            return self.pool.draw(count, self.rng)
+        w = generate_worlds(self.scenario, count, self.rng, n_uavs=self.n)
+        return w.target_ne_m, w.obstacle_ne_m, w.obstacle_radius_m, w.obstacle_valid
+
+    def _reset_idx(self, idx: np.ndarray) -> None:
+        if idx.size == 0:
+            return
+        t, o, r, v = self._draw_worlds(idx.size)
+        self.target_ne_m[idx], self.obstacle_ne_m[idx], self.obstacle_radius_m[idx], self.obstacle_valid[idx] = t, o, r, v
+        j = self.cfg.start_jitter_m
+        ne = self._home[None] + (self.rng.uniform(-j, j, (idx.size, self.n, 2)) if j > 0 else 0.0)
+        for name in ("pos_ned_m", "vel_ned_m_s", "accel_ned_m_s2"):
+            getattr(self.state, name)[idx] = 0.0
+        self.state.pos_ned_m[idx, :, :2] = ne
+        self.state.pos_ned_m[idx, :, 2] = self.altitude_ned_m
+        self.state.yaw_rad[idx] = 0.0
+        self.state.wind_ned_m_s[idx] = 0.0
+        self.steps[idx] = 0
+        self.finished[idx] = False
+        pos = self.state.pos_ned_m[idx, :, :2]
+        self._phi[idx] = self._ring_distance(pos, self.target_ne_m[idx])
+
+    def _ring_distance(self, pos_ne, target_ne):
+        """Each UAV's distance to the template ring laid around the target: the navigation
+        potential. Being inside the ring also costs, which spreads a swarm that has arrived."""
+        d = np.linalg.norm(target_ne[:, None, :] - pos_ne, axis=-1)
+        return np.abs(d - self.ring_r)
+
+    def reset(self) -> np.ndarray:
+        """Reset every world; returns the observation ``[B, N, obs_dim]``."""
+        self._phi = np.zeros((self.b, self.n))
+        self._reset_idx(np.arange(self.b))
+        return self.observe()
+
+    @property
+    def world(self) -> World:
+        return World(self.scenario, self.target_ne_m, self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid)
+
+    # -- observation -------------------------------------------------------------------------
+    def visible_obstacles(self, source: str | None = None):
+        """Obstacle list each UAV sees: centres [B, N, K, 2], radii [B, N, K], valid [B, N, K]."""
+        source = self.cfg.obstacle_source if source is None else source
+        b, n, k = self.b, self.n, self.k
+        ctr, rad, val = self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid
+        if source == "global":
+            pe = self.cfg.perception
+            if pe.position_std_m > 0:
+                ctr = ctr + pe.position_std_m * self.rng.standard_normal(ctr.shape)
+            if pe.radius_std_m > 0:
+                rad = np.maximum(rad + pe.radius_std_m * self.rng.standard_normal(rad.shape), 0.05)
+            if pe.miss_probability > 0:
+                val = val & (self.rng.random(val.shape) >= pe.miss_probability)
+            shape = (b, n, k)
+            return (np.broadcast_to(ctr[:, None], shape + (2,)), np.broadcast_to(rad[:, None], shape),
+                    np.broadcast_to(val[:, None], shape))
+        if source == "truth":
+            shape = (b, n, k)
+            return (np.broadcast_to(ctr[:, None], shape + (2,)), np.broadcast_to(rad[:, None], shape),
+                    np.broadcast_to(val[:, None], shape))
+        if source == "local":
+            p = self.state.pos_ned_m[..., :2]
+            d = np.linalg.norm(ctr[:, None] - p[:, :, None], axis=-1) - rad[:, None]
+            return (np.broadcast_to(ctr[:, None], (b, n, k, 2)), np.broadcast_to(rad[:, None], (b, n, k)),
+                    val[:, None] & (d <= self.cfg.sensing_radius_m))
+        # 'none'
+        return np.zeros((b, n, 0, 2)), np.zeros((b, n, 0)), np.zeros((b, n, 0), bool)
+
+    def observe(self, source: str | None = None) -> np.ndarray:
+        p = self.state.pos_ned_m[..., :2]
+        v = self.state.vel_ned_m_s[..., :2]
+        b, n = self.b, self.n
+        ctr, rad, val = self.visible_obstacles(source)
+        return build_observation(
+            p, v,
+            np.broadcast_to(p[:, None], (b, n, n, 2)), np.broadcast_to(v[:, None], (b, n, n, 2)),
+            np.broadcast_to(self._not_self, (b, n, n)),
+            np.broadcast_to(self.target_ne_m[:, None], (b, n, 2)),
+            ctr, rad, val, n, self.obs_cfg)
+
+    def global_state(self) -> np.ndarray:
+        """The critic's agent-specific global state ``[B, N, obs_dim + GLOBAL_EXTRA_DIM]``:
+        the observation with true obstacles, plus swarm-level features no single UAV sees."""
+        obs = self.observe("truth")
+        p = self.state.pos_ned_m[..., :2]
+        cen = p.mean(axis=1, keepdims=True)
+        to_cen = np.clip((cen - p) / self.obs_cfg.observation_distance_m, -1, 1)
+        rel_t = self.target_ne_m[:, None] - cen
+        dist_t = np.linalg.norm(rel_t, axis=-1)
+        h, own = formation_error(p, self.cfg.formation_spacing_m)
+        clip = self.obs_cfg.target_distance_clip_m
+        extra = np.concatenate((
+            to_cen,
+            np.broadcast_to(rel_t / np.maximum(dist_t, 1e-6)[..., None], (self.b, self.n, 2)),
+            np.broadcast_to(np.minimum(dist_t, clip)[..., None] / clip, (self.b, self.n, 1)),
+            np.broadcast_to(np.minimum(h, 2.0)[:, None, None] / 2.0, (self.b, self.n, 1)),
+            np.minimum(own, 2.0)[..., None] / 2.0,
+            np.broadcast_to((self.steps / self.cfg.max_steps)[:, None, None], (self.b, self.n, 1)),
+        ), axis=-1).astype(np.float32)
+        return np.concatenate((obs, extra), axis=-1)
+
+    # -- step ---------------------------------------------------------------------------------
+    def step(self, accel_ne_m_s2: np.ndarray) -> StepResult:
+        a = np.asarray(accel_ne_m_s2, dtype=np.float64)
+        if a.shape != (self.b, self.n, 2):
+            raise EnvConfigError(f"action must be accel_ne_m_s2 of shape {(self.b, self.n, 2)}, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise EnvConfigError("action holds NaN/inf; check the policy output")
+        cfg, rc = self.cfg, self.cfg.reward
+        frozen = self.finished.copy()
+        prev = self.state
+        self._accel_cmd[..., :2] = a
+        pos_sp = prev.pos_ned_m.copy()
+        pos_sp[..., 2] = self.altitude_ned_m  # altitude hold in ACCEL mode
+        cmd = Command(MODE_ACCEL, pos_sp, np.zeros_like(pos_sp), self._accel_cmd, prev.yaw_rad)
+        dt = cfg.dt_s / cfg.substeps
+        st = prev
+        for _ in range(cfg.substeps):
+            st = step(st, cmd, self.airframe, dt, update_yaw_=False)
+        if frozen.any():  # finished worlds (no autoreset) stay where they ended
+            for name in ("pos_ned_m", "vel_ned_m_s", "accel_ned_m_s2"):
+                getattr(st, name)[frozen] = getattr(prev, name)[frozen]
+        self.state = st
+        self.steps += ~frozen
+
+        p = st.pos_ned_m[..., :2]
+        col = detect_collisions(p, self.world, safety_distance_m=rc.safety_distance_m,
+                                body_radius_m=self.airframe.body_radius_m)
+        hit = col.any  # [B, N]
+        # nearest neighbour and obstacle surface distances for the proximity penalty
+        dn = p[:, :, None, 0] - p[:, None, :, 0]
+        de = p[:, :, None, 1] - p[:, None, :, 1]
+        d_uav = np.sqrt(np.where(self._not_self, dn * dn + de * de, np.inf).min(-1))
+        if self.k:
+            dc = np.linalg.norm(p[:, :, None] - self.obstacle_ne_m[:, None], axis=-1) - self.obstacle_radius_m[:, None]
+            d_obs = np.where(self.obstacle_valid[:, None], dc, np.inf).min(-1)
+            prox = proximity_penalty(d_uav, rc) + proximity_penalty(d_obs, rc)
+        else:
+            prox = proximity_penalty(d_uav, rc)
+        h, own = formation_error(p, cfg.formation_spacing_m)
+        phi = self._ring_distance(p, self.target_ne_m)
+        centroid_dist = np.linalg.norm(p.mean(axis=1) - self.target_ne_m, axis=-1)
+
+        reward = (rc.navigation_weight * (self._phi - phi)
+                  - rc.formation_weight * 0.5 * (h[:, None] + own)
+                  - rc.proximity_weight * prox
+                  - rc.collision_penalty * hit)
+        self._phi = phi
+        collision = hit.any(-1) & ~frozen
+        success = (centroid_dist <= cfg.success_radius_m) & (h <= cfg.formation_tolerance_m) & ~frozen
+        if cfg.end_on_collision:
+            success &= ~collision
+        reward = reward + rc.success_bonus * success[:, None]
+        timeout = (self.steps >= cfg.max_steps) & ~frozen
+        done = success | timeout | (collision if cfg.end_on_collision else False)
+        reward = np.where(frozen[:, None], 0.0, reward)
+        result = StepResult(None, reward, done, success, collision, timeout & ~success & ~(collision & cfg.end_on_collision),
+                            self.steps.copy(), h, centroid_dist)
+        if cfg.autoreset:
+            self._reset_idx(np.flatnonzero(done))
+        else:
+            self.finished |= done
+        result.obs = self.observe()
+        return result

@@ -1,0 +1,473 @@
+"""MAPPO for the formation policy, in the paper's three stages; one file, read top to bottom.
+
+Owns: the training arguments (:class:`Args`), the pure pieces that drift (:func:`gae`,
+:func:`policy_loss`, :func:`value_loss`, :class:`ValueNorm`), checkpoints, and the training
+loop. Parameter-shared actor, centralised critic on an agent-specific global state, GAE,
+clipped PPO, value normalisation, orthogonal init (in ``autonomy.policy``).
+
+Stages (``--stages abc`` runs them in order, each from the previous one's end):
+
+- (a) formation and navigation in the obstacle-free scenario, avoidance output held at 0;
+- (b) the avoidance part alone with random static obstacles, the formation part frozen;
+- (c) both jointly fine-tuned with obstacles.
+
+Every iteration draws a swarm size from ``n_uavs_min..n_uavs_max`` and a scenario from the
+stage's list, so one policy serves all sizes. The default Args are the shipped recipe.
+
+    semanticbc-train-policy --obstacle-source global --out models/policy_semanticbc.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from comms.weights import save_weights
+
+from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, WorldPool
+from .policy import POLICY_KIND, Actor, Critic, PolicyConfig
+
+__all__ = ["Args", "CheckpointError", "gae", "policy_loss", "value_loss", "ValueNorm", "train", "main",
+           "evaluate_actor"]
+
+
+@dataclass(frozen=True)
+class Args:
+    stages: str = "abc"
+    """Stages to run, in order, from a..c (e.g. 'bc' with --init-from a stage-a checkpoint)."""
+    obstacle_source: str = "global"
+    """Obstacles the actor sees: 'global' (SemanticBC-DecAF) or 'local' (DecAF)."""
+    seed: int = 1
+    """Seeds numpy (worlds, noise) and torch (init, sampling)."""
+    out: str = ""
+    """Where to write the final weights (.pt + manifest); empty: only checkpoints."""
+    run_dir: str = "runs/mappo"
+    """Checkpoints go here (stage_<s>.ckpt, updated every checkpoint_every iterations)."""
+    init_from: str = ""
+    """Checkpoint to start the first stage from (its networks; optimiser state is fresh)."""
+    resume: str = ""
+    """Checkpoint to resume exactly (networks, optimisers, value norm, RNGs, iteration)."""
+    iters_a: int = 300
+    """PPO iterations of stage (a)."""
+    iters_b: int = 250
+    """PPO iterations of stage (b)."""
+    iters_c: int = 200
+    """PPO iterations of stage (c)."""
+    scenarios_a: str = "empty"
+    """Comma-separated scenarios of stage (a) (obstacle free)."""
+    scenarios_bc: str = "sparse,dense"
+    """Scenarios of stages (b) and (c): random static obstacles."""
+    target_jitter_m: float = 2.0
+    """Target jitter in training (the evaluation scenarios keep theirs at 0)."""
+    n_uavs_min: int = 4
+    n_uavs_max: int = 16
+    """Each iteration draws N uniformly from this range."""
+    num_envs: int = 32
+    """Parallel worlds per rollout."""
+    num_steps: int = 64
+    """Rollout length (policy steps) per iteration."""
+    lr_a: float = 1e-3
+    lr_b: float = 1e-3
+    lr_c: float = 3e-4
+    """Adam step sizes of the three stages (c fine-tunes, so smaller)."""
+    critic_lr: float = 1e-3
+    gamma: float = 0.9
+    """Discount: 10 steps = 1 s = 1 m at full speed, about the look-ahead an obstacle needs (analogue 0.8)."""
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    value_clip: float = 0.2
+    huber_delta: float = 10.0
+    epochs: int = 5
+    """PPO epochs per iteration (MAPPO uses 15; 5 fits the CPU budget)."""
+    minibatches: int = 4
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    stage_b_log_std: float = -1.0
+    """Log std at the start of stage (b): stage (a) leaves it small, the new part needs exploration."""
+    perception_std_m: float = 0.1
+    """Global source: obstacle centre error std (placeholder until perception measures it)."""
+    perception_miss_probability: float = 0.02
+    sensing_radius_m: float = 1.5
+    """Local source: sensing range (obstacle surface distance)."""
+    eval_every: int = 40
+    """Evaluate (deterministic) every this many iterations."""
+    eval_episodes: int = 32
+    checkpoint_every: int = 20
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+    def __post_init__(self) -> None:
+        if not self.stages or any(s not in "abc" for s in self.stages) or list(self.stages) != sorted(set(self.stages)):
+            raise ValueError(f"--stages must be an ordered subset of 'abc' such as 'abc' or 'bc', got {self.stages!r}")
+        if self.obstacle_source not in ("global", "local"):
+            raise ValueError(f"--obstacle-source must be 'global' or 'local', got {self.obstacle_source!r}")
+        if not (2 <= self.n_uavs_min <= self.n_uavs_max <= 64):
+            raise ValueError("need 2 <= --n-uavs-min <= --n-uavs-max <= 64")
+        for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "epochs", "minibatches", "eval_episodes",
+                  "eval_every", "checkpoint_every"):
+            if getattr(self, n) < 1:
+                raise ValueError(f"--{n.replace('_', '-')} must be >= 1")
+        if self.out and not self.out.endswith(".pt"):
+            raise ValueError(f"--out must end in .pt, got {self.out!r}")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be read or does not fit these Args."""
+
+
+# ---- pure pieces (oracle-tested) ---------------------------------------------------------
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
+        gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimation over a rollout ``[T, E]``.
+
+    ``dones[t]`` = 1 when the episode ended at step t (no bootstrap from t+1); ``next_value``
+    ``[E]`` is the value of the observation after the last step. Returns (advantages, returns).
+    """
+    t_len = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(t_len)):
+        v_next = next_value if t == t_len - 1 else values[t + 1]
+        keep = 1.0 - dones[t]
+        delta = rewards[t] + gamma * v_next * keep - values[t]
+        last = delta + gamma * lam * keep * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """Clipped PPO surrogate, to minimise: -mean(min(r A, clip(r, 1-e, 1+e) A))."""
+    ratio = (new_logp - old_logp).exp()
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
+
+
+def value_loss(new_v: torch.Tensor, old_v: torch.Tensor, target: torch.Tensor, clip: float, delta: float) -> torch.Tensor:
+    """Clipped Huber value loss (MAPPO): mean(max(huber(v - R), huber(v_clipped - R)))."""
+    clipped = old_v + (new_v - old_v).clamp(-clip, clip)
+    h = torch.nn.functional.huber_loss
+    return torch.max(h(new_v, target, reduction="none", delta=delta), h(clipped, target, reduction="none", delta=delta)).mean()
+
+
+class ValueNorm:
+    """Running mean/std of the value targets (debiased EMA, as MAPPO's ValueNorm)."""
+
+    def __init__(self, beta: float = 0.99):
+        self.beta = beta
+        self.mean = torch.zeros(())
+        self.mean_sq = torch.zeros(())
+        self.debias = torch.zeros(())
+
+    def update(self, x: torch.Tensor) -> None:
+        b = self.beta
+        self.mean = b * self.mean + (1 - b) * x.mean()
+        self.mean_sq = b * self.mean_sq + (1 - b) * (x * x).mean()
+        self.debias = b * self.debias + (1 - b)
+
+    def stats(self) -> tuple[torch.Tensor, torch.Tensor]:
+        d = self.debias.clamp(min=1e-5)
+        mean, mean_sq = self.mean / d, self.mean_sq / d
+        return mean, (mean_sq - mean * mean).clamp(min=1e-4).sqrt()
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        m, s = self.stats()
+        return (x - m) / s
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        m, s = self.stats()
+        return x * s + m
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean, "mean_sq": self.mean_sq, "debias": self.debias}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mean, self.mean_sq, self.debias = d["mean"], d["mean_sq"], d["debias"]
+
+
+# ---- environments --------------------------------------------------------------------------
+
+def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: bool) -> EnvConfig:
+    """The one place the training and evaluation environments are configured from Args."""
+    return EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
+                     target_jitter_m=args.target_jitter_m if train else None,
+                     obstacle_source=args.obstacle_source if scenario != "empty" else "none",
+                     sensing_radius_m=args.sensing_radius_m,
+                     perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
+                                                     miss_probability=args.perception_miss_probability),
+                     autoreset=train)
+
+
+class EnvSet:
+    """One persistent batched env per (scenario, N), each sharing its scenario's world pool."""
+
+    def __init__(self, args: Args, rng: np.random.Generator):
+        self.args, self.rng = args, rng
+        self.pools: dict[str, WorldPool] = {}
+        self.envs: dict[tuple[str, int], tuple[FormationEnv, np.ndarray]] = {}
+
+    def get(self, scenario: str, n: int) -> tuple[FormationEnv, np.ndarray]:
+        key = (scenario, n)
+        if key not in self.envs:
+            cfg = env_config(self.args, scenario, n, self.args.num_envs, train=True)
+            if scenario not in self.pools:
+                self.pools[scenario] = WorldPool(cfg.scenario_config, 1024, self.rng)
+            env = FormationEnv(cfg, self.rng, pool=self.pools[scenario])
+            self.envs[key] = (env, env.reset())
+        return self.envs[key]
+
+    def put(self, scenario: str, n: int, env: FormationEnv, obs: np.ndarray) -> None:
+        self.envs[(scenario, n)] = (env, obs)
+
+
+@torch.no_grad()
+def evaluate_actor(actor: Actor, args: Args, scenario: str, n_uavs: int, episodes: int, seed: int,
+                   *, avoidance_on: bool = True, obstacle_source: str | None = None) -> dict:
+    """Deterministic episodes (policy mean) from seeded worlds; success/collision/time/formation."""
+    a = args if obstacle_source is None else dataclasses.replace(args, obstacle_source=obstacle_source)
+    cfg = env_config(a, scenario, n_uavs, episodes, train=False)
+    env = FormationEnv(cfg, np.random.default_rng(seed))
+    obs = env.reset()
+    success = np.zeros(episodes, bool)
+    collision = np.zeros(episodes, bool)
+    steps = np.zeros(episodes, np.int64)
+    form = np.zeros(episodes)
+    done = np.zeros(episodes, bool)
+    scale = PolicyConfig().max_accel_m_s2
+    while not done.all():
+        u = actor.mean(torch.from_numpy(obs.reshape(-1, obs.shape[-1])), avoidance_on).numpy()
+        r = env.step(u.reshape(episodes, n_uavs, 2).astype(np.float64) * scale)
+        new = r.done & ~done
+        success |= new & r.success
+        collision |= new & r.collision
+        steps[new] = r.episode_steps[new]
+        form[new] = r.formation_error_m[new]
+        done |= r.done
+        obs = r.obs
+    dt = cfg.dt_s
+    return {"episodes": int(episodes), "success_rate": float(success.mean()), "collision_rate": float(collision.mean()),
+            "time_to_target_s": float(steps[success].mean() * dt) if success.any() else None,
+            "final_formation_error_m": float(form.mean())}
+
+
+# ---- checkpoints ---------------------------------------------------------------------------
+
+def save_checkpoint(path: Path, *, stage: str, iteration: int, actor, critic, opt_a, opt_c, vnorm, rng, gen, args,
+                    stage_seconds: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"stage": stage, "iteration": iteration, "actor": actor.state_dict(), "critic": critic.state_dict(),
+                "opt_actor": opt_a.state_dict(), "opt_critic": opt_c.state_dict(), "value_norm": vnorm.state_dict(),
+                "np_rng": json.dumps(rng.bit_generator.state), "torch_rng": gen.get_state(),
+                "args": json.dumps(dataclasses.asdict(args)), "stage_seconds": json.dumps(stage_seconds)}, tmp)
+    os.replace(tmp, path)  # never a half-written checkpoint under the real name
+
+
+def load_checkpoint(path: str) -> dict:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} not found; check --resume/--init-from") from None
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a MAPPO checkpoint ({type(e).__name__}: {e}); "
+                              "use an earlier checkpoint or restart the stage") from None
+    need = {"stage", "iteration", "actor", "critic", "opt_actor", "opt_critic", "value_norm", "np_rng", "torch_rng"}
+    if not isinstance(ck, dict) or not need <= set(ck):
+        raise CheckpointError(f"checkpoint {path} lacks {sorted(need - set(ck) if isinstance(ck, dict) else need)}; "
+                              "it was not written by autonomy.mappo")
+    return ck
+
+
+# ---- training ------------------------------------------------------------------------------
+
+def _stage_setup(stage: str, args: Args, actor: Actor, critic: Critic):
+    """Which parameters train in a stage, and with which step size."""
+    lr = {"a": args.lr_a, "b": args.lr_b, "c": args.lr_c}[stage]
+    for p in actor.formation.parameters():
+        p.requires_grad_(stage != "b")  # (b): formation part frozen
+    for p in actor.avoidance.parameters():
+        p.requires_grad_(stage != "a")  # (a): avoidance output held at zero, nothing to train
+    params = [p for p in actor.parameters() if p.requires_grad]
+    opt_a = torch.optim.Adam(params, lr=lr, eps=1e-5)
+    opt_c = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, eps=1e-5)
+    scenarios = (args.scenarios_a if stage == "a" else args.scenarios_bc).split(",")
+    return opt_a, opt_c, scenarios, stage != "a"
+
+
+def train(args: Args, command: str = "") -> dict:
+    torch.set_num_threads(1)  # 2 shared cores: one process, one thread
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # orthogonal init draws from the default generator
+    pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max)
+    actor, critic, vnorm = Actor(pcfg), Critic(pcfg), ValueNorm()
+    run_dir = Path(args.run_dir)
+    stage_seconds: dict[str, float] = {}
+    first_stage, start_iter, resume_ck = args.stages[0], 0, None
+    if args.resume:
+        resume_ck = load_checkpoint(args.resume)
+        first_stage, start_iter = resume_ck["stage"], int(resume_ck["iteration"])
+        if first_stage not in args.stages:
+            raise CheckpointError(f"checkpoint {args.resume} is from stage {first_stage!r}, not in --stages {args.stages!r}")
+        stage_seconds = json.loads(resume_ck.get("stage_seconds", "{}"))
+    src = resume_ck or (load_checkpoint(args.init_from) if args.init_from else None)
+    if src is not None:
+        try:
+            actor.load_state_dict(src["actor"])
+            critic.load_state_dict(src["critic"])
+        except RuntimeError as e:
+            raise CheckpointError(f"checkpoint networks do not fit this PolicyConfig ({e})") from None
+        vnorm.load_state_dict(src["value_norm"])
+    envs = EnvSet(args, rng)
+    history: list[dict] = []
+    for stage in args.stages[args.stages.index(first_stage):]:
+        opt_a, opt_c, scenarios, avoid_on = _stage_setup(stage, args, actor, critic)
+        it0 = 0
+        if resume_ck is not None and stage == first_stage:
+            opt_a.load_state_dict(resume_ck["opt_actor"])
+            opt_c.load_state_dict(resume_ck["opt_critic"])
+            rng.bit_generator.state = json.loads(resume_ck["np_rng"])
+            gen.set_state(resume_ck["torch_rng"])
+            it0 = start_iter
+        elif stage == "b":
+            with torch.no_grad():
+                actor.log_std.fill_(args.stage_b_log_std)
+        n_iters = {"a": args.iters_a, "b": args.iters_b, "c": args.iters_c}[stage]
+        t_stage = time.perf_counter()
+        bar = tqdm(range(it0, n_iters), desc=f"stage {stage}", disable=not args.progress, file=sys.stderr)
+        ep_ret, ep_succ, ep_col = [], [], []
+        for it in bar:
+            n = int(rng.integers(args.n_uavs_min, args.n_uavs_max + 1))
+            scenario = scenarios[int(rng.integers(len(scenarios)))]
+            env, obs = envs.get(scenario, n)
+            e = args.num_envs * n  # agents in the rollout
+            T = args.num_steps
+            b_obs = torch.zeros(T, e, pcfg.layout.obs_dim)
+            b_state = torch.zeros(T, e, pcfg.state_dim)
+            b_act = torch.zeros(T, e, 2)
+            b_logp = torch.zeros(T, e)
+            b_rew = torch.zeros(T, e)
+            b_done = torch.zeros(T, e)
+            b_val = torch.zeros(T, e)
+            # -- rollout
+            with torch.no_grad():
+                for t in range(T):
+                    o = torch.from_numpy(obs.reshape(e, -1))
+                    s = torch.from_numpy(env.global_state().reshape(e, -1))
+                    dist = actor.distribution(o, avoid_on)
+                    u = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
+                    b_obs[t], b_state[t], b_act[t] = o, s, u
+                    b_logp[t] = dist.log_prob(u).sum(-1)
+                    b_val[t] = vnorm.denormalize(critic(s))
+                    r = env.step(u.numpy().reshape(args.num_envs, n, 2).astype(np.float64) * pcfg.max_accel_m_s2)
+                    b_rew[t] = torch.from_numpy(r.reward.reshape(e)).float()
+                    b_done[t] = torch.from_numpy(np.repeat(r.done, n)).float()
+                    obs = r.obs
+                    if r.done.any():
+                        ep_succ += r.success[r.done].tolist()
+                        ep_col += r.collision[r.done].tolist()
+                next_v = vnorm.denormalize(critic(torch.from_numpy(env.global_state().reshape(e, -1))))
+            envs.put(scenario, n, env, obs)
+            adv, ret = gae(b_rew, b_val, b_done, next_v, args.gamma, args.gae_lambda)
+            vnorm.update(ret)
+            # -- PPO update on the flattened batch
+            f_obs, f_state, f_act = b_obs.reshape(T * e, -1), b_state.reshape(T * e, -1), b_act.reshape(T * e, 2)
+            f_logp, f_adv = b_logp.reshape(-1), adv.reshape(-1)
+            f_ret, f_val = vnorm.normalize(ret.reshape(-1)), vnorm.normalize(b_val.reshape(-1))
+            size = T * e
+            mb = size // args.minibatches
+            for _ in range(args.epochs):
+                perm = torch.randperm(size, generator=gen)
+                for k in range(args.minibatches):
+                    idx = perm[k * mb:(k + 1) * mb]
+                    a_mb = f_adv[idx]
+                    a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
+                    dist = actor.distribution(f_obs[idx], avoid_on)
+                    logp = dist.log_prob(f_act[idx]).sum(-1)
+                    loss_pi = policy_loss(logp, f_logp[idx], a_mb, args.clip) - args.entropy_coef * dist.entropy().sum(-1).mean()
+                    opt_a.zero_grad()
+                    loss_pi.backward()
+                    torch.nn.utils.clip_grad_norm_([p for p in actor.parameters() if p.requires_grad], args.max_grad_norm)
+                    opt_a.step()
+                    loss_v = value_loss(critic(f_state[idx]), f_val[idx], f_ret[idx], args.value_clip, args.huber_delta)
+                    opt_c.zero_grad()
+                    loss_v.backward()
+                    torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+                    opt_c.step()
+            ep_ret.append(float(b_rew.mean()))
+            row = {"stage": stage, "iteration": it + 1, "n_uavs": n, "scenario": scenario,
+                   "mean_step_reward": ep_ret[-1],
+                   "train_success": float(np.mean(ep_succ[-200:])) if ep_succ else 0.0,
+                   "train_collision": float(np.mean(ep_col[-200:])) if ep_col else 0.0,
+                   "log_std": float(actor.log_std.detach().mean())}
+            bar.set_postfix(r=f"{row['mean_step_reward']:.2f}", succ=f"{row['train_success']:.2f}",
+                            col=f"{row['train_collision']:.2f}", N=n)
+            if (it + 1) % args.eval_every == 0 or it + 1 == n_iters:
+                for sc in scenarios:
+                    m = evaluate_actor(actor, args, sc, 8, args.eval_episodes, seed=10_000 + it, avoidance_on=avoid_on)
+                    row[f"eval_{sc}"] = m
+                    tqdm.write(f"[stage {stage} it {it + 1}] eval {sc} N=8: success {m['success_rate']:.2f} "
+                               f"collision {m['collision_rate']:.2f} formation {m['final_formation_error_m']:.2f} m",
+                               file=sys.stderr)
+            history.append(row)
+            if (it + 1) % args.checkpoint_every == 0 or it + 1 == n_iters:
+                secs = dict(stage_seconds)
+                secs[stage] = secs.get(stage, 0.0) + time.perf_counter() - t_stage
+                save_checkpoint(run_dir / f"stage_{stage}.ckpt", stage=stage, iteration=it + 1, actor=actor,
+                                critic=critic, opt_a=opt_a, opt_c=opt_c, vnorm=vnorm, rng=rng, gen=gen, args=args,
+                                stage_seconds=secs)
+        stage_seconds[stage] = stage_seconds.get(stage, 0.0) + time.perf_counter() - t_stage
+        resume_ck = None
+    result = {"stage_seconds": stage_seconds, "history_tail": history[-5:]}
+    (run_dir / "history.json").write_text(json.dumps(history, indent=1))
+    if args.out:
+        metrics = {}
+        for sc in args.scenarios_bc.split(","):
+            metrics[f"{sc}_n8"] = evaluate_actor(actor, args, sc, 8, 64, seed=123)
+        man = save_weights(args.out, kind=POLICY_KIND,
+                           config={"policy": pcfg.to_dict(), "obstacle_source": args.obstacle_source,
+                                   "env": env_config(args, "sparse", 8, 1, train=False).to_dict()},
+                           state_dicts={"actor": actor.state_dict()}, metrics=metrics,
+                           extra_manifest={"seed": args.seed, "command": command or " ".join(sys.argv),
+                                           "data_recipe": f"MAPPO stages {args.stages}: a on {args.scenarios_a}, "
+                                                          f"b/c on {args.scenarios_bc}, N in {args.n_uavs_min}..{args.n_uavs_max}",
+                                           "train_args": dataclasses.asdict(args),
+                                           "stage_seconds": stage_seconds})
+        result["manifest"] = man
+    return result
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            typ = {"int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
+            p.add_argument(flag, type=typ, default=f.default)
+    return Args(**vars(p.parse_args(argv)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = parse_args(argv)
+        res = train(args, command="semanticbc-train-policy " + " ".join(sys.argv[1:] if argv is None else argv))
+    except (ValueError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"stage_seconds": res["stage_seconds"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

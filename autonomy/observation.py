@@ -1,0 +1,236 @@
+"""The formation policy's observation: ONE function for training (batched) and flight (one UAV).
+
+:func:`build_observation` turns vehicle states and an obstacle list into the policy input.
+The batched training environment calls it with leading axes ``[B, N]``; the flying agent
+calls it from MAVLink telemetry with no leading axes (or ``[1]``). Every normalisation
+constant lives in :class:`ObservationConfig`, so there is one truth for both.
+
+Frame: local NED, north/east only, metres and m/s. Layout of the returned vector (named by
+:class:`ObservationLayout`, never by magic indices)::
+
+    self        own velocity / max_speed (2), target direction (2),
+                min(target distance, clip) / clip (1), swarm size / n_uavs_scale (1)
+    neighbours  max_neighbours rows, nearest first, each: relative position / observation
+                distance (2), relative velocity / (2 max_speed) (2), valid (1)
+    obstacles   max_obstacles rows, nearest surface first, each: direction to centre (2),
+                min(surface distance, clip) / clip (1), radius / radius_scale (1), valid (1)
+
+The formation part of the policy reads ``self + neighbours``; the avoidance part reads all.
+Rows past the valid ones are zeros. Only neighbours within ``observation_distance_m``
+(the analogue's 3 m) enter. Which obstacles the caller passes (ground truth through a
+perception error model, local sensing, or the live perception map) is the caller's choice:
+this function only keeps the ``max_obstacles`` nearest valid ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+__all__ = [
+    "ObservationConfig",
+    "ObservationError",
+    "ObservationLayout",
+    "build_observation",
+]
+
+
+class ObservationError(ValueError):
+    """Observation inputs are malformed (shape, NaN, swarm size); the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """Sizes and normalisation constants of the observation (defined once, here)."""
+
+    observation_distance_m: float = 3.0
+    """Neighbours farther than this are not seen (the analogue's 3 m)."""
+    max_neighbours: int = 6
+    """Neighbour rows M in the vector (nearest first); more neighbours in range are dropped."""
+    max_obstacles: int = 6
+    """Obstacle rows K in the vector (nearest surface first)."""
+    max_speed_m_s: float = 1.0
+    """Velocity scale: the airframe's horizontal speed limit (paper: [-1, 1] m/s)."""
+    target_distance_clip_m: float = 6.0
+    """Target distance saturates here: far away only the direction matters."""
+    obstacle_distance_clip_m: float = 4.0
+    """Obstacle surface distance saturates here."""
+    obstacle_radius_scale_m: float = 1.0
+    """Obstacle radius scale."""
+    n_uavs_scale: float = 16.0
+    """Swarm-size scale (the largest trained swarm)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("max_neighbours", "max_obstacles"):
+                if not (isinstance(v, int) and 0 <= v <= 64):
+                    raise ObservationError(f"ObservationConfig.{f.name} must be an integer in 0..64, got {v!r}")
+            elif not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ObservationError(f"ObservationConfig.{f.name} must be a finite positive number, got {v!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ObservationConfig":
+        allowed = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise ObservationError(f"unknown ObservationConfig field(s) {unknown}; allowed: {sorted(allowed)}")
+        return cls(**data)
+
+    @property
+    def layout(self) -> "ObservationLayout":
+        return ObservationLayout(self.max_neighbours, self.max_obstacles)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.layout.obs_dim
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each block sits in the observation vector."""
+
+    max_neighbours: int
+    max_obstacles: int
+    self_dim: int = 6
+    neighbour_row: int = 5
+    obstacle_row: int = 5
+
+    @property
+    def neighbours_start(self) -> int:
+        return self.self_dim
+
+    @property
+    def obstacles_start(self) -> int:
+        return self.self_dim + self.max_neighbours * self.neighbour_row
+
+    @property
+    def formation_dim(self) -> int:
+        """Inputs of the formation part: self + neighbours (no obstacles)."""
+        return self.obstacles_start
+
+    @property
+    def obs_dim(self) -> int:
+        return self.obstacles_start + self.max_obstacles * self.obstacle_row
+
+
+def _arr(name: str, x, trailing: tuple, lead: tuple | None) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    nt = len(trailing)
+    if a.ndim < nt or any(t is not None and a.shape[a.ndim - nt + i] != t for i, t in enumerate(trailing)):
+        raise ObservationError(f"{name} must have shape [..., {', '.join('*' if t is None else str(t) for t in trailing)}], got {a.shape}")
+    if lead is not None and a.shape[: a.ndim - nt] != lead:
+        raise ObservationError(f"{name} has leading shape {a.shape[: a.ndim - nt]}, expected {lead} like own_pos_ne")
+    return a
+
+
+def _check_finite(name: str, a: np.ndarray, valid: np.ndarray | None = None) -> None:
+    if np.isfinite(a).all():  # fast path; the masked count below only runs on bad input
+        return
+    bad = ~np.isfinite(a)
+    if valid is not None:
+        bad &= valid.reshape(valid.shape + (1,) * (a.ndim - valid.ndim))
+    if bad.any():
+        raise ObservationError(f"{name} holds NaN/inf at {int(bad.sum())} entr{'y' if bad.sum() == 1 else 'ies'}"
+                               f"{'' if valid is None else ' of valid rows'}; drop stale telemetry or mark the row invalid")
+
+
+def build_observation(own_pos_ne: np.ndarray, own_vel_ne: np.ndarray,
+                      neighbour_pos_ne: np.ndarray, neighbour_vel_ne: np.ndarray, neighbour_valid: np.ndarray,
+                      target_ne: np.ndarray,
+                      obstacle_ne: np.ndarray, obstacle_radius: np.ndarray, obstacle_valid: np.ndarray,
+                      n_uavs: int | np.ndarray, cfg: ObservationConfig) -> np.ndarray:
+    """The policy input, float32 ``[..., cfg.obs_dim]``.
+
+    Shapes (``...`` is any leading shape, e.g. ``[B, N]`` in training, ``[]`` in flight):
+    ``own_pos_ne``/``own_vel_ne``/``target_ne`` ``[..., 2]``; ``neighbour_*`` ``[..., M_in, 2]``
+    with ``neighbour_valid`` ``[..., M_in]`` (the other UAVs; the caller excludes itself);
+    ``obstacle_ne`` ``[..., K_in, 2]``, ``obstacle_radius`` and ``obstacle_valid`` ``[..., K_in]``;
+    ``n_uavs`` the swarm size (int or ``[...]``). Invalid rows may hold anything, even NaN
+    (they are ignored); NaN in a valid row or in own state raises :class:`ObservationError`.
+    """
+    own_pos = _arr("own_pos_ne", own_pos_ne, (2,), None)
+    lead = own_pos.shape[:-1]
+    own_vel = _arr("own_vel_ne", own_vel_ne, (2,), lead)
+    target = _arr("target_ne", target_ne, (2,), lead)
+    nb_pos = _arr("neighbour_pos_ne", neighbour_pos_ne, (None, 2), lead)
+    nb_vel = _arr("neighbour_vel_ne", neighbour_vel_ne, (nb_pos.shape[-2], 2), lead)
+    nb_valid = np.asarray(neighbour_valid, dtype=bool)
+    if nb_valid.shape != nb_pos.shape[:-1]:
+        raise ObservationError(f"neighbour_valid must have shape {nb_pos.shape[:-1]}, got {nb_valid.shape}")
+    ob_pos = _arr("obstacle_ne", obstacle_ne, (None, 2), lead)
+    ob_rad = np.asarray(obstacle_radius, dtype=np.float64)
+    ob_valid = np.asarray(obstacle_valid, dtype=bool)
+    if ob_rad.shape != ob_pos.shape[:-1] or ob_valid.shape != ob_pos.shape[:-1]:
+        raise ObservationError(f"obstacle_radius and obstacle_valid must have shape {ob_pos.shape[:-1]}, "
+                               f"got {ob_rad.shape} and {ob_valid.shape}")
+    n = np.asarray(n_uavs)
+    if not np.issubdtype(n.dtype, np.number) or np.any(n < 1):
+        raise ObservationError(f"n_uavs must be a positive swarm size, got {n_uavs!r}")
+    for name, a in (("own_pos_ne", own_pos), ("own_vel_ne", own_vel), ("target_ne", target)):
+        _check_finite(name, a)
+    _check_finite("neighbour_pos_ne", nb_pos, nb_valid)
+    _check_finite("neighbour_vel_ne", nb_vel, nb_valid)
+    _check_finite("obstacle_ne", ob_pos, ob_valid)
+    _check_finite("obstacle_radius", ob_rad, ob_valid)
+
+    lay = cfg.layout
+    out = np.zeros(lead + (lay.obs_dim,), dtype=np.float32)
+    own_pos32, own_vel32 = own_pos.astype(np.float32), own_vel.astype(np.float32)
+
+    # self block
+    out[..., 0:2] = own_vel / cfg.max_speed_m_s
+    rel_t = target - own_pos
+    dist_t = np.sqrt(rel_t[..., 0] ** 2 + rel_t[..., 1] ** 2)
+    out[..., 2:4] = rel_t / np.maximum(dist_t, 1e-6)[..., None]
+    out[..., 4] = np.minimum(dist_t, cfg.target_distance_clip_m) / cfg.target_distance_clip_m
+    out[..., 5] = np.broadcast_to(n, lead) / cfg.n_uavs_scale
+
+    # neighbours: in range, nearest first. Sorting gives a canonical row order the MLP can use.
+    m = lay.max_neighbours
+    if m and nb_pos.shape[-2]:
+        feat = np.empty(lead + (nb_pos.shape[-2], lay.neighbour_row), np.float32)
+        feat[..., 0:2] = nb_pos - own_pos32[..., None, :]
+        feat[..., 2:4] = nb_vel - own_vel32[..., None, :]
+        d2 = feat[..., 0] ** 2 + feat[..., 1] ** 2
+        seen = nb_valid & (d2 <= np.float32(cfg.observation_distance_m ** 2))
+        feat[..., 0:2] /= cfg.observation_distance_m
+        feat[..., 2:4] /= 2.0 * cfg.max_speed_m_s
+        feat[..., 4] = seen
+        feat = np.where(seen[..., None], feat, np.float32(0))  # unseen rows (even NaN padding) become zeros
+        rows, take = _nearest_rows(feat, np.where(seen, d2, np.inf), m)
+        s = lay.neighbours_start
+        out[..., s:s + take * lay.neighbour_row] = rows.reshape(lead + (take * lay.neighbour_row,))
+
+    # obstacles: nearest surface first
+    k = lay.max_obstacles
+    if k and ob_pos.shape[-2]:
+        feat = np.empty(lead + (ob_pos.shape[-2], lay.obstacle_row), np.float32)
+        rel = ob_pos - own_pos32[..., None, :]
+        dc = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
+        surf = dc - ob_rad
+        feat[..., 0:2] = rel / np.maximum(dc, 1e-6)[..., None]
+        clip = cfg.obstacle_distance_clip_m
+        feat[..., 2] = np.clip(surf, 0.0, clip) / clip
+        feat[..., 3] = ob_rad / cfg.obstacle_radius_scale_m
+        feat[..., 4] = ob_valid
+        feat = np.where(ob_valid[..., None], feat, np.float32(0))
+        rows, take = _nearest_rows(feat, np.where(ob_valid, surf, np.inf), k)
+        s = lay.obstacles_start
+        out[..., s:s + take * lay.obstacle_row] = rows.reshape(lead + (take * lay.obstacle_row,))
+    return out
+
+
+def _nearest_rows(feat: np.ndarray, key: np.ndarray, limit: int) -> tuple[np.ndarray, int]:
+    """The ``limit`` rows of ``feat [..., R, F]`` with the smallest ``key [..., R]``, in order.
+
+    One flat gather instead of ``take_along_axis`` per feature: the latter builds index grids
+    and cost most of an environment step.
+    """
+    r, f = feat.shape[-2:]
+    take = min(limit, r)
+    order = np.argsort(key, axis=-1, kind="stable")[..., :take]
+    flat = feat.reshape(-1, r, f)
+    rows_idx = (np.arange(flat.shape[0])[:, None] * r + order.reshape(-1, take)).ravel()
+    return flat.reshape(-1, f)[rows_idx].reshape(feat.shape[:-2] + (take, f)), take

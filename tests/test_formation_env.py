@@ -1,0 +1,160 @@
+"""The batched formation env: formation error, penalties, episode rules, config validation,
+PettingZoo conformance."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from autonomy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, formation_error,
+                                    proximity_penalty, ring_radius_m)
+from sitl.world import SCENARIOS
+
+
+def _ring(n, spacing, phase=0.3, centre=(5.0, -2.0)):
+    r = ring_radius_m(n, spacing)
+    a = phase + 2 * np.pi * np.arange(n) / n
+    return np.stack((centre[0] + r * np.cos(a), centre[1] + r * np.sin(a)), -1)
+
+
+def _hausdorff_oracle(p, q):
+    d = np.linalg.norm(p[:, None] - q[None], axis=-1)
+    return max(d.min(1).max(), d.min(0).max())
+
+
+@pytest.mark.parametrize("n", [4, 7, 16])
+def test_formation_error_zero_on_any_rotated_shifted_ring(n):
+    p = np.random.default_rng(n).permutation(_ring(n, 0.8, phase=1.1))
+    h, own = formation_error(p, 0.8)
+    assert h == pytest.approx(0.0, abs=1e-9) and np.allclose(own, 0.0, atol=1e-9)
+    assert np.linalg.norm(p[0] - p[1]) > 0  # sanity: points distinct
+
+
+def test_formation_error_matches_hausdorff_oracle_and_batches():
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(5, 8, 2))
+    h, _ = formation_error(p, 0.8)
+    for b in range(5):
+        c = p[b] - p[b].mean(0)
+        n = 8
+        ang = np.arctan2(c[:, 1], c[:, 0])
+        phase = np.arctan2(np.sin(n * ang).sum(), np.cos(n * ang).sum()) / n
+        # the oracle: the same template, Hausdorff by brute force
+        assert h[b] == pytest.approx(_hausdorff_oracle(c, _ring(n, 0.8, phase, (0, 0))))
+        # and no rotation does much better than the chosen one (closed-form phase is near optimal)
+        best = min(_hausdorff_oracle(c, _ring(n, 0.8, phase + d, (0, 0))) for d in np.linspace(0, 2 * np.pi / n, 64))
+        assert best <= h[b] + 1e-12 and h[b] <= best + 0.5
+
+
+def test_proximity_penalty_piecewise():
+    rc = RewardConfig()
+    d = np.array([0.0, 0.1, 0.2, 0.3, 0.5, 1.0])
+    np.testing.assert_allclose(proximity_penalty(d, rc), [24 * 0.2 + 3, 24 * 0.1 + 3, 8 * 0.3 + 1, 8 * 0.2 + 1, 0, 0])
+
+
+def test_collision_ends_episode_with_penalty():
+    cfg = EnvConfig(n_uavs=4, batch_size=2, scenario="empty", autoreset=False)
+    env = FormationEnv(cfg, np.random.default_rng(0))
+    env.reset()
+    # drive UAV 0 and 1 of world 0 into each other; world 1 holds still
+    p = env.state.pos_ned_m
+    p[0, 1, :2] = p[0, 0, :2] + [0.25, 0.0]
+    a = np.zeros((2, 4, 2))
+    a[0, 0] = [2.0, 0.0]
+    a[0, 1] = [-2.0, 0.0]
+    done = False
+    for _ in range(5):
+        r = env.step(a)
+        if r.done[0]:
+            done = True
+            break
+    assert done and r.collision[0] and not r.success[0]
+    assert not r.done[1]
+    assert r.reward[0, 0] < -cfg.reward.collision_penalty + 1  # the one-off penalty dominates
+
+
+def test_success_when_formed_at_target():
+    cfg = EnvConfig(n_uavs=6, batch_size=1, scenario="empty", autoreset=False)
+    env = FormationEnv(cfg, np.random.default_rng(0))
+    env.reset()
+    env.state.pos_ned_m[0, :, :2] = _ring(6, cfg.formation_spacing_m, centre=tuple(env.target_ne_m[0]))
+    r = env.step(np.zeros((1, 6, 2)))
+    assert r.success[0] and r.done[0] and not r.collision[0]
+    assert r.formation_error_m[0] < 0.05
+    assert np.all(r.reward[0] > cfg.reward.success_bonus - 1)
+    # a finished world stays frozen without autoreset
+    r2 = env.step(np.ones((1, 6, 2)))
+    assert not r2.done[0] and np.all(r2.reward == 0)
+
+
+def test_timeout_and_autoreset():
+    cfg = EnvConfig(n_uavs=4, batch_size=3, scenario="sparse", max_steps=5)
+    env = FormationEnv(cfg, np.random.default_rng(2))
+    env.reset()
+    start = env.state.pos_ned_m.copy()
+    for t in range(5):
+        r = env.step(np.zeros((3, 4, 2)))
+    assert r.done.all() and r.timeout.all() and (r.episode_steps == 5).all()
+    np.testing.assert_allclose(env.state.pos_ned_m[..., 2], start[..., 2])  # back at the start altitude
+    assert (env.steps == 0).all()
+
+
+def test_obstacle_sources():
+    cfg = EnvConfig(n_uavs=4, batch_size=4, scenario="dense", obstacle_source="local", sensing_radius_m=1.0)
+    env = FormationEnv(cfg, np.random.default_rng(3))
+    env.reset()
+    _, _, val = env.visible_obstacles("local")
+    p = env.state.pos_ned_m[..., :2]
+    d = np.linalg.norm(env.obstacle_ne_m[:, None] - p[:, :, None], axis=-1) - env.obstacle_radius_m[:, None]
+    assert np.array_equal(val, env.obstacle_valid[:, None] & (d <= 1.0))
+    ctr, _, gval = env.visible_obstacles("global")
+    assert gval.sum() > 0.9 * env.obstacle_valid.sum() * 4  # 2 % misses
+    err = (ctr[:, 0] - env.obstacle_ne_m)[env.obstacle_valid]
+    assert 0.05 < err.std() < 0.2  # the 0.1 m placeholder noise
+    assert env.global_state().shape == (4, 4, cfg.observation.obs_dim + 8)
+
+
+def test_same_seed_same_episode():
+    def run():
+        env = FormationEnv(EnvConfig(n_uavs=5, batch_size=2, scenario="sparse"), np.random.default_rng(7))
+        obs = [env.reset()]
+        for _ in range(3):
+            obs.append(env.step(np.full((2, 5, 2), 0.5)).obs)
+        return np.stack(obs)
+    assert np.array_equal(run(), run())
+
+
+def test_config_validation():
+    with pytest.raises(EnvConfigError, match="unknown field"):
+        EnvConfig.from_dict({"n_uav": 4})
+    with pytest.raises(EnvConfigError, match="obstacle_source"):
+        EnvConfig(obstacle_source="perfect")
+    with pytest.raises(EnvConfigError, match="n_uavs"):
+        EnvConfig(n_uavs=1)
+    with pytest.raises(EnvConfigError, match="unknown field"):
+        EnvConfig(reward={"formation": 1.0})
+    with pytest.raises(EnvConfigError, match="start_jitter_m"):
+        EnvConfig(start_jitter_m=0.4)
+    with pytest.raises(Exception, match="unknown scenario"):
+        EnvConfig(scenario="nowhere")
+    env = FormationEnv(EnvConfig(n_uavs=4, batch_size=1), np.random.default_rng(0))
+    env.reset()
+    with pytest.raises(EnvConfigError, match="shape"):
+        env.step(np.zeros((1, 5, 2)))
+    with pytest.raises(EnvConfigError, match="NaN"):
+        env.step(np.full((1, 4, 2), np.nan))
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+def test_every_scenario_runs(scenario):
+    env = FormationEnv(EnvConfig(n_uavs=4, batch_size=2, scenario=scenario), np.random.default_rng(0))
+    obs = env.reset()
+    r = env.step(np.zeros((2, 4, 2)))
+    assert obs.shape == r.obs.shape and np.isfinite(r.reward).all()
+
+
+def test_pettingzoo_parallel_api():
+    from pettingzoo.test import parallel_api_test
+
+    from autonomy.pettingzoo_env import parallel_env
+    parallel_api_test(parallel_env(EnvConfig(n_uavs=4, scenario="sparse", max_steps=30), seed=3), num_cycles=100)
