@@ -16,7 +16,6 @@ One set of numbers, two implementations: numpy (the radio shim, evaluation) and 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 __all__ = [
     "CHANNEL_KINDS",
@@ -92,19 +91,23 @@ def apply_channel_np(z: np.ndarray, *, kind: str, snr_db: float, rng: np.random.
     return y.astype(np.complex64), h
 
 
-def normalize_power_torch(x: torch.Tensor) -> torch.Tensor:
+def normalize_power_torch(x: "torch.Tensor") -> "torch.Tensor":
     """Real layout ``[B, 2k]``: scale each row to unit mean power per complex symbol."""
+    import torch  # torch is imported lazily: the radio shim uses only the numpy side
+
     p = x.pow(2).sum(dim=-1, keepdim=True) / (x.shape[-1] // 2)
     return x / torch.sqrt(p.clamp_min(1e-12))
 
 
-def apply_channel_torch(x: torch.Tensor, *, kind: str, snr_db, generator: torch.Generator | None = None,
-                        csi: bool = True) -> torch.Tensor:
+def apply_channel_torch(x: "torch.Tensor", *, kind: str, snr_db, generator: "torch.Generator | None" = None,
+                        csi: bool = True) -> "torch.Tensor":
     """Batched channel in real layout ``[B, 2k]``; ``snr_db`` is a float or a ``[B]`` tensor.
 
     Differentiable in ``x`` (the MSE-trained codec backpropagates through it); one Rayleigh
     fade per row.
     """
+    import torch
+
     _check_kind(kind)
     b = x.shape[0]
     snr = torch.as_tensor(snr_db, dtype=x.dtype, device=x.device)
