@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--setpoint-timeout", type=float, default=d.setpoint_timeout_s, help="s: brake and hold after")
     p.add_argument("--link-timeout", type=float, default=d.link_timeout_s, help="s of link silence: land after")
     p.add_argument("--wind-gust", type=float, default=d.wind_gust_std_m_s, help="gust std, m/s")
+    p.add_argument("--proximity-range", type=float, default=d.proximity_range_m,
+                   help="range of the simulated 360-degree proximity sensor (OBSTACLE_DISTANCE), m; 0 = off")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--truth-log", default="", help="write ground truth as JSON lines to this file")
     p.add_argument("--summary", default="", help="write a JSON summary here on exit")
@@ -55,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
                            lockstep_period_s=a.lockstep_period, lockstep_timeout_s=a.lockstep_timeout,
                            telemetry_hz=a.telemetry_hz, camera_hz=a.camera_hz, camera_vehicle=a.camera_vehicle,
                            airframe=a.airframe, setpoint_timeout_s=a.setpoint_timeout, link_timeout_s=a.link_timeout,
-                           wind_gust_std_m_s=a.wind_gust, truth_log=a.truth_log)
+                           wind_gust_std_m_s=a.wind_gust, proximity_range_m=a.proximity_range,
+                           truth_log=a.truth_log)
         server = SimServer(cfg)
     except (ScenarioError, ValueError, OSError) as e:
         print(f"sitl: error: {e}", file=sys.stderr)

@@ -18,6 +18,9 @@ that detection on the images is not a matter of thresholding one colour.
 
 from __future__ import annotations
 
+import json
+import struct
+import zlib
 from dataclasses import dataclass
 
 import cv2
@@ -34,6 +37,8 @@ __all__ = [
     "render_camera",
     "project_obstacles",
     "sample_training_views",
+    "png_with_pose",
+    "read_png_pose",
 ]
 
 # Obstacle palette (RGB): red/brown roofs, dark canopy, grey concrete. Ground is green/brown.
@@ -236,3 +241,38 @@ def sample_training_views(cam: CameraModel, n: int, rng: np.random.Generator, *,
         meta.append({"pose": pose, "obstacle_ne_m": obs, "obstacle_radius_m": rad,
                      "circles_px": circles[keep], "scenario": cfg.name})
     return images, meta
+
+
+# ---- frames as files: a PNG that carries its capture pose -------------------------------------
+
+def png_with_pose(image_rgb: np.ndarray, pose: CameraPose, t_sim_s: float) -> bytes:
+    """PNG of the frame with a ``tEXt`` chunk ``sitl-pose`` (JSON: t_s, north/east/down m, yaw).
+
+    Standard decoders ignore the chunk; our agent reads the capture pose from it, so the
+    pose belongs to the exact moment of capture rather than to the nearest telemetry.
+    """
+    ok, buf = cv2.imencode(".png", image_rgb[:, :, ::-1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    data = bytes(buf)
+    text = b"sitl-pose\x00" + json.dumps({"t_s": round(t_sim_s, 4), "north_m": pose.north_m, "east_m": pose.east_m,
+                                          "down_m": pose.down_m, "yaw_rad": pose.yaw_rad}).encode()
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    return data[:33] + chunk + data[33:]  # after the 8-byte signature and the 25-byte IHDR chunk
+
+
+def read_png_pose(png: bytes) -> dict | None:
+    """The ``sitl-pose`` text of a PNG, or None."""
+    i = 8
+    while i + 8 <= len(png):
+        (n,) = struct.unpack(">I", png[i:i + 4])
+        kind = png[i + 4:i + 8]
+        if kind == b"tEXt" and png[i + 8:i + 8 + n].startswith(b"sitl-pose\x00"):
+            try:
+                return json.loads(png[i + 18:i + 8 + n])
+            except ValueError:
+                return None
+        if kind == b"IDAT":
+            return None
+        i += 12 + n
+    return None

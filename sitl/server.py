@@ -25,21 +25,20 @@ from __future__ import annotations
 import json
 import selectors
 import socket
-import struct
 import time
-import zlib
 from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from .camera import CameraModel, CameraPose, render_camera
+from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
 from .dynamics import AIRFRAMES, Command, WindConfig, detect_collisions, initial_state, step
 from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
-__all__ = ["ServerConfig", "SimServer", "png_with_pose", "read_png_pose", "CLOCKS"]
+__all__ = ["ServerConfig", "SimServer", "proximity_ranges", "CLOCKS",
+           "PROXIMITY_SECTOR_DEG", "PROXIMITY_SECTORS"]
 
 CLOCKS = ("realtime", "lockstep")
 ENCAPSULATED_DATA_BYTES = 253
@@ -71,6 +70,10 @@ class ServerConfig:
     setpoint_timeout_s: float = 1.0
     link_timeout_s: float = 5.0
     wind_gust_std_m_s: float = 0.0
+    proximity_range_m: float = 3.0
+    """Range of the simulated 360-degree proximity sensor (OBSTACLE_DISTANCE, 72 x 5 degree
+    sectors, 10 Hz, to the vehicle's own link): what local sensing (DecAF) sees. 0 = off."""
+    proximity_hz: float = 10.0
     truth_log: str = ""
     """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
 
@@ -89,40 +92,32 @@ class ServerConfig:
             raise ValueError(f"camera_vehicle must be -1 or in 0..{self.n_vehicles - 1}")
 
 
+# ---- proximity sensor --------------------------------------------------------------------------
+
+PROXIMITY_SECTOR_DEG = 5
+PROXIMITY_SECTORS = 72
+
+
+def proximity_ranges(pos_ne_m: np.ndarray, obstacle_ne_m: np.ndarray, obstacle_radius_m: np.ndarray,
+                     max_range_m: float) -> np.ndarray:
+    """Ray-cast 72 horizontal rays (sector k points at k x 5 degrees from north, clockwise,
+    i.e. towards east) from each vehicle [N, 2] against the obstacle discs: [N, 72] ranges
+    in metres to the first surface, inf where nothing is within ``max_range_m``."""
+    ang = np.deg2rad(np.arange(PROXIMITY_SECTORS) * PROXIMITY_SECTOR_DEG)
+    d = np.stack((np.cos(ang), np.sin(ang)), axis=-1)                      # [S, 2]
+    if len(obstacle_ne_m) == 0:
+        return np.full((len(pos_ne_m), PROXIMITY_SECTORS), np.inf)
+    rel = obstacle_ne_m[None, :, :] - pos_ne_m[:, None, :]                  # [N, K, 2]
+    proj = np.einsum("nkc,sc->nks", rel, d)                                 # along-ray distance of centre
+    perp2 = (rel ** 2).sum(-1)[..., None] - proj ** 2                       # squared miss distance
+    half = np.sqrt(np.maximum(obstacle_radius_m[None, :, None] ** 2 - perp2, 0.0))
+    t = np.where(perp2 <= obstacle_radius_m[None, :, None] ** 2, proj - half, np.inf)
+    t = np.where(t < 0, np.where(proj + half > 0, 0.0, np.inf), t)       # inside a disc: range 0
+    r = t.min(axis=1)
+    return np.where(r <= max_range_m, r, np.inf)
+
+
 # ---- camera frames over MAVLink ---------------------------------------------------------------
-
-def png_with_pose(image_rgb: np.ndarray, pose: CameraPose, t_sim_s: float) -> bytes:
-    """PNG of the frame with a ``tEXt`` chunk ``sitl-pose`` (JSON: t_s, north/east/down m, yaw).
-
-    Standard decoders ignore the chunk; our agent reads the capture pose from it, so the
-    pose belongs to the exact moment of capture rather than to the nearest telemetry.
-    """
-    ok, buf = cv2.imencode(".png", image_rgb[:, :, ::-1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    data = bytes(buf)
-    text = b"sitl-pose\x00" + json.dumps({"t_s": round(t_sim_s, 4), "north_m": pose.north_m, "east_m": pose.east_m,
-                                          "down_m": pose.down_m, "yaw_rad": pose.yaw_rad}).encode()
-    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
-    return data[:33] + chunk + data[33:]  # after the 8-byte signature and the 25-byte IHDR chunk
-
-
-def read_png_pose(png: bytes) -> dict | None:
-    """The ``sitl-pose`` text of a PNG, or None."""
-    i = 8
-    while i + 8 <= len(png):
-        (n,) = struct.unpack(">I", png[i:i + 4])
-        kind = png[i + 4:i + 8]
-        if kind == b"tEXt" and png[i + 8:i + 8 + n].startswith(b"sitl-pose\x00"):
-            try:
-                return json.loads(png[i + 18:i + 8 + n])
-            except ValueError:
-                return None
-        if kind == b"IDAT":
-            return None
-        i += 12 + n
-    return None
-
 
 # ---- the server ---------------------------------------------------------------------------------
 
@@ -193,11 +188,13 @@ class SimServer:
             self.socks.append(s)
         self.stats = Stats()
         self.collided_prev = np.zeros(cfg.n_vehicles, bool)
+        self.new_contacts: list[int] = []
         self.next_camera_s = 0.0
+        self.next_proximity_s = 0.0
         self.frame_id = 0
         self.answered = [False] * cfg.n_vehicles
         self.step_sent_wall_s = time.monotonic()
-        self.truth = open(cfg.truth_log, "w") if cfg.truth_log else None
+        self.truth = open(cfg.truth_log, "w", buffering=1) if cfg.truth_log else None  # line-buffered: the launcher tails it
 
     # ---- I/O edge -------------------------------------------------------------------------
 
@@ -315,7 +312,9 @@ class SimServer:
         if self.truth:
             self.truth.write(json.dumps({"t_s": round(self.t_sim_s, 4), "wall_s": round(time.monotonic(), 4),
                                          "pos_ned_m": np.round(self.state.pos_ned_m[0], 4).tolist(),
-                                         "armed": [v.armed for v in self.vehicles]}) + "\n")
+                                         "vel_ned_m_s": np.round(self.state.vel_ned_m_s[0], 3).tolist(),
+                                         "armed": [v.armed for v in self.vehicles],
+                                         "contacts": self.new_contacts}) + "\n")
 
     def _collisions(self) -> None:
         airborne = np.array([[v.airborne for v in self.vehicles]])
@@ -324,6 +323,7 @@ class SimServer:
         if airborne.sum() >= 2:
             self.stats.min_separation_m = min(self.stats.min_separation_m, float(c.min_separation_m[0]))
         hit = c.any[0]
+        self.new_contacts = [int(i) for i in np.flatnonzero(hit & ~self.collided_prev)]
         for i in np.flatnonzero(hit & ~self.collided_prev):
             kind = "obstacle" if c.obstacle[0, i] else "uav" if c.uav[0, i] else "bounds"
             counter = f"collisions_{kind}"
@@ -338,6 +338,23 @@ class SimServer:
             connected = bool(self.peers[i])
             self._send(i, v.periodic(self.t_sim_s, now, self.kin(i), connected=connected), now)
         self._camera(now)
+        self._proximity(now)
+
+    def _proximity(self, now_wall_s: float) -> None:
+        if self.cfg.proximity_range_m <= 0 or self.t_sim_s + 1e-9 < self.next_proximity_s:
+            return
+        self.next_proximity_s = max(self.next_proximity_s + 1.0 / self.cfg.proximity_hz, self.t_sim_s)
+        obs, rad = self.world.obstacles(0)
+        ranges = proximity_ranges(self.state.pos_ned_m[0, :, :2], obs, rad, self.cfg.proximity_range_m)
+        max_cm = int(round(self.cfg.proximity_range_m * 100))
+        for i, v in enumerate(self.vehicles):
+            if not self.peers[i] or not v.airborne:
+                continue
+            cm = np.where(np.isfinite(ranges[i]), np.round(ranges[i] * 100), max_cm + 1).astype(int)
+            msg = v.mav.obstacle_distance_encode(int(self.t_sim_s * 1e6), mavlink.MAV_DISTANCE_SENSOR_LASER,
+                                                 np.clip(cm, 0, max_cm + 1).tolist(), PROXIMITY_SECTOR_DEG, 10,
+                                                 max_cm, float(PROXIMITY_SECTOR_DEG), 0.0, mavlink.MAV_FRAME_LOCAL_NED)
+            self._send(i, [v._pack(msg)], now_wall_s)
 
     def _camera(self, now_wall_s: float) -> None:
         ci = self.cfg.camera_vehicle

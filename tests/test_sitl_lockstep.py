@@ -79,7 +79,7 @@ def test_camera_frames_reach_the_leader_link():
     import cv2
     import numpy as np
 
-    from sitl.server import read_png_pose
+    from sitl.camera import read_png_pose
 
     p, base = start_sitl(2, "--speedup", "4", "--camera-hz", "2")
     try:

@@ -1,0 +1,398 @@
+"""The swarm launcher (``swarm-launch``): sitl + radio shim + one agent per UAV, one mission.
+
+Starts the simulator (lockstep by default), the shim and N agent processes (UAV 0 the
+leader), follows the mission on the simulator's ground-truth log, and ends it on success
+(swarm centroid within ``success_radius_m`` of the target and formation error within
+``formation_tolerance_m``, the training environment's own criterion), on the first
+collision (if ``--end-on-collision``), on timeout (simulated seconds), when a child dies
+(the launcher says which and shows the tail of its log), or on Ctrl-C. Then it stops every
+child (SIGTERM, then SIGKILL) and writes the run folder:
+
+    runs/<name>/config.json        the resolved configuration
+    runs/<name>/summary.json       success, time, collisions, separation, formation and map error, comms
+    runs/<name>/logs/*.log         each process's stdout/stderr
+    runs/<name>/agents/*.jsonl     each agent's per-step record
+    runs/<name>/truth.jsonl        the simulator's ground truth
+    runs/<name>/rrd/*.rrd          one Rerun recording per process, one recording id
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sitl.world import generate_worlds, scenario_by_name, start_positions
+
+from .formation_env import EnvConfig, formation_error
+
+__all__ = ["LaunchConfig", "Mission", "launch", "main"]
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    n_uavs: int = 4
+    scenario: str = "sparse"
+    seed: int = 0
+    scheme: str = "semantic"
+    channel: str = "awgn"
+    snr_db: float = 10.0
+    flavour: str = "ardupilot"
+    clock: str = "lockstep"
+    timeout_s: float = 90.0
+    """Simulated seconds, from the moment every UAV is airborne, before the mission counts as failed."""
+    startup_timeout_s: float = 180.0
+    """Wall seconds for every agent to start, arm and take off."""
+    wall_timeout_s: float = 600.0
+    end_on_collision: bool = False
+    policy_path: str = ""
+    codec_path: str = "models/codec_ppo.pt"
+    detector_path: str = "models/detector.pt"
+    base_port: int = 15760
+    shim_port: int = 0
+    """0: the shim picks a free port and the launcher reads it."""
+    out_dir: str = ""
+    rerun: bool = True
+    extra_shim: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.scheme not in ("semantic", "none"):
+            raise ValueError(f"scheme must be 'semantic' or 'none' (DecAF), got {self.scheme!r}")
+        if self.channel not in ("awgn", "rayleigh"):
+            raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
+        if not 2 <= self.n_uavs <= 16:
+            raise ValueError(f"n_uavs must be in 2..16 (the shipped policies' range), got {self.n_uavs}")
+
+    @property
+    def policy(self) -> str:
+        if self.policy_path:
+            return self.policy_path
+        return "models/policy_semanticbc.pt" if self.scheme == "semantic" else "models/policy_decaf.pt"
+
+
+@dataclass
+class Mission:
+    """Follows the ground truth; decides success. Pure: feed it truth rows."""
+
+    target_ne_m: np.ndarray
+    spacing_m: float
+    success_radius_m: float
+    tolerance_m: float
+    n_uavs: int
+    started_s: float | None = None
+    success_s: float | None = None
+    collisions: list = field(default_factory=list)
+    min_separation_m: float = float("inf")
+    formation_error_m: list = field(default_factory=list)
+    centroid_distance_m: list = field(default_factory=list)
+    times_s: list = field(default_factory=list)
+    last_row: dict | None = None
+
+    def feed(self, row: dict) -> None:
+        self.last_row = row
+        pos = np.asarray(row["pos_ned_m"])[:, :2]
+        airborne = np.asarray(row["pos_ned_m"])[:, 2] < -0.5
+        for i in row.get("contacts", []):
+            self.collisions.append({"t_s": row["t_s"], "uav": i})
+        if not airborne.all():
+            return
+        if self.started_s is None:
+            self.started_s = row["t_s"]
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
+        self.min_separation_m = min(self.min_separation_m, float(d.min()))
+        h, _ = formation_error(pos, self.spacing_m)
+        c = float(np.linalg.norm(pos.mean(0) - self.target_ne_m))
+        self.times_s.append(row["t_s"])
+        self.formation_error_m.append(float(h))
+        self.centroid_distance_m.append(c)
+        if self.success_s is None and c <= self.success_radius_m and h <= self.tolerance_m:
+            self.success_s = row["t_s"]
+
+
+class _Children:
+    def __init__(self, log_dir: Path) -> None:
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self.log_dir = log_dir
+
+    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False) -> str | None:
+        path = self.log_dir / f"{name}.log"
+        self.logs[name] = path
+        if capture_first_line:
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+            first = p.stdout.readline()
+            # keep draining into the log file in the background
+            log = open(path, "w")
+            log.write(first)
+            import threading
+            threading.Thread(target=lambda: [log.write(line) or log.flush() for line in p.stdout], daemon=True).start()
+            self.procs[name] = p
+            return first
+        self.procs[name] = subprocess.Popen(cmd, stdout=open(path, "w"), stderr=subprocess.STDOUT)
+        return None
+
+    def dead(self) -> list[tuple[str, int]]:
+        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
+
+    def tail(self, name: str, lines: int = 8) -> str:
+        try:
+            return "".join(self.logs[name].read_text().splitlines(keepends=True)[-lines:])
+        except OSError:
+            return ""
+
+    def stop(self, names: list[str] | None = None, grace_s: float = 5.0) -> None:
+        names = list(self.procs) if names is None else names
+        for n in names:
+            p = self.procs[n]
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for n in names:
+            p = self.procs[n]
+            try:
+                p.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray) -> dict:
+    """Mean distance from each final map track to the nearest true obstacle, and coverage."""
+    errs, counts = [], []
+    for f in agent_files:
+        last = None
+        for line in f.read_text().splitlines():
+            if line.startswith('{"t_s"') and '"map": [' in line:
+                last = json.loads(line).get("map", last)
+        if last is None or len(obstacles_ne) == 0:
+            continue
+        ne = np.array([t["ne_m"] for t in last]).reshape(-1, 2)
+        if len(ne):
+            d = np.linalg.norm(ne[:, None] - obstacles_ne[None], axis=-1).min(1)
+            errs.extend(d.tolist())
+        counts.append(len(ne))
+    return {"map_error_mean_m": float(np.mean(errs)) if errs else None,
+            "map_error_p95_m": float(np.percentile(errs, 95)) if errs else None,
+            "map_tracks_mean": float(np.mean(counts)) if counts else None}
+
+
+def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
+    py = sys.executable
+    run = Path(cfg.out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_{cfg.scenario}_n{cfg.n_uavs}_{cfg.scheme}")
+    for sub in ("logs", "agents", "rrd"):
+        (run / sub).mkdir(parents=True, exist_ok=True)
+    rec_id = str(uuid.uuid4())
+    (run / "config.json").write_text(json.dumps({**asdict(cfg), "policy": cfg.policy, "recording_id": rec_id},
+                                                indent=2))
+    scen = scenario_by_name(cfg.scenario)
+    world = generate_worlds(scen, 1, np.random.default_rng(cfg.seed), n_uavs=cfg.n_uavs)  # the sim's draw
+    env = EnvConfig()
+    mission = Mission(world.target_ne_m[0], env.formation_spacing_m, env.success_radius_m, env.formation_tolerance_m,
+                      cfg.n_uavs)
+    logger = None
+    if cfg.rerun:
+        from viz.rerun_log import RunLogger
+        logger = RunLogger(recording_id=rec_id, process="launcher", path=run / "rrd" / "launcher.rrd",
+                           n_uavs=cfg.n_uavs)
+        obs, rad = world.obstacles(0)
+        logger.world(obstacle_ne_m=obs, obstacle_radius_m=rad, target_ne_m=world.target_ne_m[0],
+                     altitude_m=scen.altitude_m, arena_north_m=scen.arena_north_m, arena_east_m=scen.arena_east_m)
+    kids = _Children(run / "logs")
+    truth = run / "truth.jsonl"
+    reason, crashed = "timeout", None
+    t_wall0 = time.monotonic()
+    try:
+        shim_cmd = [py, "-m", "comms.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
+                    "--set", f"channel.kind={cfg.channel}", "--set", f"snr.snr_db={cfg.snr_db}",
+                    "--stats-jsonl", str(run / "shim_stats.jsonl")]
+        for kv in cfg.extra_shim:
+            shim_cmd += ["--set", kv]
+        first = kids.start("shim", shim_cmd, capture_first_line=True)
+        if not first or "listening on" not in first:
+            raise RuntimeError(f"the radio shim did not start: {first!r} {kids.tail('shim')}")
+        shim_addr = first.strip().rsplit(" ", 1)[-1]
+        sim_first = kids.start("sitl", [py, "-m", "sitl", "-n", str(cfg.n_uavs), "--scenario", cfg.scenario, "--seed",
+                                        str(cfg.seed), "--flavour", cfg.flavour, "--clock", cfg.clock, "--base-port",
+                                        str(cfg.base_port), "--truth-log", str(truth), "--summary",
+                                        str(run / "sitl_summary.json"), "--quiet"], capture_first_line=True)
+        if not sim_first or not sim_first.startswith("sitl:"):
+            raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
+        time.sleep(0.3)
+        for i in range(cfg.n_uavs):
+            cmd = [py, "-m", "autonomy.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+                   "--n-uavs", str(cfg.n_uavs), "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}",
+                   "--radio", shim_addr, "--scheme", cfg.scheme,
+                   "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
+                   "--policy", cfg.policy, "--codec", cfg.codec_path, "--detector", cfg.detector_path,
+                   "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
+            if cfg.rerun:
+                cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
+            kids.start(f"agent{i}", cmd)
+        # follow the mission
+        pos_in_file = 0
+        last_print = 0.0
+        while True:
+            dead = kids.dead()
+            if dead:
+                name, code = dead[0]
+                reason, crashed = "child died", {"process": name, "exit_code": code, "log_tail": kids.tail(name)}
+                break
+            if time.monotonic() - t_wall0 > cfg.wall_timeout_s:
+                reason = "wall timeout"
+                break
+            rows = []
+            if truth.exists():
+                with open(truth) as f:
+                    f.seek(pos_in_file)
+                    chunk = f.read()
+                    cut = chunk.rfind("\n") + 1
+                    pos_in_file += cut
+                    rows = [json.loads(x) for x in chunk[:cut].splitlines() if x.strip()]
+            for k, row in enumerate(rows):
+                mission.feed(row)
+                if logger is not None and (k % 5 == 0 or k == len(rows) - 1):
+                    logger.time(row["t_s"])
+                    logger.vehicles(np.asarray(row["pos_ned_m"]), np.asarray(row["vel_ned_m_s"]))
+                    if mission.formation_error_m:
+                        logger.scalars("summary", {"formation_error_m": mission.formation_error_m[-1],
+                                                   "centroid_to_target_m": mission.centroid_distance_m[-1],
+                                                   "min_separation_m": mission.min_separation_m})
+            t_sim = mission.last_row["t_s"] if mission.last_row else 0.0
+            if mission.success_s is not None:
+                reason = "success"
+                break
+            if cfg.end_on_collision and mission.collisions:
+                reason = "collision"
+                break
+            if mission.started_s is not None and t_sim - mission.started_s >= cfg.timeout_s:
+                reason = "timeout"
+                break
+            if mission.started_s is None and time.monotonic() - t_wall0 > cfg.startup_timeout_s:
+                reason = "startup timeout"  # the swarm never got airborne
+                break
+            if progress and time.monotonic() - last_print > 2.0:
+                last_print = time.monotonic()
+                fe = mission.formation_error_m[-1] if mission.formation_error_m else float("nan")
+                cd = mission.centroid_distance_m[-1] if mission.centroid_distance_m else float("nan")
+                print(f"swarm-launch: t_sim {t_sim:6.1f} s  to target {cd:5.2f} m  formation error {fe:4.2f} m  "
+                      f"collisions {len(mission.collisions)}", flush=True)
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        reason = "interrupted"
+    finally:
+        agents = [n for n in kids.procs if n.startswith("agent")]
+        kids.stop(agents)
+        kids.stop([n for n in kids.procs if n not in agents])
+        if logger is not None:
+            logger.close()
+    wall = time.monotonic() - t_wall0
+    sim_summary = json.loads((run / "sitl_summary.json").read_text()) if (run / "sitl_summary.json").exists() else {}
+    agent_files = sorted((run / "agents").glob("agent_*.jsonl"))
+    agent_summaries = {}
+    for f in agent_files:
+        for line in reversed(f.read_text().splitlines()):
+            if line.startswith('{"summary"'):
+                agent_summaries[f.stem] = json.loads(line)["summary"]
+                break
+    shim_last = {}
+    if (run / "shim_stats.jsonl").exists():
+        lines = (run / "shim_stats.jsonl").read_text().splitlines()
+        shim_last = json.loads(lines[-1]) if lines else {}
+    obs, _ = world.obstacles(0)
+    t_end = mission.last_row["t_s"] if mission.last_row else 0.0
+    summary = {
+        "result": reason, "success": reason == "success",
+        "time_to_target_s": round(mission.success_s - (mission.started_s or 0.0), 2) if mission.success_s else None,
+        "t_sim_s": round(t_end, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_end / max(wall, 1e-9), 2),
+        "collisions": len(mission.collisions), "collision_events": mission.collisions[:20],
+        "min_separation_m": round(mission.min_separation_m, 3) if np.isfinite(mission.min_separation_m) else None,
+        "formation_error_final_m": round(mission.formation_error_m[-1], 3) if mission.formation_error_m else None,
+        "formation_error_mean_m": round(float(np.mean(mission.formation_error_m)), 3) if mission.formation_error_m else None,
+        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _map_error(agent_files, obs).items()},
+        "payloads_sent": sum(s.get("payloads_sent", 0) for s in agent_summaries.values()),
+        "payloads_received": sum(s.get("payloads_received", 0) for s in agent_summaries.values()),
+        "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
+        "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
+        "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),
+        "capture_to_map_ms_median": _median([s.get("capture_to_map_ms_median") for s in agent_summaries.values()]),
+        "shim": shim_last.get("totals", shim_last) if shim_last else None,
+        "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames")},
+        "crashed": crashed,
+        "run_dir": str(run), "recording_id": rec_id,
+        "scheme": cfg.scheme, "n_uavs": cfg.n_uavs, "scenario": cfg.scenario, "seed": cfg.seed,
+        "channel": cfg.channel, "snr_db": cfg.snr_db,
+    }
+    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _median(xs):
+    xs = [x for x in xs if x is not None]
+    return round(float(np.median(xs)), 2) if xs else None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = LaunchConfig()
+    p = argparse.ArgumentParser(prog="swarm-launch", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("-n", "--uavs", type=int, default=d.n_uavs, help="swarm size (2..16)")
+    p.add_argument("--scenario", default=d.scenario)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--scheme", choices=("semantic", "none"), default=d.scheme, help="none = DecAF (local sensing)")
+    p.add_argument("--channel", choices=("awgn", "rayleigh"), default=d.channel)
+    p.add_argument("--snr-db", type=float, default=d.snr_db)
+    p.add_argument("--flavour", choices=("ardupilot", "px4"), default=d.flavour)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=d.clock)
+    p.add_argument("--timeout", type=float, default=d.timeout_s, help="simulated seconds")
+    p.add_argument("--end-on-collision", action="store_true")
+    p.add_argument("--policy", default="", help="default: the shipped policy for the scheme")
+    p.add_argument("--codec", default=d.codec_path)
+    p.add_argument("--detector", default=d.detector_path)
+    p.add_argument("--base-port", type=int, default=d.base_port)
+    p.add_argument("--shim-set", action="append", default=[], help="extra shim config KEY=VALUE (repeatable)")
+    p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
+    p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        cfg = LaunchConfig(n_uavs=a.uavs, scenario=a.scenario, seed=a.seed, scheme=a.scheme, channel=a.channel,
+                           snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
+                           end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
+                           detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
+                           extra_shim=tuple(a.shim_set))
+        scenario_by_name(cfg.scenario)
+        for path in (cfg.policy, cfg.detector_path) + ((cfg.codec_path,) if cfg.scheme == "semantic" else ()):
+            if not Path(path).exists():
+                raise ValueError(f"model file {path} is missing (restore it from git, or train it: see README)")
+    except ValueError as e:
+        print(f"swarm-launch: error: {e}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        summary = launch(cfg)
+    except RuntimeError as e:
+        print(f"swarm-launch: error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("collision_events",)}, indent=2))
+    if summary["crashed"]:
+        c = summary["crashed"]
+        print(f"swarm-launch: {c['process']} died with exit code {c['exit_code']}; last lines of its log:\n"
+              f"{c['log_tail']}", file=sys.stderr)
+        return 1
+    return 0 if summary["success"] else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""Rerun logging for one agent process (the hooks ``autonomy.agent.Agent`` calls)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .rerun_log import RunLogger
+
+__all__ = ["RerunAgentHooks"]
+
+
+class RerunAgentHooks:
+    def __init__(self, logger: RunLogger, *, uav: int, altitude_m: float) -> None:
+        self.log, self.uav, self.alt = logger, uav, altitude_m
+
+    def step(self, agent, t_s: float, record: dict) -> None:
+        self.log.time(t_s)
+        self.log.scalars(f"policy/{self.uav}", {
+            "accel_n": record["accel_cmd"][0], "accel_e": record["accel_cmd"][1],
+            "formation_n": record["formation_part"][0], "formation_e": record["formation_part"][1],
+            "avoidance_n": record["avoidance_part"][0], "avoidance_e": record["avoidance_part"][1],
+            "neighbours": record["neighbours"], "obstacles": record["obstacles"],
+            "local_sensing": 1.0 if record["source"] == "local" else 0.0})
+        if agent.stats.steps % 5 == 0:
+            s = agent.stats
+            self.log.scalars(f"comms/uav{self.uav}", {"payloads_received": s.payloads_received,
+                                                     "payloads_sent": s.payloads_sent,
+                                                     "symbols_erased": s.symbols_erased,
+                                                     "radio_bytes_out": agent.radio.stats.bytes_out if agent.radio else 0})
+
+    def camera(self, agent, t_s: float, image: np.ndarray) -> None:
+        self.log.time(t_s)
+        self.log.camera(image)
+
+    def decoded(self, agent, t_s: float, image: np.ndarray, dets: np.ndarray) -> None:
+        self.log.time(t_s)
+        self.log.decoded(self.uav, image, dets)
+
+    def obstacle_map(self, agent, t_s: float, tracks: list) -> None:
+        self.log.time(t_s)
+        self.log.obstacle_map(self.uav, ne_m=np.array([t.ne_m for t in tracks]).reshape(-1, 2),
+                              radius_m=np.array([t.radius_m for t in tracks]),
+                              cov_ne=np.array([t.cov for t in tracks]).reshape(-1, 2, 2),
+                              track_ids=[t.id for t in tracks], altitude_m=self.alt,
+                              confidence=np.array([t.confidence for t in tracks]))
+
+    def event(self, agent, t_s: float, text: str, level: str = "INFO") -> None:
+        self.log.time(t_s)
+        self.log.text(f"uav/{self.uav}/events", text, level="WARN" if level == "WARN" else
+                      "ERROR" if level == "ERROR" else "INFO")
+
+    def close(self) -> None:
+        self.log.close()
+
