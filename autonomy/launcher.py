@@ -190,6 +190,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     run = Path(cfg.out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_{cfg.scenario}_n{cfg.n_uavs}_{cfg.scheme}")
     for sub in ("logs", "agents", "rrd"):
         (run / sub).mkdir(parents=True, exist_ok=True)
+    for stale in [run / "shim_stats.jsonl", run / "truth.jsonl", run / "run.rrd", *(run / "rrd").glob("*.rrd"),
+                  *(run / "agents").glob("*.jsonl")]:
+        stale.unlink(missing_ok=True)  # a reused --out folder must not mix two runs
     rec_id = str(uuid.uuid4())
     (run / "config.json").write_text(json.dumps({**asdict(cfg), "policy": cfg.policy, "recording_id": rec_id},
                                                 indent=2))
