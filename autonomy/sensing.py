@@ -50,7 +50,8 @@ def discs_from_ranges(pos_ne_m: np.ndarray, bearing_rad: np.ndarray, range_m: np
     hit = np.isfinite(range_m)
     if not hit.any():
         return np.zeros((0, 2)), np.zeros(0)
-    pts = np.asarray(pos_ne_m, np.float64)[None, :] + range_m[:, None] * np.stack((np.cos(bearing_rad), np.sin(bearing_rad)), -1)
+    reach = np.where(hit, range_m, 0.0)  # misses (inf) would give inf * 0 = NaN on the axes
+    pts = np.asarray(pos_ne_m, np.float64)[None, :] + reach[:, None] * np.stack((np.cos(bearing_rad), np.sin(bearing_rad)), -1)
     s = len(range_m)
     # runs of adjacent hit sectors, wrapping around north
     runs, cur = [], []
