@@ -343,6 +343,10 @@ class AgentStats:
     fallback_steps: int = 0
     fallback_events: int = 0
     capture_to_map_ms: list = field(default_factory=list)
+    step_ms: list = field(default_factory=list)
+    """Wall time from a control step's telemetry to its setpoint (perception included)."""
+    deadline_misses: int = 0
+    """Steps whose processing took longer than the 100 ms policy period."""
 
 
 class Agent:
@@ -607,9 +611,14 @@ class Agent:
                                    "agent stops commanding", "WARN")
                     break
                 engaged = engaged or ap.in_offboard_mode()
+                t_step = time.monotonic()
                 if cfg.role == "leader":
                     self.leader_step(ap, radio, camera, t)
                 record = self.control(ap, t)
+                step_ms = 1000.0 * (time.monotonic() - t_step)
+                self.stats.step_ms.append(step_ms)
+                self.stats.deadline_misses += step_ms > 100.0
+                record["step_ms"] = round(step_ms, 2)
                 self._log(record)
                 self.hooks.step(self, t, record)
                 if self.stats.steps % 10 == 0:
@@ -631,6 +640,11 @@ class Agent:
             summary = asdict(self.stats)
             lat = summary.pop("capture_to_map_ms")
             summary["capture_to_map_ms_median"] = float(np.median(lat)) if lat else None
+            steps = summary.pop("step_ms")
+            summary["step_ms_median"] = float(np.median(steps)) if steps else None
+            summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
+            import resource
+            summary["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
             summary["radio"] = asdict(radio.stats)
             self._log({"summary": summary})
             if self.log_file:
