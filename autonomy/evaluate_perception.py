@@ -139,9 +139,11 @@ def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, c
         p = start + (target - start) * (k / max(n_frames - 1, 1)) + np.array([0.0, 2.0 * np.sin(0.35 * t)])
         pose = CameraPose(float(p[0]), float(p[1]), -cfg.altitude_m, 0.0)
         corners = footprint_corners_ne(cam, pose)
-        seen |= points_in_footprint(obs, corners, margin_m=cmap.config.view_margin_m) if len(obs) else seen
         img = render_camera(cam, pose, obs, rad, arena=cfg, texture_seed=texture, rng=rng)
         lost = rng.random() < loss_prob
+        if not lost and len(obs):
+            # the map can know an obstacle once a received frame held its centre
+            seen |= points_in_footprint(obs, corners)
         raw_err = []
         if lost:
             cmap.predict(t)

@@ -1,0 +1,48 @@
+"""The shipped detector: loads through the one loader, fits the budgets, and still meets the
+quality floor its manifest records on the fixed seeded set."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from autonomy.detector import DEFAULT_DETECTOR_PATH, load_detector
+from autonomy.train_detector import evaluate_detections, render_views
+from comms.weights import manifest_path
+from sitl.camera import CameraModel
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_detector_budgets_and_manifest():
+    det = load_detector(DEFAULT_DETECTOR_PATH, expect={"image_size_px": 64})
+    man = det.manifest
+    assert det.n_parameters <= 1_000_000 and man["metrics"]["n_parameters"] == det.n_parameters
+    assert DEFAULT_DETECTOR_PATH.stat().st_size < 1_000_000
+    for key in ("seed", "command", "data_recipe", "sha256", "train_config"):
+        assert key in man
+    assert man["command"].startswith("detector-train")
+    c, r = det.pixel_error_std
+    assert 0 < c < 2 and 0 < r < 2
+
+
+def test_shipped_detector_meets_its_floor():
+    torch.set_num_threads(1)
+    det = load_detector(DEFAULT_DETECTOR_PATH)
+    floor = det.manifest["metrics"]["quality_floor"]
+    images, circles, _ = render_views(CameraModel(), floor["views"], floor["seed"], None)
+    m = evaluate_detections(det.detect_batch(images), circles, det.config.image_size_px)
+    assert m["precision"] >= floor["precision"], m
+    assert m["recall"] >= floor["recall"], m
+    assert m["centre_error_mean_px"] <= floor["centre_error_mean_px"], m
+
+
+def test_perception_error_table_refers_to_shipped_detector():
+    path = ROOT / "models" / "perception_error.json"
+    data = json.loads(path.read_text())
+    assert data["detector"]["sha256"] == json.loads(manifest_path(DEFAULT_DETECTOR_PATH).read_text())["sha256"]
+    clean = next(r for r in data["raw"] if r["condition"]["name"] == "clean")
+    for key in ("position_error_std_m", "miss_rate", "false_positive_rate"):
+        assert 0.0 <= clean[key] < 1.0
+    assert np.isclose(clean["miss_rate"], 1 - clean["recall"])
