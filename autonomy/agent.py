@@ -643,8 +643,7 @@ class Agent:
             steps = summary.pop("step_ms")
             summary["step_ms_median"] = float(np.median(steps)) if steps else None
             summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
-            import resource
-            summary["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            summary.update(_memory_mb())
             summary["radio"] = asdict(radio.stats)
             self._log({"summary": summary})
             if self.log_file:
@@ -653,6 +652,23 @@ class Agent:
             ap.close()
             self.hooks.close()
         return code
+
+
+def _memory_mb() -> dict:
+    """Peak RSS, and the current unique (private) and proportional set sizes: RSS counts the
+    torch/cv2 shared libraries in full in every agent, USS only what this agent adds."""
+    import resource
+    out = {"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    try:
+        fields = {}
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines()[1:]:
+            key, val = line.split(":", 1)
+            fields[key.strip()] = int(val.split()[0])
+        out["uss_mb"] = (fields.get("Private_Clean", 0) + fields.get("Private_Dirty", 0)) / 1024.0
+        out["pss_mb"] = fields.get("Pss", 0) / 1024.0
+    except (OSError, ValueError):
+        pass  # not Linux: RSS only
+    return out
 
 
 # ---- entry point --------------------------------------------------------------------------------

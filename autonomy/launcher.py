@@ -216,7 +216,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     try:
         shim_cmd = [py, "-m", "comms.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
                     "--set", f"channel.kind={cfg.channel}", "--set", f"snr.snr_db={cfg.snr_db}",
-                    "--stats-jsonl", str(run / "shim_stats.jsonl")]
+                    "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim"]
         for kv in cfg.extra_shim:
             shim_cmd += ["--set", kv]
         first = kids.start("shim", shim_cmd, capture_first_line=True)
@@ -331,6 +331,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "deadline_misses": sum(s.get("deadline_misses", 0) for s in agent_summaries.values()),
         "step_ms_median": _median([s.get("step_ms_median") for s in agent_summaries.values()]),
         "agent_max_rss_mb": max([s.get("max_rss_mb", 0) for s in agent_summaries.values()], default=None),
+        "agent_max_uss_mb": max([s.get("uss_mb", 0) for s in agent_summaries.values()], default=None),
+        "agent_max_pss_mb": max([s.get("pss_mb", 0) for s in agent_summaries.values()], default=None),
         "shim": shim_last.get("totals", shim_last) if shim_last else None,
         "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames")},
         "crashed": crashed,

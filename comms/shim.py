@@ -168,6 +168,10 @@ class ShimCore:
         self._outbox: dict[Addr, list[bytes]] = defaultdict(list)
         self._held: dict[tuple[Addr, int], _HeldImage] = {}
         self._last_expiry_s = -math.inf
+        self.sim_time_s = 0.0
+        """Latest simulation time seen in a state broadcast (LOCAL_POSITION_NED.time_boot_ms):
+        the clock of ``serve(..., clock_mode="sim")``, so that latency and the bandwidth cap act
+        in simulated time when the simulator runs faster (or slower) than real time."""
         self.garbage_unknown_source = 0  # datagrams from unregistered addresses with no valid frame
         self.garbage_reasons: Counter = Counter()
         self.ingest_errors = 0
@@ -236,6 +240,7 @@ class ShimCore:
             return ep
         if msgid == _MSG_LOCAL_POSITION_NED:
             ep.pos_ned_m = (float(msg.x), float(msg.y), float(msg.z))
+            self.sim_time_s = max(self.sim_time_s, msg.time_boot_ms / 1000.0)
         elif msgid == _MSG_ENCAPSULATED_DATA:  # channel "none": still refuse malformed fragments
             try:
                 parse_fragment(bytes(msg.data))
@@ -532,9 +537,18 @@ def load_config(path: str | os.PathLike | None = None,
 def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
           duration_s: float | None = None, stats_jsonl: str | None = None,
           on_ready: Callable[[Addr], None] | None = None,
-          clock: Callable[[], float] = time.monotonic) -> dict:
-    """Run the shim on a UDP socket until SIGINT/SIGTERM or ``duration_s``; returns stats."""
+          clock: Callable[[], float] = time.monotonic, clock_mode: str = "wall") -> dict:
+    """Run the shim on a UDP socket until SIGINT/SIGTERM or ``duration_s``; returns stats.
+
+    ``clock_mode="sim"`` runs latency, the bandwidth cap and hold times on the simulation
+    clock carried by the agents' state broadcasts (SITL in lockstep or with a speed-up);
+    ``"wall"`` (default, real radios) on ``clock``.
+    """
+    if clock_mode not in ("wall", "sim"):
+        raise ValueError(f"clock_mode must be 'wall' or 'sim', got {clock_mode!r}")
     core = ShimCore(config)
+    if clock_mode == "sim":
+        clock = lambda: core.sim_time_s  # noqa: E731  (advances as state broadcasts arrive)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
         sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)  # bursts of 16 agents at full rate
@@ -569,6 +583,8 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
                 break
             deadline = core.next_deadline_s()
             wait = min(0.2, next_stats - now, math.inf if deadline is None else deadline - now)
+            if clock_mode == "sim":
+                wait = min(wait, 0.01)  # sim time moves only with arrivals; poll often
             if wait > 0:
                 try:
                     select.select([sock], [], [], wait)
@@ -616,6 +632,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a config key, e.g. --set snr.snr_db=5 --set channel.kind=rayleigh")
     ap.add_argument("--stats-jsonl", help="append a statistics record per interval to this file")
     ap.add_argument("--duration-s", type=float, help="exit after this many seconds")
+    ap.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                    help="wall: real time (real radios); sim: the simulation time in the agents' state "
+                         "broadcasts (SITL in lockstep or sped up)")
     args = ap.parse_args(argv)
     overrides = {}
     for item in args.set:
@@ -636,7 +655,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"comms-shim config {json.dumps(config_to_mapping(config))}", flush=True)
 
     serve(config, host=args.host, port=args.port, duration_s=args.duration_s,
-          stats_jsonl=args.stats_jsonl, on_ready=ready)
+          stats_jsonl=args.stats_jsonl, on_ready=ready, clock_mode=args.clock)
     return 0
 
 
