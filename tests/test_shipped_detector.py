@@ -46,3 +46,15 @@ def test_perception_error_table_refers_to_shipped_detector():
     for key in ("position_error_std_m", "miss_rate", "false_positive_rate"):
         assert 0.0 <= clean[key] < 1.0
     assert np.isclose(clean["miss_rate"], 1 - clean["recall"])
+
+
+def test_perception_eval_cli_smoke(tmp_path):
+    from autonomy.evaluate_perception import main
+
+    out = tmp_path / "pe.json"
+    assert main(["--views", "12", "--map-flights", "1", "--img-dir", str(tmp_path / "img"), "--out-json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert [r["condition"]["name"] for r in data["raw"]] == ["clean", "degraded"]
+    assert data["map"]["clean"]["flights"] == 1 and data["map"]["clean"]["frames"] > 10
+    assert sorted(p.name for p in (tmp_path / "img").iterdir()) == [
+        "detections_examples.png", "obstacle_map_over_time.png", "perception_vs_snr.png"]
