@@ -223,7 +223,9 @@ class _TrackState:
 class ObstacleMap:
     """Per-follower obstacle map. Call :meth:`update` per received frame, :meth:`predict` per lost one.
 
-    Times are seconds on any monotonic clock (sim time in SITL); calls must not go back in time.
+    Times are seconds on any monotonic clock (sim time in SITL). :meth:`predict` refuses to go
+    back in time; :meth:`update` with an older time (a late frame) is folded in at the map's
+    current time and counted in ``late_frames``.
     """
 
     def __init__(self, config: ObstacleMapConfig | None = None):
@@ -232,6 +234,8 @@ class ObstacleMap:
         self._next_id = 1
         self._t_s: float | None = None
         self._H = measurement_matrix(self.config)
+        self.late_frames = 0
+        """Frames whose time was older than the map's (folded in at the map's time)."""
 
     # -- time ------------------------------------------------------------------------
     def predict(self, t_s: float) -> None:
@@ -282,6 +286,12 @@ class ObstacleMap:
         ne, rad = ne[keep], rad[keep]
         R_all = self._cov_per_obs(measurement_cov, len(keep))[keep]
         z = np.concatenate((ne, rad[:, None]), axis=1)
+        if self._t_s is not None and float(t_s) < self._t_s:
+            # a frame that arrives after the map has moved on (radio latency): fold it in at the
+            # map's time; for static obstacles it carries the same information, and a filter
+            # cannot be rolled back without keeping its history
+            self.late_frames += 1
+            t_s = self._t_s
         self.predict(t_s)
 
         # gate on position only: radius errors (partly visible discs) should not split tracks

@@ -201,3 +201,12 @@ def test_config_validation_and_time_order():
         m.predict(1.0)
     with pytest.raises(ValueError, match="measurement_cov"):
         m.update(_obs([0.0, 0.0], 0.5), 3.0, np.eye(4))
+
+
+def test_late_frame_is_folded_in_at_map_time():
+    m = ObstacleMap(ObstacleMapConfig(birth_hits=1, birth_window=1, **NO_NOISE))
+    m.update(_obs([1.0, 1.0], 0.5), 5.0)
+    m.update(_obs([1.2, 1.0], 0.5), 4.0)  # captured earlier, arrived later
+    assert m.late_frames == 1 and m.time_s == 5.0
+    (t,) = m.tracks()
+    np.testing.assert_allclose(t.ne_m, [1.1, 1.0])
