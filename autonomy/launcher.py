@@ -63,6 +63,9 @@ class LaunchConfig:
     out_dir: str = ""
     rerun: bool = True
     extra_shim: tuple[str, ...] = ()
+    faults: tuple[str, ...] = ()
+    """Fault injection, ``"agent2@15"``: kill that child at 15 simulated seconds after take-off
+    (robustness experiments; a killed child is not reported as a crash)."""
 
     def __post_init__(self) -> None:
         if self.scheme not in ("semantic", "none"):
@@ -71,6 +74,21 @@ class LaunchConfig:
             raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
         if not 2 <= self.n_uavs <= 16:
             raise ValueError(f"n_uavs must be in 2..16 (the shipped policies' range), got {self.n_uavs}")
+        for f in self.faults:
+            name, _, at = f.partition("@")
+            valid = name in ("sitl", "shim") or (name.startswith("agent") and name[5:].isdigit()
+                                                 and int(name[5:]) < self.n_uavs)
+            try:
+                float(at)
+            except ValueError:
+                valid = False
+            if not valid:
+                raise ValueError(f"fault {f!r}: expected NAME@SECONDS with NAME agent0..agent{self.n_uavs - 1}, "
+                                 "shim or sitl")
+
+    @property
+    def fault_plan(self) -> list[tuple[str, float]]:
+        return [(f.partition("@")[0], float(f.partition("@")[2])) for f in self.faults]
 
     @property
     def policy(self) -> str:
@@ -88,6 +106,8 @@ class Mission:
     success_radius_m: float
     tolerance_m: float
     n_uavs: int
+    altitude_m: float
+    """The mission clock starts once every UAV is within 0.5 m of this flight altitude."""
     started_s: float | None = None
     success_s: float | None = None
     collisions: list = field(default_factory=list)
@@ -100,7 +120,7 @@ class Mission:
     def feed(self, row: dict) -> None:
         self.last_row = row
         pos = np.asarray(row["pos_ned_m"])[:, :2]
-        airborne = np.asarray(row["pos_ned_m"])[:, 2] < -0.5
+        airborne = np.asarray(row["pos_ned_m"])[:, 2] < -(self.altitude_m - 0.5)
         for i in row.get("contacts", []):
             self.collisions.append({"t_s": row["t_s"], "uav": i})
         if not airborne.all():
@@ -200,7 +220,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     world = generate_worlds(scen, 1, np.random.default_rng(cfg.seed), n_uavs=cfg.n_uavs)  # the sim's draw
     env = EnvConfig()
     mission = Mission(world.target_ne_m[0], env.formation_spacing_m, env.success_radius_m, env.formation_tolerance_m,
-                      cfg.n_uavs)
+                      cfg.n_uavs, scen.altitude_m)
     logger = None
     if cfg.rerun:
         from viz.rerun_log import RunLogger
@@ -212,6 +232,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     kids = _Children(run / "logs")
     truth = run / "truth.jsonl"
     reason, crashed = "timeout", None
+    killed: list[dict] = []
     t_wall0 = time.monotonic()
     try:
         shim_cmd = [py, "-m", "comms.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
@@ -243,8 +264,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         # follow the mission
         pos_in_file = 0
         last_print = 0.0
+        pending_faults = cfg.fault_plan
         while True:
-            dead = kids.dead()
+            dead = [(n, c) for n, c in kids.dead() if n not in {k["process"] for k in killed}]
             if dead:
                 name, code = dead[0]
                 reason, crashed = "child died", {"process": name, "exit_code": code, "log_tail": kids.tail(name)}
@@ -270,6 +292,13 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                                                    "centroid_to_target_m": mission.centroid_distance_m[-1],
                                                    "min_separation_m": mission.min_separation_m})
             t_sim = mission.last_row["t_s"] if mission.last_row else 0.0
+            for name, at in list(pending_faults):
+                if mission.started_s is not None and t_sim - mission.started_s >= at:
+                    kids.procs[name].kill()
+                    kids.procs[name].wait()
+                    killed.append({"process": name, "t_s": round(t_sim, 2)})
+                    pending_faults.remove((name, at))
+                    print(f"swarm-launch: fault injected: killed {name} at t_sim {t_sim:.1f} s", flush=True)
             if mission.success_s is not None:
                 reason = "success"
                 break
@@ -336,6 +365,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "shim": shim_last.get("totals", shim_last) if shim_last else None,
         "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames")},
         "crashed": crashed,
+        "faults_injected": killed,
+        "sitl_vehicles": [{k: v.get(k) for k in ("sysid", "mode", "armed", "failsafe_brake", "failsafe_land", "collided")}
+                          for v in sim_summary.get("vehicles", [])],
         "run_dir": str(run), "recording_id": rec_id,
         "scheme": cfg.scheme, "n_uavs": cfg.n_uavs, "scenario": cfg.scenario, "seed": cfg.seed,
         "channel": cfg.channel, "snr_db": cfg.snr_db,
@@ -370,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shim-set", action="append", default=[], help="extra shim config KEY=VALUE (repeatable)")
     p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
     p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
+    p.add_argument("--kill", action="append", default=[], metavar="NAME@SECONDS",
+                   help="fault injection: kill agent<i>, shim or sitl this many simulated s after take-off")
     return p
 
 
@@ -380,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
                            snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
-                           extra_shim=tuple(a.shim_set))
+                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill))
         scenario_by_name(cfg.scenario)
         for path in (cfg.policy, cfg.detector_path) + ((cfg.codec_path,) if cfg.scheme == "semantic" else ()):
             if not Path(path).exists():

@@ -57,7 +57,7 @@ def test_obstacle_distance_fields_decode():
 
 
 def test_mission_success_needs_target_and_formation():
-    m = Mission(np.array([10.0, 0.0]), 0.8, 1.0, 0.5, 4)
+    m = Mission(np.array([10.0, 0.0]), 0.8, 1.0, 0.5, 4, 5.0)
     square = np.array([[0.4, 0.4], [0.4, -0.4], [-0.4, 0.4], [-0.4, -0.4]])
     alt = np.full((4, 1), -5.0)
     m.feed({"t_s": 1.0, "pos_ned_m": np.hstack((square, alt)).tolist(), "contacts": []})
@@ -71,8 +71,8 @@ def test_mission_success_needs_target_and_formation():
 
 
 def test_mission_waits_until_everyone_is_airborne():
-    m = Mission(np.array([10.0, 0.0]), 0.8, 1.0, 0.5, 2)
-    m.feed({"t_s": 0.5, "pos_ned_m": [[0, 0, -5], [0, 1, 0]], "contacts": []})
+    m = Mission(np.array([10.0, 0.0]), 0.8, 1.0, 0.5, 2, 5.0)
+    m.feed({"t_s": 0.5, "pos_ned_m": [[0, 0, -5], [0, 1, -3.0]], "contacts": []})  # one still climbing
     assert m.started_s is None and not m.formation_error_m
 
 

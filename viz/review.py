@@ -57,7 +57,7 @@ def _truth_series(run: Path, cfg: dict):
     world = generate_worlds(scen, 1, np.random.default_rng(cfg["seed"]), n_uavs=cfg["n_uavs"])
     env = EnvConfig()
     m = Mission(world.target_ne_m[0], env.formation_spacing_m, env.success_radius_m, env.formation_tolerance_m,
-                cfg["n_uavs"])
+                cfg["n_uavs"], scen.altitude_m)
     sep_t, sep = [], []
     for line in (run / "truth.jsonl").read_text().splitlines():
         if not line.strip():
