@@ -47,16 +47,21 @@ class Condition:
     """How a follower's image is produced from the leader's render: clean, degraded or codec."""
 
     def __init__(self, name: str, *, channel: str | None = None, snr_db: float | None = None):
+        """``name`` is 'clean', 'degraded' or a codec kind ('codec_ppo', 'codec_mse')."""
         self.name, self.channel, self.snr_db = name, channel, snr_db
 
-    def apply(self, images: np.ndarray, rng: np.random.Generator, codec: CodecChannel | None,
+    @property
+    def label(self) -> str:
+        return self.name if self.channel is None else f"{self.name} {self.channel} {self.snr_db:g} dB"
+
+    def apply(self, images: np.ndarray, rng: np.random.Generator, codecs: dict[str, CodecChannel],
               gen: torch.Generator) -> np.ndarray:
         if self.name == "clean":
             return images
         if self.name == "degraded":
             return np.stack([degrade(im, rng) for im in images])
-        assert codec is not None and self.channel is not None
-        return codec.reconstruct(images, channel=self.channel, snr_db=np.full(len(images), self.snr_db), generator=gen)
+        return codecs[self.name].reconstruct(images, channel=self.channel, snr_db=np.full(len(images), self.snr_db),
+                                             generator=gen)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "channel": self.channel, "snr_db": self.snr_db}
@@ -114,7 +119,7 @@ def _match_tracks(track_ne: np.ndarray, true_ne: np.ndarray, true_r: np.ndarray)
 
 
 def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, cond: Condition,
-               codec: CodecChannel | None, *, frame_rate_hz: float = 2.0, speed_m_s: float = 1.0,
+               codecs: dict[str, CodecChannel], *, frame_rate_hz: float = 2.0, speed_m_s: float = 1.0,
                loss_prob: float = 0.2, map_config: ObstacleMapConfig | None = None,
                pixel_std: tuple[float, float] | None = None) -> list[dict]:
     """One seeded leader flight from start to target; per-frame map and raw-detection metrics.
@@ -148,7 +153,7 @@ def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, c
         if lost:
             cmap.predict(t)
         else:
-            img = cond.apply(img[None], rng, codec, gen)[0]
+            img = cond.apply(img[None], rng, codecs, gen)[0]
             dets = detector.detect(img)
             ne, r_m, score = localise(dets, cam, pose)
             cmap.update((ne, r_m, score), t, measurement_cov(cam, pose, centre_std_px=sigma_c, radius_std_px=sigma_r),
@@ -195,23 +200,30 @@ def _plots(raw: list[dict], map_runs: dict[str, list[list[dict]]], img_dir: Path
     img_dir.mkdir(parents=True, exist_ok=True)
     written = []
     codec_rows = [r for r in raw if r["condition"]["channel"]]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ch, style in (("awgn", "-o"), ("rayleigh", "--s")):
-        rows = sorted((r for r in codec_rows if r["condition"]["channel"] == ch), key=lambda r: r["condition"]["snr_db"])
-        if not rows:
-            continue
-        snr = [r["condition"]["snr_db"] for r in rows]
-        axes[0].plot(snr, [r["precision"] for r in rows], style, label=f"precision {ch}")
-        axes[0].plot(snr, [r["recall"] for r in rows], style, label=f"recall {ch}", alpha=0.7)
-        axes[1].plot(snr, [r["position_error_mean_m"] for r in rows], style, label=f"mean {ch}")
-        axes[1].plot(snr, [r["position_error_p95_m"] for r in rows], style, label=f"p95 {ch}", alpha=0.7)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    kinds = sorted({r["condition"]["name"] for r in codec_rows})
+    for kind in kinds:
+        for ch, style in (("awgn", "-o"), ("rayleigh", "--s")):
+            rows = sorted((r for r in codec_rows if r["condition"]["channel"] == ch and r["condition"]["name"] == kind),
+                          key=lambda r: r["condition"]["snr_db"])
+            if not rows:
+                continue
+            snr = [r["condition"]["snr_db"] for r in rows]
+            lab = f"{kind.replace('codec_', '')} {ch}"
+            line, = axes[0].plot(snr, [r["recall"] for r in rows], style, label=f"recall {lab}")
+            axes[0].plot(snr, [r["precision"] for r in rows], style, color=line.get_color(), alpha=0.45,
+                         label=f"precision {lab}")
+            axes[1].plot(snr, [r["position_error_mean_m"] for r in rows], style, color=line.get_color(), label=f"mean {lab}")
+            axes[2].plot(snr, [r["position_error_p95_m"] for r in rows], style, color=line.get_color(), label=f"p95 {lab}")
     for r in raw:
         if r["condition"]["channel"] is None:
             ls = ":" if r["condition"]["name"] == "clean" else "-."
             axes[0].axhline(r["recall"], color="grey", ls=ls, lw=1, label=f"recall {r['condition']['name']}")
-            axes[1].axhline(r["position_error_p95_m"], color="grey", ls=ls, lw=1, label=f"p95 {r['condition']['name']}")
-    axes[0].set(xlabel="SNR Es/N0 [dB]", ylabel="rate", title="raw detections: precision / recall", ylim=(0, 1.02))
-    axes[1].set(xlabel="SNR Es/N0 [dB]", ylabel="position error [m]", title="raw detections: position error")
+            axes[1].axhline(r["position_error_mean_m"], color="grey", ls=ls, lw=1, label=f"mean {r['condition']['name']}")
+            axes[2].axhline(r["position_error_p95_m"], color="grey", ls=ls, lw=1, label=f"p95 {r['condition']['name']}")
+    axes[0].set(xlabel="SNR Es/N0 [dB]", ylabel="rate", title="raw detections: recall (precision faint)", ylim=(0, 1.02))
+    axes[1].set(xlabel="SNR Es/N0 [dB]", ylabel="position error [m]", title="raw detections: mean position error")
+    axes[2].set(xlabel="SNR Es/N0 [dB]", ylabel="position error [m]", title="raw detections: p95 position error")
     for a in axes:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
@@ -244,7 +256,7 @@ def _plots(raw: list[dict], map_runs: dict[str, list[list[dict]]], img_dir: Path
     return written
 
 
-def _example_figure(detector: Detector, images: np.ndarray, conds: list[Condition], codec, img_dir: Path) -> str:
+def _example_figure(detector: Detector, images: np.ndarray, conds: list[Condition], codecs, img_dir: Path) -> str:
     import cv2
     import matplotlib
 
@@ -253,7 +265,7 @@ def _example_figure(detector: Detector, images: np.ndarray, conds: list[Conditio
 
     fig, axes = plt.subplots(len(images), len(conds), figsize=(2.2 * len(conds), 2.3 * len(images)), squeeze=False)
     for j, cond in enumerate(conds):
-        out = cond.apply(images, np.random.default_rng(j), codec, torch.Generator().manual_seed(j))
+        out = cond.apply(images, np.random.default_rng(j), codecs, torch.Generator().manual_seed(j))
         for i, im in enumerate(out):
             big = cv2.resize(im, (256, 256), interpolation=cv2.INTER_NEAREST)
             for u, v, r, s in detector.detect(im):
@@ -261,8 +273,7 @@ def _example_figure(detector: Detector, images: np.ndarray, conds: list[Conditio
             axes[i, j].imshow(big)
             axes[i, j].set_axis_off()
             if i == 0:
-                label = cond.name if cond.channel is None else f"{cond.channel} {cond.snr_db:g} dB"
-                axes[i, j].set_title(label, fontsize=8)
+                axes[i, j].set_title(cond.label.replace("codec_", ""), fontsize=8)
     fig.tight_layout()
     p = img_dir / "detections_examples.png"
     fig.savefig(p, dpi=100)
@@ -270,54 +281,55 @@ def _example_figure(detector: Detector, images: np.ndarray, conds: list[Conditio
     return str(p)
 
 
-def evaluate(detector: Detector, codec: CodecChannel | None, *, views: int, seed: int, snrs: list[float],
+def evaluate(detector: Detector, codecs: dict[str, CodecChannel], *, views: int, seed: int, snrs: list[float],
              map_flights: int, loss_prob: float, img_dir: Path | None) -> dict:
     cam = CameraModel()
     images, meta = sample_training_views(cam, views, np.random.default_rng(seed))
     conds = [Condition("clean"), Condition("degraded")]
-    if codec is not None:
-        conds += [Condition("codec", channel=ch, snr_db=float(s)) for ch in ("awgn", "rayleigh") for s in snrs]
+    for kind in codecs:
+        conds += [Condition(kind, channel=ch, snr_db=float(s)) for ch in ("awgn", "rayleigh") for s in snrs]
     raw = []
     for i, c in enumerate(conds):
-        imgs = c.apply(images, np.random.default_rng(seed + 10 + i), codec, torch.Generator().manual_seed(seed + i))
+        imgs = c.apply(images, np.random.default_rng(seed + 10 + i), codecs, torch.Generator().manual_seed(seed + i))
         m = raw_metrics(detector, cam, imgs, meta)
         m["condition"] = c.to_dict()
         raw.append(m)
-        print(f"raw {c.name:8s} {c.channel or '':8s} {'' if c.snr_db is None else c.snr_db:>5} "
+        print(f"raw {c.label:26s} "
               f"P {m['precision']:.3f} R {m['recall']:.3f} err mean {m['position_error_mean_m']:.3f} m "
               f"p95 {m['position_error_p95_m']:.3f} m", flush=True)
 
     map_conds = [Condition("clean"), Condition("degraded")]
-    if codec is not None:
-        map_conds = [Condition("clean")] + [Condition("codec", channel=ch, snr_db=s) for ch, s in
-                                            (("awgn", 0.0), ("awgn", 10.0), ("rayleigh", 10.0))]
+    if codecs:
+        main_kind = next(iter(codecs))  # the first --codec is the one the follower flies with
+        map_conds = [Condition("clean")] + [Condition(main_kind, channel=ch, snr_db=s) for ch, s in
+                                            (("awgn", 0.0), ("awgn", 10.0), ("rayleigh", 0.0), ("rayleigh", 10.0))]
     scen = ["sparse", "dense", "corridor"]
     map_runs, map_summary = {}, {}
     for c in map_conds:
-        label = c.name if c.channel is None else f"{c.channel} {c.snr_db:g} dB"
+        label = c.label
         # measurement noise from this condition's measured raw error (pixels), as the follower would
         r = next(x for x in raw if x["condition"] == c.to_dict()) if any(x["condition"] == c.to_dict() for x in raw) else raw[0]
         mpp = cam.metres_per_pixel(5.0)
         # no matched detections (nan) -> a wide 2 px: the map then leans on nothing it cannot trust
         pix = tuple(float(np.clip(np.nan_to_num(r[k] / mpp, nan=2.0), 0.2, None))
                     for k in ("position_error_std_m", "radius_error_std_m"))
-        runs = [map_flight(detector, cam, scen[i % len(scen)], seed + 100 + i, c, codec, loss_prob=loss_prob,
+        runs = [map_flight(detector, cam, scen[i % len(scen)], seed + 100 + i, c, codecs, loss_prob=loss_prob,
                            pixel_std=pix) for i in range(map_flights)]
         map_runs[label] = runs
         map_summary[label] = {**_summarise_map(runs), "measurement_std_px": list(pix), "loss_prob": loss_prob}
         s = map_summary[label]
-        print(f"map {label:14s} final P {s['final_precision']:.3f} R {s['final_recall']:.3f} "
+        print(f"map {label:26s} final P {s['final_precision']:.3f} R {s['final_recall']:.3f} "
               f"err mean {s['map_position_error_mean_m']:.3f} m p95 {s['map_position_error_p95_m']:.3f} m "
               f"(raw mean {s['raw_position_error_mean_m']:.3f} m)", flush=True)
     figures = []
     if img_dir is not None:
         figures = _plots(raw, map_runs, img_dir)
         ex_conds = [Condition("clean"), Condition("degraded")]
-        if codec is not None:
-            ex_conds += [Condition("codec", channel="awgn", snr_db=10.0), Condition("codec", channel="awgn", snr_db=0.0),
-                         Condition("codec", channel="rayleigh", snr_db=0.0)]
+        for kind in codecs:
+            ex_conds += [Condition(kind, channel="awgn", snr_db=10.0), Condition(kind, channel="awgn", snr_db=0.0),
+                         Condition(kind, channel="rayleigh", snr_db=0.0)]
         pick = [i for i, m in enumerate(meta) if len(m["circles_px"]) >= 2][:3]
-        figures.append(_example_figure(detector, images[pick], ex_conds, codec, img_dir))
+        figures.append(_example_figure(detector, images[pick], ex_conds, codecs, img_dir))
     return {"raw": raw, "map": map_summary, "figures": figures,
             "metres_per_pixel_at_5m": cam.metres_per_pixel(5.0)}
 
@@ -335,7 +347,9 @@ def _nan_to_none(x):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="perception-eval", description=__doc__.split("\n")[0])
     ap.add_argument("--detector", default=str(DEFAULT_DETECTOR_PATH))
-    ap.add_argument("--codec", default=None, help="shipped codec, e.g. models/codec_ppo.pt (omit: clean/degraded only)")
+    ap.add_argument("--codec", action="append", default=[],
+                    help="shipped codec, e.g. models/codec_ppo.pt; repeat for several, the first is the one the "
+                         "map flights use (omit: clean/degraded only)")
     ap.add_argument("--views", type=int, default=600, help="seeded test views per condition")
     ap.add_argument("--seed", type=int, default=3003, help="test seed (disjoint from training 1001 / validation 2002)")
     ap.add_argument("--snr", type=float, nargs="+", default=[-5.0, 0.0, 5.0, 10.0, 15.0, 20.0])
@@ -346,15 +360,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     detector = load_detector(args.detector)
-    codec = CodecChannel(args.codec) if args.codec else None
-    res = evaluate(detector, codec, views=args.views, seed=args.seed, snrs=args.snr, map_flights=args.map_flights,
+    codecs: dict[str, CodecChannel] = {}
+    for path in args.codec:
+        c = CodecChannel(path)
+        codecs[str(c.manifest.get("kind", Path(path).stem))] = c
+    res = evaluate(detector, codecs, views=args.views, seed=args.seed, snrs=args.snr, map_flights=args.map_flights,
                    loss_prob=args.loss_prob, img_dir=Path(args.img_dir) if args.img_dir else None)
     out = {
         "what": "measured perception error of the shipped detector (+ codec), for the policy's perception model",
         "command": "perception-eval " + " ".join(sys.argv[1:] if argv is None else argv),
         "detector": {"path": args.detector, "sha256": detector.manifest.get("sha256")},
-        "codec": None if codec is None else {"path": args.codec, "sha256": codec.manifest.get("sha256"),
-                                             "kind": codec.manifest.get("kind")},
+        "codecs": [{"path": c.path, "kind": k, "sha256": c.manifest.get("sha256")} for k, c in codecs.items()],
         "altitude_m": 5.0,
         "notes": ("position_error_std_m is the per-axis RMS of matched detections (metres at 5 m altitude; "
                   "scales with altitude); miss_rate = 1 - recall over obstacles whose centre is in the image; "

@@ -80,8 +80,9 @@ class TrainConfig:
     """Share of training images left clean; the rest are degraded (or reconstructed by the codec)."""
     codec_fraction: float = 0.5
     """With a codec: share of the degraded images that are real codec reconstructions instead."""
-    codec_path: str = ""
-    """Shipped codec (``models/codec_ppo.pt``) to reconstruct through; empty = synthetic degradations only."""
+    codec_paths: tuple[str, ...] = ()
+    """Shipped codecs (``models/codec_ppo.pt``, ...) to reconstruct through, one drawn per
+    image; empty = synthetic degradations only."""
     snr_db: tuple[float, float] = (-5.0, 20.0)
     """Codec training SNR range (Es/N0, uniform per image), both channels."""
     channels: tuple[str, ...] = ("awgn", "rayleigh")
@@ -97,6 +98,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "snr_db", tuple(float(s) for s in self.snr_db))
         object.__setattr__(self, "channels", tuple(self.channels))
+        object.__setattr__(self, "codec_paths", tuple(str(p) for p in self.codec_paths))
         for name in ("train_views", "val_views", "floor_views", "epochs", "batch_size", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"train config: {name} must be >= 1, got {getattr(self, name)!r}")
@@ -362,7 +364,7 @@ def _pick_threshold(cands: np.ndarray, circles: list[np.ndarray], cfg: DetectorC
 
 # --------------------------------------------------------------------------------------
 # training
-def _batch(images, circles, idx, tcfg, rng, codec, tgen):
+def _batch(images, circles, idx, tcfg, rng, codecs, tgen):
     """Augmented, degraded / reconstructed uint8 batch and its circles."""
     imgs, circ = [], []
     for i in idx:
@@ -372,17 +374,20 @@ def _batch(images, circles, idx, tcfg, rng, codec, tgen):
     imgs = np.stack(imgs)
     kind = rng.random(len(idx))  # < clean: clean; else codec or synthetic
     use_codec = np.zeros(len(idx), bool)
-    if codec is not None:
+    if codecs:
         use_codec = kind >= tcfg.clean_fraction + (1 - tcfg.clean_fraction) * (1 - tcfg.codec_fraction)
     for j in np.flatnonzero((kind >= tcfg.clean_fraction) & ~use_codec):
         imgs[j] = degrade(imgs[j], rng)
     if use_codec.any():
         sel = np.flatnonzero(use_codec)
         chans = rng.choice(np.array(tcfg.channels), len(sel))
+        which = rng.integers(len(codecs), size=len(sel))
         snr = rng.uniform(*tcfg.snr_db, len(sel))
-        for ch in set(chans.tolist()):
-            s = sel[chans == ch]
-            imgs[s] = codec.reconstruct(imgs[s], channel=ch, snr_db=snr[chans == ch], generator=tgen)
+        for c in range(len(codecs)):
+            for ch in tcfg.channels:
+                m = (chans == ch) & (which == c)
+                if m.any():
+                    imgs[sel[m]] = codecs[c].reconstruct(imgs[sel[m]], channel=ch, snr_db=snr[m], generator=tgen)
     return imgs, circ
 
 
@@ -397,7 +402,7 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
     tr_img, tr_circ, _ = render_views(cam, tcfg.train_views, tcfg.train_seed, tcfg.cache_dir)
     va_img, va_circ, _ = render_views(cam, tcfg.val_views, tcfg.val_seed, tcfg.cache_dir)
     log(f"data: {len(tr_img)} train / {len(va_img)} val views ready after {time.time() - t0:.0f} s")
-    codec = CodecChannel(tcfg.codec_path) if tcfg.codec_path else None
+    codecs = [CodecChannel(p) for p in tcfg.codec_paths]
 
     torch.manual_seed(tcfg.seed)  # module init draws from the default generator; seed it here
     net = DetectorNet(dcfg)
@@ -419,7 +424,7 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         sums = {"obj": 0.0, "box": 0.0}
         for k in range(steps_per_epoch):
             idx = order[k * tcfg.batch_size:(k + 1) * tcfg.batch_size]
-            imgs, circ = _batch(tr_img, tr_circ, idx, tcfg, rng, codec, tgen)
+            imgs, circ = _batch(tr_img, tr_circ, idx, tcfg, rng, codecs, tgen)
             obj, w, box = build_targets(circ, dcfg)
             loss, parts = detection_loss(net(images_to_input(imgs, dcfg.image_size_px)), obj, w, box, dcfg,
                                          tcfg.box_weight)
@@ -442,13 +447,17 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
     metrics: dict[str, Any] = {"score_threshold_f1": f1}
     metrics["validation"] = evaluate_detections(det.detect_batch(va_img), va_circ, dcfg.image_size_px)
     metrics["validation_degraded"] = evaluate_detections(det.detect_batch(va_deg), va_circ, dcfg.image_size_px)
-    if codec is not None:
+    for codec in codecs:
         g = torch.Generator().manual_seed(tcfg.val_seed)
+        name = codec.manifest.get("kind", Path(codec.path).stem)
         for ch in tcfg.channels:
             for snr in (0.0, 10.0):
-                rec = codec.reconstruct(va_img[:500], channel=ch, snr_db=np.full(500, snr), generator=g)
-                metrics[f"validation_codec_{ch}_{snr:g}dB"] = evaluate_detections(
-                    det.detect_batch(rec), va_circ[:500], dcfg.image_size_px)
+                n = min(500, len(va_img))
+                rec = codec.reconstruct(va_img[:n], channel=ch, snr_db=np.full(n, snr), generator=g)
+                m = evaluate_detections(det.detect_batch(rec), va_circ[:n], dcfg.image_size_px)
+                metrics[f"validation_{name}_{ch}_{snr:g}dB"] = m
+                log(f"validation {name} {ch} {snr:g} dB: precision {m['precision']:.3f} recall {m['recall']:.3f} "
+                    f"centre err mean {m['centre_error_mean_px']:.2f} px")
     fl_img, fl_circ, _ = render_views(cam, tcfg.floor_views, tcfg.floor_seed, None)
     floor_m = evaluate_detections(det.detect_batch(fl_img), fl_circ, dcfg.image_size_px)
     metrics["quality_floor"] = {
@@ -475,10 +484,14 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.train_detector.degrade "
                         "(Gaussian blur, 2x/4x down-up sampling, desaturation, colour gain/offset, "
                         "contrast loss, Gaussian noise, JPEG q8-60, each at random)"),
-        "codec": (None if codec is None else {
-            "path": tcfg.codec_path, "sha256": codec.manifest.get("sha256"),
-            "share_of_degraded": tcfg.codec_fraction, "snr_db": list(tcfg.snr_db),
-            "channels": list(tcfg.channels), "path_through": "encode -> quantise -> dequantise -> channel -> decode"}),
+        "codecs": [{"path": c.path, "kind": c.manifest.get("kind"), "sha256": c.manifest.get("sha256")} for c in codecs],
+        "codec_use": (None if not codecs else {
+            "share_of_degraded": tcfg.codec_fraction, "snr_db": list(tcfg.snr_db), "channels": list(tcfg.channels),
+            "one_codec_per_image": "uniform over codecs",
+            "path_through": "encode -> 8-bit quantise -> dequantise -> channel (CSI equalised) -> decode"}),
+        "init_from": (None if not tcfg.init_from else {
+            "path": tcfg.init_from, "sha256": json.loads(Path(tcfg.init_from).with_name(
+                Path(tcfg.init_from).stem + ".manifest.json").read_text()).get("sha256")}),
     }
     return save_weights(tcfg.out, kind=DETECTOR_KIND, config={"detector": dcfg.to_dict()},
                         state_dicts=det.state_dicts(), metrics=metrics,
@@ -498,7 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None, help="TOML with [detector] and [train] tables (default: built-in defaults = shipped run)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a [train] field, e.g. --set epochs=1 --set train_views=64 (JSON values)")
-    ap.add_argument("--codec", default=None, help="shipped codec to reconstruct through, e.g. models/codec_ppo.pt")
+    ap.add_argument("--codec", action="append", default=None,
+                    help="shipped codec to reconstruct through, e.g. models/codec_ppo.pt (repeat for several)")
     ap.add_argument("--init", default=None, help="fine-tune from these detector weights")
     ap.add_argument("--out", default=None, help="where to write the weights (default models/detector.pt)")
     args = ap.parse_args(argv)
@@ -513,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
         except json.JSONDecodeError:
             over[k] = v
     if args.codec is not None:
-        over["codec_path"] = args.codec
+        over["codec_paths"] = args.codec
     if args.init is not None:
         over["init_from"] = args.init
     if args.out is not None:

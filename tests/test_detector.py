@@ -157,3 +157,41 @@ def test_config_file_is_the_shipped_defaults():
 
     d, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector.toml")
     assert d == DetectorConfig() and t == TrainConfig()
+
+
+def _untrained_codec(tmp_path):
+    """A real (untrained) codec file in the shipped format, to exercise the --codec path."""
+    from comms.codec import CodecConfig, SemanticCodec
+
+    torch.manual_seed(0)
+    cfg = CodecConfig()
+    codec = SemanticCodec(cfg)
+    p = tmp_path / "codec_mse.pt"
+    save_weights(p, kind="codec_mse", config={"codec": cfg.to_dict()}, state_dicts=codec.state_dicts(),
+                 metrics={}, extra_manifest={"seed": 0, "command": "test", "data_recipe": "none"})
+    return p
+
+
+def test_codec_channel_reconstructs_seeded(tmp_path):
+    from autonomy.train_detector import CodecChannel
+
+    ch = CodecChannel(_untrained_codec(tmp_path))
+    imgs = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    outs = [ch.reconstruct(imgs, channel="rayleigh", snr_db=np.array([0.0, 5.0, 20.0]),
+                           generator=torch.Generator().manual_seed(4)) for _ in range(2)]
+    assert outs[0].shape == imgs.shape and outs[0].dtype == np.uint8
+    np.testing.assert_array_equal(outs[0], outs[1])
+    with pytest.raises(ValueError, match="channel"):
+        ch.reconstruct(imgs, channel="wifi", snr_db=np.zeros(3), generator=torch.Generator())
+
+
+def test_trainer_cli_smoke_through_codec(tmp_path):
+    codec = _untrained_codec(tmp_path)
+    out = tmp_path / "det.pt"
+    rc = main(["--set", "epochs=1", "--set", "train_views=32", "--set", "val_views=8", "--set", "floor_views=4",
+               "--set", "batch_size=16", "--set", "codec_fraction=1.0", "--set", "clean_fraction=0.0",
+               "--set", f"cache_dir={json.dumps(str(tmp_path))}", "--codec", str(codec), "--out", str(out)])
+    assert rc == 0
+    man = json.loads(manifest_path(out).read_text())
+    assert man["data_recipe"]["codecs"][0]["kind"] == "codec_mse"
+    assert "validation_codec_mse_rayleigh_0dB" in man["metrics"]
