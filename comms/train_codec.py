@@ -76,19 +76,21 @@ class TrainConfig:
     """'ppo' (alternating: decoders supervised, encoder by PPO) or 'mse' (end to end)."""
     seed: int = 1
     """Seeds the torch generator (init, sampling, channel) and the data chunks."""
-    rounds: int = 900
+    rounds: int = 700
     """Training rounds (PPO: L decoder updates + one PPO update each; MSE: one step each)."""
     batch_size: int = 32
     """Images per decoder update, per PPO rollout and per MSE step."""
     decoder_lr: float = 1e-3
-    encoder_lr: float = 3e-4
-    """PPO: Adam step for the encoder policy; MSE: for the encoder in the joint step."""
+    encoder_lr: float = 3e-5
+    """PPO: Adam step for the encoder policy, small because one step's KL grows as
+    D * delta^2 / std^2 over the D = 2k = 1024 action values (3e-4 gave KL ~ 2 per step);
+    MSE: the encoder's step in the joint update (its config sets 1e-3)."""
     value_lr: float = 1e-3
     local_updates: int = 2
     """L: supervised decoder updates per round before each encoder update (PPO only)."""
     ppo_epochs: int = 4
     """Passes of the clipped-surrogate update over one rollout (one mini-batch, as MAPPO)."""
-    samples_per_image: int = 4
+    samples_per_image: int = 8
     """Actions drawn per image in a rollout; more samples cut the policy-gradient variance."""
     antithetic: bool = True
     """Draw the exploration noise in mirrored pairs (+eps, -eps) and let each pair meet the
@@ -101,7 +103,7 @@ class TrainConfig:
     """Entropy bonus on the mean per-value entropy; 0 lets the learned std shrink (CleanRL's
     continuous-action default)."""
     max_grad_norm: float = 0.5
-    target_kl: float = 0.0
+    target_kl: float = 0.15
     """Stop a round's PPO epochs once the approximate KL exceeds this (CleanRL's target_kl);
     0 disables."""
     finetune_updates: int = 200
@@ -392,18 +394,24 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
                 optims["decoders"].step()
             stats["dec_mse"] = loss.item() / len(decs)
             # 2. encoder: PPO on a one-step bandit, reward measured at the receivers
-            x = pool.batch(tc.batch_size, gen).repeat(tc.samples_per_image, 1, 1, 1)
+            # S samples of each of B images, sample-major: row s*B + i is image i. The nets run
+            # on the B images once and are repeated, since every sample of an image shares them.
+            s_rep = tc.samples_per_image
+            x = pool.batch(tc.batch_size, gen)
+            x_rep = x.repeat(s_rep, 1, 1, 1)
             with torch.no_grad():
                 dist = enc.distribution(x)
-                action = dist.mean + dist.stddev * _exploration_noise(dist.mean.shape, tc.antithetic, gen)
-                old_logprob = dist.log_prob(action).sum(-1)
-                reward = _rollout_reward(normalize_power_torch(action), x, cc, decs, tc.antithetic, gen)
-                adv = reward - modules["value"](x)
+                mean, std = dist.mean.repeat(s_rep, 1), dist.stddev.repeat(s_rep, 1)
+                action = mean + std * _exploration_noise(mean.shape, tc.antithetic, gen)
+                old_logprob = torch.distributions.Normal(mean, std).log_prob(action).sum(-1)
+                reward = _rollout_reward(normalize_power_torch(action), x_rep, cc, decs, tc.antithetic, gen)
+                adv = reward - modules["value"](x).repeat(s_rep)
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             for _ in range(tc.ppo_epochs):
                 dist = enc.distribution(x)
-                loss, st = ppo_loss(dist.log_prob(action).sum(-1), old_logprob, adv, modules["value"](x), reward,
-                                    dist.entropy().mean(-1), clip_coef=tc.clip_coef, vf_coef=tc.vf_coef,
+                dist = torch.distributions.Normal(dist.mean.repeat(s_rep, 1), dist.stddev.repeat(s_rep, 1))
+                loss, st = ppo_loss(dist.log_prob(action).sum(-1), old_logprob, adv, modules["value"](x).repeat(s_rep),
+                                    reward, dist.entropy().mean(-1), clip_coef=tc.clip_coef, vf_coef=tc.vf_coef,
                                     ent_coef=tc.ent_coef)
                 if tc.target_kl and st["approx_kl"] > tc.target_kl:
                     break  # the policy left the trust region: stop before stepping further
