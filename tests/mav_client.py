@@ -74,6 +74,7 @@ class Gcs:
         self.texts: list[str] = []
         self.last: dict = {}
         self.backlog: list = []  # messages received while waiting for something else
+        self.heartbeats = True  # off: nothing is sent unless the test sends it (lockstep tests)
 
     def close(self) -> None:
         self.sock.close()
@@ -97,7 +98,7 @@ class Gcs:
         end = time.monotonic() + duration_s
         while True:
             now = time.monotonic()
-            if heartbeat and now >= self.next_hb:
+            if heartbeat and self.heartbeats and now >= self.next_hb:
                 self.next_hb = now + 1.0
                 self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
             try:

@@ -14,13 +14,20 @@ def test_lockstep_waits_for_the_controller_and_runs_fast_when_it_answers():
     try:
         g = Gcs(base)
         assert g.connect() is not None
-        # silent controller (heartbeat only once a second): one step per 0.5 s timeout at most
-        first = g.wait("LOCAL_POSITION_NED")
-        msgs = g.pump(2.0)
-        lps = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
-        advanced_ms = lps[-1].time_boot_ms - first.time_boot_ms
-        assert advanced_ms <= 1200  # ~2 s wall: a few 0.1 s steps, each gated by 0.5 s or a heartbeat
-        # answering every step with a setpoint: time runs as fast as we answer
+        # a slow controller, one message every 0.25 s wall: one 0.1 s step per message, so
+        # simulated time crawls at ~0.4x instead of racing ahead or running at real time
+        g.heartbeats = False
+        first = g.wait("LOCAL_POSITION_NED", fresh=True)
+        last = first
+        for _ in range(8):
+            g.send(g.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+            for m in g.pump(0.25, heartbeat=False):
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    last = m
+        advanced_ms = last.time_boot_ms - first.time_boot_ms
+        assert 500 <= advanced_ms <= 1000, advanced_ms
+        # answering every step with a setpoint (and nothing else): time runs as fast as we answer
+        g.heartbeats = False
         start = g.wait("LOCAL_POSITION_NED")
         n = 0
         last = start
@@ -31,7 +38,7 @@ def test_lockstep_waits_for_the_controller_and_runs_fast_when_it_answers():
             g.setpoint(0x0DC7)
             n += 1
         steps = (last.time_boot_ms - start.time_boot_ms) / 100.0
-        assert 90 <= steps <= 101  # one 0.1 s step per answer, none skipped while we answer
+        assert 95 <= steps <= 103  # one 0.1 s step per answer (a rare 0.5 s stall may add one)
         g.close()
     finally:
         assert stop(p) == 0
