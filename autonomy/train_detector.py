@@ -438,10 +438,23 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         log(f"epoch {epoch + 1}/{tcfg.epochs}: obj {sums['obj'] / steps_per_epoch:.3f} "
             f"box {sums['box'] / steps_per_epoch:.4f} ({time.time() - t0:.0f} s)")
 
-    # threshold on clean + synthetic-degraded validation views, then measure
+    # threshold on clean + synthetic-degraded (+ codec-reconstructed, random channel and SNR)
+    # validation views, so it suits the images the detector will see; then measure
     va_deg = _degraded_copy(va_img, tcfg.val_seed + 1)
-    cands = np.concatenate((_candidates(net, va_img, dcfg), _candidates(net, va_deg, dcfg)))
-    thr, f1 = _pick_threshold(cands, va_circ + va_circ, dcfg)
+    cand_list, cand_circ = [_candidates(net, va_img, dcfg), _candidates(net, va_deg, dcfg)], va_circ + va_circ
+    vrng, vgen = np.random.default_rng(tcfg.val_seed + 2), torch.Generator().manual_seed(tcfg.val_seed + 2)
+    for codec in codecs:
+        n = min(1000, len(va_img))
+        chans = vrng.choice(np.array(tcfg.channels), n)
+        snr = vrng.uniform(*tcfg.snr_db, n)
+        rec = va_img[:n].copy()
+        for ch in tcfg.channels:
+            m = chans == ch
+            if m.any():
+                rec[m] = codec.reconstruct(va_img[:n][m], channel=ch, snr_db=snr[m], generator=vgen)
+        cand_list.append(_candidates(net, rec, dcfg))
+        cand_circ = cand_circ + va_circ[:n]
+    thr, f1 = _pick_threshold(np.concatenate(cand_list), cand_circ, dcfg)
     dcfg = dataclasses.replace(dcfg, score_threshold=thr)
     det = Detector(dcfg, net)
     metrics: dict[str, Any] = {"score_threshold_f1": f1}
@@ -468,6 +481,20 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "recall": floor_m["recall"] - tcfg.floor_margin,
         "centre_error_mean_px": floor_m["centre_error_mean_px"] + 0.25,
     }
+    # the same floor through each codec (AWGN 10 dB, seeded), so a test can hold the detector
+    # to what it did on the reconstructions it was tuned for
+    floor_codecs = []
+    for codec in codecs:
+        rec = codec.reconstruct(fl_img, channel="awgn", snr_db=np.full(len(fl_img), 10.0),
+                                generator=torch.Generator().manual_seed(tcfg.floor_seed))
+        fm = evaluate_detections(det.detect_batch(rec), fl_circ, dcfg.image_size_px)
+        floor_codecs.append({"path": codec.path, "kind": codec.manifest.get("kind"),
+                             "sha256": codec.manifest.get("sha256"), "channel": "awgn", "snr_db": 10.0,
+                             "generator_seed": tcfg.floor_seed,
+                             "measured_precision": fm["precision"], "measured_recall": fm["recall"],
+                             "precision": fm["precision"] - tcfg.floor_margin,
+                             "recall": fm["recall"] - tcfg.floor_margin})
+    metrics["quality_floor"]["codecs"] = floor_codecs
     metrics["n_parameters"] = det.n_parameters
     metrics["train_wall_s"] = round(time.time() - t0, 1)
     for key in ("validation", "validation_degraded"):

@@ -195,3 +195,12 @@ def test_trainer_cli_smoke_through_codec(tmp_path):
     man = json.loads(manifest_path(out).read_text())
     assert man["data_recipe"]["codecs"][0]["kind"] == "codec_mse"
     assert "validation_codec_mse_rayleigh_0dB" in man["metrics"]
+
+
+def test_codec_config_file_loads():
+    from pathlib import Path
+
+    from autonomy.train_detector import load_config
+
+    _, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector_codec.toml")
+    assert t.codec_paths and t.init_from and t.epochs < TrainConfig().epochs

@@ -38,6 +38,24 @@ def test_shipped_detector_meets_its_floor():
     assert m["centre_error_mean_px"] <= floor["centre_error_mean_px"], m
 
 
+def test_shipped_detector_meets_its_floor_through_the_codecs_it_was_tuned_on():
+    from autonomy.train_detector import CodecChannel
+
+    torch.set_num_threads(1)
+    det = load_detector(DEFAULT_DETECTOR_PATH)
+    floor = det.manifest["metrics"]["quality_floor"]
+    images, circles, _ = render_views(CameraModel(), floor["views"], floor["seed"], None)
+    for entry in floor.get("codecs", []):
+        codec = CodecChannel(ROOT / entry["path"])
+        assert codec.manifest["sha256"] == entry["sha256"], (
+            f"{entry['path']} changed since the detector was tuned on it; re-run "
+            "`detector-train --config autonomy/configs/detector_codec.toml`")
+        rec = codec.reconstruct(images, channel=entry["channel"], snr_db=np.full(len(images), entry["snr_db"]),
+                                generator=torch.Generator().manual_seed(entry["generator_seed"]))
+        m = evaluate_detections(det.detect_batch(rec), circles, det.config.image_size_px)
+        assert m["precision"] >= entry["precision"] and m["recall"] >= entry["recall"], (entry["kind"], m)
+
+
 def test_perception_error_table_refers_to_shipped_detector():
     path = ROOT / "models" / "perception_error.json"
     data = json.loads(path.read_text())
