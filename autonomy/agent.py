@@ -37,6 +37,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
+from comms.channel import complex_to_real, real_to_complex
 from comms.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio import NeighbourState, RadioLink, UavState
 from comms.reassembly import ReceivedPayload
@@ -52,7 +53,7 @@ ACCEL_ONLY = 0x0C3F
 VEL_ONLY = 0x0DC7
 POS_ONLY = 0x0DF8
 ROLES = ("leader", "follower")
-SCHEMES = ("semantic", "none")
+SCHEMES = ("semantic", "digital", "none")
 SETPOINTS = ("accel", "velocity")
 
 
@@ -72,7 +73,12 @@ class AgentConfig:
     radio_host: str = "127.0.0.1"
     radio_port: int = 14600
     scheme: str = "semantic"
-    """'semantic' (leader broadcasts its encoded camera), or 'none' (DecAF: local sensing only)."""
+    """'semantic' (leader broadcasts its encoded camera), 'digital' (HEVC + 5G LDPC + QAM
+    baseline in the same channel uses), or 'none' (DecAF: local sensing only)."""
+    digital_scheme: str = "ldpc23_16qam"
+    """Digital baseline configuration (comms.digital.DIGITAL_SCHEMES)."""
+    channel_uses: int = 512
+    """Complex channel uses per image for the digital baseline: the semantic codec's budget."""
     target_ne_m: tuple[float, float] = (18.0, 0.0)
     altitude_m: float = 5.0
     policy_path: str = "models/policy_semanticbc.pt"
@@ -338,6 +344,8 @@ class AgentStats:
     payloads_sent: int = 0
     payloads_received: int = 0
     payloads_incomplete: int = 0
+    payloads_undecodable: int = 0
+    """Digital baseline: a block or the bitstream failed (the receiver has no image)."""
     symbols_erased: int = 0
     frames_captured: int = 0
     fallback_steps: int = 0
@@ -363,8 +371,13 @@ class Agent:
         self.hooks = hooks or NullHooks()
         self.policy = FormationPolicy.load(cfg.policy_path)
         self.obs_cfg = self.policy.cfg.observation
-        self.use_payload = cfg.scheme == "semantic"
-        self.codec = load_codec(cfg.codec_path) if self.use_payload else None
+        self.use_payload = cfg.scheme in ("semantic", "digital")
+        self.codec = load_codec(cfg.codec_path) if cfg.scheme == "semantic" else None
+        self.digital = None
+        if cfg.scheme == "digital":
+            from comms.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
+            self.digital = DigitalImageLink(cfg.digital_scheme, cfg.channel_uses)
+            self.digital_rng = np.random.default_rng(cfg.sysid)
         self.detector = load_detector(cfg.detector_path) if (self.use_payload or cfg.role == "leader") else None
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
@@ -426,13 +439,20 @@ class Agent:
         if not self.use_payload or t_s + 1e-9 < self.next_image_s:
             return
         self.next_image_s = t_s + 1.0 / self.cfg.image_rate_hz
-        symbols = self.codec.encode(frame.image_rgb[None])[0]
+        if self.digital is not None:
+            enc = self.digital.encode(frame.image_rgb, self.digital_rng)
+            if enc is None:
+                self._event(t_s, "frame does not fit the digital budget even at the lowest quality", "WARN")
+                return
+            symbols, scheme, bits, scale = complex_to_real(enc[0][None])[0], Scheme.DIGITAL, 8, 2.0
+        else:
+            symbols = self.codec.encode(frame.image_rgb[None])[0]
+            scheme, bits, scale = Scheme.SEMANTIC, self.codec.config.bits_per_value, self.codec.config.quant_scale
         corners = footprint_corners_ne(self.cam_model, pose)
         payload = Payload.from_values(
             symbols, image_id=self.image_id & 0xFFFF, capture_time_us=int((frame.t_s or t_s) * 1e6),
             pose=LeaderPose(pose.north_m, pose.east_m, pose.down_m, pose.yaw_rad),
-            footprint=Footprint(tuple(map(tuple, corners))), bits_per_symbol=self.codec.config.bits_per_value,
-            scale=self.codec.config.quant_scale, scheme=Scheme.SEMANTIC)
+            footprint=Footprint(tuple(map(tuple, corners))), bits_per_symbol=bits, scale=scale, scheme=scheme)
         self.image_id += 1
         radio.send_payload(payload)
         self.stats.payloads_sent += 1
@@ -440,7 +460,8 @@ class Agent:
     # -- follower --------------------------------------------------------------------------
 
     def follower_payload(self, rp: ReceivedPayload, t_s: float) -> None:
-        if not self.use_payload or rp.header.scheme != Scheme.SEMANTIC:
+        want = Scheme.DIGITAL if self.digital is not None else Scheme.SEMANTIC
+        if not self.use_payload or rp.header.scheme != want:
             return
         captured = time.monotonic()
         self.stats.payloads_received += 1
@@ -448,12 +469,19 @@ class Agent:
             self.stats.payloads_incomplete += 1
         erased = ~np.asarray(rp.received_mask, bool)
         self.stats.symbols_erased += int(erased.sum())
-        n = self.codec.config.n_real
-        values = np.asarray(rp.values, np.float32)[:n]
-        if len(values) != n:
-            self._event(t_s, f"payload with {len(values)} symbols, codec expects {n}: dropped", "WARN")
-            return
-        image = self.codec.decode(values[None], receiver=self.receiver, erasure_mask=erased[None, :n])[0]
+        values = np.asarray(rp.values, np.float32)
+        if self.digital is not None:
+            # lost fragments are zeros: soft demapping gives them ~zero LLRs, i.e. erasures
+            image = self.digital.decode(real_to_complex(np.where(erased, 0.0, values)[None])[0])
+            if image is None:
+                self.stats.payloads_undecodable += 1
+                return  # no image this frame: the map only predicts
+        else:
+            n = self.codec.config.n_real
+            if len(values) != n:
+                self._event(t_s, f"payload with {len(values)} symbols, codec expects {n}: dropped", "WARN")
+                return
+            image = self.codec.decode(values[None], receiver=self.receiver, erasure_mask=erased[None, :n])[0]
         h = rp.header
         pose = CameraPose(h.pose.north_m, h.pose.east_m, h.pose.down_m, h.pose.yaw_rad)
         dets = self._perceive(image, pose, t_s, captured)
@@ -687,7 +715,10 @@ def build_parser():
                    help="pymavlink connection: udpout:HOST:PORT (SITL), udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0")
     p.add_argument("--baud", type=int, default=d.baud, help="serial baud rate")
     p.add_argument("--radio", default=f"{d.radio_host}:{d.radio_port}", help="swarm radio shim HOST:PORT")
-    p.add_argument("--scheme", choices=SCHEMES, default=d.scheme, help="semantic broadcast, or none (DecAF)")
+    p.add_argument("--scheme", choices=SCHEMES, default=d.scheme,
+                   help="semantic broadcast, digital (HEVC + LDPC + QAM baseline), or none (DecAF)")
+    p.add_argument("--digital-scheme", default=d.digital_scheme, help="digital baseline: LDPC rate and QAM order")
+    p.add_argument("--channel-uses", type=int, default=d.channel_uses, help="digital baseline: channel uses per image")
     p.add_argument("--target", default="%g,%g" % d.target_ne_m, help="target north,east in metres (local NED)")
     p.add_argument("--altitude", type=float, default=d.altitude_m, help="flight altitude, m")
     p.add_argument("--policy", default=d.policy_path)
@@ -712,7 +743,8 @@ def main(argv: list[str] | None = None) -> int:
         host, port = a.radio.rsplit(":", 1)
         tn, te = (float(x) for x in a.target.split(","))
         cfg = AgentConfig(role=a.role, uav_index=a.uav, n_uavs=a.n_uavs, autopilot=a.autopilot, baud=a.baud,
-                          radio_host=host, radio_port=int(port), scheme=a.scheme, target_ne_m=(tn, te),
+                          radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
+                          channel_uses=a.channel_uses, target_ne_m=(tn, te),
                           altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
                           receiver=a.receiver, image_rate_hz=a.image_rate, payload_fallback_s=a.fallback,
                           setpoint=a.setpoint, camera=a.camera, heartbeat_timeout_s=a.heartbeat_timeout,

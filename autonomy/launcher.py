@@ -44,6 +44,7 @@ class LaunchConfig:
     scenario: str = "sparse"
     seed: int = 0
     scheme: str = "semantic"
+    digital_scheme: str = "ldpc23_16qam"
     channel: str = "awgn"
     snr_db: float = 10.0
     flavour: str = "ardupilot"
@@ -68,8 +69,8 @@ class LaunchConfig:
     (robustness experiments; a killed child is not reported as a crash)."""
 
     def __post_init__(self) -> None:
-        if self.scheme not in ("semantic", "none"):
-            raise ValueError(f"scheme must be 'semantic' or 'none' (DecAF), got {self.scheme!r}")
+        if self.scheme not in ("semantic", "digital", "none"):
+            raise ValueError(f"scheme must be 'semantic', 'digital' or 'none' (DecAF), got {self.scheme!r}")
         if self.channel not in ("awgn", "rayleigh"):
             raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
         if not 2 <= self.n_uavs <= 16:
@@ -94,7 +95,7 @@ class LaunchConfig:
     def policy(self) -> str:
         if self.policy_path:
             return self.policy_path
-        return "models/policy_semanticbc.pt" if self.scheme == "semantic" else "models/policy_decaf.pt"
+        return "models/policy_decaf.pt" if self.scheme == "none" else "models/policy_semanticbc.pt"
 
 
 @dataclass
@@ -254,7 +255,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         for i in range(cfg.n_uavs):
             cmd = [py, "-m", "autonomy.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
                    "--n-uavs", str(cfg.n_uavs), "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}",
-                   "--radio", shim_addr, "--scheme", cfg.scheme,
+                   "--radio", shim_addr, "--scheme", cfg.scheme, "--digital-scheme", cfg.digital_scheme,
                    "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
                    "--policy", cfg.policy, "--codec", cfg.codec_path, "--detector", cfg.detector_path,
                    "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
@@ -353,6 +354,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "payloads_sent": sum(s.get("payloads_sent", 0) for s in agent_summaries.values()),
         "payloads_received": sum(s.get("payloads_received", 0) for s in agent_summaries.values()),
         "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
+        "payloads_undecodable": sum(s.get("payloads_undecodable", 0) for s in agent_summaries.values()),
         "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
         "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),
         "capture_to_map_ms_median": _median([s.get("capture_to_map_ms_median") for s in agent_summaries.values()]),
@@ -388,7 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-n", "--uavs", type=int, default=d.n_uavs, help="swarm size (2..16)")
     p.add_argument("--scenario", default=d.scenario)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--scheme", choices=("semantic", "none"), default=d.scheme, help="none = DecAF (local sensing)")
+    p.add_argument("--scheme", choices=("semantic", "digital", "none"), default=d.scheme,
+                   help="semantic broadcast, digital (HEVC + 5G LDPC + QAM) baseline, or none = DecAF (local sensing)")
+    p.add_argument("--digital-scheme", default=d.digital_scheme,
+                   choices=("ldpc13_4qam", "ldpc23_4qam", "ldpc13_16qam", "ldpc23_16qam"))
     p.add_argument("--channel", choices=("awgn", "rayleigh"), default=d.channel)
     p.add_argument("--snr-db", type=float, default=d.snr_db)
     p.add_argument("--flavour", choices=("ardupilot", "px4"), default=d.flavour)
@@ -410,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
-        cfg = LaunchConfig(n_uavs=a.uavs, scenario=a.scenario, seed=a.seed, scheme=a.scheme, channel=a.channel,
+        cfg = LaunchConfig(n_uavs=a.uavs, scenario=a.scenario, seed=a.seed, scheme=a.scheme,
+                           digital_scheme=a.digital_scheme, channel=a.channel,
                            snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
