@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.linalg import block_diag
 
 from autonomy.obstacle_map import (Lifecycle, ObstacleMap, ObstacleMapConfig, associate, lifecycle_dead,
@@ -210,3 +212,48 @@ def test_late_frame_is_folded_in_at_map_time():
     assert m.late_frames == 1 and m.time_s == 5.0
     (t,) = m.tracks()
     np.testing.assert_allclose(t.ne_m, [1.1, 1.0])
+
+
+def test_filter_is_consistent_nees_matches_chi_square():
+    # Normalised estimation error squared of the position over many seeded runs: for a
+    # consistent filter its mean is the state dimension (2); 300 runs put +-3 sigma at +-0.35.
+    rng = np.random.default_rng(7)
+    R = np.diag([0.04 ** 2, 0.06 ** 2, 0.03 ** 2])
+    nees = []
+    for _ in range(300):
+        true = rng.uniform(-5, 5, 2)
+        m = ObstacleMap(ObstacleMapConfig(birth_hits=1, birth_window=1, **NO_NOISE))
+        for k in range(8):
+            z = np.concatenate((true, [0.5])) + rng.multivariate_normal(np.zeros(3), R)
+            m.update(_obs(z[:2], z[2]), float(k), R)
+        (t,) = m.tracks()
+        e = t.ne_m - true
+        nees.append(e @ np.linalg.solve(t.cov, e))
+    assert abs(np.mean(nees) - 2.0) < 0.35
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 4), st.integers(0, 10_000))
+def test_associate_is_optimal_against_brute_force(t, m, seed):
+    rng = np.random.default_rng(seed)
+    d2 = rng.uniform(0, 20, (t, m))
+    gate = 9.0
+    pairs, lost, fresh = associate(d2, gate)
+    assert all(d2[i, j] <= gate for i, j in pairs)
+    assert len(set(pairs[:, 0])) == len(pairs) == len(set(pairs[:, 1]))
+    assert sorted(set(range(t)) - set(pairs[:, 0])) == lost.tolist()
+
+    # brute force over all partial matchings: max number of gated pairs, then min total cost
+    def best(i, used):
+        if i == t:
+            return (0, 0.0)
+        options = [best(i + 1, used)]
+        for j in range(m):
+            if j not in used and d2[i, j] <= gate:
+                n, c = best(i + 1, used | {j})
+                options.append((n + 1, c + d2[i, j]))
+        return max(options, key=lambda o: (o[0], -o[1]))
+
+    n_ref, cost_ref = best(0, frozenset())
+    assert len(pairs) == n_ref
+    assert d2[pairs[:, 0], pairs[:, 1]].sum() == pytest.approx(cost_ref) if len(pairs) else cost_ref == 0
