@@ -29,7 +29,8 @@ def blueprint(n_uavs: int) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="world", origin="world"),
+                # the obstacle maps live under uav/<i>/ (one per follower) but are drawn in the world
+                rrb.Spatial3DView(name="world", origin="/", contents=["+ world/**", "+ uav/*/obstacle_map/**"]),
                 rrb.TimeSeriesView(name="formation & safety", origin="summary"),
                 row_shares=[3, 1]),
             rrb.Vertical(
