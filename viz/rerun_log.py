@@ -67,7 +67,7 @@ class RunLogger:
             self.rec.save(str(self.path), default_blueprint=bp)
         elif connect:
             self.rec.connect_grpc(connect, default_blueprint=bp)
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+        self.rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)  # NED for world/ and uav/ alike
         self._trails: dict[int, list] = {}
 
     def time(self, t_s: float) -> None:
