@@ -135,15 +135,19 @@ def fallback_image(cfg: CodecConfig, n: int = 256, seed: int = EVAL_SEED + 1) ->
 
 def sweep(codecs: dict[str, SemanticCodec], *, n_images: int, snrs_db: Sequence[float],
           channels: Sequence[str] = ("awgn", "rayleigh"), digital: bool = True,
-          schemes: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
-    """Rows of the evaluation table for every codec (named) and, per bandwidth ratio present,
-    every digital scheme with the same channel uses."""
+          schemes: Sequence[str] | None = None, digital_uses: Sequence[int] | None = None,
+          progress: bool = True) -> list[dict]:
+    """Rows of the evaluation table for every codec (named) and, per bandwidth ratio present
+    (or per entry of ``digital_uses``), every digital scheme with the same channel uses."""
     from tqdm import tqdm
 
     rows: list[dict] = []
     ratios: dict[int, CodecConfig] = {}
     for c in codecs.values():
         ratios.setdefault(c.config.channel_uses, c.config)
+    if digital_uses:
+        ratios = {int(u): ratios.get(int(u)) or CodecConfig(bandwidth_ratio=int(u) / (64 * 64 * 3))
+                  for u in digital_uses}
     jobs = [("sem", name, ch) for name in codecs for ch in channels]
     if digital:
         from .digital import DIGITAL_SCHEMES, HevcIntra
@@ -235,7 +239,7 @@ def plot(rows: list[dict], img_dir: Path, prefix: str = "codec") -> list[Path]:
                 ax.set_xlabel("SNR Es/N0 (dB)")
                 ax.grid(alpha=0.3)
             axes[0].set_ylabel(label)
-            axes[1].legend(fontsize=8, loc="lower right")
+            axes[0].legend(fontsize=8, loc="lower right")
             fig.suptitle(f"64x64 leader views, {uses} channel uses per image (bandwidth ratio 1/{round(1 / ratio)})")
             fig.tight_layout()
             p = img_dir / f"{prefix}_{metric.split('_')[0]}_k{uses}.png"
@@ -248,7 +252,7 @@ def plot(rows: list[dict], img_dir: Path, prefix: str = "codec") -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="codec-eval", description="Sweep semantic codecs and the digital baseline "
                                 "over AWGN and Rayleigh; write results.json/.csv and PNG plots.")
-    p.add_argument("--codecs", nargs="+", default=["models/codec_ppo.pt", "models/codec_mse.pt",
+    p.add_argument("--codecs", nargs="*", default=["models/codec_ppo.pt", "models/codec_mse.pt",
                                                    "models/codec_ppo_r12.pt", "models/codec_mse_r12.pt"],
                    help="shipped codec files; digital schemes are run for each bandwidth ratio among them")
     p.add_argument("--images", type=int, default=32, help="evaluation views (fixed seed)")
@@ -258,6 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--channels", nargs="+", default=["awgn", "rayleigh"])
     p.add_argument("--schemes", nargs="*", help="digital schemes (default: all four)")
     p.add_argument("--no-digital", action="store_true")
+    p.add_argument("--digital-uses", nargs="*", type=int,
+                   help="channel uses for the digital schemes (default: those of the codecs)")
+    p.add_argument("--merge", nargs="*", default=[],
+                   help="results.json files of earlier runs whose rows join this table and its plots")
     p.add_argument("--out", default="docs/eval", help="directory for results.json and results.csv")
     p.add_argument("--img-dir", default="docs/img", help="directory for the PNG plots")
     p.add_argument("--no-progress", action="store_true")
@@ -267,13 +275,15 @@ def main(argv: list[str] | None = None) -> int:
         print("codec-eval: need snr-step > 0 and snr-max >= snr-min", file=sys.stderr)
         return 2
     codecs = {}
-    for path in args.codecs:
+    for path in args.codecs or []:
         c = load_codec(path)
         codecs[Path(path).stem] = c
     snrs = [float(s) for s in np.round(np.arange(args.snr_min, args.snr_max + 1e-9, args.snr_step), 3)]
     t0 = time.time()
     rows = sweep(codecs, n_images=args.images, snrs_db=snrs, channels=args.channels, digital=not args.no_digital,
-                 schemes=args.schemes, progress=not args.no_progress)
+                 schemes=args.schemes, digital_uses=args.digital_uses, progress=not args.no_progress)
+    for m in args.merge:
+        rows += json.loads(Path(m).read_text())
     write_table(rows, Path(args.out))
     paths = plot(rows, Path(args.img_dir))
     print(f"codec-eval: {len(rows)} rows in {time.time() - t0:.0f} s -> {args.out}/results.json, results.csv; "

@@ -187,3 +187,45 @@ def test_networks_have_the_paper_layers():
     assert "Conv2d" in kinds and "ReLU" in kinds and "Linear" in kinds
     assert isinstance(list(dec.body)[-1], torch.nn.Sigmoid)
     assert isinstance(enc.distribution(torch.zeros(1, 3, 64, 64)), torch.distributions.Normal)
+
+
+def test_ssim_matches_an_independent_scipy_oracle():
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(5)
+    a = _images(2, 1)
+    b = np.clip(a.astype(int) + rng.integers(-40, 40, a.shape), 0, 255).astype(np.uint8)
+
+    def oracle(x, y):
+        x, y = x.astype(float) / 255, y.astype(float) / 255
+        vals = []
+        for ch in range(3):
+            f = lambda z: gaussian_filter(z, 1.5, truncate=3.5)[5:-5, 5:-5]  # 11 taps, valid region
+            mx, my = f(x[..., ch]), f(y[..., ch])
+            sxx, syy, sxy = f(x[..., ch] ** 2) - mx ** 2, f(y[..., ch] ** 2) - my ** 2, f(x[..., ch] * y[..., ch]) - mx * my
+            c1, c2 = 0.01 ** 2, 0.03 ** 2
+            vals.append(np.mean((2 * mx * my + c1) * (2 * sxy + c2) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))))
+        return np.mean(vals)
+
+    got = ssim(a, b)
+    np.testing.assert_allclose(got, [oracle(a[i], b[i]) for i in range(2)], rtol=1e-6)
+    np.testing.assert_allclose(ssim(a, a), 1.0)
+    assert psnr_db(a, a)[0] > 100
+
+
+def test_eval_cli_smoke_writes_table_and_plots(tmp_path):
+    from comms.evaluate_codec import main as eval_main
+
+    c = _codec(1)
+    p = tmp_path / "codec_mse.pt"
+    _save(c, p, kind="codec_mse")
+    rc = eval_main(["--codecs", str(p), "--images", "2", "--snr-min", "-5", "--snr-max", "20", "--snr-step", "25",
+                    "--schemes", "ldpc13_4qam", "--channels", "awgn", "--out", str(tmp_path / "ev"),
+                    "--img-dir", str(tmp_path / "img"), "--no-progress"])
+    assert rc == 0
+    rows = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert {r["scheme"] for r in rows} == {"codec_mse", "ldpc13_4qam"} and len(rows) == 4
+    dig = [r for r in rows if r["family"] == "digital"]
+    assert dig[0]["snr_db"] == -5 and dig[0]["n_fallback"] == 2  # below the 4-QAM r1/3 threshold
+    assert dig[1]["n_fallback"] == 0 and 0 < dig[1]["payload_bytes"] <= 40
+    assert (tmp_path / "ev" / "results.csv").exists() and (tmp_path / "img" / "codec_psnr_k512.png").exists()
