@@ -76,7 +76,11 @@ class TrainConfig:
     """'ppo' (alternating: decoders supervised, encoder by PPO) or 'mse' (end to end)."""
     seed: int = 1
     """Seeds the torch generator (init, sampling, channel) and the data chunks."""
-    rounds: int = 700
+    init_from: str = "models/codec_mse.pt"
+    """A codec file (same codec config) whose encoder and decoders start the run; "" starts
+    from random init. The shipped PPO codec starts from the MSE codec, because PPO from
+    scratch barely moved the encoder in our CPU budget (see docs/codec.md)."""
+    rounds: int = 400
     """Training rounds (PPO: L decoder updates + one PPO update each; MSE: one step each)."""
     batch_size: int = 32
     """Images per decoder update, per PPO rollout and per MSE step."""
@@ -347,6 +351,17 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
     else:
         optims["encoder"] = torch.optim.Adam(enc.parameters(), lr=tc.encoder_lr)
 
+    init_note = "random init"
+    if tc.init_from:
+        from .codec import load_codec
+
+        start = load_codec(tc.init_from)
+        if start.config != cc:
+            raise ValueError(f"init_from {tc.init_from} has a different codec config; use a codec of the same shape")
+        enc.load_state_dict(start.encoder.state_dict())
+        for d, d0 in zip(decs, start.decoders):
+            d.load_state_dict(d0.state_dict())
+        init_note = f"initialised from {tc.init_from} (sha256 {start.manifest['sha256'][:16]})"
     start_round, history = 0, []
     ckpt_path = run_dir / "checkpoint.pt"
     if resume and ckpt_path.exists():
@@ -472,7 +487,7 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
         "data_recipe": (f"sitl.camera.sample_training_views(CameraModel({cc.image_width_px}x{cc.image_height_px}), "
                         f"scenario_names={list(tc.scenario_names)}), ring buffer of {tc.pool_size} views, "
                         f"{tc.pool_refresh} fresh per round, chunk r seeded np.random.default_rng([seed, 1, r]), "
-                        "initial fill default_rng([seed, 0]); nothing downloaded"),
+                        f"initial fill default_rng([seed, 0]); nothing downloaded; {init_note}"),
         "eval_recipe": (f"{tc.eval_images} views from render_eval_images (seed {EVAL_SEED}), symbols quantised to "
                         f"{cc.bits_per_value} bits, channel seed {EVAL_SEED}, deterministic encoder mean"),
         "n_parameters": codec.n_parameters,

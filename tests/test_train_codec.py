@@ -72,7 +72,7 @@ def test_antithetic_pairs_mirror_and_share_the_channel():
 
 def test_shipped_configs_parse_and_the_ppo_default_is_the_shipped_run():
     assert load_run_config("comms/configs/codec_ppo.json") == RunConfig()
-    for name in ("codec_mse", "codec_ppo_r12", "codec_mse_r12"):
+    for name in ("codec_mse", "codec_ppo_r12", "codec_mse_r12", "codec_ppo_scratch"):
         run = load_run_config(f"comms/configs/{name}.json")
         assert run.train.out == f"models/{name}.pt"
     with pytest.raises(ValueError, match="unknown keys .*'lr'"):
@@ -86,7 +86,7 @@ def test_shipped_configs_parse_and_the_ppo_default_is_the_shipped_run():
 def _tiny(tmp_path, algo, rounds=2, **over):
     train = {"algo": algo, "rounds": rounds, "batch_size": 4, "pool_size": 16, "pool_refresh": 4,
              "eval_images": 2, "eval_snrs_db": [0.0, 10.0], "eval_every": 1, "ckpt_every": 1,
-             "finetune_updates": 1, "samples_per_image": 2, "local_updates": 1, "ppo_epochs": 2,
+             "finetune_updates": 1, "samples_per_image": 2, "local_updates": 1, "ppo_epochs": 2, "init_from": "",
              "run_dir": str(tmp_path / f"run_{algo}"), "out": str(tmp_path / f"codec_{algo}.pt"), **over}
     tmp_path.mkdir(parents=True, exist_ok=True)
     p = tmp_path / f"{algo}.json"
@@ -124,3 +124,18 @@ def test_resume_continues_exactly(tmp_path):
     for net in a:
         for k in a[net]:
             assert torch.equal(a[net][k], b[net][k]), (net, k)
+
+
+def test_init_from_starts_from_a_codec_of_the_same_shape(tmp_path):
+    mse = _tiny(tmp_path / "m", "mse", rounds=1)
+    main(["--config", str(mse), "--no-progress"])
+    src = tmp_path / "m" / "codec_mse.pt"
+    ppo = _tiny(tmp_path / "p", "ppo", rounds=1, init_from=str(src))
+    main(["--config", str(ppo), "--no-progress"])
+    man = load_codec(tmp_path / "p" / "codec_ppo.pt").manifest
+    assert "initialised from" in man["data_recipe"]
+    other = json.loads(ppo.read_text())
+    other["codec"]["conv_channels"] = [8, 8, 16]
+    ppo.write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="different codec config"):
+        main(["--config", str(ppo), "--no-progress"])
