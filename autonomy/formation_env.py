@@ -3,7 +3,7 @@
 Owns: the environment config (:class:`EnvConfig` and its parts), the obstacle sources the
 policy sees (``global``: ground truth through :class:`PerceptionErrorModel`; ``local``:
 true obstacles within a sensing radius, the DecAF baseline), the adaptive-formation error
-(Hausdorff distance between the centred swarm and a ring template scaled to N), the reward,
+(Hausdorff distance between the centred swarm and a sunflower-disc template scaled to N), the reward,
 the episode end rules, and the critic's agent-specific global state.
 
 Physics is ``sitl.dynamics.step`` in ``MODE_ACCEL`` at the scenario's flight altitude and
@@ -19,8 +19,10 @@ Arrays are batch first: ``[B, N, ...]``. The action is a horizontal acceleration
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from sitl.dynamics import AIRFRAMES, MODE_ACCEL, Command, detect_collisions, initial_state, step
 from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
@@ -36,8 +38,11 @@ __all__ = [
     "StepResult",
     "WorldPool",
     "FormationEnv",
-    "ring_radius_m",
+    "template_ne_m",
+    "template_radius_m",
     "formation_error",
+    "anchored_template_distance",
+    "assigned_template_distance",
     "proximity_penalty",
     "GLOBAL_EXTRA_DIM",
 ]
@@ -95,10 +100,15 @@ class RewardConfig:
     """Per-agent reward terms (weights and shapes start from the analogues in NOTES.md)."""
 
     navigation_weight: float = 4.0
-    """Per metre of progress toward the ring of radius R(N) around the target (analogue weight 4);
+    """Per metre of progress toward the template disc laid on the target (analogue weight 4);
     ~0.4 per step at full speed."""
     formation_weight: float = 1.0
     """Per step per metre of formation error (mean of swarm Hausdorff and own template distance)."""
+    anchor_weight: float = 0.5
+    """Per step per metre from the UAV's assigned point of the template laid on the target, counted
+    up to anchor_distance_cap_m: a persistent per-agent pull near the target, where progress
+    alone (a few cm per step) is too weak a signal."""
+    anchor_distance_cap_m: float = 3.0
     proximity_weight: float = 1.0
     """Scale of the piecewise proximity penalty (analogue shape, not its weight 100: our terms are per step)."""
     safety_distance_m: float = 0.2
@@ -117,7 +127,7 @@ class RewardConfig:
     """One-off bonus to every agent when the swarm succeeds."""
 
     def __post_init__(self) -> None:
-        _positive(self, ("navigation_weight", "formation_weight", "proximity_weight", "hit_slope", "hit_offset",
+        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "hit_slope", "hit_offset",
                          "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
         _positive(self, ("safety_distance_m", "warning_distance_m"))
         if self.warning_distance_m <= self.safety_distance_m:
@@ -154,7 +164,7 @@ class EnvConfig:
     end_on_collision: bool = True
     """End the episode at the first collision (else only penalise and count it)."""
     formation_spacing_m: float = 0.8
-    """Neighbour spacing on the ring template (> warning distance, so a formed swarm is penalty free)."""
+    """Neighbour spacing of the template (> warning distance, so a formed swarm is penalty free)."""
     success_radius_m: float = 1.0
     """Success needs the swarm centroid within this distance of the target ..."""
     formation_tolerance_m: float = 0.5
@@ -198,7 +208,7 @@ class EnvConfig:
 
     @property
     def scenario_config(self) -> ScenarioConfig:
-        sc = scenario_by_name(self.scenario)
+        sc = scenario_by_name(_resolve_scenario(self.scenario))
         if self.target_jitter_m is not None:
             sc = replace(sc, target_jitter_m=float(self.target_jitter_m))
         return sc
@@ -211,36 +221,99 @@ class EnvConfig:
         return asdict(self)
 
 
+def _resolve_scenario(name: str) -> str:
+    """A scenario name, a file path, or a file under autonomy/ (e.g. 'configs/empty_near.toml')."""
+    if name in SCENARIOS or Path(name).exists():
+        return name
+    here = Path(__file__).parent / name
+    return str(here) if here.exists() else name
+
+
 # ---- pure pieces ---------------------------------------------------------------------------
 
-def ring_radius_m(n_uavs: int | np.ndarray, spacing_m: float) -> np.ndarray:
-    """Radius of the ring template whose N points are ``spacing_m`` apart (chord)."""
-    n = np.asarray(n_uavs, dtype=np.float64)
-    return spacing_m / (2.0 * np.sin(np.pi / n))
+_TEMPLATES: dict[tuple[int, float], np.ndarray] = {}
+_GOLDEN_ANGLE_RAD = np.pi * (3.0 - np.sqrt(5.0))
+
+
+def template_ne_m(n_uavs: int, spacing_m: float) -> np.ndarray:
+    """The formation template for N UAVs, centred, ``[N, 2]`` metres: a sunflower (Vogel)
+    disc, point k at radius ~sqrt(k + 1/2) and angle k x golden angle, scaled so that the
+    median nearest-neighbour spacing is ``spacing_m``. Evenly spaced and compact for any N,
+    so it scales with the swarm instead of assigning slots."""
+    key = (int(n_uavs), float(spacing_m))
+    if key not in _TEMPLATES:
+        k = np.arange(n_uavs) + 0.5
+        p = np.stack((np.sqrt(k) * np.cos(k * _GOLDEN_ANGLE_RAD), np.sqrt(k) * np.sin(k * _GOLDEN_ANGLE_RAD)), -1)
+        p -= p.mean(0)
+        if n_uavs > 1:
+            d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(n_uavs) * 1e9
+            p *= spacing_m / np.median(d.min(1))
+        _TEMPLATES[key] = p
+    return _TEMPLATES[key]
+
+
+def template_radius_m(n_uavs: int, spacing_m: float) -> float:
+    """Outer radius of the template: within it of the target, a UAV has arrived."""
+    return float(np.linalg.norm(template_ne_m(n_uavs, spacing_m), axis=-1).max())
+
+
+def _nearest_template(pos_ne_m: np.ndarray, template_ne_m_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared distances [..., N uav, N template] reduced both ways: (per UAV, per template point)."""
+    dn = pos_ne_m[..., :, None, 0] - template_ne_m_[..., None, :, 0]
+    de = pos_ne_m[..., :, None, 1] - template_ne_m_[..., None, :, 1]
+    d2 = dn * dn + de * de
+    return d2.min(-1), d2.min(-2)
 
 
 def formation_error(pos_ne_m: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Hausdorff distance between the centred swarm and the ring template scaled to N.
+    """Hausdorff distance between the centred swarm and the template scaled to N.
 
     ``pos_ne_m`` ``[..., N, 2]``. Returns ``(hausdorff_m [...], own_m [..., N])`` where
-    ``own_m`` is each UAV's distance to its nearest template point (the directed part). The
-    template has no fixed slots: its rotation is the swarm's N-fold circular mean angle,
-    the rotation that lines an N-fold symmetric ring up with the UAVs' bearings (one
-    closed form instead of a search over rotations).
+    ``own_m`` is each UAV's distance to its nearest template point (the directed part). No
+    UAV owns a slot (Hausdorff is assignment free). The template keeps a fixed orientation in
+    NED, so every UAV knows it from its own frame; searching rotations would cost more than
+    the rest of an environment step.
     """
     p = np.asarray(pos_ne_m, dtype=np.float64)
-    n = p.shape[-2]
     c = p - p.mean(axis=-2, keepdims=True)
-    bearing = np.arctan2(c[..., 1], c[..., 0])
-    phase = np.arctan2(np.sin(n * bearing).sum(-1), np.cos(n * bearing).sum(-1)) / n
-    ang = phase[..., None] + 2.0 * np.pi * np.arange(n) / n
-    r = ring_radius_m(n, spacing_m)
-    tn, te = r * np.cos(ang), r * np.sin(ang)
-    dn = c[..., :, None, 0] - tn[..., None, :]
-    de = c[..., :, None, 1] - te[..., None, :]
-    d = np.sqrt(dn * dn + de * de)  # [..., N uav, N template]
-    own = d.min(-1)
-    return np.maximum(own.max(-1), d.min(-2).max(-1)), own
+    per_uav, per_point = _nearest_template(c, template_ne_m(p.shape[-2], spacing_m))
+    return np.sqrt(np.maximum(per_uav.max(-1), per_point.max(-1))), np.sqrt(per_uav)
+
+
+def assigned_template_distance(pos_ne_m: np.ndarray, target_ne_m: np.ndarray, spacing_m: float,
+                               active: np.ndarray | None = None) -> np.ndarray:
+    """Each UAV's distance to its point of the template laid on the target under the optimal
+    one-to-one assignment (Hungarian, recomputed at every call: no fixed slots), ``[B, N]``.
+
+    A reward-side signal (training is centralised): unlike the nearest point, an assignment
+    leaves no template point uncovered, which is the half of the Hausdorff distance a
+    nearest-point pull cannot teach. Worlds where ``active`` [B] is False get +inf (skipped:
+    far from the target the capped term is constant anyway).
+    """
+    p = np.asarray(pos_ne_m, dtype=np.float64)
+    b, n, _ = p.shape
+    t = template_ne_m(n, spacing_m)
+    out = np.full((b, n), np.inf)
+    idx = np.arange(b) if active is None else np.flatnonzero(active)
+    if idx.size == 0:
+        return out
+    pts = t[None] + np.asarray(target_ne_m)[idx, None, :]
+    d = np.linalg.norm(p[idx, :, None, :] - pts[:, None, :, :], axis=-1)  # [b', N uav, N point]
+    for row, w in enumerate(idx):
+        r, c = linear_sum_assignment(d[row])
+        out[w, r] = d[row, r, c]
+    return out
+
+
+def anchored_template_distance(pos_ne_m: np.ndarray, target_ne_m: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Each UAV's distance to the nearest point of the template laid on the target, ``[..., N]``.
+
+    Unlike the centred error, a UAV can compute this from its own observation (relative
+    target, swarm size), which makes it a per-agent signal a decentralised policy can learn.
+    """
+    p = np.asarray(pos_ne_m, dtype=np.float64)
+    t = template_ne_m(p.shape[-2], spacing_m) + np.asarray(target_ne_m)[..., None, :]
+    return np.sqrt(_nearest_template(p, t)[0])
 
 
 def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig) -> np.ndarray:
@@ -296,7 +369,7 @@ class FormationEnv:
         self.pool = pool
         b, n, k = cfg.batch_size, cfg.n_uavs, self.scenario.n_obstacles
         self.n, self.b, self.k = n, b, k
-        self.ring_r = float(ring_radius_m(n, cfg.formation_spacing_m))
+        self.arrive_r = template_radius_m(n, cfg.formation_spacing_m)
         self.altitude_ned_m = -self.scenario.altitude_m
         self._home = start_positions(self.scenario, n)
         self._not_self = ~np.eye(n, dtype=bool)
@@ -332,13 +405,19 @@ class FormationEnv:
         self.steps[idx] = 0
         self.finished[idx] = False
         pos = self.state.pos_ned_m[idx, :, :2]
-        self._phi[idx] = self._ring_distance(pos, self.target_ne_m[idx])
+        self._phi[idx] = self._disc_distance(pos, self.target_ne_m[idx])
 
-    def _ring_distance(self, pos_ne, target_ne):
-        """Each UAV's distance to the template ring laid around the target: the navigation
-        potential. Being inside the ring also costs, which spreads a swarm that has arrived."""
+    def _disc_distance(self, pos_ne, target_ne):
+        """Each UAV's distance to the template disc laid on the target: the navigation
+        potential (zero once inside: there the formation term arranges the swarm)."""
         d = np.linalg.norm(target_ne[:, None, :] - pos_ne, axis=-1)
-        return np.abs(d - self.ring_r)
+        return np.maximum(d - self.arrive_r, 0.0)
+
+    def _assigned_distance(self, p: np.ndarray) -> np.ndarray:
+        # only worlds with a UAV near enough for the cap not to bind need the assignment
+        near = (np.linalg.norm(p - self.target_ne_m[:, None], axis=-1).min(-1)
+                < self.cfg.reward.anchor_distance_cap_m + 2 * self.arrive_r)
+        return assigned_template_distance(p, self.target_ne_m, self.cfg.formation_spacing_m, near)
 
     def reset(self) -> np.ndarray:
         """Reset every world; returns the observation ``[B, N, obs_dim]``."""
@@ -451,10 +530,11 @@ class FormationEnv:
         else:
             prox = proximity_penalty(d_uav, rc)
         h, own = formation_error(p, cfg.formation_spacing_m)
-        phi = self._ring_distance(p, self.target_ne_m)
+        phi = self._disc_distance(p, self.target_ne_m)
         centroid_dist = np.linalg.norm(p.mean(axis=1) - self.target_ne_m, axis=-1)
 
         reward = (rc.navigation_weight * (self._phi - phi)
+                  - rc.anchor_weight * np.minimum(self._assigned_distance(p), rc.anchor_distance_cap_m)
                   - rc.formation_weight * 0.5 * (h[:, None] + own)
                   - rc.proximity_weight * prox
                   - rc.collision_penalty * hit)

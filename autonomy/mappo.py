@@ -14,7 +14,7 @@ Stages (``--stages abc`` runs them in order, each from the previous one's end):
 Every iteration draws a swarm size from ``n_uavs_min..n_uavs_max`` and a scenario from the
 stage's list, so one policy serves all sizes. The default Args are the shipped recipe.
 
-    semanticbc-train-policy --obstacle-source global --out models/policy_semanticbc.pt
+    policy-train --obstacle-source global --out models/policy_semanticbc.pt
 """
 
 from __future__ import annotations
@@ -57,14 +57,14 @@ class Args:
     """Checkpoint to start the first stage from (its networks; optimiser state is fresh)."""
     resume: str = ""
     """Checkpoint to resume exactly (networks, optimisers, value norm, RNGs, iteration)."""
-    iters_a: int = 300
+    iters_a: int = 800
     """PPO iterations of stage (a)."""
     iters_b: int = 250
     """PPO iterations of stage (b)."""
     iters_c: int = 200
     """PPO iterations of stage (c)."""
-    scenarios_a: str = "empty"
-    """Comma-separated scenarios of stage (a) (obstacle free)."""
+    scenarios_a: str = "empty,configs/empty_near.toml"
+    """Comma-separated scenarios of stage (a) (obstacle free; the near variant practises arrival)."""
     scenarios_bc: str = "sparse,dense"
     """Scenarios of stages (b) and (c): random static obstacles."""
     target_jitter_m: float = 2.0
@@ -103,6 +103,12 @@ class Args:
     """Evaluate (deterministic) every this many iterations."""
     eval_episodes: int = 32
     checkpoint_every: int = 20
+    anneal_lr: bool = True
+    """Anneal each stage's step size linearly to 10 % (PPO oscillates at a constant one)."""
+    keep_best: bool = True
+    """End each stage with its best periodic evaluation (success minus collisions), not its last iterate."""
+    final_eval_episodes: int = 64
+    """Episodes per scenario (N = 8) of the evaluation recorded in the weights manifest."""
     progress: bool = True
     """Show a tqdm progress bar."""
 
@@ -114,7 +120,7 @@ class Args:
         if not (2 <= self.n_uavs_min <= self.n_uavs_max <= 64):
             raise ValueError("need 2 <= --n-uavs-min <= --n-uavs-max <= 64")
         for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "epochs", "minibatches", "eval_episodes",
-                  "eval_every", "checkpoint_every"):
+                  "eval_every", "checkpoint_every", "final_eval_episodes"):
             if getattr(self, n) < 1:
                 raise ValueError(f"--{n.replace('_', '-')} must be >= 1")
         if self.out and not self.out.endswith(".pt"):
@@ -329,6 +335,7 @@ def train(args: Args, command: str = "") -> dict:
         vnorm.load_state_dict(src["value_norm"])
     envs = EnvSet(args, rng)
     history: list[dict] = []
+    best_iteration: dict[str, int] = {}
     for stage in args.stages[args.stages.index(first_stage):]:
         opt_a, opt_c, scenarios, avoid_on = _stage_setup(stage, args, actor, critic)
         it0 = 0
@@ -345,7 +352,12 @@ def train(args: Args, command: str = "") -> dict:
         t_stage = time.perf_counter()
         bar = tqdm(range(it0, n_iters), desc=f"stage {stage}", disable=not args.progress, file=sys.stderr)
         ep_ret, ep_succ, ep_col = [], [], []
+        lr0 = opt_a.param_groups[0]["lr"]
+        best_score, best_state = -np.inf, None
         for it in bar:
+            if args.anneal_lr:
+                for g in opt_a.param_groups:
+                    g["lr"] = lr0 * max(0.1, 1.0 - it / n_iters)
             n = int(rng.integers(args.n_uavs_min, args.n_uavs_max + 1))
             scenario = scenarios[int(rng.integers(len(scenarios)))]
             env, obs = envs.get(scenario, n)
@@ -412,12 +424,20 @@ def train(args: Args, command: str = "") -> dict:
             bar.set_postfix(r=f"{row['mean_step_reward']:.2f}", succ=f"{row['train_success']:.2f}",
                             col=f"{row['train_collision']:.2f}", N=n)
             if (it + 1) % args.eval_every == 0 or it + 1 == n_iters:
+                score = 0.0
                 for sc in scenarios:
-                    m = evaluate_actor(actor, args, sc, 8, args.eval_episodes, seed=10_000 + it, avoidance_on=avoid_on)
+                    # the same seeded worlds at every evaluation, so scores compare across iterations
+                    m = evaluate_actor(actor, args, sc, 8, args.eval_episodes, seed=10_000, avoidance_on=avoid_on)
                     row[f"eval_{sc}"] = m
+                    score += (m["success_rate"] - m["collision_rate"]) / len(scenarios)
                     tqdm.write(f"[stage {stage} it {it + 1}] eval {sc} N=8: success {m['success_rate']:.2f} "
                                f"collision {m['collision_rate']:.2f} formation {m['final_formation_error_m']:.2f} m",
                                file=sys.stderr)
+                if score > best_score:
+                    best_score = score
+                    best_state = ({k: v.clone() for k, v in actor.state_dict().items()},
+                                  {k: v.clone() for k, v in critic.state_dict().items()},
+                                  {k: v.clone() for k, v in vnorm.state_dict().items()}, it + 1)
             history.append(row)
             if (it + 1) % args.checkpoint_every == 0 or it + 1 == n_iters:
                 secs = dict(stage_seconds)
@@ -426,22 +446,42 @@ def train(args: Args, command: str = "") -> dict:
                                 critic=critic, opt_a=opt_a, opt_c=opt_c, vnorm=vnorm, rng=rng, gen=gen, args=args,
                                 stage_seconds=secs)
         stage_seconds[stage] = stage_seconds.get(stage, 0.0) + time.perf_counter() - t_stage
+        if args.keep_best and best_state is not None:
+            actor.load_state_dict(best_state[0])
+            critic.load_state_dict(best_state[1])
+            vnorm.load_state_dict(best_state[2])
+            best_iteration[stage] = best_state[3]
+            tqdm.write(f"[stage {stage}] keeping iteration {best_state[3]} (score {best_score:.2f})", file=sys.stderr)
+            save_checkpoint(run_dir / f"stage_{stage}_best.ckpt", stage=stage, iteration=n_iters, actor=actor,
+                            critic=critic, opt_a=opt_a, opt_c=opt_c, vnorm=vnorm, rng=rng, gen=gen, args=args,
+                            stage_seconds=stage_seconds)
         resume_ck = None
-    result = {"stage_seconds": stage_seconds, "history_tail": history[-5:]}
+    result = {"stage_seconds": stage_seconds, "best_iteration": best_iteration, "history_tail": history[-5:]}
     (run_dir / "history.json").write_text(json.dumps(history, indent=1))
     if args.out:
-        metrics = {}
+        from .evaluate_policy import QUALITY_SET, evaluate, quality_check
+        from .policy import FormationPolicy
+        config = {"policy": pcfg.to_dict(), "obstacle_source": args.obstacle_source,
+                  "env": env_config(args, "sparse", 8, 1, train=False).to_dict()}
+        pol = FormationPolicy(pcfg, actor, {"config": config})  # the flight path, before saving
+        q = quality_check(pol)
+        # floors a little below what this file measured: the test re-runs the same seeded set,
+        # the margin only absorbs float differences between machines
+        metrics = {"quality_check": {"set": QUALITY_SET, "success_rate": q["success_rate"],
+                                     "collision_rate": q["collision_rate"],
+                                     "success_floor": round(max(0.0, q["success_rate"] - 0.1), 3),
+                                     "collision_ceiling": round(min(1.0, q["collision_rate"] + 0.05), 3)}}
         for sc in args.scenarios_bc.split(","):
-            metrics[f"{sc}_n8"] = evaluate_actor(actor, args, sc, 8, 64, seed=123)
-        man = save_weights(args.out, kind=POLICY_KIND,
-                           config={"policy": pcfg.to_dict(), "obstacle_source": args.obstacle_source,
-                                   "env": env_config(args, "sparse", 8, 1, train=False).to_dict()},
+            m = evaluate(pol, scenario=sc, n_uavs=8, episodes=args.final_eval_episodes, seed=123)
+            metrics[f"{sc}_n8"] = {k: m[k] for k in ("success_rate", "collision_rate", "time_to_target_s",
+                                                          "formation_error_m")}
+        man = save_weights(args.out, kind=POLICY_KIND, config=config,
                            state_dicts={"actor": actor.state_dict()}, metrics=metrics,
                            extra_manifest={"seed": args.seed, "command": command or " ".join(sys.argv),
                                            "data_recipe": f"MAPPO stages {args.stages}: a on {args.scenarios_a}, "
                                                           f"b/c on {args.scenarios_bc}, N in {args.n_uavs_min}..{args.n_uavs_max}",
                                            "train_args": dataclasses.asdict(args),
-                                           "stage_seconds": stage_seconds})
+                                           "stage_seconds": stage_seconds, "best_iteration": best_iteration})
         result["manifest"] = man
     return result
 
@@ -461,7 +501,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)
-        res = train(args, command="semanticbc-train-policy " + " ".join(sys.argv[1:] if argv is None else argv))
+        res = train(args, command="policy-train " + " ".join(sys.argv[1:] if argv is None else argv))
     except (ValueError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

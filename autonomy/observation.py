@@ -178,6 +178,7 @@ def build_observation(own_pos_ne: np.ndarray, own_vel_ne: np.ndarray,
     lay = cfg.layout
     out = np.zeros(lead + (lay.obs_dim,), dtype=np.float32)
     own_pos32, own_vel32 = own_pos.astype(np.float32), own_vel.astype(np.float32)
+    nb_valid = np.broadcast_to(nb_valid, nb_pos.shape[:-1])
 
     # self block
     out[..., 0:2] = own_vel / cfg.max_speed_m_s
@@ -188,49 +189,54 @@ def build_observation(own_pos_ne: np.ndarray, own_vel_ne: np.ndarray,
     out[..., 5] = np.broadcast_to(n, lead) / cfg.n_uavs_scale
 
     # neighbours: in range, nearest first. Sorting gives a canonical row order the MLP can use.
+    # Features are built as separate contiguous [..., R] arrays and interleaved once at the
+    # end: strided [..., R, 5] arithmetic was most of an environment step.
     m = lay.max_neighbours
     if m and nb_pos.shape[-2]:
-        feat = np.empty(lead + (nb_pos.shape[-2], lay.neighbour_row), np.float32)
-        feat[..., 0:2] = nb_pos - own_pos32[..., None, :]
-        feat[..., 2:4] = nb_vel - own_vel32[..., None, :]
-        d2 = feat[..., 0] ** 2 + feat[..., 1] ** 2
+        rn = (nb_pos[..., 0] - own_pos32[..., 0, None]).astype(np.float32)
+        re = (nb_pos[..., 1] - own_pos32[..., 1, None]).astype(np.float32)
+        d2 = rn * rn + re * re
         seen = nb_valid & (d2 <= np.float32(cfg.observation_distance_m ** 2))
-        feat[..., 0:2] /= cfg.observation_distance_m
-        feat[..., 2:4] /= 2.0 * cfg.max_speed_m_s
-        feat[..., 4] = seen
-        feat = np.where(seen[..., None], feat, np.float32(0))  # unseen rows (even NaN padding) become zeros
-        rows, take = _nearest_rows(feat, np.where(seen, d2, np.inf), m)
+        zero = np.float32(0)
+        inv_d, inv_v = np.float32(1.0 / cfg.observation_distance_m), np.float32(0.5 / cfg.max_speed_m_s)
+        cols = (np.where(seen, rn * inv_d, zero), np.where(seen, re * inv_d, zero),
+                np.where(seen, (nb_vel[..., 0] - own_vel32[..., 0, None]) * inv_v, zero),
+                np.where(seen, (nb_vel[..., 1] - own_vel32[..., 1, None]) * inv_v, zero),
+                seen.astype(np.float32))
+        rows, take = _nearest_rows(cols, np.where(seen, d2, np.inf))
+        take = min(take, m)
         s = lay.neighbours_start
-        out[..., s:s + take * lay.neighbour_row] = rows.reshape(lead + (take * lay.neighbour_row,))
+        out[..., s:s + take * lay.neighbour_row] = rows[..., :take, :].reshape(lead + (take * lay.neighbour_row,))
 
     # obstacles: nearest surface first
     k = lay.max_obstacles
     if k and ob_pos.shape[-2]:
-        feat = np.empty(lead + (ob_pos.shape[-2], lay.obstacle_row), np.float32)
-        rel = ob_pos - own_pos32[..., None, :]
-        dc = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
-        surf = dc - ob_rad
-        feat[..., 0:2] = rel / np.maximum(dc, 1e-6)[..., None]
-        clip = cfg.obstacle_distance_clip_m
-        feat[..., 2] = np.clip(surf, 0.0, clip) / clip
-        feat[..., 3] = ob_rad / cfg.obstacle_radius_scale_m
-        feat[..., 4] = ob_valid
-        feat = np.where(ob_valid[..., None], feat, np.float32(0))
-        rows, take = _nearest_rows(feat, np.where(ob_valid, surf, np.inf), k)
+        rn = (ob_pos[..., 0] - own_pos32[..., 0, None]).astype(np.float32)
+        re = (ob_pos[..., 1] - own_pos32[..., 1, None]).astype(np.float32)
+        dc = np.sqrt(rn * rn + re * re)
+        rad = ob_rad.astype(np.float32)
+        surf = dc - rad
+        inv = 1.0 / np.maximum(dc, np.float32(1e-6))
+        clip = np.float32(cfg.obstacle_distance_clip_m)
+        zero = np.float32(0)
+        cols = (np.where(ob_valid, rn * inv, zero), np.where(ob_valid, re * inv, zero),
+                np.where(ob_valid, np.clip(surf, zero, clip) / clip, zero),
+                np.where(ob_valid, rad / np.float32(cfg.obstacle_radius_scale_m), zero),
+                ob_valid.astype(np.float32))
+        rows, take = _nearest_rows(cols, np.where(ob_valid, surf, np.inf))
+        take = min(take, k)
         s = lay.obstacles_start
-        out[..., s:s + take * lay.obstacle_row] = rows.reshape(lead + (take * lay.obstacle_row,))
+        out[..., s:s + take * lay.obstacle_row] = rows[..., :take, :].reshape(lead + (take * lay.obstacle_row,))
     return out
 
 
-def _nearest_rows(feat: np.ndarray, key: np.ndarray, limit: int) -> tuple[np.ndarray, int]:
-    """The ``limit`` rows of ``feat [..., R, F]`` with the smallest ``key [..., R]``, in order.
+def _nearest_rows(cols: tuple[np.ndarray, ...], key: np.ndarray) -> tuple[np.ndarray, int]:
+    """Rows ``[..., R, F]`` of the features ``cols`` (each ``[..., R]``) sorted by ``key``.
 
-    One flat gather instead of ``take_along_axis`` per feature: the latter builds index grids
-    and cost most of an environment step.
+    One flat gather per feature instead of ``take_along_axis`` (which builds index grids).
     """
-    r, f = feat.shape[-2:]
-    take = min(limit, r)
-    order = np.argsort(key, axis=-1, kind="stable")[..., :take]
-    flat = feat.reshape(-1, r, f)
-    rows_idx = (np.arange(flat.shape[0])[:, None] * r + order.reshape(-1, take)).ravel()
-    return flat.reshape(-1, f)[rows_idx].reshape(feat.shape[:-2] + (take, f)), take
+    r = key.shape[-1]
+    order = np.argsort(key, axis=-1)  # ties only among absent rows, which are all zeros
+    flat_idx = (np.arange(order.size // r)[:, None] * r + order.reshape(-1, r)).ravel()
+    rows = np.stack([np.ascontiguousarray(c, dtype=np.float32).reshape(-1)[flat_idx] for c in cols], axis=-1)
+    return rows.reshape(key.shape + (len(cols),)), r

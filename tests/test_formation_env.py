@@ -6,15 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, formation_error,
-                                    proximity_penalty, ring_radius_m)
+from autonomy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, anchored_template_distance,
+                                    formation_error, proximity_penalty, template_ne_m, template_radius_m)
 from sitl.world import SCENARIOS
-
-
-def _ring(n, spacing, phase=0.3, centre=(5.0, -2.0)):
-    r = ring_radius_m(n, spacing)
-    a = phase + 2 * np.pi * np.arange(n) / n
-    return np.stack((centre[0] + r * np.cos(a), centre[1] + r * np.sin(a)), -1)
 
 
 def _hausdorff_oracle(p, q):
@@ -23,27 +17,32 @@ def _hausdorff_oracle(p, q):
 
 
 @pytest.mark.parametrize("n", [4, 7, 16])
-def test_formation_error_zero_on_any_rotated_shifted_ring(n):
-    p = np.random.default_rng(n).permutation(_ring(n, 0.8, phase=1.1))
+def test_template_is_evenly_spaced_and_scaled_to_n(n):
+    t = template_ne_m(n, 0.8)
+    d = np.linalg.norm(t[:, None] - t[None], axis=-1) + np.eye(n) * 9
+    assert np.median(d.min(1)) == pytest.approx(0.8)
+    assert d.min() > 0.5  # no two template points inside the warning distance
+    assert np.allclose(t.mean(0), 0.0)
+    assert template_radius_m(16, 0.8) > template_radius_m(8, 0.8) > template_radius_m(4, 0.8)
+
+
+@pytest.mark.parametrize("n", [4, 7, 16])
+def test_formation_error_zero_on_shifted_permuted_template(n):
+    p = np.random.default_rng(n).permutation(template_ne_m(n, 0.8)) + [5.0, -2.0]
     h, own = formation_error(p, 0.8)
     assert h == pytest.approx(0.0, abs=1e-9) and np.allclose(own, 0.0, atol=1e-9)
-    assert np.linalg.norm(p[0] - p[1]) > 0  # sanity: points distinct
+    np.testing.assert_allclose(anchored_template_distance(p, np.array([5.0, -2.0]), 0.8), 0.0, atol=1e-9)
 
 
 def test_formation_error_matches_hausdorff_oracle_and_batches():
     rng = np.random.default_rng(1)
     p = rng.normal(size=(5, 8, 2))
-    h, _ = formation_error(p, 0.8)
+    h, own = formation_error(p, 0.8)
     for b in range(5):
         c = p[b] - p[b].mean(0)
-        n = 8
-        ang = np.arctan2(c[:, 1], c[:, 0])
-        phase = np.arctan2(np.sin(n * ang).sum(), np.cos(n * ang).sum()) / n
-        # the oracle: the same template, Hausdorff by brute force
-        assert h[b] == pytest.approx(_hausdorff_oracle(c, _ring(n, 0.8, phase, (0, 0))))
-        # and no rotation does much better than the chosen one (closed-form phase is near optimal)
-        best = min(_hausdorff_oracle(c, _ring(n, 0.8, phase + d, (0, 0))) for d in np.linspace(0, 2 * np.pi / n, 64))
-        assert best <= h[b] + 1e-12 and h[b] <= best + 0.5
+        t = template_ne_m(8, 0.8)
+        assert h[b] == pytest.approx(_hausdorff_oracle(c, t))
+        np.testing.assert_allclose(own[b], np.linalg.norm(c[:, None] - t[None], axis=-1).min(1))
 
 
 def test_proximity_penalty_piecewise():
@@ -77,7 +76,7 @@ def test_success_when_formed_at_target():
     cfg = EnvConfig(n_uavs=6, batch_size=1, scenario="empty", autoreset=False)
     env = FormationEnv(cfg, np.random.default_rng(0))
     env.reset()
-    env.state.pos_ned_m[0, :, :2] = _ring(6, cfg.formation_spacing_m, centre=tuple(env.target_ne_m[0]))
+    env.state.pos_ned_m[0, :, :2] = template_ne_m(6, cfg.formation_spacing_m) + env.target_ne_m[0]
     r = env.step(np.zeros((1, 6, 2)))
     assert r.success[0] and r.done[0] and not r.collision[0]
     assert r.formation_error_m[0] < 0.05
@@ -158,3 +157,20 @@ def test_pettingzoo_parallel_api():
 
     from autonomy.pettingzoo_env import parallel_env
     parallel_api_test(parallel_env(EnvConfig(n_uavs=4, scenario="sparse", max_steps=30), seed=3), num_cycles=100)
+
+
+def test_assigned_template_distance_is_the_optimal_assignment():
+    import itertools
+
+    from autonomy.formation_env import assigned_template_distance
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(3, 5, 2)) + [2.0, 1.0]
+    tgt = np.array([[2.0, 1.0]] * 3)
+    got = assigned_template_distance(p, tgt, 0.8)
+    t = template_ne_m(5, 0.8) + [2.0, 1.0]
+    for b in range(3):
+        d = np.linalg.norm(p[b][:, None] - t[None], axis=-1)
+        best = min(sum(d[i, perm[i]] for i in range(5)) for perm in itertools.permutations(range(5)))
+        assert got[b].sum() == pytest.approx(best)
+    skipped = assigned_template_distance(p, tgt, 0.8, np.array([True, False, True]))
+    assert np.isinf(skipped[1]).all() and np.allclose(skipped[[0, 2]], got[[0, 2]])

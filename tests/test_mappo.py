@@ -82,7 +82,7 @@ def test_value_norm_tracks_mean_and_std():
 
 TINY = ["--iters-a", "2", "--iters-b", "2", "--iters-c", "2", "--num-envs", "4", "--num-steps", "8",
         "--eval-every", "2", "--eval-episodes", "2", "--checkpoint-every", "1", "--n-uavs-min", "4",
-        "--n-uavs-max", "5", "--epochs", "1", "--minibatches", "2", "--no-progress"]
+        "--n-uavs-max", "8", "--epochs", "1", "--minibatches", "2", "--final-eval-episodes", "2", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_cli_three_stages_write_checkpoints_and_weights(tiny_run):
     assert man["kind"] == "formation_policy" and man["seed"] == 4 and set(man["stage_seconds"]) == set("abc")
     pol = FormationPolicy.load(out)
     obs = np.zeros((3, pol.cfg.layout.obs_dim), np.float32)
-    obs[:, 5] = 5 / 16  # inside the tiny run's trained range 4..5
+    obs[:, 5] = 5 / 16  # inside the tiny run's trained range 4..8
     a = pol.act(obs)
     f, av = pol.act_parts(obs)
     assert a.shape == (3, 2) and np.all(np.linalg.norm(a, axis=1) <= 2.0 + 1e-9)
@@ -122,7 +122,7 @@ def test_cli_three_stages_write_checkpoints_and_weights(tiny_run):
 
 def test_stage_b_keeps_formation_part_and_a_keeps_avoidance_at_init(tiny_run):
     d, _ = tiny_run
-    cka = torch.load(d / "run" / "stage_a.ckpt", weights_only=True)
+    cka = torch.load(d / "run" / "stage_a_best.ckpt", weights_only=True)  # (b) starts from the kept (a)
     ckb = torch.load(d / "run" / "stage_b.ckpt", weights_only=True)
     for k, v in cka["actor"].items():
         if k.startswith("formation."):

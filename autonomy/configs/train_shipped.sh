@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Reproduces the shipped policies (the trainer's defaults are the shipped recipe).
+# Stage (a) sees no obstacles, so SemanticBC-DecAF and DecAF share it; stages (b) and (c)
+# then run for each obstacle source (in parallel: one core each).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+.venv/bin/policy-train --stages a --run-dir runs/stage_a --seed 1
+.venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source global \
+    --run-dir runs/semanticbc --seed 1 --out models/policy_semanticbc.pt &
+.venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source local \
+    --run-dir runs/decaf --seed 1 --out models/policy_decaf.pt &
+wait
