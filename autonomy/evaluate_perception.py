@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -368,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
                    loss_prob=args.loss_prob, img_dir=Path(args.img_dir) if args.img_dir else None)
     out = {
         "what": "measured perception error of the shipped detector (+ codec), for the policy's perception model",
-        "command": "perception-eval " + " ".join(sys.argv[1:] if argv is None else argv),
+        "command": shlex.join(["perception-eval", *(sys.argv[1:] if argv is None else argv)]),
         "detector": {"path": args.detector, "sha256": detector.manifest.get("sha256")},
         "codecs": [{"path": c.path, "kind": k, "sha256": c.manifest.get("sha256")} for k, c in codecs.items()],
         "altitude_m": 5.0,

@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import time
 import tomllib
@@ -98,6 +99,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "snr_db", tuple(float(s) for s in self.snr_db))
         object.__setattr__(self, "channels", tuple(self.channels))
+        if isinstance(self.codec_paths, str):
+            raise ValueError(f"train config: codec_paths must be a list of paths, got the string {self.codec_paths!r}; "
+                             "use --codec PATH (repeatable) or codec_paths = [\"models/codec_ppo.pt\"] in TOML")
         object.__setattr__(self, "codec_paths", tuple(str(p) for p in self.codec_paths))
         for name in ("train_views", "val_views", "floor_views", "epochs", "batch_size", "threads"):
             if int(getattr(self, name)) < 1:
@@ -563,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
         tcfg = TrainConfig.from_dict({**tcfg.to_dict(), **over})
     except (ValueError, TypeError) as e:
         ap.error(str(e))
-    command = "detector-train " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(["detector-train", *(sys.argv[1:] if argv is None else argv)])  # pastes back into a shell
     man = train(dcfg, tcfg, command=command.strip())
     print(json.dumps({"out": tcfg.out, "sha256": man["sha256"], "validation": man["metrics"]["validation"]}, indent=1))
     return 0

@@ -204,3 +204,8 @@ def test_codec_config_file_loads():
 
     _, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector_codec.toml")
     assert t.codec_paths and t.init_from and t.epochs < TrainConfig().epochs
+
+
+def test_codec_paths_must_be_a_list():
+    with pytest.raises(ValueError, match="list of paths"):
+        TrainConfig(codec_paths="models/codec_ppo.pt")
