@@ -210,12 +210,54 @@ class Detector:
             raise ValueError(f"detect takes one image [H, W, 3]; got shape {a.shape} (use detect_batch for many)")
         return self.detect_batch(a)[0]
 
+    def _codec_errors(self, channel: str, codec_kind: str | None) -> list[tuple[float, float, float]]:
+        """(snr_db, centre std px, radius std px) measured on validation reconstructions."""
+        rows = []
+        for key, m in self.manifest.get("metrics", {}).items():
+            parts = key.split("_")
+            # keys look like validation_codec_mse_awgn_10dB
+            if not (key.startswith("validation_codec_") and len(parts) == 5 and parts[-1].endswith("dB")):
+                continue
+            kind, ch, snr = "_".join(parts[1:3]), parts[3], float(parts[4][:-2])
+            if ch == channel and (codec_kind is None or kind == codec_kind):
+                rows.append((snr, float(m["centre_error_std_px"]), float(m["radius_error_std_px"])))
+        if codec_kind is None and rows:
+            # several codecs: keep the worse error per SNR (the follower may fly with either)
+            best: dict[float, tuple[float, float, float]] = {}
+            for r in rows:
+                if r[0] not in best or r[1] > best[r[0]][1]:
+                    best[r[0]] = r
+            rows = list(best.values())
+        return sorted(rows)
+
+    def pixel_error_std_for(self, channel: str | None = None, snr_db: float | None = None, *,
+                            codec_kind: str | None = None) -> tuple[float, float]:
+        """Measured (centre error std per axis, radius error std) in pixels for images that
+        crossed ``channel`` at ``snr_db`` through the codec (interpolated over the SNRs the
+        manifest measured, clamped at its ends); ``channel=None`` = clean renders."""
+        metrics = self.manifest.get("metrics", {})
+        if channel is not None:
+            rows = self._codec_errors(channel, codec_kind)
+            if rows:
+                snr = np.array([r[0] for r in rows])
+                x = float(np.median(snr)) if snr_db is None else float(snr_db)
+                return (float(np.interp(x, snr, [r[1] for r in rows])),
+                        float(np.interp(x, snr, [r[2] for r in rows])))
+        m = metrics.get("validation", {})
+        return float(m.get("centre_error_std_px", 0.5)), float(m.get("radius_error_std_px", 0.5))
+
     @property
     def pixel_error_std(self) -> tuple[float, float]:
-        """Measured (centre error std per axis, radius error std), pixels, from the manifest's
-        validation metrics; the obstacle map's measurement noise starts from these."""
-        m = self.manifest.get("metrics", {}).get("validation", {})
-        return float(m.get("centre_error_std_px", 0.5)), float(m.get("radius_error_std_px", 0.5))
+        """Measured (centre error std per axis, radius error std), pixels: the obstacle map's
+        measurement noise. With codec metrics in the manifest it is the error on codec
+        reconstructions at 10 dB, the worse of AWGN and Rayleigh (what a follower sees);
+        otherwise the clean-render error. Prefer :meth:`pixel_error_std_for` when the link's
+        channel and SNR are known."""
+        per_channel = [self.pixel_error_std_for(ch, 10.0) for ch in ("awgn", "rayleigh")
+                       if self._codec_errors(ch, None)]
+        if per_channel:
+            return max(c for c, _ in per_channel), max(r for _, r in per_channel)
+        return self.pixel_error_std_for(None)
 
     @property
     def n_parameters(self) -> int:

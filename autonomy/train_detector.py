@@ -468,7 +468,7 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         g = torch.Generator().manual_seed(tcfg.val_seed)
         name = codec.manifest.get("kind", Path(codec.path).stem)
         for ch in tcfg.channels:
-            for snr in (0.0, 10.0):
+            for snr in (-5.0, 0.0, 5.0, 10.0, 20.0):  # the grid Detector.pixel_error_std_for interpolates
                 n = min(500, len(va_img))
                 rec = codec.reconstruct(va_img[:n], channel=ch, snr_db=np.full(n, snr), generator=g)
                 m = evaluate_detections(det.detect_batch(rec), va_circ[:n], dcfg.image_size_px)

@@ -209,3 +209,20 @@ def test_codec_config_file_loads():
 def test_codec_paths_must_be_a_list():
     with pytest.raises(ValueError, match="list of paths"):
         TrainConfig(codec_paths="models/codec_ppo.pt")
+
+
+def test_pixel_error_std_interpolates_codec_metrics():
+    def row(c, r):
+        return {"centre_error_std_px": c, "radius_error_std_px": r}
+
+    man = {"metrics": {"validation": row(0.1, 0.1),
+                       "validation_codec_mse_awgn_0dB": row(0.8, 0.4), "validation_codec_mse_awgn_10dB": row(0.4, 0.2),
+                       "validation_codec_ppo_awgn_10dB": row(0.5, 0.1),
+                       "validation_codec_mse_rayleigh_10dB": row(0.6, 0.3)}}
+    det = Detector(CFG, manifest=man)
+    assert det.pixel_error_std_for(None) == (0.1, 0.1)
+    assert det.pixel_error_std_for("awgn", 5.0, codec_kind="codec_mse") == pytest.approx((0.6, 0.3))
+    assert det.pixel_error_std_for("awgn", 30.0, codec_kind="codec_mse") == pytest.approx((0.4, 0.2))  # clamped
+    assert det.pixel_error_std_for("awgn", 10.0) == pytest.approx((0.5, 0.1))  # worse codec at that SNR
+    assert det.pixel_error_std == pytest.approx((0.6, 0.3))  # 10 dB, worse channel
+    assert Detector(CFG, manifest={"metrics": {"validation": row(0.1, 0.2)}}).pixel_error_std == (0.1, 0.2)
