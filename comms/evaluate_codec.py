@@ -61,10 +61,12 @@ def ssim(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
     computed per RGB channel over the 'valid' region and averaged. uint8 or [0,1] float."""
     ref, test = np.asarray(ref), np.asarray(test)
     peak = 255.0 if ref.dtype == np.uint8 else 1.0
-    x = torch.from_numpy(ref.astype(np.float64) / peak).permute(0, 3, 1, 2)
-    y = torch.from_numpy(test.astype(np.float64) / peak).permute(0, 3, 1, 2)
+    # float32: float64 grouped convolutions have no fast CPU path (10x slower); the error
+    # stays below 1e-5 in SSIM
+    x = torch.from_numpy((ref.astype(np.float32) / peak).transpose(0, 3, 1, 2).copy())
+    y = torch.from_numpy((test.astype(np.float32) / peak).transpose(0, 3, 1, 2).copy())
     c = x.shape[1]
-    g = _gauss_window()
+    g = _gauss_window().float()
     wx = g.view(1, 1, 1, -1).repeat(c, 1, 1, 1)
     wy = g.view(1, 1, -1, 1).repeat(c, 1, 1, 1)
 
@@ -75,7 +77,7 @@ def ssim(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
     sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-    return s.mean(dim=(1, 2, 3)).numpy()
+    return s.mean(dim=(1, 2, 3)).double().numpy()
 
 
 def render_eval_images(cfg: CodecConfig, n: int, *, seed: int = EVAL_SEED,
