@@ -255,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="codec-eval", description="Sweep semantic codecs and the digital baseline "
                                 "over AWGN and Rayleigh; write results.json/.csv and PNG plots.")
     p.add_argument("--codecs", nargs="*", default=["models/codec_ppo.pt", "models/codec_mse.pt",
-                                                   "models/codec_ppo_r12.pt", "models/codec_mse_r12.pt"],
+                                                   "models/codec_ppo_scratch.pt", "models/codec_ppo_r12.pt",
+                                                   "models/codec_mse_r12.pt"],
                    help="shipped codec files; digital schemes are run for each bandwidth ratio among them")
     p.add_argument("--images", type=int, default=32, help="evaluation views (fixed seed)")
     p.add_argument("--snr-min", type=float, default=-5.0)
