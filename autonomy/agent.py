@@ -92,6 +92,14 @@ class AgentConfig:
     setpoint: str = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
     sensing_radius_m: float = 1.5
+    min_obstacle_radius_m: float = 0.3
+    """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
+    UAV shadows are 0.18 m)."""
+    uav_exclusion_m: float = 0.4
+    """Detections this close to a known UAV position (own, or a neighbour's broadcast) are that UAV."""
+    assemble_timeout_s: float = 60.0
+    """After take-off, hold position until every other UAV broadcasts that it is at altitude,
+    or this many seconds have passed (then fly with whoever is up)."""
     heartbeat_timeout_s: float = 15.0
     takeoff_timeout_s: float = 60.0
     camera: str = "mavlink"
@@ -336,6 +344,7 @@ class _Neighbour:
     pos: np.ndarray
     vel: np.ndarray
     t_s: float
+    down_m: float = 0.0
 
 
 @dataclass
@@ -348,6 +357,7 @@ class AgentStats:
     """Digital baseline: a block or the bitstream failed (the receiver has no image)."""
     symbols_erased: int = 0
     frames_captured: int = 0
+    detections_rejected: int = 0
     fallback_steps: int = 0
     fallback_events: int = 0
     capture_to_map_ms: list = field(default_factory=list)
@@ -384,6 +394,7 @@ class Agent:
         self.map = ObstacleMap()
         self.cam_model = CameraModel()
         self.neighbours: dict[int, _Neighbour] = {}
+        self.own_ne: np.ndarray | None = None
         self.stats = AgentStats()
         self.last_payload_s: float | None = None
         self.in_fallback = True
@@ -413,10 +424,24 @@ class Agent:
         c, r = self.detector.pixel_error_std
         return measurement_cov(self.cam_model, pose, centre_std_px=c, radius_std_px=r)
 
+    def _uav_positions(self) -> np.ndarray:
+        own = [] if self.own_ne is None else [self.own_ne]
+        return np.array(own + [nb.pos for nb in self.neighbours.values()]).reshape(-1, 2)
+
     def _perceive(self, image: np.ndarray, pose: CameraPose, t_s: float, captured_s: float) -> np.ndarray:
         from .localise import localise
         dets = self.detector.detect(image)
-        obs = localise(dets, self.cam_model, pose)
+        ne, rad, score = localise(dets, self.cam_model, pose)
+        # the camera also sees the swarm below it; a reconstruction blurs those small dark
+        # shapes into blobs. Drop detections smaller than any obstacle the detector was
+        # trained on, and those sitting on a UAV whose position we know.
+        keep = rad >= self.cfg.min_obstacle_radius_m
+        uavs = self._uav_positions()
+        if len(uavs) and len(ne):
+            keep &= np.linalg.norm(ne[:, None] - uavs[None], axis=-1).min(1) > self.cfg.uav_exclusion_m
+        self.stats.detections_rejected += int((~keep).sum())
+        obs = (ne[keep], rad[keep], score[keep])
+        dets = dets[keep]
         self.map.predict(t_s)
         self.map.update(obs, t_s, self._measurement_cov(pose), footprint_ne_m=footprint_corners_ne(self.cam_model, pose))
         self.stats.capture_to_map_ms.append(1000.0 * (time.monotonic() - captured_s))
@@ -616,7 +641,10 @@ class Agent:
                 ap.set_interval(msg_id, 10.0)
             self._preflight(ap)
             self._take_off(ap, ap.t_boot_s)
-            self._event(ap.t_boot_s, "flying the formation policy")
+            self._event(ap.t_boot_s, "at altitude, waiting for the swarm to assemble")
+            hold = ap.pos.copy()
+            assemble_until = ap.t_boot_s + cfg.assemble_timeout_s
+            assembled = False
             engaged = False
             while not self.stop_requested:
                 msgs = ap.recv(0.5)
@@ -625,15 +653,28 @@ class Agent:
                         camera.feed(m)
                 t = ap.t_boot_s
                 own = UavState(t, tuple(map(float, ap.pos)), tuple(map(float, ap.vel)))
+                self.own_ne = ap.pos[:2].copy()
                 for ev in radio.poll(own_state=own):
                     if isinstance(ev, NeighbourState):
                         if ev.sysid != cfg.sysid:
                             self.neighbours[ev.sysid] = _Neighbour(np.array(ev.state.pos_ned_m[:2]),
-                                                                   np.array(ev.state.vel_ned_m_s[:2]), t)
+                                                                   np.array(ev.state.vel_ned_m_s[:2]), t,
+                                                                   float(ev.state.pos_ned_m[2]))
                     elif isinstance(ev, ReceivedPayload) and cfg.role == "follower":
                         self.follower_payload(ev, t)
                 if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
                     continue
+                if not assembled:
+                    # every UAV takes off on its own clock: the policy starts once all are up
+                    up = sum(abs(nb.down_m + cfg.altitude_m) < 0.5 and t - nb.t_s <= 1.0
+                             for nb in self.neighbours.values())
+                    if up >= cfg.n_uavs - 1 or t >= assemble_until:
+                        assembled = True
+                        self._event(t, f"swarm assembled ({up + 1} of {cfg.n_uavs} at altitude): "
+                                       "flying the formation policy", "INFO" if up >= cfg.n_uavs - 1 else "WARN")
+                    else:
+                        ap.setpoint(POS_ONLY, pos=hold)
+                        continue
                 if engaged and not ap.in_offboard_mode():
                     self._event(t, f"mode changed by someone else (custom_mode {ap.custom_mode}): pilot has control, "
                                    "agent stops commanding", "WARN")
