@@ -15,7 +15,7 @@ _EXPORTS = {
     "comms.channel": ["CHANNEL_KINDS", "apply_channel_np", "apply_channel_torch", "normalize_power_np",
                       "normalize_power_torch", "real_to_complex", "complex_to_real", "noise_variance"],
     "comms.quantize": ["quantize", "dequantize", "quantization_noise_power"],
-    "comms.weights": ["save_weights", "load_weights", "WeightsError"],
+    "comms.weights": ["save_weights", "load_weights", "read_manifest", "WeightsError"],
     "comms.codec": ["CodecConfig", "ReceiverConfig", "SemanticCodec", "load_codec", "SnrRangeWarning"],
     "comms.digital": ["DIGITAL_SCHEMES", "DigitalScheme", "digital_transmit", "link_plan", "HevcIntra"],
     "comms.digital_payload": ["DigitalImageLink"],
