@@ -44,6 +44,7 @@ from comms.reassembly import ReceivedPayload
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, read_png_pose
 
 from .observation import build_observation
+from .safety import ShieldConfig, shield_acceleration
 from .sensing import discs_from_ranges, ranges_from_obstacle_distance
 
 __all__ = ["AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "FolderCamera", "VideoCamera",
@@ -92,6 +93,8 @@ class AgentConfig:
     setpoint: str = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
     sensing_radius_m: float = 1.5
+    shield: bool = True
+    """Collision shield between the policy and the autopilot (autonomy.safety); off = the policy alone."""
     min_obstacle_radius_m: float = 0.3
     """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
     UAV shadows are 0.18 m)."""
@@ -358,6 +361,8 @@ class AgentStats:
     symbols_erased: int = 0
     frames_captured: int = 0
     detections_rejected: int = 0
+    shield_steps: int = 0
+    """Control steps in which the collision shield changed the policy's acceleration."""
     fallback_steps: int = 0
     fallback_events: int = 0
     capture_to_map_ms: list = field(default_factory=list)
@@ -392,6 +397,7 @@ class Agent:
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
         self.map = ObstacleMap()
+        self.shield = ShieldConfig(enabled=cfg.shield)
         self.cam_model = CameraModel()
         self.neighbours: dict[int, _Neighbour] = {}
         self.own_ne: np.ndarray | None = None
@@ -535,14 +541,17 @@ class Agent:
         self.in_fallback = True
         if self.use_payload:
             self.stats.fallback_steps += 1
+        ne, rad = self._local_discs(ap)
+        return ne, rad, "local"
+
+    def _local_discs(self, ap: AutopilotLink) -> tuple[np.ndarray, np.ndarray]:
         prox = ap.proximity
         if prox is None:
-            return np.zeros((0, 2)), np.zeros(0), "local"
+            return np.zeros((0, 2)), np.zeros(0)
         bearing, rng = ranges_from_obstacle_distance(prox.distances, increment_deg=prox.increment_f or prox.increment,
                                                      angle_offset_deg=prox.angle_offset,
                                                      max_distance_cm=prox.max_distance)
-        ne, rad = discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m)
-        return ne, rad, "local"
+        return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m)
 
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
         pos, vel = ap.pos[:2], ap.vel[:2]
@@ -553,7 +562,13 @@ class Agent:
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), np.asarray(self.cfg.target_ne_m),
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
         form, avoid = self.policy.act_parts(obs[None])
-        accel = self.policy.act(obs[None])[0]
+        policy_accel = self.policy.act(obs[None])[0]
+        # the shield sees what the policy saw plus the proximity sensor, which is always there
+        loc_ne, loc_r = self._local_discs(ap)
+        accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
+                                           obstacle_ne=np.concatenate((ob_ne, loc_ne)),
+                                           obstacle_radius_m=np.concatenate((ob_r, loc_r)), cfg=self.shield)
+        self.stats.shield_steps += acted > 0
         alt_err = -self.cfg.altitude_m - ap.pos[2]
         if self.cfg.setpoint == "accel":
             ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], 0.0))
@@ -565,7 +580,8 @@ class Agent:
             ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(alt_err, -0.5, 0.5))))
         self.stats.steps += 1
         return {"t_s": round(t_s, 3), "pos_ned_m": np.round(ap.pos, 3).tolist(), "vel_ned_m_s": np.round(ap.vel, 3).tolist(),
-                "accel_cmd": np.round(accel, 3).tolist(), "formation_part": np.round(form[0], 3).tolist(),
+                "accel_cmd": np.round(accel, 3).tolist(), "policy_accel": np.round(policy_accel, 3).tolist(),
+                "shield": int(acted), "formation_part": np.round(form[0], 3).tolist(),
                 "avoidance_part": np.round(avoid[0], 3).tolist(), "neighbours": len(live), "obstacles": len(ob_r),
                 "source": source}
 
@@ -769,6 +785,7 @@ def build_parser():
     p.add_argument("--image-rate", type=float, default=d.image_rate_hz, help="leader: payloads per second")
     p.add_argument("--fallback", type=float, default=d.payload_fallback_s, help="s without payload before local sensing")
     p.add_argument("--setpoint", choices=SETPOINTS, default=d.setpoint)
+    p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
     p.add_argument("--camera", default=d.camera, help="leader: mavlink, a folder of images, or a cv2 device/file")
     p.add_argument("--heartbeat-timeout", type=float, default=d.heartbeat_timeout_s)
     p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
@@ -788,7 +805,7 @@ def main(argv: list[str] | None = None) -> int:
                           channel_uses=a.channel_uses, target_ne_m=(tn, te),
                           altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
                           receiver=a.receiver, image_rate_hz=a.image_rate, payload_fallback_s=a.fallback,
-                          setpoint=a.setpoint, camera=a.camera, heartbeat_timeout_s=a.heartbeat_timeout,
+                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, heartbeat_timeout_s=a.heartbeat_timeout,
                           log_dir=a.log_dir)
     except ValueError as e:
         print(f"swarm-agent: error: {e}", file=sys.stderr)

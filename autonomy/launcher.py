@@ -63,6 +63,8 @@ class LaunchConfig:
     """0: the shim picks a free port and the launcher reads it."""
     out_dir: str = ""
     rerun: bool = True
+    shield: bool = True
+    """The agents' collision shield (autonomy.safety); off flies the policy alone."""
     extra_shim: tuple[str, ...] = ()
     faults: tuple[str, ...] = ()
     """Fault injection, ``"agent2@15"``: kill that child at 15 simulated seconds after take-off
@@ -261,6 +263,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                    "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
             if cfg.rerun:
                 cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
+            if not cfg.shield:
+                cmd += ["--no-shield"]
             kids.start(f"agent{i}", cmd)
         # follow the mission
         pos_in_file = 0
@@ -356,6 +360,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
         "payloads_undecodable": sum(s.get("payloads_undecodable", 0) for s in agent_summaries.values()),
         "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
+        "shield_steps": sum(s.get("shield_steps", 0) for s in agent_summaries.values()),
         "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),
         "capture_to_map_ms_median": _median([s.get("capture_to_map_ms_median") for s in agent_summaries.values()]),
         "agent_steps": sum(s.get("steps", 0) for s in agent_summaries.values()),
@@ -407,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shim-set", action="append", default=[], help="extra shim config KEY=VALUE (repeatable)")
     p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
     p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
+    p.add_argument("--no-shield", action="store_true", help="agents fly the policy without the collision shield")
     p.add_argument("--kill", action="append", default=[], metavar="NAME@SECONDS",
                    help="fault injection: kill agent<i>, shim or sitl this many simulated s after take-off")
     return p
@@ -420,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
                            snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
-                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill))
+                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield)
         scenario_by_name(cfg.scenario)
         for path in (cfg.policy, cfg.detector_path) + ((cfg.codec_path,) if cfg.scheme == "semantic" else ()):
             if not Path(path).exists():

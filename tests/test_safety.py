@@ -1,0 +1,55 @@
+"""The collision shield, flown on the sitl dynamics against an adversarial command."""
+
+import numpy as np
+import pytest
+
+from autonomy.safety import ShieldConfig, shield_acceleration
+from sitl.dynamics import MODE_ACCEL, Airframe, hold_command, initial_state, step
+
+
+def _fly(cmd_fn, pos0, vel0, obstacle, radius, *, neighbour=None, steps=100, cfg=ShieldConfig()):
+    af = Airframe()
+    s = initial_state(np.array([[[pos0[0], pos0[1], -5.0]]]))
+    s.vel_ned_m_s[0, 0, :2] = vel0
+    c = hold_command(s, MODE_ACCEL)
+    gaps = []
+    for _ in range(steps):
+        p, v = s.pos_ned_m[0, 0, :2], s.vel_ned_m_s[0, 0, :2]
+        nb = np.zeros((0, 2)) if neighbour is None else np.array([neighbour])
+        a, _ = shield_acceleration(cmd_fn(p, v), p, v, neighbour_ne=nb, neighbour_vel_ne=np.zeros_like(nb),
+                                   obstacle_ne=np.array([obstacle]), obstacle_radius_m=np.array([radius]), cfg=cfg)
+        c.accel_ned_m_s2[0, 0, :2] = a
+        for _ in range(5):  # 10 Hz policy, 50 Hz physics
+            s = step(s, c, af, 0.02)
+        gaps.append(np.linalg.norm(s.pos_ned_m[0, 0, :2] - obstacle) - radius)
+        if neighbour is not None:
+            gaps[-1] = min(gaps[-1], np.linalg.norm(s.pos_ned_m[0, 0, :2] - neighbour))
+    return np.array(gaps)
+
+
+@pytest.mark.parametrize("speed", [0.3, 0.7, 1.0])
+def test_full_thrust_at_an_obstacle_never_reaches_the_body(speed):
+    towards = lambda p, v: 2.0 * (np.array([3.0, 0.0]) - p) / np.linalg.norm(np.array([3.0, 0.0]) - p)  # noqa: E731
+    gaps = _fly(towards, (0.0, 0.0), (speed, 0.0), (3.0, 0.0), 0.6)
+    assert gaps.min() > 0.1  # the body (0.1 m) never touches the disc
+    off = _fly(towards, (0.0, 0.0), (speed, 0.0), (3.0, 0.0), 0.6, cfg=ShieldConfig(enabled=False))
+    assert off.min() < 0.1  # without it, the same command crashes: the test can fail
+
+
+def test_neighbour_kept_beyond_the_safety_distance():
+    at_nb = lambda p, v: 2.0 * (np.array([1.5, 0.0]) - p) / max(np.linalg.norm(np.array([1.5, 0.0]) - p), 1e-6)  # noqa: E731
+    gaps = _fly(at_nb, (0.0, 0.0), (1.0, 0.0), (30.0, 30.0), 0.5, neighbour=(1.5, 0.0))
+    assert gaps.min() > 0.2
+
+
+def test_passes_through_outside_the_warning_band():
+    a, n = shield_acceleration(np.array([1.0, 0.5]), np.zeros(2), np.array([1.0, 0.0]),
+                               neighbour_ne=np.array([[2.0, 0.0]]), neighbour_vel_ne=np.zeros((1, 2)),
+                               obstacle_ne=np.array([[0.0, 3.0]]), obstacle_radius_m=np.array([0.6]))
+    np.testing.assert_array_equal(a, [1.0, 0.5])
+    assert n == 0
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError):
+        ShieldConfig(safety_m=0.6, warning_m=0.5)
