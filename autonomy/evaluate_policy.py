@@ -43,9 +43,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,
-                      obstacle_source: str | None = None) -> EnvConfig:
+                      obstacle_source: str | None = None, formation_tolerance_m: float | None = None) -> EnvConfig:
     """The environment the policy was trained for (from its manifest), at one setting."""
     base = EnvConfig.from_dict(policy.manifest.get("config", {}).get("env", {}))
+    if formation_tolerance_m is not None:
+        base = dataclasses.replace(base, formation_tolerance_m=formation_tolerance_m)
     src = obstacle_source or policy.manifest.get("config", {}).get("obstacle_source", base.obstacle_source)
     return dataclasses.replace(base, n_uavs=n_uavs, batch_size=episodes, scenario=scenario,
                                obstacle_source=src if scenario != "empty" else "none", autoreset=False,
@@ -53,9 +55,11 @@ def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, ep
 
 
 def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int, seed: int,
-             obstacle_source: str | None = None, record: bool = False) -> dict:
+             obstacle_source: str | None = None, formation_tolerance_m: float | None = None,
+             record: bool = False) -> dict:
     """Run ``episodes`` seeded episodes in parallel (one world each) until all end."""
-    cfg = policy_env_config(policy, scenario=scenario, n_uavs=n_uavs, episodes=episodes, obstacle_source=obstacle_source)
+    cfg = policy_env_config(policy, scenario=scenario, n_uavs=n_uavs, episodes=episodes, obstacle_source=obstacle_source,
+                            formation_tolerance_m=formation_tolerance_m)
     env = FormationEnv(cfg, np.random.default_rng(seed))
     obs = env.reset()
     done = np.zeros(episodes, bool)
@@ -76,6 +80,7 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
             track.append(env.state.pos_ned_m[..., :2].copy())
     lo, hi = wilson_interval(int(success.sum()), episodes)
     out = {"scenario": scenario, "n_uavs": n_uavs, "episodes": episodes, "seed": seed,
+           "formation_tolerance_m": cfg.formation_tolerance_m,
            "obstacle_source": cfg.obstacle_source,
            "success_rate": float(success.mean()), "success_ci95": [lo, hi],
            "collision_rate": float(collision.mean()),
@@ -168,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=7, help="base seed; each setting adds its own offset")
     p.add_argument("--cross", action="store_true", help="also run each policy with the other obstacle source")
     p.add_argument("--out", default="", help="folder for policy_eval.json/.md and img/ plots")
+    p.add_argument("--formation-tolerance-m", type=float, default=None,
+                   help="override the success tolerance of the policy's manifest (e.g. 0.5 for the strict figure)")
     a = p.parse_args(argv)
     if a.episodes < 1:
         p.error("--episodes must be >= 1")
@@ -182,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
                     for n in a.n_uavs:
                         # the same seed for every policy: both face the same worlds
                         seed = a.seed + 1000 * n + (0 if sc == "sparse" else 500)
-                        r = evaluate(pol, scenario=sc, n_uavs=n, episodes=a.episodes, seed=seed, obstacle_source=src)
+                        r = evaluate(pol, scenario=sc, n_uavs=n, episodes=a.episodes, seed=seed, obstacle_source=src,
+                                     formation_tolerance_m=a.formation_tolerance_m)
                         r["policy"] = Path(path).stem
                         r["label"] = f"{Path(path).stem} ({src})"
                         rows.append(r)

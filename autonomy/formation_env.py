@@ -115,21 +115,26 @@ class RewardConfig:
     """Minimum safety distance (UAV-UAV centres; UAV centre to obstacle surface)."""
     warning_distance_m: float = 0.5
     """Warning distance: the penalty starts here."""
+    obstacle_warning_distance_m: float = 0.8
+    """Warning distance to an obstacle surface: wider than between UAVs, because steering round
+    a 0.5-0.9 m disc at 1 m/s must start earlier than the 0.5 m band leaves time for."""
     hit_slope: float = 24.0
     """Penalty below the safety distance: hit_slope * (safety - d) + hit_offset (analogue 24, 3)."""
     hit_offset: float = 3.0
     warn_slope: float = 8.0
     """Penalty in the warning band: warn_slope * (warning - d) + warn_offset (analogue 8, 1)."""
     warn_offset: float = 1.0
-    collision_penalty: float = 10.0
-    """One-off penalty to an agent that collides (obstacle, UAV or arena bounds)."""
+    collision_penalty: float = 30.0
+    """One-off penalty to an agent that collides (obstacle, UAV or arena bounds). It must exceed
+    the discounted cost of flying on (about -1.6 per step in transit, -16 over the 1/(1-gamma)
+    horizon), or ending the episode by a crash pays."""
     success_bonus: float = 10.0
     """One-off bonus to every agent when the swarm succeeds."""
 
     def __post_init__(self) -> None:
         _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "hit_slope", "hit_offset",
                          "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
-        _positive(self, ("safety_distance_m", "warning_distance_m"))
+        _positive(self, ("safety_distance_m", "warning_distance_m", "obstacle_warning_distance_m"))
         if self.warning_distance_m <= self.safety_distance_m:
             raise EnvConfigError("RewardConfig.warning_distance_m must exceed safety_distance_m")
 
@@ -316,12 +321,13 @@ def anchored_template_distance(pos_ne_m: np.ndarray, target_ne_m: np.ndarray, sp
     return np.sqrt(_nearest_template(p, t)[0])
 
 
-def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig) -> np.ndarray:
+def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig, warning_distance_m: float | None = None) -> np.ndarray:
     """Piecewise penalty (>= 0): steep below the safety distance, mild in the warning band."""
     d = np.asarray(distance_m)
+    w = rc.warning_distance_m if warning_distance_m is None else warning_distance_m
     hit = rc.hit_slope * (rc.safety_distance_m - d) + rc.hit_offset
-    warn = rc.warn_slope * (rc.warning_distance_m - d) + rc.warn_offset
-    return np.where(d < rc.safety_distance_m, hit, np.where(d < rc.warning_distance_m, warn, 0.0))
+    warn = rc.warn_slope * (w - d) + rc.warn_offset
+    return np.where(d < rc.safety_distance_m, hit, np.where(d < w, warn, 0.0))
 
 
 class WorldPool:
@@ -526,7 +532,7 @@ class FormationEnv:
         if self.k:
             dc = np.linalg.norm(p[:, :, None] - self.obstacle_ne_m[:, None], axis=-1) - self.obstacle_radius_m[:, None]
             d_obs = np.where(self.obstacle_valid[:, None], dc, np.inf).min(-1)
-            prox = proximity_penalty(d_uav, rc) + proximity_penalty(d_obs, rc)
+            prox = proximity_penalty(d_uav, rc) + proximity_penalty(d_obs, rc, rc.obstacle_warning_distance_m)
         else:
             prox = proximity_penalty(d_uav, rc)
         h, own = formation_error(p, cfg.formation_spacing_m)

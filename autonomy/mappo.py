@@ -59,9 +59,9 @@ class Args:
     """Checkpoint to resume exactly (networks, optimisers, value norm, RNGs, iteration)."""
     iters_a: int = 800
     """PPO iterations of stage (a)."""
-    iters_b: int = 250
+    iters_b: int = 300
     """PPO iterations of stage (b)."""
-    iters_c: int = 200
+    iters_c: int = 300
     """PPO iterations of stage (c)."""
     scenarios_a: str = "empty,configs/empty_near.toml"
     """Comma-separated scenarios of stage (a) (obstacle free; the near variant practises arrival)."""
@@ -77,7 +77,7 @@ class Args:
     num_steps: int = 64
     """Rollout length (policy steps) per iteration."""
     lr_a: float = 1e-3
-    lr_b: float = 1e-3
+    lr_b: float = 2e-3
     lr_c: float = 3e-4
     """Adam step sizes of the three stages (c fine-tunes, so smaller)."""
     critic_lr: float = 1e-3
@@ -97,6 +97,13 @@ class Args:
     perception_std_m: float = 0.1
     """Global source: obstacle centre error std (placeholder until perception measures it)."""
     perception_miss_probability: float = 0.02
+    formation_tolerance_m: float = 0.6
+    """Success needs the Hausdorff formation error at most this (0.75 x the 0.8 m spacing; the
+    shipped stage (a) ran with 0.5, where arrivals stalled at 0.5-0.65 m and the success bonus
+    was rarely reached)."""
+    end_on_collision_train: bool = False
+    """Training episodes fly on after a collision (penalised at every step in contact): a crash
+    ending the episode would cut the obstacle-field experience short. Evaluation always ends."""
     sensing_radius_m: float = 1.5
     """Local source: sensing range (obstacle surface distance)."""
     eval_every: int = 40
@@ -207,10 +214,10 @@ def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: boo
     return EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
                      target_jitter_m=args.target_jitter_m if train else None,
                      obstacle_source=args.obstacle_source if scenario != "empty" else "none",
-                     sensing_radius_m=args.sensing_radius_m,
+                     sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
                                                      miss_probability=args.perception_miss_probability),
-                     autoreset=train)
+                     end_on_collision=args.end_on_collision_train if train else True, autoreset=train)
 
 
 class EnvSet:

@@ -125,8 +125,14 @@ def _arr(name: str, x, trailing: tuple, lead: tuple | None) -> np.ndarray:
     return a
 
 
+def _unique_view(a: np.ndarray) -> np.ndarray:
+    """Drop broadcast (stride 0) axes: the batched caller passes broadcast views, whose
+    repeated entries need checking once."""
+    return a[tuple(slice(0, 1) if st == 0 and n > 1 else slice(None) for st, n in zip(a.strides, a.shape))]
+
+
 def _check_finite(name: str, a: np.ndarray, valid: np.ndarray | None = None) -> None:
-    if np.isfinite(a).all():  # fast path; the masked count below only runs on bad input
+    if np.isfinite(_unique_view(a)).all():  # fast path; the masked count below only runs on bad input
         return
     bad = ~np.isfinite(a)
     if valid is not None:

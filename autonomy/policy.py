@@ -55,6 +55,10 @@ class PolicyConfig:
     """Critic input = observation + this many swarm-level features."""
     max_accel_m_s2: float = 2.0
     """Action scale: the airframe's horizontal acceleration limit."""
+    avoidance_gain: float = 4.0
+    """Fixed scale on the avoidance head: the stage (a) formation part already saturates the
+    acceleration limit far from the target, so a unit-scale avoidance output barely turns the
+    clipped command and learned too slowly in stage (b)."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -123,9 +127,10 @@ class Actor(nn.Module):
         self.formation = mlp(lay.formation_dim, cfg.formation_hidden, 2, 0.01)
         self.avoidance = mlp(lay.obs_dim, cfg.avoidance_hidden, 2, 0.01)
         self.log_std = nn.Parameter(torch.full((2,), float(cfg.init_log_std)))
+        self.avoidance_gain = float(cfg.avoidance_gain)
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.formation(obs[..., : self.formation_dim]), self.avoidance(obs)
+        return self.formation(obs[..., : self.formation_dim]), self.avoidance_gain * self.avoidance(obs)
 
     def mean(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.Tensor:
         f, a = self.parts(obs)

@@ -4,7 +4,7 @@
 # then run for each obstacle source (in parallel: one core each).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-.venv/bin/policy-train --stages a --run-dir runs/stage_a --seed 1
+.venv/bin/policy-train --stages a --run-dir runs/stage_a --seed 1 --formation-tolerance-m 0.5
 .venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source global \
     --run-dir runs/semanticbc --seed 1 --out models/policy_semanticbc.pt &
 .venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source local \

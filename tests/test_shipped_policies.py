@@ -1,0 +1,38 @@
+"""The shipped stage (c) policies load through the verified weights format and still reach
+the success floor their manifests record on the fixed seeded set."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autonomy.evaluate_policy import QUALITY_SET, quality_check
+from autonomy.policy import FormationPolicy
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SHIPPED = {"policy_semanticbc.pt": "global", "policy_decaf.pt": "local"}
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_policy_meets_manifest_floor(name):
+    pol = FormationPolicy.load(MODELS / name)
+    man = pol.manifest
+    assert man["config"]["obstacle_source"] == SHIPPED[name]
+    assert (MODELS / name).stat().st_size < 1_000_000
+    q = man["metrics"]["quality_check"]
+    assert q["set"] == QUALITY_SET
+    res = quality_check(pol)
+    assert res["success_rate"] >= q["success_floor"], (res, q)
+    assert res["collision_rate"] <= q["collision_ceiling"], (res, q)
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_policy_parts_add_up(name):
+    pol = FormationPolicy.load(MODELS / name)
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-0.2, 0.2, (5, pol.cfg.layout.obs_dim)).astype(np.float32)
+    obs[:, 5] = 8 / 16
+    f, a = pol.act_parts(obs)
+    full = f + a
+    scale = np.minimum(1.0, 2.0 / np.linalg.norm(full, axis=1, keepdims=True))
+    np.testing.assert_allclose(pol.act(obs), full * scale, atol=1e-5)
