@@ -277,7 +277,7 @@ def _example_figure(detector: Detector, images: np.ndarray, conds: list[Conditio
                 axes[i, j].set_title(cond.label.replace("codec_", ""), fontsize=8)
     fig.tight_layout()
     p = img_dir / "detections_examples.png"
-    fig.savefig(p, dpi=100)
+    fig.savefig(p, dpi=60)
     plt.close(fig)
     return str(p)
 
