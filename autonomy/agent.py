@@ -93,6 +93,8 @@ class AgentConfig:
     setpoint: str = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
     sensing_radius_m: float = 1.5
+    geofence_ne_m: tuple[float, float, float, float] | None = None
+    """(north_min, north_max, east_min, east_max) the shield keeps the vehicle inside; None: no fence."""
     shield: bool = True
     """Collision shield between the policy and the autopilot (autonomy.safety); off = the policy alone."""
     min_obstacle_radius_m: float = 0.3
@@ -118,6 +120,9 @@ class AgentConfig:
             raise ValueError(f"setpoint must be one of {SETPOINTS}, got {self.setpoint!r}")
         if not 0 <= self.uav_index < self.n_uavs <= 250:
             raise ValueError(f"need 0 <= uav_index < n_uavs <= 250, got {self.uav_index}, {self.n_uavs}")
+        g = self.geofence_ne_m
+        if g is not None and (len(g) != 4 or not (g[0] < g[1] and g[2] < g[3])):
+            raise ValueError(f"geofence must be n_min,n_max,e_min,e_max with min < max, got {g}")
         if (self.role == "leader") != (self.uav_index == 0):
             raise ValueError("the leader is uav_index 0 and every follower has uav_index >= 1")
 
@@ -567,7 +572,8 @@ class Agent:
         loc_ne, loc_r = self._local_discs(ap)
         accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
                                            obstacle_ne=np.concatenate((ob_ne, loc_ne)),
-                                           obstacle_radius_m=np.concatenate((ob_r, loc_r)), cfg=self.shield)
+                                           obstacle_radius_m=np.concatenate((ob_r, loc_r)),
+                                           fence_ne_m=self.cfg.geofence_ne_m, cfg=self.shield)
         self.stats.shield_steps += acted > 0
         alt_err = -self.cfg.altitude_m - ap.pos[2]
         if self.cfg.setpoint == "accel":
@@ -786,6 +792,7 @@ def build_parser():
     p.add_argument("--fallback", type=float, default=d.payload_fallback_s, help="s without payload before local sensing")
     p.add_argument("--setpoint", choices=SETPOINTS, default=d.setpoint)
     p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
+    p.add_argument("--geofence", default="", help="n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside")
     p.add_argument("--camera", default=d.camera, help="leader: mavlink, a folder of images, or a cv2 device/file")
     p.add_argument("--heartbeat-timeout", type=float, default=d.heartbeat_timeout_s)
     p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
@@ -805,7 +812,8 @@ def main(argv: list[str] | None = None) -> int:
                           channel_uses=a.channel_uses, target_ne_m=(tn, te),
                           altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
                           receiver=a.receiver, image_rate_hz=a.image_rate, payload_fallback_s=a.fallback,
-                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, heartbeat_timeout_s=a.heartbeat_timeout,
+                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera,
+                          geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
                           log_dir=a.log_dir)
     except ValueError as e:
         print(f"swarm-agent: error: {e}", file=sys.stderr)

@@ -265,6 +265,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                 cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
             if not cfg.shield:
                 cmd += ["--no-shield"]
+            else:  # the arena is the geofence: leaving it counts as a collision
+                cmd += ["--geofence", "%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
             kids.start(f"agent{i}", cmd)
         # follow the mission
         pos_in_file = 0

@@ -41,12 +41,22 @@ class ShieldConfig:
 def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.ndarray, *,
                         neighbour_ne: np.ndarray, neighbour_vel_ne: np.ndarray,
                         obstacle_ne: np.ndarray, obstacle_radius_m: np.ndarray,
+                        fence_ne_m: tuple[float, float, float, float] | None = None,
                         cfg: ShieldConfig = ShieldConfig()) -> tuple[np.ndarray, int]:
-    """Return (the shielded acceleration [2], the number of contacts it acted on)."""
+    """Return (the shielded acceleration [2], the number of contacts it acted on).
+
+    ``fence_ne_m`` = (north_min, north_max, east_min, east_max) adds the geofence's four walls,
+    each as a contact at the nearest point of the wall.
+    """
     a = np.asarray(accel_ne, np.float64).copy()
     if not cfg.enabled:
         return a, 0
     pos, vel = np.asarray(pos_ne, np.float64), np.asarray(vel_ne, np.float64)
+    if fence_ne_m is not None:
+        n0, n1, e0, e1 = fence_ne_m
+        walls = np.array([[n0, pos[1]], [n1, pos[1]], [pos[0], e0], [pos[0], e1]])
+        obstacle_ne = np.concatenate((np.asarray(obstacle_ne, np.float64).reshape(-1, 2), walls))
+        obstacle_radius_m = np.concatenate((np.asarray(obstacle_radius_m, np.float64).reshape(-1), np.zeros(4)))
     # contacts: (unit vector towards it, gap, closing speed)
     rel_n = np.asarray(neighbour_ne, np.float64).reshape(-1, 2) - pos
     gap_n = np.linalg.norm(rel_n, axis=-1)

@@ -53,3 +53,22 @@ def test_passes_through_outside_the_warning_band():
 def test_config_is_validated():
     with pytest.raises(ValueError):
         ShieldConfig(safety_m=0.6, warning_m=0.5)
+
+
+def test_geofence_walls_hold_the_vehicle_inside():
+    north = lambda p, v: np.array([2.0, 0.0])  # noqa: E731  full thrust north, towards the fence
+    af_gaps = []
+    from sitl.dynamics import MODE_ACCEL, Airframe, hold_command, initial_state, step
+    s = initial_state(np.array([[[20.0, 0.0, -5.0]]]))
+    s.vel_ned_m_s[0, 0, 0] = 1.0
+    c = hold_command(s, MODE_ACCEL)
+    for _ in range(100):
+        p, v = s.pos_ned_m[0, 0, :2], s.vel_ned_m_s[0, 0, :2]
+        a, _ = shield_acceleration(north(p, v), p, v, neighbour_ne=np.zeros((0, 2)), neighbour_vel_ne=np.zeros((0, 2)),
+                                   obstacle_ne=np.zeros((0, 2)), obstacle_radius_m=np.zeros(0),
+                                   fence_ne_m=(-4.0, 24.0, -12.0, 12.0))
+        c.accel_ned_m_s2[0, 0, :2] = a
+        for _ in range(5):
+            s = step(s, c, Airframe(), 0.02)
+        af_gaps.append(24.0 - s.pos_ned_m[0, 0, 0])
+    assert min(af_gaps) > 0.1
