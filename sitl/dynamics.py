@@ -190,6 +190,11 @@ def _clip_vertical(vz: np.ndarray, af: Airframe) -> np.ndarray:
 
 def desired_velocity(state: VehicleState, cmd: Command, af: Airframe) -> np.ndarray:
     """Velocity the autopilot aims for, [B, N, 3] (z always from the altitude/vz loop)."""
+    if isinstance(cmd.mode, (int, np.integer)) and cmd.mode == MODE_ACCEL:
+        # fast path (the batched training env): only the altitude loop's vertical speed matters
+        v = np.zeros_like(state.vel_ned_m_s)
+        v[..., 2] = _clip_vertical((cmd.pos_ned_m[..., 2] - state.pos_ned_m[..., 2]) * af.pos_gain_per_s, af)
+        return v
     from_pos = (cmd.pos_ned_m - state.pos_ned_m) * af.pos_gain_per_s
     if isinstance(cmd.mode, (int, np.integer)):
         v = cmd.vel_ned_m_s if cmd.mode == MODE_VELOCITY else from_pos
@@ -250,10 +255,14 @@ def ground_contact(pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.nda
     return pos, vel, on_ground
 
 
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    # to [-pi, pi]; rounding is several times cheaper than the float modulo on big arrays
+    return angle - (2 * np.pi) * np.round(angle / (2 * np.pi))
+
+
 def update_yaw(yaw: np.ndarray, yaw_sp: np.ndarray, af: Airframe, dt: float) -> np.ndarray:
-    err = (yaw_sp - yaw + np.pi) % (2 * np.pi) - np.pi
-    step_ = np.clip(err, -af.yaw_rate_max_rad_s * dt, af.yaw_rate_max_rad_s * dt)
-    return (yaw + step_ + np.pi) % (2 * np.pi) - np.pi
+    lim = af.yaw_rate_max_rad_s * dt
+    return _wrap(yaw + np.clip(_wrap(yaw_sp - yaw), -lim, lim))
 
 
 def step(state: VehicleState, cmd: Command, af: Airframe, dt: float, *, wind: WindConfig = WindConfig(),

@@ -209,3 +209,17 @@ def test_scenario_files_and_errors(tmp_path):
         load_scenario(bad)
     with pytest.raises(ScenarioError):
         ScenarioConfig(target_ne_m=(100.0, 0.0))
+
+
+def test_scalar_mode_fast_path_equals_the_per_vehicle_path():
+    rng = np.random.default_rng(7)
+    pos = rng.normal(0, 2, (4, 3, 3))
+    pos[..., 2] = -4
+    s = initial_state(pos)
+    for mode in (MODE_ACCEL, MODE_VELOCITY, MODE_POSITION):
+        cmd = Command(mode, pos + rng.normal(0, 1, pos.shape), rng.normal(0, 1, pos.shape),
+                      rng.normal(0, 1, pos.shape), rng.normal(0, 3, (4, 3)))
+        arr = Command(np.full((4, 3), mode), cmd.pos_ned_m, cmd.vel_ned_m_s, cmd.accel_ned_m_s2, cmd.yaw_rad)
+        a, b = _run(s, cmd, 30), _run(s, arr, 30)
+        np.testing.assert_allclose(a.pos_ned_m, b.pos_ned_m, atol=1e-12)
+        np.testing.assert_allclose(a.yaw_rad, b.yaw_rad, atol=1e-12)
