@@ -24,6 +24,11 @@ def test_shipped_policy_meets_manifest_floor(name):
     res = quality_check(pol)
     assert res["success_rate"] >= q["success_floor"], (res, q)
     assert res["collision_rate"] <= q["collision_ceiling"], (res, q)
+    # the set is seeded and the actions deterministic: the file must still fly as measured
+    # when it was made (two episodes of slack for float differences between machines), which
+    # catches any change to the environment, observation or loader that alters its behaviour
+    assert abs(res["success_rate"] - q["success_rate"]) <= 2 / QUALITY_SET["episodes"], (res, q)
+    assert abs(res["collision_rate"] - q["collision_rate"]) <= 2 / QUALITY_SET["episodes"], (res, q)
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
