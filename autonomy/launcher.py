@@ -266,7 +266,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             if not cfg.shield:
                 cmd += ["--no-shield"]
             else:  # the arena is the geofence: leaving it counts as a collision
-                cmd += ["--geofence", "%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
+                # one token with '=': the value starts with '-', which argparse would take for an option
+                cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
             kids.start(f"agent{i}", cmd)
         # follow the mission
         pos_in_file = 0
@@ -354,6 +355,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "t_sim_s": round(t_end, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_end / max(wall, 1e-9), 2),
         "collisions": len(mission.collisions), "collision_events": mission.collisions[:20],
         "min_separation_m": round(mission.min_separation_m, 3) if np.isfinite(mission.min_separation_m) else None,
+        "closest_to_target_m": round(min(mission.centroid_distance_m), 3) if mission.centroid_distance_m else None,
         "formation_error_final_m": round(mission.formation_error_m[-1], 3) if mission.formation_error_m else None,
         "formation_error_mean_m": round(float(np.mean(mission.formation_error_m)), 3) if mission.formation_error_m else None,
         **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _map_error(agent_files, obs).items()},
