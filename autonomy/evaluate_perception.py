@@ -32,7 +32,7 @@ from sitl.world import SCENARIOS, generate_worlds
 from .detector import DEFAULT_DETECTOR_PATH, Detector, load_detector, match_detections, split_ground_truth
 from .localise import localise, measurement_cov, points_in_footprint
 from .obstacle_map import ObstacleMap, ObstacleMapConfig
-from .train_detector import CodecChannel, degrade
+from .train_detector import CodecChannel, degrade, render_edge_views
 
 __all__ = [
     "Condition",
@@ -299,6 +299,19 @@ def evaluate(detector: Detector, codecs: dict[str, CodecChannel], *, views: int,
               f"P {m['precision']:.3f} R {m['recall']:.3f} err mean {m['position_error_mean_m']:.3f} m "
               f"p95 {m['position_error_p95_m']:.3f} m", flush=True)
 
+    # views over the arena edge and outside (off the start-target track the sitl views keep to)
+    edge_img, _, edge_meta = render_edge_views(cam, max(views // 2, 1), seed + 1, None)
+    edge_conds = [Condition("clean")] + [Condition(k, channel=ch, snr_db=s) for k in codecs
+                                         for ch, s in (("awgn", 10.0), ("awgn", 0.0))]
+    raw_edge = []
+    for i, c in enumerate(edge_conds):
+        imgs = c.apply(edge_img, np.random.default_rng(seed + 50 + i), codecs, torch.Generator().manual_seed(seed + 50 + i))
+        m = raw_metrics(detector, cam, imgs, edge_meta)
+        m["condition"] = c.to_dict()
+        raw_edge.append(m)
+        print(f"raw arena-edge {c.label:26s} P {m['precision']:.3f} R {m['recall']:.3f} "
+              f"FP/image {m['false_positives_per_image']:.3f}", flush=True)
+
     map_conds = [Condition("clean"), Condition("degraded")]
     if codecs:
         main_kind = next(iter(codecs))  # the first --codec is the one the follower flies with
@@ -331,7 +344,7 @@ def evaluate(detector: Detector, codecs: dict[str, CodecChannel], *, views: int,
                          Condition(kind, channel="rayleigh", snr_db=0.0)]
         pick = [i for i, m in enumerate(meta) if len(m["circles_px"]) >= 2][:3]
         figures.append(_example_figure(detector, images[pick], ex_conds, codecs, img_dir))
-    return {"raw": raw, "map": map_summary, "figures": figures,
+    return {"raw": raw, "raw_arena_edge": raw_edge, "map": map_summary, "figures": figures,
             "metres_per_pixel_at_5m": cam.metres_per_pixel(5.0)}
 
 

@@ -40,6 +40,7 @@ __all__ = [
     "TrainConfig",
     "load_config",
     "render_views",
+    "render_edge_views",
     "dihedral",
     "degrade",
     "CodecChannel",
@@ -65,6 +66,11 @@ class TrainConfig:
     """Rendered training views (~5 ms each; cached). 16 k x 8 dihedral copies is plenty for ~0.1 M parameters."""
     train_seed: int = 1001
     """Seed of the training renders (disjoint from the validation and test seeds)."""
+    edge_views: int = 0
+    """Extra training views anywhere over the arena, its darkened outside included (the
+    sitl views stay on the start-target track, and codec reconstructions of the arena
+    edge made false obstacles along it in flight)."""
+    edge_seed: int = 1004
     val_views: int = 2000
     val_seed: int = 2002
     floor_views: int = 200
@@ -103,6 +109,8 @@ class TrainConfig:
             raise ValueError(f"train config: codec_paths must be a list of paths, got the string {self.codec_paths!r}; "
                              "use --codec PATH (repeatable) or codec_paths = [\"models/codec_ppo.pt\"] in TOML")
         object.__setattr__(self, "codec_paths", tuple(str(p) for p in self.codec_paths))
+        if self.edge_views < 0:
+            raise ValueError(f"train config: edge_views must be >= 0, got {self.edge_views!r}")
         for name in ("train_views", "val_views", "floor_views", "epochs", "batch_size", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"train config: {name} must be >= 1, got {getattr(self, name)!r}")
@@ -160,6 +168,52 @@ def render_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | No
             return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
     images, meta = sample_training_views(cam, n, np.random.default_rng(seed))
     circles = [m["circles_px"] for m in meta]
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        obj = np.empty(n, dtype=object)
+        obj[:] = circles
+        tmp = cache.with_name(cache.stem + ".tmp.npz")
+        np.savez_compressed(tmp, images=images, circles=obj)
+        tmp.replace(cache)
+    return images, circles, meta
+
+
+def render_edge_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | None,
+                      margin_m: float = 3.0) -> tuple[np.ndarray, list[np.ndarray], list[dict]]:
+    """``n`` views with the leader anywhere over the arena +- ``margin_m`` (random scenario,
+    world, yaw 0 +- 0.3 rad, a few UAV shadows), so the arena's edge and outside are seen.
+
+    Same return and cache convention as :func:`render_views` (``edge_seed{seed}_n{n}.npz``).
+    """
+    from sitl.camera import CameraPose, project_obstacles, render_camera
+    from sitl.world import SCENARIOS, generate_worlds
+
+    cache = None
+    if cache_dir and cam == CameraModel():
+        cache = Path(cache_dir) / f"edge_seed{seed}_n{n}.npz"
+        if cache.exists():
+            with np.load(cache, allow_pickle=True) as z:
+                images, circles = z["images"], list(z["circles"])
+            return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+    rng = np.random.default_rng(seed)
+    names = ("sparse", "dense", "corridor", "empty")
+    images = np.empty((n, cam.height_px, cam.width_px, 3), np.uint8)
+    circles, meta = [], []
+    for i in range(n):
+        cfg = SCENARIOS[names[int(rng.integers(len(names)))]]
+        obs, rad = generate_worlds(cfg, 1, rng).obstacles(0)
+        c = np.array([rng.uniform(cfg.arena_north_m[0] - margin_m, cfg.arena_north_m[1] + margin_m),
+                      rng.uniform(cfg.arena_east_m[0] - margin_m, cfg.arena_east_m[1] + margin_m)])
+        pose = CameraPose(float(c[0]), float(c[1]), -cfg.altitude_m * rng.uniform(0.95, 1.05), float(rng.uniform(-0.3, 0.3)))
+        shadows = c + rng.normal(0.0, 2.0, (int(rng.integers(0, 6)), 2))
+        images[i] = render_camera(cam, pose, obs, rad, uav_ne_m=shadows, arena=cfg,
+                                  texture_seed=int(rng.integers(1 << 31)), rng=rng)
+        circ = project_obstacles(cam, pose, obs, rad)
+        u, v, r = circ[:, 0], circ[:, 1], circ[:, 2]
+        keep = (u + r > 0) & (u - r < cam.width_px) & (v + r > 0) & (v - r < cam.height_px)
+        circles.append(circ[keep])
+        meta.append({"pose": pose, "obstacle_ne_m": obs, "obstacle_radius_m": rad, "circles_px": circ[keep],
+                     "scenario": cfg.name})
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         obj = np.empty(n, dtype=object)
@@ -404,6 +458,9 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         raise ValueError(f"detector input {dcfg.image_size_px} px differs from the camera's "
                          f"{cam.width_px}x{cam.height_px}; set [detector] image_size_px")
     tr_img, tr_circ, _ = render_views(cam, tcfg.train_views, tcfg.train_seed, tcfg.cache_dir)
+    if tcfg.edge_views:
+        ed_img, ed_circ, _ = render_edge_views(cam, tcfg.edge_views, tcfg.edge_seed, tcfg.cache_dir)
+        tr_img, tr_circ = np.concatenate((tr_img, ed_img)), tr_circ + ed_circ
     va_img, va_circ, _ = render_views(cam, tcfg.val_views, tcfg.val_seed, tcfg.cache_dir)
     log(f"data: {len(tr_img)} train / {len(va_img)} val views ready after {time.time() - t0:.0f} s")
     codecs = [CodecChannel(p) for p in tcfg.codec_paths]
@@ -510,6 +567,9 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "renderer": "sitl.camera.sample_training_views(CameraModel(), n, np.random.default_rng(seed))",
         "scenarios": ["sparse", "dense", "corridor", "empty"],
         "train": {"views": tcfg.train_views, "seed": tcfg.train_seed},
+        "arena_edge_views": (None if not tcfg.edge_views else {
+            "views": tcfg.edge_views, "seed": tcfg.edge_seed,
+            "renderer": "autonomy.train_detector.render_edge_views (leader anywhere over the arena +- 3 m)"}),
         "validation": {"views": tcfg.val_views, "seed": tcfg.val_seed},
         "augmentation": "random dihedral (8 flips/rotations) per image",
         "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.train_detector.degrade "

@@ -226,3 +226,14 @@ def test_pixel_error_std_interpolates_codec_metrics():
     assert det.pixel_error_std_for("awgn", 10.0) == pytest.approx((0.5, 0.1))  # worse codec at that SNR
     assert det.pixel_error_std == pytest.approx((0.6, 0.3))  # 10 dB, worse channel
     assert Detector(CFG, manifest={"metrics": {"validation": row(0.1, 0.2)}}).pixel_error_std == (0.1, 0.2)
+
+
+def test_edge_views_are_seeded_and_labelled():
+    from autonomy.train_detector import render_edge_views
+    from sitl.camera import CameraModel
+
+    a, ca, ma = render_edge_views(CameraModel(), 6, 11, None)
+    b, cb, _ = render_edge_views(CameraModel(), 6, 11, None)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (6, 64, 64, 3) and len(ca) == 6 and all(c.shape[1] == 3 for c in ca)
+    assert all(np.array_equal(x, y) for x, y in zip(ca, cb)) and "pose" in ma[0]
