@@ -106,9 +106,11 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
         g = Gcs(base + 1, target=2)
         offboard = 4 if flavour == "ardupilot" else 6 << 16
         assert g.wait("HEARTBEAT", lambda m: m.custom_mode == offboard and m.base_mode & 128, timeout_s=120) is not None
-        g.pump(3.0)
+        up = g.wait("LOCAL_POSITION_NED", lambda m: m.z < -4.7, timeout_s=120)
+        assert up is not None
+        g.pump(6.0)
         lp = g.wait("LOCAL_POSITION_NED")
-        assert lp.z < -4.5 and lp.x > 0.3  # flying the policy towards the target (north)
+        assert lp.z < -4.5 and lp.x > up.x + 0.5  # flying the policy towards the target (north)
         # the pilot takes over: LOITER / HOLD
         hold = (1, 5) if flavour == "ardupilot" else (1, 4, 3)
         assert g.command(M.MAV_CMD_DO_SET_MODE, *hold).result == 0
