@@ -35,7 +35,7 @@ from sitl.world import generate_worlds, scenario_by_name, start_positions
 
 from .formation_env import EnvConfig, formation_error
 
-__all__ = ["LaunchConfig", "Mission", "launch", "main"]
+__all__ = ["LaunchConfig", "Mission", "format_summary", "launch", "main"]
 
 
 @dataclass(frozen=True)
@@ -387,6 +387,31 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     return summary
 
 
+def format_summary(s: dict) -> str:
+    """The run summary as a few human lines (the full record is summary.json)."""
+    def f(v, unit="", nd=2):
+        return "-" if v is None else (f"{v:.{nd}f}{unit}" if isinstance(v, float) else f"{v}{unit}")
+    lines = [
+        f"result           {s['result']}" + (f" in {f(s['time_to_target_s'], ' s')}" if s.get("time_to_target_s") else ""),
+        f"swarm            N={s['n_uavs']} {s['scenario']} seed {s['seed']}, scheme {s['scheme']}, "
+        f"{s['channel']} {s['snr_db']:g} dB",
+        f"time             {f(s['t_sim_s'], ' s')} simulated in {f(s['wall_s'], ' s')} wall "
+        f"({f(s['sim_s_per_wall_s'], 'x')})",
+        f"safety           collisions {s['collisions']}, min separation {f(s['min_separation_m'], ' m')}, "
+        f"shield active {s.get('shield_steps', 0)} steps",
+        f"formation        final error {f(s['formation_error_final_m'], ' m')} (mean {f(s['formation_error_mean_m'], ' m')}), "
+        f"closest to target {f(s.get('closest_to_target_m'), ' m')}",
+        f"perception       map error {f(s['map_error_mean_m'], ' m', 3)} mean, {f(s['map_tracks_mean'])} tracks per UAV",
+        f"comms            payloads {s['payloads_sent']} sent / {s['payloads_received']} received "
+        f"({s['payloads_incomplete']} incomplete), {s['fallback_events']} fallbacks, radio {s['radio_bytes_sent']} B",
+        f"agents           step {f(s['step_ms_median'], ' ms')} median, capture->map "
+        f"{f(s['capture_to_map_ms_median'], ' ms')}, max RSS {f(s['agent_max_rss_mb'], ' MB', 0)} "
+        f"(unique {f(s.get('agent_max_uss_mb'), ' MB', 0)})",
+        f"run folder       {s['run_dir']}",
+    ]
+    return "\n".join(lines)
+
+
 def _median(xs):
     xs = [x for x in xs if x is not None]
     return round(float(np.median(xs)), 2) if xs else None
@@ -444,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:
         print(f"swarm-launch: error: {e}", file=sys.stderr)
         return 1
-    print(json.dumps({k: v for k, v in summary.items() if k not in ("collision_events",)}, indent=2))
+    print(format_summary(summary))
     if summary["crashed"]:
         c = summary["crashed"]
         print(f"swarm-launch: {c['process']} died with exit code {c['exit_code']}; last lines of its log:\n"

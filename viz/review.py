@@ -164,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (run / "summary.json").exists() or not (run / "config.json").exists():
         print(f"swarm-review: error: {run} is not a run folder (no summary.json/config.json)", file=sys.stderr)
         return 2
+    from autonomy.launcher import format_summary
     r = review(run, plots=not a.no_plots)
-    print(json.dumps(r["summary"], indent=2))
+    print(format_summary(r["summary"]))
     rec = r["recordings"]
     print(f"recordings: {len(rec['recordings'])} merged into {rec['merged']} "
           f"({'verified' if rec['verified'] else 'NOT verified: ' + rec.get('error', '')})")
