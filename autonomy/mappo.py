@@ -114,6 +114,8 @@ class Args:
     """Anneal each stage's step size linearly to 10 % (PPO oscillates at a constant one)."""
     keep_best: bool = True
     """End each stage with its best periodic evaluation (success minus collisions), not its last iterate."""
+    avoidance_gated: bool = True
+    """Zero the avoidance part when no obstacle is in view (see PolicyConfig.avoidance_gated)."""
     final_eval_episodes: int = 64
     """Episodes per scenario (N = 8) of the evaluation recorded in the weights manifest."""
     progress: bool = True
@@ -321,7 +323,7 @@ def train(args: Args, command: str = "") -> dict:
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     torch.manual_seed(args.seed)  # orthogonal init draws from the default generator
-    pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max)
+    pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max, avoidance_gated=args.avoidance_gated)
     actor, critic, vnorm = Actor(pcfg), Critic(pcfg), ValueNorm()
     run_dir = Path(args.run_dir)
     stage_seconds: dict[str, float] = {}

@@ -59,6 +59,10 @@ class PolicyConfig:
     """Fixed scale on the avoidance head: the stage (a) formation part already saturates the
     acceleration limit far from the target, so a unit-scale avoidance output barely turns the
     clipped command and learned too slowly in stage (b)."""
+    avoidance_gated: bool = False
+    """Multiply the avoidance part by 'any obstacle in view' (the valid flags): exactly zero
+    without obstacles, so it cannot learn a bias that disturbs obstacle-free flight (the
+    first shipped policies had 0.3-0.5 m/s^2 of it). False for files made before it existed."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -128,9 +132,16 @@ class Actor(nn.Module):
         self.avoidance = mlp(lay.obs_dim, cfg.avoidance_hidden, 2, 0.01)
         self.log_std = nn.Parameter(torch.full((2,), float(cfg.init_log_std)))
         self.avoidance_gain = float(cfg.avoidance_gain)
+        lay = cfg.layout
+        # the valid flag of each obstacle row (last field of the row)
+        self.obstacle_valid_idx = [lay.obstacles_start + k * lay.obstacle_row + lay.obstacle_row - 1
+                                   for k in range(lay.max_obstacles)] if cfg.avoidance_gated else []
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.formation(obs[..., : self.formation_dim]), self.avoidance_gain * self.avoidance(obs)
+        a = self.avoidance_gain * self.avoidance(obs)
+        if self.obstacle_valid_idx:
+            a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
+        return self.formation(obs[..., : self.formation_dim]), a
 
     def mean(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.Tensor:
         f, a = self.parts(obs)

@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 .venv/bin/policy-train --stages a --run-dir runs/stage_a --seed 1 --formation-tolerance-m 0.5
 .venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source global --gamma 0.97 \
-    --run-dir runs/semanticbc_g97 --seed 1 --out models/policy_semanticbc.pt &
+    --run-dir runs/semanticbc_gated --seed 1 --out models/policy_semanticbc.pt &
 .venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source local --gamma 0.97 \
-    --run-dir runs/decaf_g97 --seed 1 --out models/policy_decaf.pt &
+    --run-dir runs/decaf_gated --seed 1 --out models/policy_decaf.pt &
 wait
