@@ -354,6 +354,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "time_to_target_s": round(mission.success_s - (mission.started_s or 0.0), 2) if mission.success_s else None,
         "t_sim_s": round(t_end, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_end / max(wall, 1e-9), 2),
         "collisions": len(mission.collisions), "collision_events": mission.collisions[:20],
+        "collisions_by_kind": {k: sim_summary.get(f"collisions_{k}") for k in ("obstacle", "uav", "bounds")},
         "min_separation_m": round(mission.min_separation_m, 3) if np.isfinite(mission.min_separation_m) else None,
         "closest_to_target_m": round(min(mission.centroid_distance_m), 3) if mission.centroid_distance_m else None,
         "formation_error_final_m": round(mission.formation_error_m[-1], 3) if mission.formation_error_m else None,

@@ -27,6 +27,9 @@ class ShieldConfig:
     """Gap below which the shield acts (the paper's warning distance)."""
     obstacle_margin_m: float = 0.15
     """Extra gap kept from obstacle surfaces (the vehicle's body radius and some)."""
+    neighbour_margin_m: float = 0.1
+    """Extra gap kept from neighbours: their positions come over the radio at 10 Hz with
+    latency, so they are up to ~0.1 s (0.1-0.2 m at closing speed) old."""
     max_accel_m_s2: float = 2.0
     push_gain_m_s2: float = 2.0
     """Push away at the safety distance; zero at the warning distance."""
@@ -34,8 +37,9 @@ class ShieldConfig:
     def __post_init__(self) -> None:
         if not 0 < self.safety_m < self.warning_m:
             raise ValueError(f"need 0 < safety_m < warning_m, got {self.safety_m}, {self.warning_m}")
-        if not (self.max_accel_m_s2 > 0 and self.push_gain_m_s2 >= 0 and self.obstacle_margin_m >= 0):
-            raise ValueError("max_accel_m_s2 must be > 0, push_gain_m_s2 and obstacle_margin_m >= 0")
+        if not (self.max_accel_m_s2 > 0 and self.push_gain_m_s2 >= 0 and self.obstacle_margin_m >= 0
+                and self.neighbour_margin_m >= 0):
+            raise ValueError("max_accel_m_s2 must be > 0; push_gain_m_s2 and the margins >= 0")
 
 
 def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.ndarray, *,
@@ -59,13 +63,14 @@ def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.nda
         obstacle_radius_m = np.concatenate((np.asarray(obstacle_radius_m, np.float64).reshape(-1), np.zeros(4)))
     # contacts: (unit vector towards it, gap, closing speed)
     rel_n = np.asarray(neighbour_ne, np.float64).reshape(-1, 2) - pos
-    gap_n = np.linalg.norm(rel_n, axis=-1)
+    dist_n = np.linalg.norm(rel_n, axis=-1)
+    gap_n = dist_n - cfg.neighbour_margin_m
     rv_n = vel - np.asarray(neighbour_vel_ne, np.float64).reshape(-1, 2)
     rel_o = np.asarray(obstacle_ne, np.float64).reshape(-1, 2) - pos
     dist_o = np.linalg.norm(rel_o, axis=-1)
     gap_o = dist_o - np.asarray(obstacle_radius_m, np.float64).reshape(-1) - cfg.obstacle_margin_m
     rel = np.concatenate((rel_n, rel_o))
-    dist = np.concatenate((gap_n, dist_o))
+    dist = np.concatenate((dist_n, dist_o))
     gap = np.concatenate((gap_n, gap_o))
     rv = np.concatenate((rv_n, np.repeat(vel[None], len(rel_o), axis=0)))
     acted = 0

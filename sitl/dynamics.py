@@ -287,12 +287,14 @@ def step(state: VehicleState, cmd: Command, af: Airframe, dt: float, *, wind: Wi
 
 def detect_collisions(pos_ne_m: np.ndarray, world: World, *, safety_distance_m: float = 0.2,
                       body_radius_m: float = 0.1, active: np.ndarray | None = None) -> Collisions:
-    """Contacts of B x N vehicles at ``pos_ne_m`` [B, N, 2] against ``world`` (batch B).
+    """Contacts of B x N vehicles at ``pos_ne_m`` [B, N, 2] (or [B, N, 3]: UAV pairs then use
+    the 3-D distance) against ``world`` (batch B); obstacles are vertical cylinders.
 
     ``active`` [B, N] masks vehicles that exist (e.g. on the ground, or padding in a
     mixed-size batch); inactive vehicles collide with nothing.
     """
-    p = np.asarray(pos_ne_m)[..., :2]
+    full = np.asarray(pos_ne_m)
+    p = full[..., :2]
     b, n, _ = p.shape
     if active is None:
         active = np.ones((b, n), bool)
@@ -306,6 +308,9 @@ def detect_collisions(pos_ne_m: np.ndarray, world: World, *, safety_distance_m: 
     dn = p[:, :, None, 0] - p[:, None, :, 0]
     de = p[:, :, None, 1] - p[:, None, :, 1]
     d2 = dn * dn + de * de
+    if full.shape[-1] == 3:  # given altitudes, UAV pairs are separated in 3-D (one climbing under another is not a contact)
+        dd = full[:, :, None, 2] - full[:, None, :, 2]
+        d2 = d2 + dd * dd
     pair_ok = active[:, :, None] & active[:, None, :] & ~np.eye(n, dtype=bool)[None]
     d2 = np.where(pair_ok, d2, np.inf)
     d2_min_each = d2.min(-1)

@@ -318,7 +318,7 @@ class SimServer:
 
     def _collisions(self) -> None:
         airborne = np.array([[v.airborne for v in self.vehicles]])
-        c = detect_collisions(self.state.pos_ned_m[..., :2], self.world, active=airborne,
+        c = detect_collisions(self.state.pos_ned_m, self.world, active=airborne,
                               body_radius_m=self.airframe.body_radius_m)
         if airborne.sum() >= 2:
             self.stats.min_separation_m = min(self.stats.min_separation_m, float(c.min_separation_m[0]))

@@ -223,3 +223,10 @@ def test_scalar_mode_fast_path_equals_the_per_vehicle_path():
         a, b = _run(s, cmd, 30), _run(s, arr, 30)
         np.testing.assert_allclose(a.pos_ned_m, b.pos_ned_m, atol=1e-12)
         np.testing.assert_allclose(a.yaw_rad, b.yaw_rad, atol=1e-12)
+
+
+def test_uav_pairs_are_separated_in_3d_when_altitudes_are_given():
+    w = generate_worlds(SCENARIOS["empty"], 1, np.random.default_rng(0))
+    over = np.array([[[0.0, 0.0, -5.0], [0.05, 0.0, -2.0]]])  # one climbing 3 m below the other
+    assert not detect_collisions(over, w).uav.any()
+    assert detect_collisions(over[..., :2], w).uav.all()  # the 2-D check (training) sees a contact
