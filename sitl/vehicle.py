@@ -643,7 +643,12 @@ class MavVehicle:
             vec = np.array([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2]])
         if kind == MODE_POSITION and frame != M.MAV_FRAME_LOCAL_NED:
             vec = vec + kin.pos_ned_m
-        z_hold = self.setpoint.z_hold_m if self.setpoint is not None else float(self.hold_ned_m[2])
+        if self.setpoint is not None:
+            z_hold = self.setpoint.z_hold_m
+        elif self.takeoff_target_m is not None:
+            z_hold = -self.takeoff_target_m  # a setpoint during the climb: hold the take-off altitude
+        else:
+            z_hold = float(kin.pos_ned_m[2])  # velocity/acceleration setpoints keep the current altitude
         if kind == MODE_POSITION:
             z_hold = float(vec[2])
         if self.flavour.name == "ardupilot" and (self.mode != GUIDED or not self.armed):

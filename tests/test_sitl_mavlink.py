@@ -276,3 +276,24 @@ def test_fuzz_random_and_mutated_datagrams(sim):
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
     assert g.wait("LOCAL_POSITION_NED") is not None
     g.close()
+
+
+def test_acceleration_setpoint_during_the_last_of_the_climb_keeps_the_takeoff_altitude():
+    # regression: a first acceleration setpoint sent while the take-off was still finishing
+    # inherited the ground as its altitude hold and brought the vehicle down
+    p, base = start_sitl(1, "--speedup", "4")
+    try:
+        g = Gcs(base)
+        g.connect()
+        assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 4).result == 0
+        assert g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+        assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0).result == 0
+        assert g.wait("LOCAL_POSITION_NED", lambda m: m.z < -2.85, timeout_s=15) is not None
+        for _ in range(60):
+            g.setpoint(0x0C3F, acc=(0.3, 0.0, 0.0))
+            g.pump(0.05)
+        lp = g.wait("LOCAL_POSITION_NED")
+        assert abs(lp.z + 3.0) < 0.2 and lp.x > 0.2
+        g.close()
+    finally:
+        stop(p)
