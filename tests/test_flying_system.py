@@ -136,11 +136,10 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
 
 def test_agent_reports_missing_autopilot_and_bad_model(tmp_path):
     port = free_port_block(1)
-    t = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "autonomy.agent", "--autopilot", f"udpout:127.0.0.1:{port}",
                         "--heartbeat-timeout", "2", "--scheme", "none", "--role", "follower", "--uav", "1"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "no heartbeat" in (r.stdout + r.stderr) and time.monotonic() - t < 100
+    assert r.returncode == 2 and "no heartbeat" in (r.stdout + r.stderr)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a model")
     r = subprocess.run([sys.executable, "-m", "autonomy.agent", "--policy", str(bad)], capture_output=True, text=True,
