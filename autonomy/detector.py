@@ -25,6 +25,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import nn
 
+from comms.dataclass_config import dataclass_from_mapping
 from comms.weights import WeightsError, load_weights
 
 __all__ = [
@@ -47,17 +48,6 @@ DEFAULT_DETECTOR_PATH = Path(__file__).resolve().parents[1] / "models" / "detect
 # Centre offsets are sigmoid * (1 + 2 * slack) - slack, so a target at a cell edge is reachable
 # without saturating the sigmoid (YOLOv5's trick, smaller).
 _OFFSET_SLACK = 0.1
-
-
-def from_mapping(cls, data: Mapping[str, Any], where: str):
-    """Build frozen dataclass ``cls`` from a dict; unknown keys fail loudly, lists become tuples."""
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{where}: expected a table/dict, got {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; allowed keys are {sorted(names)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 @dataclass(frozen=True)
@@ -102,7 +92,7 @@ class DetectorConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "DetectorConfig":
-        return from_mapping(cls, d, "detector config")
+        return dataclass_from_mapping(cls, d, "detector config")
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

@@ -30,10 +30,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from comms.dataclass_config import dataclass_from_mapping
 from comms.weights import save_weights
 from sitl.camera import CameraModel, sample_training_views
 
-from .detector import (DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid, from_mapping,
+from .detector import (DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid,
                        match_detections, split_ground_truth)
 
 __all__ = [
@@ -127,7 +128,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        return from_mapping(cls, d, "train config")
+        return dataclass_from_mapping(cls, d, "train config")
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

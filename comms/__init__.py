@@ -16,6 +16,7 @@ _EXPORTS = {
                       "normalize_power_torch", "real_to_complex", "complex_to_real", "noise_variance"],
     "comms.quantize": ["quantize", "dequantize", "quantization_noise_power"],
     "comms.weights": ["save_weights", "load_weights", "read_manifest", "WeightsError"],
+    "comms.dataclass_config": ["dataclass_from_mapping"],
     "comms.codec": ["CodecConfig", "ReceiverConfig", "SemanticCodec", "load_codec", "SnrRangeWarning"],
     "comms.digital": ["DIGITAL_SCHEMES", "DigitalScheme", "digital_transmit", "link_plan", "HevcIntra"],
     "comms.digital_payload": ["DigitalImageLink"],

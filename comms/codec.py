@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .dataclass_config import dataclass_from_mapping
 from .channel import CHANNEL_KINDS, normalize_power_torch
 from .quantize import dequantize, quantize
 from .weights import WeightsError, load_weights, read_manifest
@@ -55,17 +56,6 @@ class SnrRangeWarning(UserWarning):
     """An SNR outside the range a decoder was trained on: the output is an extrapolation."""
 
 
-def _from_mapping(cls, data: Mapping[str, Any], where: str):
-    """Build frozen dataclass ``cls`` from a dict; unknown keys fail loudly."""
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{where}: expected a table/dict, got {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; allowed keys are {sorted(names)}")
-    return cls(**data)
-
-
 @dataclass(frozen=True)
 class ReceiverConfig:
     """One follower's channel condition; each gets its own decoder."""
@@ -89,7 +79,7 @@ class ReceiverConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ReceiverConfig":
-        return _from_mapping(cls, d, "receiver")
+        return dataclass_from_mapping(cls, d, "receiver")
 
     def covers(self, snr_db: float) -> bool:
         return self.snr_min_db <= snr_db <= self.snr_max_db
@@ -169,7 +159,7 @@ class CodecConfig:
             d["receivers"] = tuple(ReceiverConfig.from_dict(r) for r in d["receivers"])
         if "conv_channels" in d:
             d["conv_channels"] = tuple(d["conv_channels"])
-        return _from_mapping(cls, d, "codec config")
+        return dataclass_from_mapping(cls, d, "codec config")
 
     def to_dict(self) -> dict:
         """Init fields only (JSON-friendly); derived fields are recomputed on load."""
