@@ -611,7 +611,7 @@ class Agent:
                 raise AgentError("autopilot is not armable (SYS_STATUS pre-arm check or GPS health missing)")
             ap.recv(0.1)
 
-    def _take_off(self, ap: AutopilotLink, t0: float) -> None:
+    def _take_off(self, ap: AutopilotLink) -> None:
         if ap.flavour == "ardupilot" and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
             raise AgentError("autopilot refused GUIDED mode")
         if ap.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
@@ -662,7 +662,7 @@ class Agent:
             for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE):
                 ap.set_interval(msg_id, 10.0)
             self._preflight(ap)
-            self._take_off(ap, ap.t_boot_s)
+            self._take_off(ap)
             self._event(ap.t_boot_s, "at altitude, waiting for the swarm to assemble")
             hold = ap.pos.copy()
             assemble_until = ap.t_boot_s + cfg.assemble_timeout_s
