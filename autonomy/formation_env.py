@@ -124,6 +124,11 @@ class RewardConfig:
     warn_slope: float = 8.0
     """Penalty in the warning band: warn_slope * (warning - d) + warn_offset (analogue 8, 1)."""
     warn_offset: float = 1.0
+    closing_weight: float = 0.0
+    """Per step per m/s of velocity toward the nearest obstacle surface inside its warning
+    distance, scaled by how deep in the band the UAV is ((w - d) / w): an immediate signal
+    for the action that causes a contact, where the proximity and collision terms only pay
+    a step or more later. 0 in the first shipped files."""
     collision_penalty: float = 30.0
     """One-off penalty to an agent that collides (obstacle, UAV or arena bounds). It must exceed
     the discounted cost of flying on (about -1.6 per step in transit, -16 over the 1/(1-gamma)
@@ -132,7 +137,7 @@ class RewardConfig:
     """One-off bonus to every agent when the swarm succeeds."""
 
     def __post_init__(self) -> None:
-        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "hit_slope", "hit_offset",
+        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "closing_weight", "hit_slope", "hit_offset",
                          "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
         _positive(self, ("safety_distance_m", "warning_distance_m", "obstacle_warning_distance_m"))
         if self.warning_distance_m <= self.safety_distance_m:
@@ -531,8 +536,16 @@ class FormationEnv:
         d_uav = np.sqrt(np.where(self._not_self, dn * dn + de * de, np.inf).min(-1))
         if self.k:
             dc = np.linalg.norm(p[:, :, None] - self.obstacle_ne_m[:, None], axis=-1) - self.obstacle_radius_m[:, None]
-            d_obs = np.where(self.obstacle_valid[:, None], dc, np.inf).min(-1)
-            prox = proximity_penalty(d_uav, rc) + proximity_penalty(d_obs, rc, rc.obstacle_warning_distance_m)
+            dc = np.where(self.obstacle_valid[:, None], dc, np.inf)
+            nearest = dc.argmin(-1)  # [B, N]
+            d_obs = np.take_along_axis(dc, nearest[..., None], -1)[..., 0]
+            prox = proximity_penalty(d_obs, rc, rc.obstacle_warning_distance_m) + proximity_penalty(d_uav, rc)
+            if rc.closing_weight > 0:
+                w = rc.obstacle_warning_distance_m
+                to_c = np.take_along_axis(self.obstacle_ne_m, nearest.reshape(self.b, -1, 1), 1) - p  # [B, N, 2]
+                to_c /= np.maximum(np.linalg.norm(to_c, axis=-1, keepdims=True), 1e-6)
+                closing = np.maximum((st.vel_ned_m_s[..., :2] * to_c).sum(-1), 0.0)
+                prox = prox + rc.closing_weight / max(rc.proximity_weight, 1e-9) * closing * np.clip((w - d_obs) / w, 0.0, 1.0)
         else:
             prox = proximity_penalty(d_uav, rc)
         h, own = formation_error(p, cfg.formation_spacing_m)
