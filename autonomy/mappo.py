@@ -34,7 +34,8 @@ from tqdm import tqdm
 
 from comms.weights import save_weights
 
-from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, WorldPool
+from .avoidance_prior import field_per_row, fit_prior
+from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, RewardConfig, WorldPool
 from .policy import POLICY_KIND, Actor, Critic, PolicyConfig
 
 __all__ = ["Args", "CheckpointError", "gae", "policy_loss", "value_loss", "ValueNorm", "train", "main",
@@ -104,6 +105,9 @@ class Args:
     end_on_collision_train: bool = False
     """Training episodes fly on after a collision (penalised at every step in contact): a crash
     ending the episode would cut the obstacle-field experience short. Evaluation always ends."""
+    closing_weight: float = 0.0
+    """RewardConfig.closing_weight: per-step penalty on speed toward a near obstacle (0 in the
+    shipped recipe)."""
     sensing_radius_m: float = 1.5
     """Local source: sensing range (obstacle surface distance)."""
     eval_every: int = 40
@@ -116,6 +120,29 @@ class Args:
     """End each stage with its best periodic evaluation (success minus collisions), not its last iterate."""
     avoidance_gated: bool = True
     """Zero the avoidance part when no obstacle is in view (see PolicyConfig.avoidance_gated)."""
+    action: str = "accel"
+    """What the actor outputs (PolicyConfig.action): 'accel' (the paper's acceleration; the
+    shipped recipe) or 'velocity' (a desired velocity through the airframe's velocity loop;
+    tried in session 2, see docs/policy.md)."""
+    avoidance_gain: float = 4.0
+    """Fixed scale on the avoidance head (PolicyConfig.avoidance_gain; 2 is enough for
+    'velocity', where it cancels a full-speed formation velocity and pushes back)."""
+    avoidance_arch: str = "mlp"
+    """PolicyConfig.avoidance_arch: 'mlp' (one network on the whole observation; the shipped
+    recipe) or 'per_obstacle' (one network per obstacle row and one per neighbour row, summed)."""
+    formation_bounded: bool = False
+    """PolicyConfig.formation_bounded: the formation part's norm squashed below the limit."""
+    eval_n_uavs: str = "8"
+    """Swarm sizes of the periodic evaluation that picks each stage's kept iterate, e.g.
+    '4,8,16' (N = 8 alone, the shipped recipe, kept a 'velocity' stage (a) iterate that
+    drifted out of the arena at N = 12 and 16)."""
+    eval_at_start: bool = False
+    """Evaluate each stage's starting point too, so that keep_best can keep it when the stage
+    only makes things worse (off in the shipped recipe)."""
+    avoidance_prior_steps: int = 0
+    """Stage (b) starts the avoidance part from a regression onto an analytic field
+    (autonomy.avoidance_prior) for this many Adam steps (needs --avoidance-arch per_obstacle);
+    0 starts it at zero, MAPPO alone (the shipped recipe)."""
     final_eval_episodes: int = 64
     """Episodes per scenario (N = 8) of the evaluation recorded in the weights manifest."""
     progress: bool = True
@@ -132,6 +159,14 @@ class Args:
                   "eval_every", "checkpoint_every", "final_eval_episodes"):
             if getattr(self, n) < 1:
                 raise ValueError(f"--{n.replace('_', '-')} must be >= 1")
+        try:
+            sizes = [int(x) for x in self.eval_n_uavs.split(",")]
+        except ValueError:
+            sizes = []
+        if not sizes or any(not (2 <= n <= 64) for n in sizes):
+            raise ValueError(f"--eval-n-uavs must be comma-separated swarm sizes in 2..64, got {self.eval_n_uavs!r}")
+        if self.avoidance_prior_steps > 0 and self.avoidance_arch != "per_obstacle":
+            raise ValueError("--avoidance-prior-steps needs --avoidance-arch per_obstacle (or set it to 0)")
         if self.out and not self.out.endswith(".pt"):
             raise ValueError(f"--out must end in .pt, got {self.out!r}")
 
@@ -219,6 +254,7 @@ def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: boo
                      sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
                                                      miss_probability=args.perception_miss_probability),
+                     reward=RewardConfig(closing_weight=args.closing_weight),
                      end_on_collision=args.end_on_collision_train if train else True, autoreset=train)
 
 
@@ -257,10 +293,10 @@ def evaluate_actor(actor: Actor, args: Args, scenario: str, n_uavs: int, episode
     steps = np.zeros(episodes, np.int64)
     form = np.zeros(episodes)
     done = np.zeros(episodes, bool)
-    scale = PolicyConfig().max_accel_m_s2
     while not done.all():
-        u = actor.mean(torch.from_numpy(obs.reshape(-1, obs.shape[-1])), avoidance_on).numpy()
-        r = env.step(u.reshape(episodes, n_uavs, 2).astype(np.float64) * scale)
+        o = torch.from_numpy(obs.reshape(-1, obs.shape[-1]))
+        a_cmd = actor.to_accel(actor.mean(o, avoidance_on), o).numpy()
+        r = env.step(a_cmd.reshape(episodes, n_uavs, 2).astype(np.float64))
         new = r.done & ~done
         success |= new & r.success
         collision |= new & r.collision
@@ -309,7 +345,7 @@ def _stage_setup(stage: str, args: Args, actor: Actor, critic: Critic):
     lr = {"a": args.lr_a, "b": args.lr_b, "c": args.lr_c}[stage]
     for p in actor.formation.parameters():
         p.requires_grad_(stage != "b")  # (b): formation part frozen
-    for p in actor.avoidance.parameters():
+    for p in actor.avoidance_parameters():
         p.requires_grad_(stage != "a")  # (a): avoidance output held at zero, nothing to train
     params = [p for p in actor.parameters() if p.requires_grad]
     opt_a = torch.optim.Adam(params, lr=lr, eps=1e-5)
@@ -318,12 +354,60 @@ def _stage_setup(stage: str, args: Args, actor: Actor, critic: Critic):
     return opt_a, opt_c, scenarios, stage != "a"
 
 
+def _snapshot(actor: Actor, critic: Critic, vnorm: ValueNorm, iteration: int) -> tuple:
+    return ({k: v.clone() for k, v in actor.state_dict().items()},
+            {k: v.clone() for k, v in critic.state_dict().items()},
+            {k: v.clone() for k, v in vnorm.state_dict().items()}, iteration)
+
+
+def _periodic_eval(actor: Actor, args: Args, stage: str, iteration: int, scenarios: list[str], avoid_on: bool,
+                   row: dict) -> float:
+    """Deterministic episodes on the same seeded worlds every time (so scores compare across
+    iterations), over the stage's scenarios and ``eval_n_uavs``; score = success - collisions."""
+    score = 0.0
+    sizes = [int(x) for x in args.eval_n_uavs.split(",")]
+    for sc in scenarios:
+        for n_eval in sizes:
+            m = evaluate_actor(actor, args, sc, n_eval, args.eval_episodes, seed=10_000, avoidance_on=avoid_on)
+            row[f"eval_{sc}_n{n_eval}"] = m
+            score += (m["success_rate"] - m["collision_rate"]) / (len(scenarios) * len(sizes))
+            tqdm.write(f"[stage {stage} it {iteration}] eval {sc} N={n_eval}: success {m['success_rate']:.2f} "
+                       f"collision {m['collision_rate']:.2f} formation {m['final_formation_error_m']:.2f} m",
+                       file=sys.stderr)
+    return score
+
+
+@torch.no_grad()
+def collect_prior_observations(actor: Actor, args: Args, rng: np.random.Generator, *, worlds: int = 16,
+                               steps: int = 120) -> torch.Tensor:
+    """Observations among obstacles for the avoidance prior: the stage (a) formation part plus
+    the analytic field (so the swarm also visits the states round a disc, not only the ones on
+    the way into it), with exploration noise, for every stage (b) scenario and N in 4, 8, 12, 16."""
+    out = []
+    sizes = sorted({max(args.n_uavs_min, min(args.n_uavs_max, n)) for n in (4, 8, 12, 16)})
+    for sc in args.scenarios_bc.split(","):
+        for n in sizes:
+            env = FormationEnv(env_config(args, sc, n, worlds, train=True), rng)
+            obs = env.reset()
+            for _ in range(steps):
+                o = torch.from_numpy(obs.reshape(-1, obs.shape[-1]))
+                out.append(o)
+                f, _ = actor.parts(o)
+                fo, fn = field_per_row(o, actor.obs_cfg)
+                v = f + (fo.sum(-2) + fn.sum(-2)) / actor.max_speed
+                v = v + 0.3 * torch.from_numpy(rng.standard_normal(v.shape).astype(np.float32))
+                obs = env.step(actor.to_accel(v, o).numpy().reshape(worlds, n, 2).astype(np.float64)).obs
+    return torch.cat(out)
+
+
 def train(args: Args, command: str = "") -> dict:
     torch.set_num_threads(1)  # 2 shared cores: one process, one thread
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     torch.manual_seed(args.seed)  # orthogonal init draws from the default generator
-    pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max, avoidance_gated=args.avoidance_gated)
+    pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max, avoidance_gated=args.avoidance_gated,
+                        action=args.action, avoidance_gain=args.avoidance_gain,
+                        avoidance_arch=args.avoidance_arch, formation_bounded=args.formation_bounded)
     actor, critic, vnorm = Actor(pcfg), Critic(pcfg), ValueNorm()
     run_dir = Path(args.run_dir)
     stage_seconds: dict[str, float] = {}
@@ -337,7 +421,14 @@ def train(args: Args, command: str = "") -> dict:
     src = resume_ck or (load_checkpoint(args.init_from) if args.init_from else None)
     if src is not None:
         try:
-            actor.load_state_dict(src["actor"])
+            actor_state = src["actor"]
+            if resume_ck is None and src["stage"] == "a":
+                # stage (a) holds the avoidance part at zero and never trains it: start from the
+                # fresh one, so a stage (a) checkpoint also seeds a different avoidance_arch
+                fresh = ("avoidance.", "avoidance_nb.")
+                actor_state = {k: v for k, v in actor_state.items() if not k.startswith(fresh)}
+                actor_state.update({k: v for k, v in actor.state_dict().items() if k.startswith(fresh)})
+            actor.load_state_dict(actor_state)
             critic.load_state_dict(src["critic"])
         except RuntimeError as e:
             raise CheckpointError(f"checkpoint networks do not fit this PolicyConfig ({e})") from None
@@ -345,6 +436,7 @@ def train(args: Args, command: str = "") -> dict:
     envs = EnvSet(args, rng)
     history: list[dict] = []
     best_iteration: dict[str, int] = {}
+    prior_fit: dict = {}
     for stage in args.stages[args.stages.index(first_stage):]:
         opt_a, opt_c, scenarios, avoid_on = _stage_setup(stage, args, actor, critic)
         it0 = 0
@@ -357,12 +449,23 @@ def train(args: Args, command: str = "") -> dict:
         elif stage == "b":
             with torch.no_grad():
                 actor.log_std.fill_(args.stage_b_log_std)
+            if args.avoidance_prior_steps > 0:
+                prior = fit_prior(actor, collect_prior_observations(actor, args, rng), pcfg.observation,
+                                  steps=args.avoidance_prior_steps, seed=args.seed, progress=args.progress)
+                prior_fit.update(prior)
+                tqdm.write(f"[stage b] avoidance prior fitted on {prior['obstacle_rows']} obstacle and "
+                           f"{prior['neighbour_rows']} neighbour rows: RMS {prior['rms_start_m_s']} -> "
+                           f"{prior['rms_end_m_s']} m/s", file=sys.stderr)
         n_iters = {"a": args.iters_a, "b": args.iters_b, "c": args.iters_c}[stage]
         t_stage = time.perf_counter()
         bar = tqdm(range(it0, n_iters), desc=f"stage {stage}", disable=not args.progress, file=sys.stderr)
         ep_ret, ep_succ, ep_col = [], [], []
         lr0 = opt_a.param_groups[0]["lr"]
         best_score, best_state = -np.inf, None
+        if it0 == 0 and args.keep_best and args.eval_at_start:
+            # the stage's starting point competes too: a stage that only makes things worse keeps it
+            best_score = _periodic_eval(actor, args, stage, 0, scenarios, avoid_on, {})
+            best_state = _snapshot(actor, critic, vnorm, 0)
         for it in bar:
             if args.anneal_lr:
                 for g in opt_a.param_groups:
@@ -389,7 +492,8 @@ def train(args: Args, command: str = "") -> dict:
                     b_obs[t], b_state[t], b_act[t] = o, s, u
                     b_logp[t] = dist.log_prob(u).sum(-1)
                     b_val[t] = vnorm.denormalize(critic(s))
-                    r = env.step(u.numpy().reshape(args.num_envs, n, 2).astype(np.float64) * pcfg.max_accel_m_s2)
+                    a_cmd = actor.to_accel(u, o).numpy()  # the sampled u is the action PPO scores
+                    r = env.step(a_cmd.reshape(args.num_envs, n, 2).astype(np.float64))
                     b_rew[t] = torch.from_numpy(r.reward.reshape(e)).float()
                     b_done[t] = torch.from_numpy(np.repeat(r.done, n)).float()
                     obs = r.obs
@@ -433,20 +537,9 @@ def train(args: Args, command: str = "") -> dict:
             bar.set_postfix(r=f"{row['mean_step_reward']:.2f}", succ=f"{row['train_success']:.2f}",
                             col=f"{row['train_collision']:.2f}", N=n)
             if (it + 1) % args.eval_every == 0 or it + 1 == n_iters:
-                score = 0.0
-                for sc in scenarios:
-                    # the same seeded worlds at every evaluation, so scores compare across iterations
-                    m = evaluate_actor(actor, args, sc, 8, args.eval_episodes, seed=10_000, avoidance_on=avoid_on)
-                    row[f"eval_{sc}"] = m
-                    score += (m["success_rate"] - m["collision_rate"]) / len(scenarios)
-                    tqdm.write(f"[stage {stage} it {it + 1}] eval {sc} N=8: success {m['success_rate']:.2f} "
-                               f"collision {m['collision_rate']:.2f} formation {m['final_formation_error_m']:.2f} m",
-                               file=sys.stderr)
+                score = _periodic_eval(actor, args, stage, it + 1, scenarios, avoid_on, row)
                 if score > best_score:
-                    best_score = score
-                    best_state = ({k: v.clone() for k, v in actor.state_dict().items()},
-                                  {k: v.clone() for k, v in critic.state_dict().items()},
-                                  {k: v.clone() for k, v in vnorm.state_dict().items()}, it + 1)
+                    best_score, best_state = score, _snapshot(actor, critic, vnorm, it + 1)
             history.append(row)
             if (it + 1) % args.checkpoint_every == 0 or it + 1 == n_iters:
                 secs = dict(stage_seconds)
@@ -465,7 +558,8 @@ def train(args: Args, command: str = "") -> dict:
                             critic=critic, opt_a=opt_a, opt_c=opt_c, vnorm=vnorm, rng=rng, gen=gen, args=args,
                             stage_seconds=stage_seconds)
         resume_ck = None
-    result = {"stage_seconds": stage_seconds, "best_iteration": best_iteration, "history_tail": history[-5:]}
+    result = {"stage_seconds": stage_seconds, "best_iteration": best_iteration, "history_tail": history[-5:],
+              "avoidance_prior": prior_fit}
     (run_dir / "history.json").write_text(json.dumps(history, indent=1))
     if args.out:
         from .evaluate_policy import QUALITY_SET, evaluate, quality_check
@@ -490,7 +584,8 @@ def train(args: Args, command: str = "") -> dict:
                                            "data_recipe": f"MAPPO stages {args.stages}: a on {args.scenarios_a}, "
                                                           f"b/c on {args.scenarios_bc}, N in {args.n_uavs_min}..{args.n_uavs_max}",
                                            "train_args": dataclasses.asdict(args),
-                                           "stage_seconds": stage_seconds, "best_iteration": best_iteration})
+                                           "stage_seconds": stage_seconds, "best_iteration": best_iteration,
+                                           "avoidance_prior": prior_fit})
         result["manifest"] = man
     return result
 

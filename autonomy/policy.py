@@ -5,9 +5,21 @@ avoidance part, both visible, as in the paper's three-stage training); the centr
 critic (:class:`Critic`); :class:`FormationPolicy`, which loads a shipped ``.pt`` through
 ``comms.weights`` and turns observations into acceleration setpoints for flight.
 
-The actor's outputs are in units of the airframe's acceleration limit; :class:`FormationPolicy`
-multiplies by ``max_accel_m_s2`` and clips the horizontal norm, so the flying agent gets
-``accel_ne_m_s2`` directly.
+The action the environment and the autopilot get is always a horizontal acceleration setpoint
+``accel_ne_m_s2``. What the actor's network outputs depends on ``PolicyConfig.action``:
+
+- ``"accel"``: the acceleration itself, in units of the airframe's limit (the paper's action;
+  the first shipped files);
+- ``"velocity"``: a desired velocity in units of the speed limit. A fixed layer with no
+  parameters (:meth:`Actor.to_accel`) turns it into the acceleration the airframe's own
+  velocity loop would command over one policy step (``sitl.dynamics``' exact first-order
+  gain plus drag feed-forward), from the own velocity in the observation. The avoidance part
+  then has full authority: it adds a velocity, and a sum that asks for more than the speed
+  limit is cut back along its own direction, instead of two accelerations that both
+  saturate the 2 m/s^2 limit in transit.
+
+:class:`FormationPolicy` applies the same layer and clips the horizontal norm, so the flying
+agent gets ``accel_ne_m_s2`` directly.
 """
 
 from __future__ import annotations
@@ -25,6 +37,7 @@ from .observation import ObservationConfig, ObservationError, ObservationLayout
 
 __all__ = [
     "POLICY_KIND",
+    "ACTIONS",
     "PolicyConfig",
     "SwarmSizeError",
     "layer_init",
@@ -35,6 +48,8 @@ __all__ = [
 ]
 
 POLICY_KIND = "formation_policy"
+ACTIONS = ("accel", "velocity")
+AVOIDANCE_ARCHS = ("mlp", "per_obstacle")
 
 
 class SwarmSizeError(ValueError):
@@ -49,12 +64,29 @@ class PolicyConfig:
     formation_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of the formation part (CPU budget: 64 wide trains ~4x faster than 128)."""
     avoidance_hidden: tuple[int, ...] = (64, 64)
+    avoidance_arch: str = "mlp"
+    """'mlp': one network on the whole observation (the first shipped files); 'per_obstacle':
+    one small network applied to each obstacle row (with the UAV's own block), its outputs
+    masked by the row's valid flag and summed: a learned potential field. Every obstacle
+    encounter then trains the same function, and it does not depend on how many obstacles or
+    in which row order. A second such network on the neighbour rows keeps the UAVs apart
+    while the first turns them (turning round a disc pushed UAVs into each other)."""
     critic_hidden: tuple[int, ...] = (64, 64)
     """Critic widths (64: the update dominates the CPU budget)."""
     state_extra_dim: int = 8
     """Critic input = observation + this many swarm-level features."""
     max_accel_m_s2: float = 2.0
-    """Action scale: the airframe's horizontal acceleration limit."""
+    """The airframe's horizontal acceleration limit (the action scale of 'accel')."""
+    action: str = "accel"
+    """What the network outputs: 'accel' (units of max_accel_m_s2) or 'velocity' (a desired
+    velocity in units of the observation's max_speed_m_s, turned into acceleration by
+    Actor.to_accel). 'accel' for files made before 'velocity' existed."""
+    tau_s: float = 0.25
+    """'velocity': time constant of the velocity loop Actor.to_accel imitates (sitl's quad_1kg)."""
+    drag_per_s: float = 0.25
+    """'velocity': linear drag fed forward (sitl's quad_1kg)."""
+    dt_s: float = 0.1
+    """'velocity': the policy step the loop gain is exact for (10 Hz)."""
     avoidance_gain: float = 4.0
     """Fixed scale on the avoidance head: the stage (a) formation part already saturates the
     acceleration limit far from the target, so a unit-scale avoidance output barely turns the
@@ -63,6 +95,12 @@ class PolicyConfig:
     """Multiply the avoidance part by 'any obstacle in view' (the valid flags): exactly zero
     without obstacles, so it cannot learn a bias that disturbs obstacle-free flight (the
     first shipped policies had 0.3-0.5 m/s^2 of it). False for files made before it existed."""
+    formation_bounded: bool = False
+    """Squash the formation part's norm into [0, 1) (f tanh|f| / |f|): it can then ask for at
+    most the speed (or acceleration) limit, and an avoidance part of gain > 1 can always
+    override it. Without it, stage (a) learnt formation outputs of ~1.75x the limit that the
+    clip throws away, so the avoidance part could barely turn the command. False for files
+    made before it existed."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -81,6 +119,12 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig: need 2 <= n_uavs_min <= n_uavs_max, got {self.n_uavs_min}, {self.n_uavs_max}")
         if not self.max_accel_m_s2 > 0:
             raise ValueError("PolicyConfig.max_accel_m_s2 must be > 0")
+        if self.avoidance_arch not in AVOIDANCE_ARCHS:
+            raise ValueError(f"PolicyConfig.avoidance_arch must be one of {AVOIDANCE_ARCHS}, got {self.avoidance_arch!r}")
+        if self.action not in ACTIONS:
+            raise ValueError(f"PolicyConfig.action must be one of {ACTIONS}, got {self.action!r}")
+        if not (self.tau_s > 0 and self.dt_s > 0 and self.drag_per_s >= 0):
+            raise ValueError("PolicyConfig: need tau_s > 0, dt_s > 0 and drag_per_s >= 0")
 
     @property
     def layout(self) -> ObservationLayout:
@@ -129,23 +173,74 @@ class Actor(nn.Module):
         # gain 0.01 on the heads: near-zero initial actions; for the avoidance head this
         # also means stage (b) starts from exactly the stage (a) behaviour
         self.formation = mlp(lay.formation_dim, cfg.formation_hidden, 2, 0.01)
-        self.avoidance = mlp(lay.obs_dim, cfg.avoidance_hidden, 2, 0.01)
+        self.formation_bounded = bool(cfg.formation_bounded)
+        self.obs_cfg = cfg.observation
+        self.per_obstacle = cfg.avoidance_arch == "per_obstacle"
+        self.self_dim, self.obstacles_start = lay.self_dim, lay.obstacles_start
+        self.n_obstacles, self.obstacle_row = lay.max_obstacles, lay.obstacle_row
+        avoid_in = lay.self_dim + lay.obstacle_row if self.per_obstacle else lay.obs_dim
+        self.avoidance = mlp(avoid_in, cfg.avoidance_hidden, 2, 0.01)
+        self.n_neighbours, self.neighbour_row = lay.max_neighbours, lay.neighbour_row
+        self.neighbours_start = lay.neighbours_start
+        # 'per_obstacle' also keeps the neighbours apart while it turns the swarm round obstacles
+        self.avoidance_nb = (mlp(lay.self_dim + lay.neighbour_row, cfg.avoidance_hidden, 2, 0.01)
+                             if self.per_obstacle else None)
         self.log_std = nn.Parameter(torch.full((2,), float(cfg.init_log_std)))
         self.avoidance_gain = float(cfg.avoidance_gain)
+        self.action = cfg.action
+        self.max_accel = float(cfg.max_accel_m_s2)
+        self.max_speed = float(cfg.observation.max_speed_m_s)
+        self.loop_gain = float((1.0 - np.exp(-cfg.dt_s / cfg.tau_s)) / cfg.dt_s)
+        self.drag = float(cfg.drag_per_s)
         lay = cfg.layout
         # the valid flag of each obstacle row (last field of the row)
         self.obstacle_valid_idx = [lay.obstacles_start + k * lay.obstacle_row + lay.obstacle_row - 1
                                    for k in range(lay.max_obstacles)] if cfg.avoidance_gated else []
 
+    def _avoidance(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.per_obstacle:
+            return self.avoidance(obs)
+        lead = obs.shape[:-1]
+        rows = obs[..., self.obstacles_start:].reshape(*lead, self.n_obstacles, self.obstacle_row)
+        own = obs[..., None, : self.self_dim].expand(*lead, self.n_obstacles, self.self_dim)
+        per_row = self.avoidance(torch.cat((own, rows), -1)) * rows[..., -1:]  # invalid rows add nothing
+        nb = obs[..., self.neighbours_start:self.obstacles_start].reshape(*lead, self.n_neighbours, self.neighbour_row)
+        own_nb = obs[..., None, : self.self_dim].expand(*lead, self.n_neighbours, self.self_dim)
+        per_nb = self.avoidance_nb(torch.cat((own_nb, nb), -1)) * nb[..., -1:]
+        return per_row.sum(-2) + per_nb.sum(-2)
+
+    def avoidance_parameters(self) -> list[nn.Parameter]:
+        """The parameters of the avoidance part (both networks of 'per_obstacle')."""
+        return list(self.avoidance.parameters()) + (list(self.avoidance_nb.parameters()) if self.avoidance_nb else [])
+
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        a = self.avoidance_gain * self.avoidance(obs)
+        a = self.avoidance_gain * self._avoidance(obs)
         if self.obstacle_valid_idx:
             a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
-        return self.formation(obs[..., : self.formation_dim]), a
+        f = self.formation(obs[..., : self.formation_dim])
+        if self.formation_bounded:
+            n = f.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+            f = f * (torch.tanh(n) / n)
+        return f, a
 
     def mean(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.Tensor:
         f, a = self.parts(obs)
         return f + a if avoidance_on else f
+
+    def to_accel(self, u: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Network-space action ``u [..., 2]`` -> acceleration setpoint, m/s^2, norm-clipped to
+        the airframe limit. 'velocity': u x max speed, norm-clipped to it, tracked by the
+        airframe's velocity loop over one step from the own velocity (obs[..., 0:2])."""
+        if self.action == "accel":
+            a = u * self.max_accel
+        else:
+            v_des = u * self.max_speed
+            n = v_des.norm(dim=-1, keepdim=True)
+            v_des = v_des * (self.max_speed / n.clamp(min=self.max_speed))
+            v = obs[..., 0:2] * self.max_speed
+            a = (v_des - v) * self.loop_gain + self.drag * v
+        n = a.norm(dim=-1, keepdim=True)
+        return a * (self.max_accel / n.clamp(min=self.max_accel))
 
     def distribution(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.distributions.Normal:
         mu = self.mean(obs, avoidance_on)
@@ -202,19 +297,22 @@ class FormationPolicy:
                                  "a wider n_uavs range")
         return torch.from_numpy(o)
 
-    def _to_accel(self, u: torch.Tensor) -> np.ndarray:
-        a = u.numpy().astype(np.float64) * self.cfg.max_accel_m_s2
-        norm = np.linalg.norm(a, axis=-1, keepdims=True)
-        return a * np.minimum(1.0, self.cfg.max_accel_m_s2 / np.maximum(norm, 1e-12))
+    @property
+    def part_units(self) -> str:
+        """Units of act_parts(): 'm/s^2' ('accel' policies) or 'm/s' ('velocity' policies)."""
+        return "m/s^2" if self.cfg.action == "accel" else "m/s"
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Acceleration setpoints, north/east m/s^2, ``[M, 2]``, clipped to the airframe limit."""
-        return self._to_accel(self.actor.mean(self.check(obs)))
+        o = self.check(obs)
+        return self.actor.to_accel(self.actor.mean(o), o).numpy().astype(np.float64)
 
     @torch.no_grad()
     def act_parts(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The formation and avoidance parts, m/s^2, unclipped (their sum is act() before clipping)."""
+        """The formation and avoidance parts, unclipped, in :attr:`part_units` (m/s^2 for an
+        'accel' policy, desired velocity m/s for a 'velocity' one); their sum is the action
+        before the limits."""
         f, a = self.actor.parts(self.check(obs))
-        s = self.cfg.max_accel_m_s2
+        s = self.cfg.max_accel_m_s2 if self.cfg.action == "accel" else self.cfg.observation.max_speed_m_s
         return f.numpy().astype(np.float64) * s, a.numpy().astype(np.float64) * s

@@ -105,6 +105,7 @@ def test_cli_three_stages_write_checkpoints_and_weights(tiny_run):
     a = pol.act(obs)
     f, av = pol.act_parts(obs)
     assert a.shape == (3, 2) and np.all(np.linalg.norm(a, axis=1) <= 2.0 + 1e-9)
+    assert pol.cfg.action == "accel" and pol.part_units == "m/s^2"  # the trainer's default
     small = np.linalg.norm(f + av, axis=1) <= 2.0  # below the limit, act() is exactly the sum of the parts
     np.testing.assert_allclose(a[small], (f + av)[small], atol=1e-5)
     assert small.any()

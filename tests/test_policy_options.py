@@ -1,0 +1,146 @@
+"""The policy options added after the first shipped files: the velocity action, the bounded
+formation part, the per-row avoidance part, the analytic avoidance prior, the closing-speed
+reward term, and a trainer run that uses them all."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from autonomy.avoidance_prior import PriorConfig, field_per_row, fit_prior
+from autonomy.formation_env import EnvConfig, FormationEnv, RewardConfig
+from autonomy.mappo import Args, collect_prior_observations, main
+from autonomy.observation import ObservationConfig, build_observation
+from autonomy.policy import Actor, FormationPolicy, PolicyConfig
+from sitl.dynamics import AIRFRAMES
+
+VEL = PolicyConfig(action="velocity", avoidance_gain=2.0, avoidance_arch="per_obstacle", formation_bounded=True)
+
+
+def _obs(vel=(0.0, 0.0), obstacles=(), neighbours=(), target=(10.0, 0.0), n=8):
+    ob = np.array([o[:2] for o in obstacles], float).reshape(-1, 2)
+    rad = np.array([o[2] for o in obstacles], float)
+    nb = np.array(neighbours, float).reshape(-1, 2)
+    return build_observation(np.zeros(2), np.asarray(vel, float), nb, np.zeros_like(nb), np.ones(len(nb), bool),
+                             np.asarray(target, float), ob, rad, np.ones(len(rad), bool), n, ObservationConfig())
+
+
+def test_velocity_action_reaches_the_asked_velocity_through_the_simulator_dynamics():
+    """Actor.to_accel imitates the airframe's own velocity loop: held for 3 s, a desired
+    velocity of 0.6 m/s east is flown at that speed by sitl's acceleration-mode dynamics."""
+    torch.manual_seed(0)
+    actor = Actor(VEL)
+    env = FormationEnv(EnvConfig(n_uavs=4, batch_size=2, scenario="empty", obstacle_source="none"),
+                       np.random.default_rng(0))
+    obs = env.reset()
+    u = torch.tensor([0.0, 0.6]).expand(8, 2)
+    for _ in range(30):
+        o = torch.from_numpy(obs.reshape(8, -1))
+        obs = env.step(actor.to_accel(u, o).numpy().reshape(2, 4, 2).astype(np.float64)).obs
+    np.testing.assert_allclose(env.state.vel_ned_m_s[..., :2].reshape(-1, 2), [[0.0, 0.6]] * 8, atol=0.01)
+
+
+def test_velocity_action_clips_speed_and_acceleration():
+    actor = Actor(VEL)
+    o = torch.from_numpy(_obs()[None].astype(np.float32))
+    a = actor.to_accel(torch.tensor([[5.0, 0.0]]), o)  # asks for 5 m/s from rest
+    assert abs(float(a.norm()) - AIRFRAMES["quad_1kg"].max_accel_m_s2) < 1e-5
+    # already at the speed limit, asking for more adds only the drag feed-forward
+    o = torch.from_numpy(_obs(vel=(1.0, 0.0))[None].astype(np.float32))
+    a = actor.to_accel(torch.tensor([[5.0, 0.0]]), o)
+    assert float(a[0, 0]) == pytest.approx(VEL.drag_per_s * 1.0, abs=1e-5)
+
+
+def test_bounded_formation_part_stays_below_the_limit():
+    actor = Actor(VEL)
+    with torch.no_grad():
+        actor.formation[-1].weight.mul_(1e4)
+    f, _ = actor.parts(torch.randn(64, VEL.layout.obs_dim))
+    assert (f.norm(dim=-1) <= 1.0 + 1e-6).all() and (f.norm(dim=-1) > 0.5).any()
+
+
+def test_per_row_avoidance_ignores_invalid_rows_and_row_order():
+    torch.manual_seed(1)
+    actor = Actor(VEL)
+    with torch.no_grad():
+        actor.avoidance[-1].weight.normal_()
+        actor.avoidance_nb[-1].weight.normal_()
+    lay = VEL.layout
+    none = torch.from_numpy(_obs()[None].astype(np.float32))
+    assert torch.equal(actor.parts(none)[1], torch.zeros(1, 2))  # nothing in view: exactly zero
+    o = _obs(obstacles=[(1.5, 0.3, 0.6), (0.5, -2.0, 0.8)], neighbours=[(0.4, 0.2)])
+    swapped = o.copy()
+    s, w = lay.obstacles_start, lay.obstacle_row
+    swapped[s:s + w], swapped[s + w:s + 2 * w] = o[s + w:s + 2 * w], o[s:s + w]
+    a1 = actor.parts(torch.from_numpy(o[None].astype(np.float32)))[1]
+    a2 = actor.parts(torch.from_numpy(swapped[None].astype(np.float32)))[1]
+    torch.testing.assert_close(a1, a2)
+    assert float(a1.detach().norm()) > 0
+
+
+def test_prior_field_turns_away_from_an_obstacle_toward_the_target_side():
+    cfg = ObservationConfig()
+    # obstacle ahead (north), slightly to the east; the target is north-west
+    o = torch.from_numpy(_obs(obstacles=[(1.0, 0.2, 0.6)], target=(10.0, -3.0))[None].astype(np.float32))
+    f_obs, f_nb = field_per_row(o, cfg)
+    v = f_obs[0, 0]
+    assert v[0] < 0 and v[1] < 0  # back off and slip west, round the side the target is on
+    assert torch.equal(f_obs[0, 1:], torch.zeros(5, 2)) and torch.equal(f_nb, torch.zeros(1, 6, 2))
+    far = torch.from_numpy(_obs(obstacles=[(5.0, 0.0, 0.6)])[None].astype(np.float32))
+    assert torch.equal(field_per_row(far, cfg)[0], torch.zeros(1, 6, 2))  # beyond the influence distance
+    close_nb = torch.from_numpy(_obs(neighbours=[(0.35, 0.0)])[None].astype(np.float32))
+    nb = field_per_row(close_nb, cfg, PriorConfig())[1][0, 0]
+    assert nb[0] < -0.5 and abs(float(nb[1])) < 1e-6  # pushed straight away from the neighbour
+
+
+def test_fit_prior_learns_the_field():
+    torch.manual_seed(2)
+    actor = Actor(VEL)
+    args = Args(action="velocity", avoidance_arch="per_obstacle", formation_bounded=True, avoidance_gain=2.0,
+                n_uavs_min=4, n_uavs_max=4, scenarios_bc="dense")
+    obs = collect_prior_observations(actor, args, np.random.default_rng(0), worlds=4, steps=40)
+    fit = fit_prior(actor, obs, VEL.observation, steps=400, seed=0, progress=False)
+    assert fit["obstacle_rows"] > 1000
+    assert fit["rms_end_m_s"][0] < 0.35 * fit["rms_start_m_s"][0]
+    assert fit["rms_end_m_s"][1] < fit["rms_start_m_s"][1]
+
+
+def test_closing_weight_penalises_flying_at_an_obstacle_more_than_away_from_it():
+    rewards = []
+    for sign in (1.0, -1.0):
+        env = FormationEnv(EnvConfig(n_uavs=2, batch_size=1, scenario="sparse", obstacle_source="global",
+                                     reward=RewardConfig(closing_weight=4.0)), np.random.default_rng(3))
+        env.reset()
+        p = env.state.pos_ned_m[0, :, :2]
+        env.obstacle_ne_m[0, 0] = p[0] + [0.9, 0.0]  # 0.4 m surface gap ahead of UAV 0
+        env.obstacle_radius_m[0, 0] = 0.5
+        env.obstacle_valid[0] = False
+        env.obstacle_valid[0, 0] = True
+        env.state.vel_ned_m_s[0, 0, :2] = [sign * 0.8, 0.0]
+        rewards.append(env.step(np.zeros((1, 2, 2))).reward[0, 0])
+    assert rewards[0] < rewards[1] - 0.5
+
+
+def test_trainer_runs_with_every_new_option(tmp_path):
+    out = tmp_path / "v.pt"
+    argv = ["--iters-a", "2", "--iters-b", "2", "--iters-c", "2", "--num-envs", "4", "--num-steps", "8",
+            "--eval-every", "2", "--eval-episodes", "2", "--checkpoint-every", "2", "--n-uavs-min", "4",
+            "--n-uavs-max", "8", "--epochs", "1", "--minibatches", "2", "--final-eval-episodes", "2", "--no-progress",
+            "--action", "velocity", "--avoidance-gain", "2", "--avoidance-arch", "per_obstacle", "--formation-bounded",
+            "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8",
+            "--run-dir", str(tmp_path / "run"), "--out", str(out)]
+    assert main(argv) == 0
+    man = json.loads(out.with_name("v.manifest.json").read_text())
+    assert man["avoidance_prior"]["obstacle_rows"] > 0
+    assert man["config"]["env"]["reward"]["closing_weight"] == 4.0
+    pol = FormationPolicy.load(out)
+    assert pol.cfg.action == "velocity" and pol.cfg.avoidance_arch == "per_obstacle" and pol.part_units == "m/s"
+    obs = np.zeros((2, pol.cfg.layout.obs_dim), np.float32)
+    obs[:, 5] = 5 / 16
+    assert pol.act(obs).shape == (2, 2)
+
+
+def test_prior_needs_the_per_row_architecture():
+    with pytest.raises(ValueError, match="per_obstacle"):
+        Args(avoidance_prior_steps=10, avoidance_arch="mlp")
