@@ -19,9 +19,9 @@ with ``R`` the influence distance and ``d0`` the distance of full strength)::
 
     v_k = w * (-push * u + turn * t)
 
-The summed field on top of a formation velocity toward the target flew the sparse scene
-without obstacle contacts in a hand-written controller at N = 4 and 8 (``runs`` notes in
-docs/policy.md).
+The summed field on top of a velocity toward the target, in a hand-written controller on
+the sparse scene, ended 0 of 64 episodes (N = 4) and 1-2 of 64 (N = 8) in a collision
+(docs/policy.md, "Session 2").
 """
 
 from __future__ import annotations
