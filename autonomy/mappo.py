@@ -81,6 +81,9 @@ class Args:
     lr_b: float = 2e-3
     lr_c: float = 3e-4
     """Adam step sizes of the three stages (c fine-tunes, so smaller)."""
+    c_avoidance_lr_scale: float = 1.0
+    """Step size of the avoidance part in stage (c), relative to lr_c (0 freezes it: stage (c)
+    then teaches the formation part to fly among obstacles round a fixed avoidance part)."""
     critic_lr: float = 1e-3
     gamma: float = 0.9
     """Discount: 10 steps = 1 s = 1 m at full speed, about the look-ahead an obstacle needs (analogue 0.8)."""
@@ -347,8 +350,15 @@ def _stage_setup(stage: str, args: Args, actor: Actor, critic: Critic):
         p.requires_grad_(stage != "b")  # (b): formation part frozen
     for p in actor.avoidance_parameters():
         p.requires_grad_(stage != "a")  # (a): avoidance output held at zero, nothing to train
+    if stage == "c" and args.c_avoidance_lr_scale == 0.0:
+        for p in actor.avoidance_parameters():
+            p.requires_grad_(False)
+    avoid_ids = {id(p) for p in actor.avoidance_parameters()}
     params = [p for p in actor.parameters() if p.requires_grad]
-    opt_a = torch.optim.Adam(params, lr=lr, eps=1e-5)
+    scale = args.c_avoidance_lr_scale if stage == "c" else 1.0
+    groups = [{"params": [p for p in params if (id(p) in avoid_ids) == is_avoid], "lr": lr * (scale if is_avoid else 1.0)}
+              for is_avoid in (False, True)]
+    opt_a = torch.optim.Adam([g for g in groups if g["params"]], lr=lr, eps=1e-5)
     opt_c = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, eps=1e-5)
     scenarios = (args.scenarios_a if stage == "a" else args.scenarios_bc).split(",")
     return opt_a, opt_c, scenarios, stage != "a"
@@ -460,7 +470,7 @@ def train(args: Args, command: str = "") -> dict:
         t_stage = time.perf_counter()
         bar = tqdm(range(it0, n_iters), desc=f"stage {stage}", disable=not args.progress, file=sys.stderr)
         ep_ret, ep_succ, ep_col = [], [], []
-        lr0 = opt_a.param_groups[0]["lr"]
+        lr0 = [g["lr"] for g in opt_a.param_groups]
         best_score, best_state = -np.inf, None
         if it0 == 0 and args.keep_best and args.eval_at_start:
             # the stage's starting point competes too: a stage that only makes things worse keeps it
@@ -468,8 +478,8 @@ def train(args: Args, command: str = "") -> dict:
             best_state = _snapshot(actor, critic, vnorm, 0)
         for it in bar:
             if args.anneal_lr:
-                for g in opt_a.param_groups:
-                    g["lr"] = lr0 * max(0.1, 1.0 - it / n_iters)
+                for g, g_lr in zip(opt_a.param_groups, lr0):
+                    g["lr"] = g_lr * max(0.1, 1.0 - it / n_iters)
             n = int(rng.integers(args.n_uavs_min, args.n_uavs_max + 1))
             scenario = scenarios[int(rng.integers(len(scenarios)))]
             env, obs = envs.get(scenario, n)
