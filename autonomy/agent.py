@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import common as M
 
 from comms.channel import complex_to_real, real_to_complex
 from comms.payload import Footprint, LeaderPose, Payload, Scheme
-from comms.radio import NeighbourState, RadioLink, UavState
+from comms.radio import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
 from comms.reassembly import ReceivedPayload
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, read_png_pose
 
@@ -88,6 +88,9 @@ class AgentConfig:
     receiver: str = "awgn"
     """Which decoder of the codec this follower uses (its channel kind)."""
     image_rate_hz: float = 2.0
+    state_rate_hz: float = 0.0
+    """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
+    budget within 90 % of the radio (comms.radio.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
     payload_fallback_s: float = 3.0
     """No payload for this long: fall back to local sensing (DecAF), until payloads return."""
     setpoint: str = "accel"
@@ -120,6 +123,9 @@ class AgentConfig:
             raise ValueError(f"setpoint must be one of {SETPOINTS}, got {self.setpoint!r}")
         if not 0 <= self.uav_index < self.n_uavs <= 250:
             raise ValueError(f"need 0 <= uav_index < n_uavs <= 250, got {self.uav_index}, {self.n_uavs}")
+        if not (self.state_rate_hz >= 0 and self.image_rate_hz > 0):
+            raise ValueError(f"need state_rate_hz >= 0 (0: automatic) and image_rate_hz > 0, got "
+                             f"{self.state_rate_hz}, {self.image_rate_hz}")
         g = self.geofence_ne_m
         if g is not None and (len(g) != 4 or not (g[0] < g[1] and g[2] < g[3])):
             raise ValueError(f"geofence must be n_min,n_max,e_min,e_max with min < max, got {g}")
@@ -375,6 +381,8 @@ class AgentStats:
     """Wall time from a control step's telemetry to its setpoint (perception included)."""
     deadline_misses: int = 0
     """Steps whose processing took longer than the 100 ms policy period."""
+    state_rate_hz: float = 0.0
+    """The state broadcast rate this agent used (AgentConfig.state_rate_hz or the automatic one)."""
 
 
 class Agent:
@@ -652,7 +660,10 @@ class Agent:
         signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
         signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
         ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud)
-        radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid)
+        rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
+        radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid,
+                                       config=RadioConfig(state_rate_hz=rate))
+        self.stats.state_rate_hz = rate
         camera = make_camera(cfg.camera) if cfg.role == "leader" else None
         code = 0
         try:
@@ -789,6 +800,8 @@ def build_parser():
     p.add_argument("--detector", default=d.detector_path)
     p.add_argument("--receiver", default=d.receiver, help="codec decoder to use (its channel kind)")
     p.add_argument("--image-rate", type=float, default=d.image_rate_hz, help="leader: payloads per second")
+    p.add_argument("--state-rate", type=float, default=d.state_rate_hz,
+                   help="state broadcasts per second (0: the highest of 10/5/2 Hz the radio budget allows for the swarm)")
     p.add_argument("--fallback", type=float, default=d.payload_fallback_s, help="s without payload before local sensing")
     p.add_argument("--setpoint", choices=SETPOINTS, default=d.setpoint)
     p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
@@ -811,7 +824,8 @@ def main(argv: list[str] | None = None) -> int:
                           radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
                           channel_uses=a.channel_uses, target_ne_m=(tn, te),
                           altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
-                          receiver=a.receiver, image_rate_hz=a.image_rate, payload_fallback_s=a.fallback,
+                          receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
+                          payload_fallback_s=a.fallback,
                           setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera,
                           geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
                           log_dir=a.log_dir)

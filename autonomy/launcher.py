@@ -366,6 +366,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "payloads_undecodable": sum(s.get("payloads_undecodable", 0) for s in agent_summaries.values()),
         "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
         "shield_steps": sum(s.get("shield_steps", 0) for s in agent_summaries.values()),
+        "state_rate_hz": max([s.get("state_rate_hz", 0) for s in agent_summaries.values()], default=None),
         "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),
         "capture_to_map_ms_median": _median([s.get("capture_to_map_ms_median") for s in agent_summaries.values()]),
         "agent_steps": sum(s.get("steps", 0) for s in agent_summaries.values()),

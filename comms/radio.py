@@ -34,6 +34,7 @@ from comms.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
 __all__ = [
     "COMPANION_COMPID",
     "RadioConfig",
+    "state_rate_for",
     "UavState",
     "NeighbourState",
     "RadioStats",
@@ -389,3 +390,20 @@ def link_budget(*, n_uavs: int = 8, image_rate_hz: float = 2.0, symbol_count: in
     return LinkBudget(n_uavs, image_rate_hz, symbol_count, bits_per_symbol, len(image_frames),
                       per_image, state, heartbeat, payload_s, state_s, heartbeat_s,
                       payload_s + state_s + heartbeat_s, rate_bps / 8.0)
+
+
+STATE_RATES_HZ = (10.0, 5.0, 2.0)
+
+
+def state_rate_for(n_uavs: int, *, image_rate_hz: float = 2.0, max_utilisation: float = 0.9,
+                   rates_hz: tuple[float, ...] = STATE_RATES_HZ, **budget) -> float:
+    """The highest state rate of ``rates_hz`` whose :func:`link_budget` for this swarm stays
+    within ``max_utilisation`` of the radio (the lowest rate when none does). 10 Hz up to
+    8 UAVs with the defaults, then 5 Hz: at 10 Hz, 12 UAVs need 108 % of a 57.6 kbit/s radio."""
+    if n_uavs < 1:
+        raise ValueError(f"n_uavs must be >= 1, got {n_uavs}")
+    for rate in sorted(rates_hz, reverse=True):
+        b = link_budget(n_uavs=n_uavs, image_rate_hz=image_rate_hz, config=RadioConfig(state_rate_hz=rate), **budget)
+        if b.utilisation <= max_utilisation:
+            return float(rate)
+    return float(min(rates_hz))

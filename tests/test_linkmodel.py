@@ -8,7 +8,7 @@ import pytest
 from comms.linkmodel import (BandwidthConfig, LatencyConfig, LatencyModel, LossConfig,
                              LossModel, SnrConfig, TxQueue, config_from_mapping,
                              path_loss_snr_db)
-from comms.radio import RadioConfig, RadioProtocol, UavState, link_budget
+from comms.radio import RadioConfig, RadioProtocol, UavState, link_budget, state_rate_for
 from comms.shim import ShimConfig, load_config
 
 
@@ -109,6 +109,19 @@ def test_default_link_budget_fits_the_telemetry_radio():
         b.payload_bytes_per_s + b.state_bytes_per_s + b.heartbeat_bytes_per_s)
     assert not link_budget(n_uavs=16).fits  # a bigger swarm must lower its state rate
     assert link_budget(n_uavs=16, config=RadioConfig(state_rate_hz=5.0)).fits
+
+
+def test_state_rate_for_keeps_every_swarm_size_inside_the_radio():
+    rates = {n: state_rate_for(n) for n in range(2, 17)}
+    assert rates[4] == rates[8] == 10.0 and rates[12] == rates[16] == 5.0  # 12 UAVs at 10 Hz need 108 %
+    for n, r in rates.items():
+        assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=r)).utilisation <= 0.9
+        if r < 10.0:  # the next rate up would not have fitted
+            assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=2 * r)).utilisation > 0.9
+    assert state_rate_for(64) == 2.0  # nothing fits: the lowest rate
+    assert state_rate_for(8, image_rate_hz=6.0) < 10.0  # more images leave less room for states
+    with pytest.raises(ValueError):
+        state_rate_for(0)
 
 
 def test_budget_defaults_match_the_codec():
