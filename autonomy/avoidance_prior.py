@@ -93,12 +93,14 @@ def fit_prior(actor, observations: torch.Tensor, obs_cfg: ObservationConfig, *, 
     lay = obs_cfg.layout
     f_obs, f_nb = field_per_row(observations, obs_cfg)
     sets = []
-    for net, start, count, width, target in (
-            (actor.avoidance, lay.obstacles_start, lay.max_obstacles, lay.obstacle_row, f_obs),
-            (actor.avoidance_nb, lay.neighbours_start, lay.max_neighbours, lay.neighbour_row, f_nb)):
+    for net, start, count, width, target, dist, cut in (
+            (actor.avoidance, lay.obstacles_start, lay.max_obstacles, lay.obstacle_row, f_obs,
+             lambda r: r[:, 2] * obs_cfg.obstacle_distance_clip_m, actor.avoidance_range_m),
+            (actor.avoidance_nb, lay.neighbours_start, lay.max_neighbours, lay.neighbour_row, f_nb,
+             lambda r: r[:, 0:2].norm(dim=-1) * obs_cfg.observation_distance_m, actor.neighbour_range_m)):
         x = _rows(observations, start, count, width, lay.self_dim)
         y = target.reshape(-1, 2) / actor.avoidance_gain
-        keep = x[:, -1] > 0
+        keep = (x[:, -1] > 0) & (dist(x[:, lay.self_dim:]) < cut)  # rows past the cut-off never act
         if not keep.any():
             raise ValueError("no observation holds an obstacle and a neighbour row; collect observations among obstacles")
         x, y = x[keep], y[keep]

@@ -69,7 +69,8 @@ class Args:
     scenarios_bc: str = "sparse,dense"
     """Scenarios of stages (b) and (c): random static obstacles."""
     target_jitter_m: float = 2.0
-    """Target jitter in training (the evaluation scenarios keep theirs at 0)."""
+    """Target jitter in training, or the scenario's own where that is larger (evaluation keeps
+    the scenario's)."""
     n_uavs_min: int = 4
     n_uavs_max: int = 16
     """Each iteration draws N uniformly from this range."""
@@ -77,6 +78,10 @@ class Args:
     """Parallel worlds per rollout."""
     num_steps: int = 64
     """Rollout length (policy steps) per iteration."""
+    groups_per_iter: int = 1
+    """Rollouts per iteration, each with its own draw of N and scenario, updated together: an
+    update from one swarm size alone pulls the shared policy toward that size (the
+    'velocity' stage (a) evaluations swung from 97 % to 0 % at N = 4 between iterations)."""
     lr_a: float = 1e-3
     lr_b: float = 2e-3
     lr_c: float = 3e-4
@@ -158,7 +163,7 @@ class Args:
             raise ValueError(f"--obstacle-source must be 'global' or 'local', got {self.obstacle_source!r}")
         if not (2 <= self.n_uavs_min <= self.n_uavs_max <= 64):
             raise ValueError("need 2 <= --n-uavs-min <= --n-uavs-max <= 64")
-        for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "epochs", "minibatches", "eval_episodes",
+        for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "groups_per_iter", "epochs", "minibatches", "eval_episodes",
                   "eval_every", "checkpoint_every", "final_eval_episodes"):
             if getattr(self, n) < 1:
                 raise ValueError(f"--{n.replace('_', '-')} must be >= 1")
@@ -251,8 +256,9 @@ class ValueNorm:
 
 def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: bool) -> EnvConfig:
     """The one place the training and evaluation environments are configured from Args."""
+    own_jitter = EnvConfig(n_uavs=n_uavs, batch_size=1, scenario=scenario).scenario_config.target_jitter_m
     return EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
-                     target_jitter_m=args.target_jitter_m if train else None,
+                     target_jitter_m=max(args.target_jitter_m, own_jitter) if train else None,
                      obstacle_source=args.obstacle_source if scenario != "empty" else "none",
                      sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
@@ -480,45 +486,50 @@ def train(args: Args, command: str = "") -> dict:
             if args.anneal_lr:
                 for g, g_lr in zip(opt_a.param_groups, lr0):
                     g["lr"] = g_lr * max(0.1, 1.0 - it / n_iters)
-            n = int(rng.integers(args.n_uavs_min, args.n_uavs_max + 1))
-            scenario = scenarios[int(rng.integers(len(scenarios)))]
-            env, obs = envs.get(scenario, n)
-            e = args.num_envs * n  # agents in the rollout
             T = args.num_steps
-            b_obs = torch.zeros(T, e, pcfg.layout.obs_dim)
-            b_state = torch.zeros(T, e, pcfg.state_dim)
-            b_act = torch.zeros(T, e, 2)
-            b_logp = torch.zeros(T, e)
-            b_rew = torch.zeros(T, e)
-            b_done = torch.zeros(T, e)
-            b_val = torch.zeros(T, e)
-            # -- rollout
-            with torch.no_grad():
-                for t in range(T):
-                    o = torch.from_numpy(obs.reshape(e, -1))
-                    s = torch.from_numpy(env.global_state().reshape(e, -1))
-                    dist = actor.distribution(o, avoid_on)
-                    u = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
-                    b_obs[t], b_state[t], b_act[t] = o, s, u
-                    b_logp[t] = dist.log_prob(u).sum(-1)
-                    b_val[t] = vnorm.denormalize(critic(s))
-                    a_cmd = actor.to_accel(u, o).numpy()  # the sampled u is the action PPO scores
-                    r = env.step(a_cmd.reshape(args.num_envs, n, 2).astype(np.float64))
-                    b_rew[t] = torch.from_numpy(r.reward.reshape(e)).float()
-                    b_done[t] = torch.from_numpy(np.repeat(r.done, n)).float()
-                    obs = r.obs
-                    if r.done.any():
-                        ep_succ += r.success[r.done].tolist()
-                        ep_col += r.collision[r.done].tolist()
-                next_v = vnorm.denormalize(critic(torch.from_numpy(env.global_state().reshape(e, -1))))
-            envs.put(scenario, n, env, obs)
-            adv, ret = gae(b_rew, b_val, b_done, next_v, args.gamma, args.gae_lambda)
-            vnorm.update(ret)
-            # -- PPO update on the flattened batch
-            f_obs, f_state, f_act = b_obs.reshape(T * e, -1), b_state.reshape(T * e, -1), b_act.reshape(T * e, 2)
-            f_logp, f_adv = b_logp.reshape(-1), adv.reshape(-1)
-            f_ret, f_val = vnorm.normalize(ret.reshape(-1)), vnorm.normalize(b_val.reshape(-1))
-            size = T * e
+            parts: list[tuple] = []
+            for _ in range(args.groups_per_iter):  # each group: one (scenario, N) rollout
+                n = int(rng.integers(args.n_uavs_min, args.n_uavs_max + 1))
+                scenario = scenarios[int(rng.integers(len(scenarios)))]
+                env, obs = envs.get(scenario, n)
+                e = args.num_envs * n  # agents in the rollout
+                b_obs = torch.zeros(T, e, pcfg.layout.obs_dim)
+                b_state = torch.zeros(T, e, pcfg.state_dim)
+                b_act = torch.zeros(T, e, 2)
+                b_logp = torch.zeros(T, e)
+                b_rew = torch.zeros(T, e)
+                b_done = torch.zeros(T, e)
+                b_val = torch.zeros(T, e)
+                # -- rollout
+                with torch.no_grad():
+                    for t in range(T):
+                        o = torch.from_numpy(obs.reshape(e, -1))
+                        s_ = torch.from_numpy(env.global_state().reshape(e, -1))
+                        dist = actor.distribution(o, avoid_on)
+                        u = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen)
+                        b_obs[t], b_state[t], b_act[t] = o, s_, u
+                        b_logp[t] = dist.log_prob(u).sum(-1)
+                        b_val[t] = vnorm.denormalize(critic(s_))
+                        a_cmd = actor.to_accel(u, o).numpy()  # the sampled u is the action PPO scores
+                        r = env.step(a_cmd.reshape(args.num_envs, n, 2).astype(np.float64))
+                        b_rew[t] = torch.from_numpy(r.reward.reshape(e)).float()
+                        b_done[t] = torch.from_numpy(np.repeat(r.done, n)).float()
+                        obs = r.obs
+                        if r.done.any():
+                            ep_succ += r.success[r.done].tolist()
+                            ep_col += r.collision[r.done].tolist()
+                    next_v = vnorm.denormalize(critic(torch.from_numpy(env.global_state().reshape(e, -1))))
+                envs.put(scenario, n, env, obs)
+                adv, ret = gae(b_rew, b_val, b_done, next_v, args.gamma, args.gae_lambda)
+                parts.append((b_obs.reshape(T * e, -1), b_state.reshape(T * e, -1), b_act.reshape(T * e, 2),
+                              b_logp.reshape(-1), adv.reshape(-1), ret.reshape(-1), b_val.reshape(-1), b_rew))
+            ret_all = torch.cat([p_[5] for p_ in parts])
+            vnorm.update(ret_all)
+            # -- PPO update on the flattened batch (all groups together)
+            f_obs, f_state, f_act, f_logp, f_adv = (torch.cat([p_[i] for p_ in parts]) for i in range(5))
+            f_ret, f_val = vnorm.normalize(ret_all), vnorm.normalize(torch.cat([p_[6] for p_ in parts]))
+            b_rew = torch.cat([p_[7].reshape(-1) for p_ in parts])
+            size = len(f_adv)
             mb = size // args.minibatches
             for _ in range(args.epochs):
                 perm = torch.randperm(size, generator=gen)

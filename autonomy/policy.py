@@ -91,6 +91,13 @@ class PolicyConfig:
     """Fixed scale on the avoidance head: the stage (a) formation part already saturates the
     acceleration limit far from the target, so a unit-scale avoidance output barely turns the
     clipped command and learned too slowly in stage (b)."""
+    avoidance_range_m: float = 1.5
+    """'per_obstacle': an obstacle row acts only while its surface is nearer than this, and is
+    exactly zero beyond (a cut-off radius, as in local interaction kernels): the learnt rows
+    are never exactly zero far away, and six far obstacles' residuals (~0.05 m/s each) kept
+    a swarm at the target from settling into its formation."""
+    neighbour_range_m: float = 1.0
+    """'per_obstacle': the same cut-off for neighbour rows (centre distance)."""
     avoidance_gated: bool = False
     """Multiply the avoidance part by 'any obstacle in view' (the valid flags): exactly zero
     without obstacles, so it cannot learn a bias that disturbs obstacle-free flight (the
@@ -181,6 +188,9 @@ class Actor(nn.Module):
         avoid_in = lay.self_dim + lay.obstacle_row if self.per_obstacle else lay.obs_dim
         self.avoidance = mlp(avoid_in, cfg.avoidance_hidden, 2, 0.01)
         self.n_neighbours, self.neighbour_row = lay.max_neighbours, lay.neighbour_row
+        self.avoidance_range_m, self.neighbour_range_m = float(cfg.avoidance_range_m), float(cfg.neighbour_range_m)
+        self.obstacle_clip_m = float(cfg.observation.obstacle_distance_clip_m)
+        self.neighbour_scale_m = float(cfg.observation.observation_distance_m)
         self.neighbours_start = lay.neighbours_start
         # 'per_obstacle' also keeps the neighbours apart while it turns the swarm round obstacles
         self.avoidance_nb = (mlp(lay.self_dim + lay.neighbour_row, cfg.avoidance_hidden, 2, 0.01)
@@ -203,10 +213,12 @@ class Actor(nn.Module):
         lead = obs.shape[:-1]
         rows = obs[..., self.obstacles_start:].reshape(*lead, self.n_obstacles, self.obstacle_row)
         own = obs[..., None, : self.self_dim].expand(*lead, self.n_obstacles, self.self_dim)
-        per_row = self.avoidance(torch.cat((own, rows), -1)) * rows[..., -1:]  # invalid rows add nothing
+        near = (rows[..., 2:3] * self.obstacle_clip_m < self.avoidance_range_m).to(obs.dtype)
+        per_row = self.avoidance(torch.cat((own, rows), -1)) * rows[..., -1:] * near  # invalid or far rows add nothing
         nb = obs[..., self.neighbours_start:self.obstacles_start].reshape(*lead, self.n_neighbours, self.neighbour_row)
         own_nb = obs[..., None, : self.self_dim].expand(*lead, self.n_neighbours, self.self_dim)
-        per_nb = self.avoidance_nb(torch.cat((own_nb, nb), -1)) * nb[..., -1:]
+        near_nb = (nb[..., 0:2].norm(dim=-1, keepdim=True) * self.neighbour_scale_m < self.neighbour_range_m).to(obs.dtype)
+        per_nb = self.avoidance_nb(torch.cat((own_nb, nb), -1)) * nb[..., -1:] * near_nb
         return per_row.sum(-2) + per_nb.sum(-2)
 
     def avoidance_parameters(self) -> list[nn.Parameter]:

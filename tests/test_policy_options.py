@@ -73,6 +73,8 @@ def test_per_row_avoidance_ignores_invalid_rows_and_row_order():
     swapped = o.copy()
     s, w = lay.obstacles_start, lay.obstacle_row
     swapped[s:s + w], swapped[s + w:s + 2 * w] = o[s + w:s + 2 * w], o[s:s + w]
+    far = torch.from_numpy(_obs(obstacles=[(3.0, 0.0, 0.6)], neighbours=[(1.2, 0.0)])[None].astype(np.float32))
+    assert torch.equal(actor.parts(far)[1], torch.zeros(1, 2))  # beyond the cut-off ranges: exactly zero
     a1 = actor.parts(torch.from_numpy(o[None].astype(np.float32)))[1]
     a2 = actor.parts(torch.from_numpy(swapped[None].astype(np.float32)))[1]
     torch.testing.assert_close(a1, a2)
@@ -99,7 +101,9 @@ def test_fit_prior_learns_the_field():
     actor = Actor(VEL)
     args = Args(action="velocity", avoidance_arch="per_obstacle", formation_bounded=True, avoidance_gain=2.0,
                 n_uavs_min=4, n_uavs_max=4, scenarios_bc="dense")
-    obs = collect_prior_observations(actor, args, np.random.default_rng(0), worlds=4, steps=40)
+    with torch.no_grad():
+        actor.formation[-1].bias.copy_(torch.tensor([2.0, 0.0]))  # fly north, into the obstacle zone
+    obs = collect_prior_observations(actor, args, np.random.default_rng(0), worlds=4, steps=100)
     fit = fit_prior(actor, obs, VEL.observation, steps=400, seed=0, progress=False)
     assert fit["obstacle_rows"] > 1000
     assert fit["rms_end_m_s"][0] < 0.35 * fit["rms_start_m_s"][0]
@@ -128,7 +132,7 @@ def test_trainer_runs_with_every_new_option(tmp_path):
             "--eval-every", "2", "--eval-episodes", "2", "--checkpoint-every", "2", "--n-uavs-min", "4",
             "--n-uavs-max", "8", "--epochs", "1", "--minibatches", "2", "--final-eval-episodes", "2", "--no-progress",
             "--action", "velocity", "--avoidance-gain", "2", "--avoidance-arch", "per_obstacle", "--formation-bounded",
-            "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0",
+            "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0", "--groups-per-iter", "2",
             "--run-dir", str(tmp_path / "run"), "--out", str(out)]
     assert main(argv) == 0
     man = json.loads(out.with_name("v.manifest.json").read_text())
@@ -149,3 +153,17 @@ def test_trainer_runs_with_every_new_option(tmp_path):
 def test_prior_needs_the_per_row_architecture():
     with pytest.raises(ValueError, match="per_obstacle"):
         Args(avoidance_prior_steps=10, avoidance_arch="mlp")
+
+
+def test_training_keeps_a_scenarios_own_larger_target_jitter():
+    from autonomy.mappo import env_config
+
+    a = Args()
+    assert env_config(a, "configs/empty_wide.toml", 4, 1, train=True).scenario_config.target_jitter_m == 6.0
+    assert env_config(a, "empty", 4, 1, train=True).scenario_config.target_jitter_m == 2.0
+    assert env_config(a, "empty", 4, 1, train=False).scenario_config.target_jitter_m == 0.0
+    # the wide variant puts targets abeam as well as ahead
+    env = FormationEnv(env_config(a, "configs/empty_wide.toml", 4, 256, train=True), np.random.default_rng(0))
+    env.reset()
+    bearing = np.degrees(np.arctan2(env.target_ne_m[:, 1], env.target_ne_m[:, 0]))
+    assert bearing.min() < -60 and bearing.max() > 60
