@@ -101,26 +101,33 @@ def fit_prior(actor, observations: torch.Tensor, obs_cfg: ObservationConfig, *, 
         x = _rows(observations, start, count, width, lay.self_dim)
         y = target.reshape(-1, 2) / actor.avoidance_gain
         keep = (x[:, -1] > 0) & (dist(x[:, lay.self_dim:]) < cut)  # rows past the cut-off never act
-        if not keep.any():
-            raise ValueError("no observation holds an obstacle and a neighbour row; collect observations among obstacles")
         x, y = x[keep], y[keep]
+        if len(x) == 0:  # nothing came that close: that network keeps its start
+            sets.append((net, x, y))
+            continue
         # rows inside the field are few (most neighbours sit beyond it): draw them as often as the rest
         near = y.norm(dim=-1) > 0
         if near.any() and not near.all():
             reps = max(1, int((~near).sum() // near.sum()))
             x, y = torch.cat((x, x[near].repeat(reps, 1))), torch.cat((y, y[near].repeat(reps, 1)))
         sets.append((net, x, y))
+    if all(len(x) == 0 for _, x, _ in sets):
+        raise ValueError("no observation holds an obstacle or a neighbour within the avoidance ranges; "
+                         "collect observations among obstacles")
     opt = torch.optim.Adam(actor.avoidance_parameters(), lr=lr)
 
     def rms() -> list[float]:
         with torch.no_grad():
-            return [float(((net(x) - y) * actor.avoidance_gain).pow(2).sum(-1).mean().sqrt()) for net, x, y in sets]
+            return [float(((net(x) - y) * actor.avoidance_gain).pow(2).sum(-1).mean().sqrt()) if len(x) else None
+                    for net, x, y in sets]
 
     start = rms()
     bar = tqdm(range(steps), desc="avoidance prior", disable=not progress, file=sys.stderr)
     for i in bar:
         loss = 0.0
         for net, x, y in sets:
+            if not len(x):
+                continue
             idx = torch.randint(0, len(x), (min(batch, len(x)),), generator=gen)
             loss = loss + (net(x[idx]) - y[idx]).pow(2).sum(-1).mean()
         opt.zero_grad()
