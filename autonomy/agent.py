@@ -360,6 +360,12 @@ class _Neighbour:
     t_s: float
     down_m: float = 0.0
 
+    def pos_at(self, t_s: float, max_age_s: float = 0.5) -> np.ndarray:
+        """Dead reckoning from the last state received: states come at 5-10 Hz, so the one in
+        hand is up to 0.1-0.2 s old (0.1-0.4 m at the closing speeds of two UAVs). Our own
+        receive time, not the sender's stamp: companion computers' clocks are not synchronised."""
+        return self.pos + self.vel * min(max(t_s - self.t_s, 0.0), max_age_s)
+
 
 @dataclass
 class AgentStats:
@@ -569,7 +575,7 @@ class Agent:
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
         pos, vel = ap.pos[:2], ap.vel[:2]
         live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
-        nb_pos = np.array([nb.pos for nb in live]).reshape(-1, 2)
+        nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), np.asarray(self.cfg.target_ne_m),
@@ -661,8 +667,13 @@ class Agent:
         signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
         ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
+        # the radio's timers (state rate, heartbeats, reassembly time-outs) run on the autopilot's
+        # clock: in SITL faster than real time (lockstep) a wall-clock state timer sent 2-3x the
+        # states per simulated second, over the shim's radio cap (which runs on simulated time),
+        # and 15 % of control steps lost a neighbour for a second; on a real autopilot the two
+        # clocks run at the same rate
         radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid,
-                                       config=RadioConfig(state_rate_hz=rate))
+                                       config=RadioConfig(state_rate_hz=rate), clock=lambda: ap.t_boot_s)
         self.stats.state_rate_hz = rate
         camera = make_camera(cfg.camera) if cfg.role == "leader" else None
         code = 0
