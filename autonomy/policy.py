@@ -227,7 +227,10 @@ class Actor(nn.Module):
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a = self.avoidance_gain * self._avoidance(obs)
-        if self.obstacle_valid_idx:
+        if self.obstacle_valid_idx and not self.per_obstacle:
+            # 'per_obstacle' needs no gate: its obstacle rows are zero when invalid or far, and its
+            # neighbour rows must keep acting in open space (gated, they switched off whenever no
+            # obstacle was in view, and a swarm trained with them flew into itself there)
             a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
         f = self.formation(obs[..., : self.formation_dim])
         if self.formation_bounded:

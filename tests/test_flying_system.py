@@ -27,18 +27,14 @@ def _launch(tmp_path, name, *args, timeout_s=420):
 
 
 def test_launcher_n4_sparse_lockstep_flies_the_mission_safely(tmp_path):
-    # The issue asks for success (target reached in formation, no collision). The shipped
-    # policy (issue 6, open) is unreliable: some runs reach the target, none re-forms there,
-    # some touch an obstacle. So this test holds what the stack itself guarantees: the whole
-    # pipeline runs to the mission's end, payloads flow and build accurate maps, the recording
-    # is valid. Contacts are reported, not asserted: with this policy the shield has not held
-    # every run contact-free (see the issue notes). Tighten to result == "success" and zero
-    # collisions when a better policy ships.
-    r, s, out = _launch(tmp_path, "semantic", "-n", "4", "--scenario", "sparse", "--seed", "3", "--timeout", "60")
+    # The mission as the issue states it: the swarm reaches the target in formation, with no
+    # collision of any kind, and the launcher exits 0.
+    r, s, out = _launch(tmp_path, "semantic", "-n", "4", "--scenario", "sparse", "--seed", "3", "--timeout", "90")
     assert s is not None, r.stderr
-    assert s["result"] in ("success", "timeout"), (s, r.stdout[-2000:])
-    assert r.returncode in (0, 3)
-    assert s["collisions_by_kind"] is not None and s["min_separation_m"] is not None
+    assert s["result"] == "success", (s, r.stdout[-2000:])
+    assert r.returncode == 0
+    assert s["collisions"] == 0 and s["collisions_by_kind"] == {"obstacle": 0, "uav": 0, "bounds": 0}, s
+    assert s["min_separation_m"] >= 0.2 and s["formation_error_final_m"] <= 0.6
     assert s["map_error_mean_m"] is not None and s["map_error_mean_m"] < 0.3
     assert s["payloads_sent"] > 5 and s["payloads_received"] >= 3 * s["payloads_sent"] - 6
     assert s["crashed"] is None and s["faults_injected"] == []
@@ -56,8 +52,9 @@ def test_low_snr_semantic_and_decaf_are_both_safe_and_differ(tmp_path):
                         "--scheme", "semantic", "--channel", "rayleigh", "--snr-db", "0", "--no-rerun")
     _, dec, _ = _launch(tmp_path, "decaf", "-n", "4", "--scenario", "sparse", "--seed", "5", "--timeout", "60",
                         "--scheme", "none", "--no-rerun")
-    for s in (sem, dec):  # contacts are the weak policy's (issue 6): reported in the summary, not asserted here
+    for s in (sem, dec):  # both safe: no contact of any kind, whatever the channel did to the maps
         assert s is not None and s["crashed"] is None and s["result"] in ("success", "timeout")
+        assert s["collisions"] == 0 and s["min_separation_m"] >= 0.2, s
     # the difference shows: the semantic swarm used the leader's broadcast and built maps, DecAF did not
     assert sem["payloads_received"] > 0 and sem["map_tracks_mean"] is not None
     assert dec["payloads_sent"] == 0 and dec["payloads_received"] == 0

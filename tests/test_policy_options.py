@@ -73,6 +73,11 @@ def test_per_row_avoidance_ignores_invalid_rows_and_row_order():
     swapped = o.copy()
     s, w = lay.obstacles_start, lay.obstacle_row
     swapped[s:s + w], swapped[s + w:s + 2 * w] = o[s + w:s + 2 * w], o[s:s + w]
+    # neighbour rows act in open space too, even with avoidance_gated (which gates 'mlp' parts only)
+    gated = Actor(PolicyConfig(**{**VEL.to_dict(), "avoidance_gated": True}))
+    gated.load_state_dict(actor.state_dict())
+    close = torch.from_numpy(_obs(neighbours=[(0.3, 0.0)])[None].astype(np.float32))
+    assert float(gated.parts(close)[1].detach().norm()) > 0
     far = torch.from_numpy(_obs(obstacles=[(3.0, 0.0, 0.6)], neighbours=[(1.2, 0.0)])[None].astype(np.float32))
     assert torch.equal(actor.parts(far)[1], torch.zeros(1, 2))  # beyond the cut-off ranges: exactly zero
     a1 = actor.parts(torch.from_numpy(o[None].astype(np.float32)))[1]

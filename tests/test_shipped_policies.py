@@ -39,5 +39,13 @@ def test_shipped_policy_parts_add_up(name):
     obs[:, 5] = 8 / 16
     f, a = pol.act_parts(obs)
     full = f + a
+    if pol.cfg.action == "velocity":
+        # the parts are a desired velocity (m/s): clipped to the speed limit, then tracked by the
+        # airframe's one-step velocity loop from the own velocity in obs, then the 2 m/s^2 limit
+        vmax = pol.cfg.observation.max_speed_m_s
+        v_des = full * np.minimum(1.0, vmax / np.linalg.norm(full, axis=1, keepdims=True))
+        v = obs[:, 0:2] * vmax
+        gain = (1 - np.exp(-pol.cfg.dt_s / pol.cfg.tau_s)) / pol.cfg.dt_s
+        full = (v_des - v) * gain + pol.cfg.drag_per_s * v
     scale = np.minimum(1.0, 2.0 / np.linalg.norm(full, axis=1, keepdims=True))
     np.testing.assert_allclose(pol.act(obs), full * scale, atol=1e-5)

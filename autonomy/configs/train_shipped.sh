@@ -1,12 +1,21 @@
 #!/usr/bin/env bash
-# Reproduces the shipped policies (the trainer's defaults are the shipped recipe).
-# Stage (a) sees no obstacles, so SemanticBC-DecAF and DecAF share it; stages (b) and (c)
-# then run for each obstacle source (in parallel: one core each).
+# Reproduces the shipped policies (session 2 recipe). Stage (a) sees no obstacles, so
+# SemanticBC-DecAF and DecAF share it; stages (b) and (c) then run for each obstacle source,
+# in parallel (one core each). About 10 min for stage (a) and 12 min for (b)+(c) on the
+# 2-core machine. The trainer's own defaults are the first (session 1) recipe.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-.venv/bin/policy-train --stages a --run-dir runs/stage_a --seed 1 --formation-tolerance-m 0.5
-.venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source global --gamma 0.97 \
-    --run-dir runs/semanticbc_gated --seed 1 --out models/policy_semanticbc.pt &
-.venv/bin/policy-train --stages bc --init-from runs/stage_a/stage_a_best.ckpt --obstacle-source local --gamma 0.97 \
-    --run-dir runs/decaf_gated --seed 1 --out models/policy_decaf.pt &
+POLICY="--action velocity --avoidance-gain 2 --avoidance-arch per_obstacle --formation-bounded"
+# (a) formation and navigation, targets ahead to abeam, kept iterate picked at N = 4, 8, 16
+.venv/bin/policy-train --stages a --scenarios-a configs/empty_wide.toml,configs/empty_near.toml $POLICY \
+    --eval-n-uavs 4,8,16 --iters-a 600 --run-dir runs/aG --seed 1
+# (b) avoidance prior (regression onto the analytic field), then MAPPO on the avoidance part;
+# (c) both jointly, the avoidance part at a tenth of the step size; two (scenario, N) rollouts per update
+for src in global local; do
+    out=models/policy_semanticbc.pt; [ "$src" = local ] && out=models/policy_decaf.pt
+    .venv/bin/policy-train --stages bc --init-from runs/aG/stage_a_best.ckpt --obstacle-source $src --gamma 0.97 \
+        $POLICY --avoidance-prior-steps 3000 --eval-at-start --eval-n-uavs 4,8 --eval-every 20 \
+        --iters-b 40 --lr-b 1e-4 --iters-c 200 --lr-c 3e-4 --c-avoidance-lr-scale 0.1 --groups-per-iter 2 \
+        --num-envs 16 --scenarios-bc sparse,dense,configs/empty_wide.toml --run-dir runs/Q_$src --seed 1 --out $out &
+done
 wait
