@@ -119,6 +119,8 @@ class _Timer:
     def due(self, now_s: float) -> bool:
         if self.period_s == float("inf"):
             return False
+        if self.next_s is not None and now_s < self.next_s - 2.0 * self.period_s:
+            self.next_s = None  # the clock went back (an autopilot rebooted under the agent): start over
         if self.next_s is None or now_s >= self.next_s - 0.1 * self.period_s:
             base = now_s if self.next_s is None or now_s - self.next_s > self.period_s else self.next_s
             self.next_s = base + self.period_s

@@ -124,6 +124,15 @@ def test_state_rate_for_keeps_every_swarm_size_inside_the_radio():
         state_rate_for(0)
 
 
+def test_state_timer_restarts_when_the_clock_goes_back():
+    # the agents' radio runs on the autopilot's boot clock, which restarts at 0 if it reboots
+    proto = RadioProtocol(4, RadioConfig(state_rate_hz=10.0, heartbeat_rate_hz=0.0))
+    st = UavState(0.0, (0, 0, 0), (0, 0, 0))
+    before = sum(len(proto.due_frames(100.0 + 0.1 * k, st)) for k in range(10))
+    after = sum(len(proto.due_frames(0.5 + 0.1 * k, st)) for k in range(10))
+    assert before == 10 and after == 10
+
+
 def test_budget_defaults_match_the_codec():
     import torch
 
