@@ -8,7 +8,7 @@ pure parts of ``sitl``.
 Names are loaded on first use (PEP 562), so ``import autonomy`` does not pull in torch.
 """
 
-from importlib import import_module
+from comms.lazy import lazy_exports
 
 _EXPORTS = {
     "autonomy.detector": ["Detector", "DetectorConfig", "load_detector"],
@@ -22,16 +22,4 @@ _EXPORTS = {
     "autonomy.agent": ["Agent", "AgentConfig", "AgentError", "AutopilotLink"],
     "autonomy.launcher": ["LaunchConfig", "Mission", "launch"],
 }
-_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'autonomy' has no attribute {name!r}")
-    return getattr(import_module(mod), name)
-
-
-def __dir__():
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("autonomy", _EXPORTS)

@@ -256,15 +256,16 @@ class ValueNorm:
 
 def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: bool) -> EnvConfig:
     """The one place the training and evaluation environments are configured from Args."""
-    own_jitter = EnvConfig(n_uavs=n_uavs, batch_size=1, scenario=scenario).scenario_config.target_jitter_m
-    return EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
-                     target_jitter_m=max(args.target_jitter_m, own_jitter) if train else None,
+    cfg = EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
                      obstacle_source=args.obstacle_source if scenario != "empty" else "none",
                      sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
                                                      miss_probability=args.perception_miss_probability),
                      reward=RewardConfig(closing_weight=args.closing_weight),
                      end_on_collision=args.end_on_collision_train if train else True, autoreset=train)
+    if train:  # the training jitter, or the scenario's own where that is larger
+        cfg = dataclasses.replace(cfg, target_jitter_m=max(args.target_jitter_m, cfg.scenario_config.target_jitter_m))
+    return cfg
 
 
 class EnvSet:

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from comms.weights import WeightsError, load_weights
+from sitl.dynamics import velocity_loop_gain
 
 from .observation import ObservationConfig, ObservationError, ObservationLayout
 
@@ -200,12 +201,15 @@ class Actor(nn.Module):
         self.action = cfg.action
         self.max_accel = float(cfg.max_accel_m_s2)
         self.max_speed = float(cfg.observation.max_speed_m_s)
-        self.loop_gain = float((1.0 - np.exp(-cfg.dt_s / cfg.tau_s)) / cfg.dt_s)
+        self.loop_gain = velocity_loop_gain(cfg.tau_s, cfg.dt_s)
         self.drag = float(cfg.drag_per_s)
-        lay = cfg.layout
-        # the valid flag of each obstacle row (last field of the row)
+        # the valid flag of each obstacle row (last field of the row); 'per_obstacle' needs no
+        # gate: its obstacle rows are zero when invalid or far, and its neighbour rows must keep
+        # acting in open space (gated, they switched off whenever no obstacle was in view, and
+        # a swarm trained with them flew into itself there)
+        gated = cfg.avoidance_gated and not self.per_obstacle
         self.obstacle_valid_idx = [lay.obstacles_start + k * lay.obstacle_row + lay.obstacle_row - 1
-                                   for k in range(lay.max_obstacles)] if cfg.avoidance_gated else []
+                                   for k in range(lay.max_obstacles)] if gated else []
 
     def _avoidance(self, obs: torch.Tensor) -> torch.Tensor:
         if not self.per_obstacle:
@@ -227,10 +231,7 @@ class Actor(nn.Module):
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a = self.avoidance_gain * self._avoidance(obs)
-        if self.obstacle_valid_idx and not self.per_obstacle:
-            # 'per_obstacle' needs no gate: its obstacle rows are zero when invalid or far, and its
-            # neighbour rows must keep acting in open space (gated, they switched off whenever no
-            # obstacle was in view, and a swarm trained with them flew into itself there)
+        if self.obstacle_valid_idx:
             a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
         f = self.formation(obs[..., : self.formation_dim])
         if self.formation_bounded:

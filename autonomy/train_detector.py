@@ -153,6 +153,26 @@ def load_config(path: str | Path | None) -> tuple[DetectorConfig, TrainConfig]:
 
 # --------------------------------------------------------------------------------------
 # data
+def _views_cache(cam: CameraModel, cache_dir: str | Path | None, name: str) -> Path | None:
+    """Where rendered views are cached (only for the default camera), or None."""
+    return Path(cache_dir) / name if cache_dir and cam == CameraModel() else None
+
+
+def _read_views(cache: Path, n: int) -> tuple[np.ndarray, list[np.ndarray], list[dict]]:
+    with np.load(cache, allow_pickle=True) as z:
+        images, circles = z["images"], list(z["circles"])
+    return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+
+
+def _write_views(cache: Path, images: np.ndarray, circles: list[np.ndarray]) -> None:
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    obj = np.empty(len(circles), dtype=object)
+    obj[:] = circles
+    tmp = cache.with_name(cache.stem + ".tmp.npz")
+    np.savez_compressed(tmp, images=images, circles=obj)
+    tmp.replace(cache)  # never a half-written cache under the real name
+
+
 def render_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | None) -> tuple[np.ndarray, list[np.ndarray], list[dict]]:
     """``n`` sitl views from ``sample_training_views(cam, n, default_rng(seed))``.
 
@@ -160,22 +180,13 @@ def render_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | No
     and the per-image meta (pose etc.; empty dicts when read from the cache, which stores
     only what training needs). Cached as ``views_seed{seed}_n{n}.npz`` for the default camera.
     """
-    cache = None
-    if cache_dir and cam == CameraModel():
-        cache = Path(cache_dir) / f"views_seed{seed}_n{n}.npz"
-        if cache.exists():
-            with np.load(cache, allow_pickle=True) as z:
-                images, circles = z["images"], list(z["circles"])
-            return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+    cache = _views_cache(cam, cache_dir, f"views_seed{seed}_n{n}.npz")
+    if cache is not None and cache.exists():
+        return _read_views(cache, n)
     images, meta = sample_training_views(cam, n, np.random.default_rng(seed))
     circles = [m["circles_px"] for m in meta]
     if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        obj = np.empty(n, dtype=object)
-        obj[:] = circles
-        tmp = cache.with_name(cache.stem + ".tmp.npz")
-        np.savez_compressed(tmp, images=images, circles=obj)
-        tmp.replace(cache)
+        _write_views(cache, images, circles)
     return images, circles, meta
 
 
@@ -189,13 +200,9 @@ def render_edge_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path
     from sitl.camera import CameraPose, project_obstacles, render_camera
     from sitl.world import SCENARIOS, generate_worlds
 
-    cache = None
-    if cache_dir and cam == CameraModel():
-        cache = Path(cache_dir) / f"edge_seed{seed}_n{n}.npz"
-        if cache.exists():
-            with np.load(cache, allow_pickle=True) as z:
-                images, circles = z["images"], list(z["circles"])
-            return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+    cache = _views_cache(cam, cache_dir, f"edge_seed{seed}_n{n}.npz")
+    if cache is not None and cache.exists():
+        return _read_views(cache, n)
     rng = np.random.default_rng(seed)
     names = ("sparse", "dense", "corridor", "empty")
     images = np.empty((n, cam.height_px, cam.width_px, 3), np.uint8)
@@ -216,12 +223,7 @@ def render_edge_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path
         meta.append({"pose": pose, "obstacle_ne_m": obs, "obstacle_radius_m": rad, "circles_px": circ[keep],
                      "scenario": cfg.name})
     if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        obj = np.empty(n, dtype=object)
-        obj[:] = circles
-        tmp = cache.with_name(cache.stem + ".tmp.npz")
-        np.savez_compressed(tmp, images=images, circles=obj)
-        tmp.replace(cache)
+        _write_views(cache, images, circles)
     return images, circles, meta
 
 

@@ -9,7 +9,7 @@ Names are loaded on first use (PEP 562), so ``import comms`` stays light: the sh
 neither torch nor Sionna.
 """
 
-from importlib import import_module
+from .lazy import lazy_exports
 
 _EXPORTS = {
     "comms.channel": ["CHANNEL_KINDS", "apply_channel_np", "apply_channel_torch", "normalize_power_np",
@@ -23,19 +23,7 @@ _EXPORTS = {
     "comms.payload": ["Payload", "PayloadHeader", "LeaderPose", "Footprint", "Scheme", "PayloadError"],
     "comms.reassembly": ["Reassembler", "ReassemblyConfig", "ReceivedPayload"],
     "comms.radio": ["RadioLink", "RadioProtocol", "RadioConfig", "UavState", "NeighbourState", "link_budget",
-                    "LinkBudget"],
+                    "LinkBudget", "state_rate_for"],
     "comms.shim": ["ShimConfig", "ShimCore", "load_config", "DEFAULT_PORT"],
 }
-_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'comms' has no attribute {name!r}")
-    return getattr(import_module(mod), name)
-
-
-def __dir__():
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("comms", _EXPORTS)

@@ -51,6 +51,7 @@ __all__ = [
     "desired_velocity",
     "command_acceleration",
     "apply_drag",
+    "velocity_loop_gain",
     "update_velocity",
     "update_position",
     "ground_contact",
@@ -205,13 +206,19 @@ def desired_velocity(state: VehicleState, cmd: Command, af: Airframe) -> np.ndar
     return v
 
 
+def velocity_loop_gain(tau_s: float, dt: float) -> float:
+    """Gain (1/s) of the exact-discrete first-order velocity loop: a step held for ``dt``
+    moves the velocity ``1 - exp(-dt / tau_s)`` of the way to the setpoint."""
+    return float((1.0 - np.exp(-dt / tau_s)) / dt)
+
+
 def command_acceleration(state: VehicleState, cmd: Command, v_des: np.ndarray, af: Airframe, dt: float) -> np.ndarray:
     """Thrust acceleration (gravity compensated) the vehicle produces, [B, N, 3], limited.
 
     Velocity/position modes: exact-discrete first-order loop plus expected-drag feedforward.
     Acceleration mode: the horizontal setpoint itself; z still from the altitude loop.
     """
-    gain = (1.0 - np.exp(-dt / af.tau_s)) / dt
+    gain = velocity_loop_gain(af.tau_s, dt)
     a = (v_des - state.vel_ned_m_s) * gain + af.drag_per_s * state.vel_ned_m_s
     if isinstance(cmd.mode, (int, np.integer)):
         if cmd.mode == MODE_ACCEL:
