@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from comms.framing import encode_payload_frames, fragment_payload  # noqa: E402
 from comms.payload import Footprint, LeaderPose, Payload  # noqa: E402
-from comms.radio import RadioConfig, RadioProtocol, UavState, link_budget  # noqa: E402
+from comms.radio import NeighbourState, RadioConfig, RadioLink, RadioProtocol, UavState, link_budget  # noqa: E402
 from comms.reassembly import Reassembler  # noqa: E402
 from comms.shim import ShimCore, load_config  # noqa: E402
 
@@ -236,9 +236,37 @@ def bench_budget() -> None:
               f"with states at 5 Hz {b5.total_bytes_per_s:6.0f} B/s ({100 * b5.utilisation:3.0f} %)")
 
 
+def bench_timing(rate_bps: float = 16000.0, latency_s: float = 0.15, n: int = 40) -> None:
+    """One burst of ``n`` state frames through a real shim process with a bandwidth cap and a
+    fixed latency: the first frame's delay and the burst's spread, against what the settings
+    imply (tests/test_shim.py checks the causal lower bounds; the excess over them is load)."""
+    proc, port = _start_shim(f"bandwidth.rate_bps={rate_bps}", f"latency.latency_s={latency_s}",
+                             "latency.jitter_s=0", "bandwidth.queue_limit_bytes=100000", "stats_interval_s=0")
+    try:
+        with RadioLink("127.0.0.1", port, sysid=1) as tx, RadioLink("127.0.0.1", port, sysid=2) as rx:
+            end = time.monotonic() + 1.2
+            while time.monotonic() < end:  # let the registration heartbeats drain
+                tx.poll(0.01), rx.poll(0.01)
+            frames = [tx.protocol.encode_state(UavState(i, (1, 2, 3), (1, 1, 1))) for i in range(n)]
+            t0 = time.monotonic()
+            tx._send_frames(frames)
+            arrivals: list[float] = []
+            while len(arrivals) < n and time.monotonic() < t0 + 10:
+                arrivals += [time.monotonic() for e in rx.poll(0.005) if isinstance(e, NeighbourState) and e.sysid == 1]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    frame_s = len(frames[0]) * 8 / rate_bps
+    print(f"== shim timing over UDP ({rate_bps:.0f} bit/s, latency {latency_s * 1000:.0f} ms, burst of {n}): "
+          f"{len(arrivals)} of {n} arrived")
+    if arrivals:
+        print(f"  first delay {1000 * (arrivals[0] - t0):6.1f} ms (settings: {1000 * (latency_s + frame_s):6.1f} ms); "
+              f"spread {1000 * (arrivals[-1] - arrivals[0]):6.1f} ms (settings: {1000 * (n - 1) * frame_s:6.1f} ms)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=["framing", "core", "shim", "budget"])
+    ap.add_argument("--only", choices=["framing", "core", "shim", "budget", "timing"])
     ap.add_argument("--agents", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--rates", type=lambda s: tuple(int(x) for x in s.split(",")),
@@ -254,6 +282,8 @@ def main() -> None:
         bench_core(args.agents)
     if args.only in (None, "shim"):
         bench_shim(args.agents, args.seconds, args.rates)
+    if args.only in (None, "timing"):
+        bench_timing()
 
 
 if __name__ == "__main__":
