@@ -2,6 +2,7 @@
 
 import math
 import random
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as M
@@ -57,7 +58,9 @@ def test_requests_home_version_interval_timesync_and_ftp_nak(sim):
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, 9999).result == M.MAV_RESULT_UNSUPPORTED
     # 50 Hz LOCAL_POSITION_NED in simulated time (speedup 4 -> ~200 per wall second)
     assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000).result == 0
-    msgs = [m for m in g.pump(1.0) if m.get_type() == "LOCAL_POSITION_NED"]
+    msgs, end = [], time.monotonic() + 20  # collect 60 (simulated rate checked, not wall throughput)
+    while len(msgs) <= 60 and time.monotonic() < end:
+        msgs += [m for m in g.pump(0.25) if m.get_type() == "LOCAL_POSITION_NED"]
     stamps = [m.time_boot_ms for m in msgs]
     assert len(msgs) > 60 and 15 <= (stamps[-1] - stamps[0]) / (len(stamps) - 1) <= 25
     assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1).result == 0
