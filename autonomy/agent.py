@@ -405,6 +405,12 @@ class Agent:
         self.hooks = hooks or NullHooks()
         self.policy = FormationPolicy.load(cfg.policy_path)
         self.obs_cfg = self.policy.cfg.observation
+        from .route import RouteConfig
+        env = self.policy.manifest.get("config", {}).get("env", {})
+        # the planner as the policy was trained with it (its manifest's env); one design for both
+        self.planner = bool(env.get("planner", True))
+        self.route_cfg = RouteConfig(**env.get("route", {}))
+        self._route_cache: dict = {}
         self.use_payload = cfg.scheme in ("semantic", "digital")
         self.codec = load_codec(cfg.codec_path) if cfg.scheme == "semantic" else None
         self.digital = None
@@ -572,13 +578,28 @@ class Agent:
                                                      max_distance_cm=prox.max_distance)
         return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m)
 
+    def route_target(self, pos: np.ndarray, ob_ne: np.ndarray, ob_r: np.ndarray) -> np.ndarray:
+        """The point the policy's target block takes: the mission target, or with the planner
+        the route target round the obstacles this UAV knows (autonomy.route, as in training)."""
+        target = np.asarray(self.cfg.target_ne_m, np.float64)
+        if not self.planner or len(ob_r) == 0:
+            return target
+        from .route import route_targets
+        g = self.cfg.geofence_ne_m or (-1e3, 1e3, -1e3, 1e3)
+        # the map changes at the camera rate, the plan is re-used in between (same known discs)
+        version = np.array([hash((ob_ne.tobytes(), ob_r.tobytes())) % (1 << 62)])
+        return route_targets(pos[None], target[None], ob_ne[None], ob_r[None], np.ones((1, len(ob_r)), bool),
+                             arena_north=(g[0], g[1]), arena_east=(g[2], g[3]), cfg=self.route_cfg,
+                             groups=np.zeros(1, np.int64), cache=self._route_cache, versions=version)[0]
+
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
         pos, vel = ap.pos[:2], ap.vel[:2]
         live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
         nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), np.asarray(self.cfg.target_ne_m),
+        route_t = self.route_target(pos, ob_ne, ob_r)
+        obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), route_t,
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
         form, avoid = self.policy.act_parts(obs[None])
         policy_accel = self.policy.act(obs[None])[0]
@@ -603,6 +624,7 @@ class Agent:
                 "accel_cmd": np.round(accel, 3).tolist(), "policy_accel": np.round(policy_accel, 3).tolist(),
                 "shield": int(acted), "formation_part": np.round(form[0], 3).tolist(),
                 "avoidance_part": np.round(avoid[0], 3).tolist(), "neighbours": len(live), "obstacles": len(ob_r),
+                "route_target": np.round(route_t, 2).tolist(),
                 "source": source}
 
     # -- the mission -----------------------------------------------------------------------

@@ -27,7 +27,9 @@ from scipy.optimize import linear_sum_assignment
 from sitl.dynamics import AIRFRAMES, MODE_ACCEL, Command, detect_collisions, initial_state, step
 from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
 
+from .map_source import FootprintMaps, perception_rates
 from .observation import ObservationConfig, build_observation
+from .route import RouteConfig, geodesic_field, route_targets
 
 __all__ = [
     "OBSTACLE_SOURCES",
@@ -47,7 +49,7 @@ __all__ = [
     "GLOBAL_EXTRA_DIM",
 ]
 
-OBSTACLE_SOURCES = ("global", "local", "none")
+OBSTACLE_SOURCES = ("footprint", "global", "local", "none")
 GLOBAL_EXTRA_DIM = 8
 
 
@@ -157,9 +159,29 @@ class EnvConfig:
     target_jitter_m: float | None = None
     """Override of the scenario's target jitter (training diversity); None keeps the scenario's."""
     obstacle_source: str = "global"
-    """'global' (leader broadcast: truth + perception error), 'local' (DecAF: sensing radius), 'none'."""
+    """'footprint' (SemanticBC-DecAF as it flies: the leader's camera footprint history through
+    the measured perception of ``perception_scheme`` at ``channel``/``snr_db`` and the EKF map,
+    autonomy.map_source), 'global' (ablation: every obstacle of the world, truth + the
+    placeholder ``perception`` error), 'local' (DecAF: sensing radius), 'none'."""
     sensing_radius_m: float = 1.5
     """Local sensing range (obstacle surface distance) of the 'local' source."""
+    perception_scheme: str = "codec_ppo"
+    """'footprint' source: whose measured perception (codec_ppo, codec_mse, digital, clean)."""
+    channel: str = "awgn"
+    """'footprint' source: the broadcast channel (awgn, rayleigh)."""
+    snr_db: float = 10.0
+    """'footprint' source: the broadcast SNR."""
+    planner: bool = True
+    """The policy's target block points along the planned route round the obstacles the UAV
+    knows (autonomy.route); False: straight at the mission target (the session 2 design)."""
+    route: RouteConfig = field(default_factory=RouteConfig)
+    geodesic_reward: bool = True
+    """Navigation progress is measured along the shortest path round the TRUE obstacles
+    (a reward-side, centralised signal), not in a straight line: flying into a dead end
+    earns nothing."""
+    route_time_scale: bool = True
+    """Each world's time limit is max_steps x (shortest route / straight line) from the start
+    to the target, so a detour the scene forces does not time out."""
     perception: PerceptionErrorModel = field(default_factory=PerceptionErrorModel)
     reward: RewardConfig = field(default_factory=RewardConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
@@ -187,7 +209,8 @@ class EnvConfig:
     """Reset finished worlds inside step (training); else they freeze until reset (evaluation)."""
 
     def __post_init__(self) -> None:
-        for name, typ in (("perception", PerceptionErrorModel), ("reward", RewardConfig), ("observation", ObservationConfig)):
+        for name, typ in (("perception", PerceptionErrorModel), ("reward", RewardConfig), ("observation", ObservationConfig),
+                          ("route", RouteConfig)):
             v = getattr(self, name)
             if isinstance(v, dict):
                 object.__setattr__(self, name, _from_dict(typ, v, f"EnvConfig.{name}"))
@@ -203,6 +226,11 @@ class EnvConfig:
         if self.obstacle_source not in OBSTACLE_SOURCES:
             raise EnvConfigError(f"EnvConfig.obstacle_source must be one of {OBSTACLE_SOURCES}, got {self.obstacle_source!r} "
                                  "(the live perception map is fed to build_observation by the flying agent)")
+        if self.obstacle_source == "footprint":
+            try:
+                perception_rates(self.perception_scheme, self.channel, self.snr_db)
+            except (ValueError, OSError, KeyError) as e:
+                raise EnvConfigError(f"EnvConfig footprint source: {e}") from None
         if self.airframe not in AIRFRAMES:
             raise EnvConfigError(f"EnvConfig.airframe must be one of {sorted(AIRFRAMES)}, got {self.airframe!r}")
         _positive(self, ("sensing_radius_m", "dt_s", "formation_spacing_m", "success_radius_m", "formation_tolerance_m"))
@@ -392,6 +420,18 @@ class FormationEnv:
         self.steps = np.zeros(b, np.int64)
         self.finished = np.zeros(b, bool)
         self._accel_cmd = np.zeros((b, n, 3))
+        self.max_steps_w = np.full(b, cfg.max_steps, np.int64)
+        self._true_fields: list = [None] * b
+        self._route_cache: dict = {}
+        self._episode = np.zeros(b, np.int64)
+        self.route_stats: dict = {}
+        self.maps = None
+        if cfg.obstacle_source == "footprint":
+            from sitl.camera import CameraModel
+            half = self.scenario.altitude_m * float(np.tan(0.5 * CameraModel().hfov_rad))
+            self.maps = FootprintMaps(b, k, perception_rates(cfg.perception_scheme, cfg.channel, cfg.snr_db), rng,
+                                      half_width_m=half, dt_s=cfg.dt_s,
+                                      radius_range_m=self.scenario.obstacle_radius_m)
 
     # -- worlds and resets -----------------------------------------------------------------
     def _draw_worlds(self, count: int):
@@ -415,13 +455,39 @@ class FormationEnv:
         self.state.wind_ned_m_s[idx] = 0.0
         self.steps[idx] = 0
         self.finished[idx] = False
+        self._episode[idx] += 1
+        if self.maps is not None:
+            self.maps.reset(idx)
+        cfg = self.cfg
+        if cfg.geodesic_reward or cfg.route_time_scale:
+            sc = self.scenario
+            for w in idx:
+                c, r = self.obstacle_ne_m[w][self.obstacle_valid[w]], self.obstacle_radius_m[w][self.obstacle_valid[w]]
+                self._true_fields[w] = (geodesic_field(c, r, self.target_ne_m[w], self.state.pos_ned_m[w, :, :2],
+                                                       sc.arena_north_m, sc.arena_east_m, cfg.route, window=False)
+                                        if len(c) else None)
+                if cfg.route_time_scale:
+                    start = self.state.pos_ned_m[w, :, :2].mean(0)
+                    straight = float(np.linalg.norm(self.target_ne_m[w] - start))
+                    geo = straight if self._true_fields[w] is None else float(self._true_fields[w].distance_at(start[None])[0][0])
+                    scale = max(1.0, geo / max(straight, 1e-6)) if np.isfinite(geo) else 1.0
+                    self.max_steps_w[w] = int(np.ceil(cfg.max_steps * scale))
         pos = self.state.pos_ned_m[idx, :, :2]
-        self._phi[idx] = self._disc_distance(pos, self.target_ne_m[idx])
+        self._phi[idx] = self._disc_distance(pos, self.target_ne_m[idx], idx)
 
-    def _disc_distance(self, pos_ne, target_ne):
+    def _disc_distance(self, pos_ne, target_ne, idx=None):
         """Each UAV's distance to the template disc laid on the target: the navigation
-        potential (zero once inside: there the formation term arranges the swarm)."""
+        potential (zero once inside: there the formation term arranges the swarm). Measured
+        along the shortest path round the true obstacles with ``geodesic_reward``."""
         d = np.linalg.norm(target_ne[:, None, :] - pos_ne, axis=-1)
+        if self.cfg.geodesic_reward:
+            worlds = np.arange(self.b) if idx is None else np.asarray(idx)
+            for row, w in enumerate(worlds):
+                f = self._true_fields[w]
+                if f is not None:
+                    g, _ = f.distance_at(pos_ne[row])
+                    # inside an inflated disc or cut off: fall back to the straight distance
+                    d[row] = np.where(np.isfinite(g), np.maximum(g, d[row]), d[row])
         return np.maximum(d - self.arrive_r, 0.0)
 
     def _assigned_distance(self, p: np.ndarray) -> np.ndarray:
@@ -446,6 +512,11 @@ class FormationEnv:
         source = self.cfg.obstacle_source if source is None else source
         b, n, k = self.b, self.n, self.k
         ctr, rad, val = self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid
+        if source == "footprint":
+            c, r, v = self.maps.arrays()
+            km = c.shape[1]
+            return (np.broadcast_to(c[:, None], (b, n, km, 2)), np.broadcast_to(r[:, None], (b, n, km)),
+                    np.broadcast_to(v[:, None], (b, n, km)))
         if source == "global":
             pe = self.cfg.perception
             if pe.position_std_m > 0:
@@ -469,16 +540,43 @@ class FormationEnv:
         # 'none'
         return np.zeros((b, n, 0, 2)), np.zeros((b, n, 0)), np.zeros((b, n, 0), bool)
 
+    def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray) -> np.ndarray:
+        """The target block's point for every UAV ``[B, N, 2]``: the mission target, or with
+        the planner the route target round what the UAV knows (autonomy.route)."""
+        b, n = self.b, self.n
+        tgt = np.broadcast_to(self.target_ne_m[:, None], (b, n, 2))
+        if not self.cfg.planner or ctr.shape[-2] == 0:
+            return tgt
+        p = self.state.pos_ned_m[..., :2]
+        sc = self.scenario
+        shared = source in ("footprint", "global", "truth")
+        if source == "global":  # the ablation plans on what it knows: the truth
+            ctr, rad, val = self.visible_obstacles("truth")
+        if shared:
+            groups = np.repeat(np.arange(b), n)
+            if source == "footprint":
+                versions = self.maps.version * 1000003 + self._episode
+            else:
+                versions = self._episode.copy()
+            cache = self._route_cache.setdefault(source, {})
+        else:
+            groups, versions, cache = None, None, None
+        out = route_targets(p.reshape(-1, 2), tgt.reshape(-1, 2), ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
+                            val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
+                            cfg=self.cfg.route, groups=groups, stats=self.route_stats, cache=cache, versions=versions)
+        return out.reshape(b, n, 2)
+
     def observe(self, source: str | None = None) -> np.ndarray:
         p = self.state.pos_ned_m[..., :2]
         v = self.state.vel_ned_m_s[..., :2]
         b, n = self.b, self.n
+        source = self.cfg.obstacle_source if source is None else source
         ctr, rad, val = self.visible_obstacles(source)
         return build_observation(
             p, v,
             np.broadcast_to(p[:, None], (b, n, n, 2)), np.broadcast_to(v[:, None], (b, n, n, 2)),
             np.broadcast_to(self._not_self, (b, n, n)),
-            np.broadcast_to(self.target_ne_m[:, None], (b, n, 2)),
+            self.route_targets(source, ctr, rad, val),
             ctr, rad, val, n, self.obs_cfg)
 
     def global_state(self) -> np.ndarray:
@@ -498,7 +596,7 @@ class FormationEnv:
             np.broadcast_to(np.minimum(dist_t, clip)[..., None] / clip, (self.b, self.n, 1)),
             np.broadcast_to(np.minimum(h, 2.0)[:, None, None] / 2.0, (self.b, self.n, 1)),
             np.minimum(own, 2.0)[..., None] / 2.0,
-            np.broadcast_to((self.steps / self.cfg.max_steps)[:, None, None], (self.b, self.n, 1)),
+            np.broadcast_to((self.steps / self.max_steps_w)[:, None, None], (self.b, self.n, 1)),
         ), axis=-1).astype(np.float32)
         return np.concatenate((obs, extra), axis=-1)
 
@@ -525,6 +623,9 @@ class FormationEnv:
                 getattr(st, name)[frozen] = getattr(prev, name)[frozen]
         self.state = st
         self.steps += ~frozen
+        if self.maps is not None:  # the leader (UAV 0) captures; the followers' maps get it later
+            self.maps.capture(self.steps, st.pos_ned_m[:, 0, :2], self.obstacle_ne_m, self.obstacle_radius_m,
+                              self.obstacle_valid, active=~frozen)
 
         p = st.pos_ned_m[..., :2]
         col = detect_collisions(p, self.world, safety_distance_m=rc.safety_distance_m,
@@ -563,7 +664,7 @@ class FormationEnv:
         if cfg.end_on_collision:
             success &= ~collision
         reward = reward + rc.success_bonus * success[:, None]
-        timeout = (self.steps >= cfg.max_steps) & ~frozen
+        timeout = (self.steps >= self.max_steps_w) & ~frozen
         done = success | timeout | (collision if cfg.end_on_collision else False)
         reward = np.where(frozen[:, None], 0.0, reward)
         result = StepResult(None, reward, done, success, collision, timeout & ~success & ~(collision & cfg.end_on_collision),

@@ -47,7 +47,24 @@ class Args:
     stages: str = "abc"
     """Stages to run, in order, from a..c (e.g. 'bc' with --init-from a stage-a checkpoint)."""
     obstacle_source: str = "global"
-    """Obstacles the actor sees: 'global' (SemanticBC-DecAF) or 'local' (DecAF)."""
+    """Obstacles the actor sees: 'footprint' (SemanticBC-DecAF as it flies: the leader's
+    footprint map through measured perception), 'global' (ablation: every obstacle) or
+    'local' (DecAF)."""
+    perception_scheme: str = "codec_ppo"
+    """'footprint' source: whose measured perception (codec_ppo, codec_mse, digital, clean)."""
+    channel: str = "awgn"
+    snr_db: float = 10.0
+    """'footprint' source: the broadcast channel and SNR of training."""
+    planner: bool = True
+    """The target block points along the planned route round what the UAV knows (autonomy.route)."""
+    init_weights: str = ""
+    """A policy .pt (e.g. a shipped one) to start the actor from; the critic starts fresh and
+    trains alone for critic_warmup_iters first."""
+    critic_warmup_iters: int = 0
+    """Iterations at the start of the first stage that update only the critic (a fresh critic
+    behind a trained actor would otherwise steer the first updates at random)."""
+    eval_scenarios: str = ""
+    """Scenarios of the periodic evaluation that picks the kept iterate (empty: the stage's)."""
     seed: int = 1
     """Seeds numpy (worlds, noise) and torch (init, sampling)."""
     out: str = ""
@@ -258,6 +275,8 @@ def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: boo
     """The one place the training and evaluation environments are configured from Args."""
     cfg = EnvConfig(n_uavs=n_uavs, batch_size=batch, scenario=scenario,
                      obstacle_source=args.obstacle_source if scenario != "empty" else "none",
+                     perception_scheme=args.perception_scheme, channel=args.channel, snr_db=args.snr_db,
+                     planner=args.planner,
                      sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
                                                      miss_probability=args.perception_miss_probability),
@@ -383,6 +402,8 @@ def _periodic_eval(actor: Actor, args: Args, stage: str, iteration: int, scenari
     iterations), over the stage's scenarios and ``eval_n_uavs``; score = success - collisions."""
     score = 0.0
     sizes = [int(x) for x in args.eval_n_uavs.split(",")]
+    if args.eval_scenarios:
+        scenarios = args.eval_scenarios.split(",")
     for sc in scenarios:
         for n_eval in sizes:
             m = evaluate_actor(actor, args, sc, n_eval, args.eval_episodes, seed=10_000, avoidance_on=avoid_on)
@@ -450,6 +471,13 @@ def train(args: Args, command: str = "") -> dict:
         except RuntimeError as e:
             raise CheckpointError(f"checkpoint networks do not fit this PolicyConfig ({e})") from None
         vnorm.load_state_dict(src["value_norm"])
+    elif args.init_weights:
+        from .policy import FormationPolicy
+        shipped = FormationPolicy.load(args.init_weights)
+        if shipped.cfg.to_dict() != pcfg.to_dict():
+            raise CheckpointError(f"{args.init_weights}: its PolicyConfig differs from this run's "
+                                  "(pass the same --action/--avoidance-* flags)")
+        actor.load_state_dict(shipped.actor.state_dict())
     envs = EnvSet(args, rng)
     history: list[dict] = []
     best_iteration: dict[str, int] = {}
@@ -532,6 +560,7 @@ def train(args: Args, command: str = "") -> dict:
             b_rew = torch.cat([p_[7].reshape(-1) for p_ in parts])
             size = len(f_adv)
             mb = size // args.minibatches
+            actor_frozen = stage == first_stage and it < args.critic_warmup_iters and resume_ck is None
             for _ in range(args.epochs):
                 perm = torch.randperm(size, generator=gen)
                 for k in range(args.minibatches):
@@ -541,10 +570,11 @@ def train(args: Args, command: str = "") -> dict:
                     dist = actor.distribution(f_obs[idx], avoid_on)
                     logp = dist.log_prob(f_act[idx]).sum(-1)
                     loss_pi = policy_loss(logp, f_logp[idx], a_mb, args.clip) - args.entropy_coef * dist.entropy().sum(-1).mean()
-                    opt_a.zero_grad()
-                    loss_pi.backward()
-                    torch.nn.utils.clip_grad_norm_([p for p in actor.parameters() if p.requires_grad], args.max_grad_norm)
-                    opt_a.step()
+                    if not actor_frozen:
+                        opt_a.zero_grad()
+                        loss_pi.backward()
+                        torch.nn.utils.clip_grad_norm_([p for p in actor.parameters() if p.requires_grad], args.max_grad_norm)
+                        opt_a.step()
                     loss_v = value_loss(critic(f_state[idx]), f_val[idx], f_ret[idx], args.value_clip, args.huber_delta)
                     opt_c.zero_grad()
                     loss_v.backward()

@@ -30,7 +30,7 @@ __all__ = [
     "start_positions",
 ]
 
-LAYOUTS = ("random", "corridor")
+LAYOUTS = ("random", "corridor", "cul_de_sac", "lane")
 
 
 class ScenarioError(ValueError):
@@ -67,9 +67,18 @@ class ScenarioConfig:
     obstacle_gap_m: float = 0.6
     """Minimum gap between two obstacle edges (so the swarm can thread between)."""
     layout: str = "random"
-    """'random' (rejection-sampled discs) or 'corridor' (two rows leaving a passage)."""
+    """'random' (rejection-sampled discs), 'corridor' (two rows of touching discs across the
+    obstacle zone's width leaving one passage: across the whole arena it is the 'wall' scene),
+    'cul_de_sac' (a U of touching discs open towards the start, in the direct line) or 'lane'
+    (random discs with one clear lane along north at a random east offset)."""
     corridor_width_m: float = 3.0
-    """Free passage width of the corridor layout."""
+    """Free passage width of the corridor layout (the gap between disc surfaces) and the
+    lane's width."""
+    gap_offset_m: tuple[float, float] = (-1e9, 1e9)
+    """Range of the passage's / lane's east centre (clipped to what the zone allows); the
+    U's lateral offset for 'cul_de_sac'."""
+    u_size_m: tuple[float, float] = (7.0, 4.0)
+    """'cul_de_sac': inner width (east) and depth (north) of the U."""
     altitude_m: float = 5.0
     """Flight altitude above home (the camera footprint follows from it)."""
 
@@ -80,9 +89,10 @@ class ScenarioConfig:
                 raise ScenarioError(f"scenario {self.name!r}: {name} must be [min, max] with min <= max, got {v!r}")
             object.__setattr__(self, name, (float(v[0]), float(v[1])))
 
-        for n in ("arena_north_m", "arena_east_m", "obstacle_radius_m", "obstacle_zone_north_m", "obstacle_zone_east_m"):
+        for n in ("arena_north_m", "arena_east_m", "obstacle_radius_m", "obstacle_zone_north_m", "obstacle_zone_east_m",
+                  "gap_offset_m"):
             pair(n)
-        for n in ("start_ne_m", "target_ne_m"):
+        for n in ("start_ne_m", "target_ne_m", "u_size_m"):
             v = getattr(self, n)
             if len(v) != 2 or not all(np.isfinite(v)):
                 raise ScenarioError(f"scenario {self.name!r}: {n} must be [north, east] in metres, got {v!r}")
@@ -126,6 +136,19 @@ SCENARIOS: dict[str, ScenarioConfig] = {
                             obstacle_zone_east_m=(-6.0, 6.0)),
     "corridor": ScenarioConfig(name="corridor", n_obstacles=24, layout="corridor", obstacle_radius_m=(0.6, 0.6),
                                corridor_width_m=3.0, obstacle_zone_east_m=(-7.0, 7.0)),
+    # Scenes where the route is chosen beyond the 1.5 m local sensing radius (issue 11):
+    # a double wall across the whole arena with one 2.5 m gap at a random lateral offset,
+    "wall": ScenarioConfig(name="wall", n_obstacles=64, layout="corridor", obstacle_radius_m=(0.6, 0.6),
+                           corridor_width_m=2.5, obstacle_zone_north_m=(5.0, 12.0), obstacle_zone_east_m=(-12.0, 12.0),
+                           gap_offset_m=(-9.0, 9.0)),
+    # a U open towards the start across the direct line (flying straight in is a dead end),
+    "cul_de_sac": ScenarioConfig(name="cul_de_sac", n_obstacles=40, layout="cul_de_sac", obstacle_radius_m=(0.6, 0.6),
+                                 obstacle_zone_north_m=(6.0, 11.0), obstacle_zone_east_m=(-12.0, 12.0),
+                                 gap_offset_m=(-1.5, 1.5), u_size_m=(7.0, 4.5)),
+    # and a dense field across the whole width with one clear 2.5 m lane at a random offset.
+    "lane": ScenarioConfig(name="lane", n_obstacles=48, obstacle_radius_m=(0.45, 0.8), obstacle_gap_m=0.3,
+                           layout="lane", corridor_width_m=2.5, obstacle_zone_north_m=(6.0, 12.0),
+                           obstacle_zone_east_m=(-12.0, 12.0), gap_offset_m=(-8.0, 8.0)),
 }
 
 
@@ -213,26 +236,51 @@ def generate_worlds(config: ScenarioConfig, batch_size: int, rng: np.random.Gene
     keep_clear = [(np.asarray(config.start_ne_m), _cluster_radius(config, n_uavs) + config.clearance_m)]
     for w in range(b):
         zones = keep_clear + [(target[w], config.clearance_m)]
-        placed = _corridor(config, rng) if config.layout == "corridor" else _random_discs(config, rng, zones)
+        if config.layout == "corridor":
+            placed = _corridor(config, rng)
+        elif config.layout == "cul_de_sac":
+            placed = _cul_de_sac(config, rng)
+        else:
+            placed = _random_discs(config, rng, zones, lane=_lane(config, rng) if config.layout == "lane" else None)
         for j, (c, r) in enumerate(placed[:k]):
             centres[w, j], radii[w, j], valid[w, j] = c, r, True
     return World(config=config, target_ne_m=target, obstacle_ne_m=centres, obstacle_radius_m=radii,
                  obstacle_valid=valid)
 
 
-def _random_discs(config: ScenarioConfig, rng: np.random.Generator, keep_clear) -> list:
+def _gap_centre(config: ScenarioConfig, rng: np.random.Generator, half_width_m: float) -> float:
+    """East centre of a passage of half width ``half_width_m`` inside the zone and gap_offset_m."""
+    e0, e1 = config.obstacle_zone_east_m
+    lo = max(e0 + half_width_m, config.gap_offset_m[0])
+    hi = min(e1 - half_width_m, config.gap_offset_m[1])
+    return float(rng.uniform(lo, hi)) if hi > lo else 0.5 * (e0 + e1)
+
+
+def _lane(config: ScenarioConfig, rng: np.random.Generator) -> tuple[float, float]:
+    """(east centre, half width) of the lane kept free of obstacles."""
+    half = 0.5 * config.corridor_width_m
+    return _gap_centre(config, rng, half), half
+
+
+def _random_discs(config: ScenarioConfig, rng: np.random.Generator, keep_clear,
+                  lane: tuple[float, float] | None = None) -> list:
     (n0, n1), (e0, e1) = config.obstacle_zone_north_m, config.obstacle_zone_east_m
     placed: list[tuple[np.ndarray, float]] = []
+    misses = 0
     for _ in range(200 * max(config.n_obstacles, 1)):  # bounded: a crowded zone gets fewer
-        if len(placed) == config.n_obstacles:
-            break
+        if len(placed) == config.n_obstacles or (lane is not None and misses > 400):
+            break  # (a full-width lane field saturates long before K: stop once it does)
+        misses += 1
         r = rng.uniform(*config.obstacle_radius_m)
         c = np.array([rng.uniform(n0, n1), rng.uniform(e0, e1)])
         if any(np.linalg.norm(c - z) < r + zr for z, zr in keep_clear):
             continue
+        if lane is not None and abs(c[1] - lane[0]) < lane[1] + r:
+            continue
         if any(np.linalg.norm(c - pc) < r + pr + config.obstacle_gap_m for pc, pr in placed):
             continue
         placed.append((c, r))
+        misses = 0
     return placed
 
 
@@ -240,14 +288,40 @@ def _corridor(config: ScenarioConfig, rng: np.random.Generator) -> list:
     """Two rows of discs across the zone's middle, leaving one passage of corridor_width_m."""
     (n0, n1), (e0, e1) = config.obstacle_zone_north_m, config.obstacle_zone_east_m
     r = float(np.mean(config.obstacle_radius_m))
-    gap_centre = rng.uniform(e0 + config.corridor_width_m, e1 - config.corridor_width_m) if e1 - e0 > 2 * config.corridor_width_m else 0.5 * (e0 + e1)
+    gap_centre = _gap_centre(config, rng, config.corridor_width_m)
     rows = (n0 + 0.35 * (n1 - n0), n0 + 0.65 * (n1 - n0))
     placed = []
     pitch = 2 * r + 0.05  # touching discs: a wall the swarm cannot slip through
-    for row in rows:
-        e = e0 + r
-        while e <= e1 - r:
-            if abs(e - gap_centre) >= 0.5 * config.corridor_width_m + r:
+    half = 0.5 * config.corridor_width_m
+    # each side of the passage is filled end to end with evenly spaced discs, so the only way
+    # through is the passage (no slot left at the zone's edge: across the arena it is the wall)
+    for lo, hi in ((e0 + r, gap_centre - half - r), (gap_centre + half + r, e1 - r)):
+        if hi < lo - 1e-9:
+            continue
+        k = int(np.ceil((hi - lo) / pitch)) + 1 if hi > lo else 1
+        for row in rows:
+            for e in np.linspace(lo, hi, k):
                 placed.append((np.array([row, e]), r))
-            e += pitch
+    return placed
+
+
+def _cul_de_sac(config: ScenarioConfig, rng: np.random.Generator) -> list:
+    """A U of touching discs open towards the start: its bottom across the direct line at the
+    zone's far north edge, its arms reaching south, laterally offset by gap_offset_m."""
+    (n0, n1), _ = config.obstacle_zone_north_m, config.obstacle_zone_east_m
+    r = float(np.mean(config.obstacle_radius_m))
+    width, depth = config.u_size_m
+    lo, hi = max(config.gap_offset_m[0], -1e3), min(config.gap_offset_m[1], 1e3)
+    centre_e = float(rng.uniform(lo, hi)) if hi > lo else 0.0
+    bottom_n = n1 - r
+    pitch = 2 * r + 0.05
+    half = 0.5 * width + r  # arm centres: the inner width is free between disc surfaces
+    placed = []
+    # evenly spaced so the corners close: touching discs with no gap a UAV could slip through
+    for e in np.linspace(centre_e - half, centre_e + half, int(np.ceil(2 * half / pitch)) + 1):
+        placed.append((np.array([bottom_n, e]), r))
+    k = max(int(np.ceil(depth / pitch)), 1)
+    for n in np.linspace(bottom_n, bottom_n - depth, k + 1)[1:]:
+        placed.append((np.array([n, centre_e - half]), r))
+        placed.append((np.array([n, centre_e + half]), r))
     return placed

@@ -87,7 +87,7 @@ def test_success_when_formed_at_target():
 
 
 def test_timeout_and_autoreset():
-    cfg = EnvConfig(n_uavs=4, batch_size=3, scenario="sparse", max_steps=5)
+    cfg = EnvConfig(n_uavs=4, batch_size=3, scenario="sparse", max_steps=5, route_time_scale=False)
     env = FormationEnv(cfg, np.random.default_rng(2))
     env.reset()
     start = env.state.pos_ned_m.copy()

@@ -1,0 +1,245 @@
+"""What a follower knows of the obstacles in training and evaluation: the leader's footprint map.
+
+Owns the ``footprint`` obstacle source of the batched formation environment: it reproduces
+the knowledge a follower has in flight, not the world's truth.
+
+- The leader (UAV 0, as in SITL) captures its nadir image every ``camera_period_s`` (the
+  simulator's 2 Hz); the image covers the square footprint of half width
+  ``altitude x tan(hfov / 2)`` round it (10 m x 10 m at 5 m, north-up).
+- Each true obstacle whose centre lies in the footprint is detected with the measured
+  recall of the chosen (scheme, channel, SNR); detections carry the measured centre and
+  radius error; false positives appear at the measured rate per image, uniformly in the
+  footprint. A whole image is lost with the scheme's image-loss probability (the digital
+  baseline below its cliff; 0 for the semantic codecs, which always decode something).
+- The detections reach the followers ``latency_s`` later and go through the flying agent's
+  own :class:`autonomy.obstacle_map.ObstacleMap` (Kalman tracks, gating, M-of-N birth, aging
+  by in-view misses, lost frames predicted): the same code, one map per world, since every
+  follower decodes the same broadcast.
+
+Numbers come from ``models/perception_error.json`` (``perception-eval``: the shipped detector
+behind each codec, per channel and SNR; linear in SNR between rows, clamped outside) and, for
+the digital baseline, the image-loss fraction from ``models/digital_link.json`` (the fallback
+counts of ``codec-eval``). A digital image that does decode is judged by the table's
+``degraded`` row (HEVC at the link's bit budget; the detector has not been measured on it).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .obstacle_map import ObstacleMap, ObstacleMapConfig
+
+__all__ = ["SCHEMES", "CHANNELS", "PerceptionRates", "perception_rates", "FootprintMaps", "MODELS_DIR"]
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SCHEMES = ("codec_ppo", "codec_mse", "digital", "clean")
+CHANNELS = ("awgn", "rayleigh")
+
+
+@dataclass(frozen=True)
+class PerceptionRates:
+    """Per-image perception rates of one (scheme, channel, SNR) condition."""
+
+    recall: float
+    false_positives_per_image: float
+    position_std_m: float
+    radius_std_m: float
+    image_loss: float = 0.0
+
+    def __post_init__(self) -> None:
+        for n in ("recall", "image_loss"):
+            if not 0.0 <= getattr(self, n) <= 1.0:
+                raise ValueError(f"PerceptionRates.{n} must be in [0, 1], got {getattr(self, n)!r}")
+        for n in ("false_positives_per_image", "position_std_m", "radius_std_m"):
+            if not (np.isfinite(getattr(self, n)) and getattr(self, n) >= 0):
+                raise ValueError(f"PerceptionRates.{n} must be >= 0, got {getattr(self, n)!r}")
+
+
+@lru_cache(maxsize=4)
+def _table(path: str) -> list[dict]:
+    return json.loads(Path(path).read_text())["raw"]
+
+
+@lru_cache(maxsize=4)
+def _digital(path: str) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def _interp(rows: list[dict], snr_db: float, key: str) -> float:
+    xs = np.array([r["condition"]["snr_db"] for r in rows], np.float64)
+    ys = np.array([r[key] for r in rows], np.float64)
+    o = np.argsort(xs)
+    return float(np.interp(snr_db, xs[o], ys[o]))
+
+
+def _rates_of(row: dict) -> PerceptionRates:
+    return PerceptionRates(recall=float(row["recall"]), false_positives_per_image=float(row["false_positives_per_image"]),
+                           position_std_m=float(row["position_error_std_m"]), radius_std_m=float(row["radius_error_std_m"]))
+
+
+def perception_rates(scheme: str, channel: str = "awgn", snr_db: float = 10.0, *,
+                     table: str | Path | None = None, digital_table: str | Path | None = None) -> PerceptionRates:
+    """The measured rates of ``scheme`` over ``channel`` at ``snr_db``."""
+    if scheme not in SCHEMES:
+        raise ValueError(f"perception scheme must be one of {SCHEMES}, got {scheme!r}")
+    if channel not in CHANNELS:
+        raise ValueError(f"channel must be one of {CHANNELS}, got {channel!r}")
+    if not np.isfinite(snr_db):
+        raise ValueError(f"snr_db must be finite, got {snr_db!r}")
+    rows = _table(str(table or MODELS_DIR / "perception_error.json"))
+    by_name = {r["condition"]["name"]: r for r in rows if r["condition"]["channel"] is None}
+    if scheme == "clean":
+        return _rates_of(by_name["clean"])
+    if scheme == "digital":
+        d = _digital(str(digital_table or MODELS_DIR / "digital_link.json"))
+        pts = d["image_loss"][channel]
+        loss = float(np.interp(snr_db, [p[0] for p in pts], [p[1] for p in pts]))
+        base = _rates_of(by_name["degraded"])
+        return PerceptionRates(base.recall, base.false_positives_per_image, base.position_std_m, base.radius_std_m,
+                               image_loss=min(max(loss, 0.0), 1.0))
+    sel = [r for r in rows if r["condition"]["name"] == scheme and r["condition"]["channel"] == channel]
+    if not sel:
+        raise ValueError(f"no measured perception rows for {scheme} over {channel} in the table")
+    return PerceptionRates(recall=min(max(_interp(sel, snr_db, "recall"), 0.0), 1.0),
+                           false_positives_per_image=max(_interp(sel, snr_db, "false_positives_per_image"), 0.0),
+                           position_std_m=max(_interp(sel, snr_db, "position_error_std_m"), 0.0),
+                           radius_std_m=max(_interp(sel, snr_db, "radius_error_std_m"), 0.0))
+
+
+class FootprintMaps:
+    """B worlds' broadcast maps, fed by the leader's footprint at the camera rate.
+
+    ``capture(step, leader_ne [B, 2], obstacles)`` at every environment step (it acts at
+    capture steps and delivers frames after the latency); ``arrays()`` gives the confirmed
+    tracks as fixed-size arrays; ``covered`` [B, K] marks true obstacles whose centre has
+    been inside a captured footprint (nothing else can ever be in a map but false positives).
+    """
+
+    def __init__(self, batch: int, k_true: int, rates: PerceptionRates, rng: np.random.Generator, *,
+                 half_width_m: float, dt_s: float, camera_period_s: float = 0.5, latency_s: float = 0.2,
+                 radius_range_m: tuple[float, float] = (0.45, 0.9), k_max: int = 64,
+                 map_config: ObstacleMapConfig | None = None):
+        self.b, self.k_true, self.rates, self.rng = batch, k_true, rates, rng
+        self.half = float(half_width_m)
+        self.dt = float(dt_s)
+        self.period = max(int(round(camera_period_s / dt_s)), 1)
+        self.latency = max(int(round(latency_s / dt_s)), 0)
+        self.radius_range = radius_range_m
+        self.k_max = k_max
+        self.map_config = map_config or ObstacleMapConfig()
+        self.maps = [ObstacleMap(self.map_config) for _ in range(batch)]
+        self.covered = np.zeros((batch, k_true), bool)
+        self.version = np.zeros(batch, np.int64)
+        self._pending: list[list[tuple[int, tuple | None, np.ndarray, float]]] = [[] for _ in range(batch)]
+        self._ctr = np.zeros((batch, k_max, 2))
+        self._rad = np.zeros((batch, k_max))
+        self._val = np.zeros((batch, k_max), bool)
+        self.frames = 0
+        self.lost_frames = 0
+
+    def reset(self, idx: np.ndarray) -> None:
+        for w in np.asarray(idx).reshape(-1):
+            self.maps[w] = ObstacleMap(self.map_config)
+            self._pending[w] = []
+            self.covered[w] = False
+            self._val[w] = False
+            self.version[w] += 1
+
+    def _corners(self, c: np.ndarray) -> np.ndarray:
+        h = self.half
+        return np.array([[c[0] + h, c[1] - h], [c[0] + h, c[1] + h], [c[0] - h, c[1] + h], [c[0] - h, c[1] - h]])
+
+    def capture(self, steps: np.ndarray, leader_ne: np.ndarray, ctr: np.ndarray, rad: np.ndarray, valid: np.ndarray,
+                active: np.ndarray | None = None) -> None:
+        """One environment step for every world: images at capture steps, deliveries after latency.
+
+        ``steps`` [B] is each world's step count (its episode clock), ``leader_ne`` [B, 2]."""
+        r = self.rates
+        R = np.diag([r.position_std_m ** 2, r.position_std_m ** 2, r.radius_std_m ** 2]) + np.eye(3) * 1e-6
+        for w in range(self.b):
+            if active is not None and not active[w]:
+                continue
+            s = int(steps[w])
+            if s % self.period == 0:
+                c = leader_ne[w]
+                inside = valid[w] & (np.abs(ctr[w, :, 0] - c[0]) <= self.half) & (np.abs(ctr[w, :, 1] - c[1]) <= self.half)
+                self.covered[w] |= inside
+                self.frames += 1
+                if self.rng.random() < r.image_loss:
+                    self.lost_frames += 1
+                    self._pending[w].append((s + self.latency, None, c.copy(), s * self.dt))
+                else:
+                    det = inside & (self.rng.random(self.k_true) < r.recall)
+                    m = int(det.sum())
+                    ne = ctr[w, det] + r.position_std_m * self.rng.standard_normal((m, 2))
+                    rr = np.maximum(rad[w, det] + r.radius_std_m * self.rng.standard_normal(m), 0.05)
+                    nfp = int(self.rng.poisson(r.false_positives_per_image))
+                    if nfp:
+                        fp = c + self.rng.uniform(-self.half, self.half, (nfp, 2))
+                        ne = np.concatenate((ne, fp))
+                        rr = np.concatenate((rr, self.rng.uniform(*self.radius_range, nfp)))
+                    self._pending[w].append((s + self.latency, (ne, rr, np.ones(len(rr))), c.copy(), s * self.dt))
+            while self._pending[w] and self._pending[w][0][0] <= s:
+                _, obs, c, t_cap = self._pending[w].pop(0)
+                mp = self.maps[w]
+                t = max(t_cap, mp.time_s or 0.0)
+                if obs is None:
+                    mp.predict(t)
+                else:
+                    mp.update(obs, t, R, footprint_ne_m=self._corners(c))
+                self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
+                self.version[w] += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Confirmed tracks of every world: centres [B, k_max, 2], radii [B, k_max], valid [B, k_max]."""
+        return self._ctr, self._rad, self._val
+
+
+def build_digital_link_table(results_csv: str | Path, *, scheme: str = "ldpc23_16qam", channel_uses: int = 512) -> dict:
+    """``models/digital_link.json`` from ``codec-eval``'s results: per channel, (SNR, fraction of
+    images the digital link failed to deliver, so the receiver fell back) for one digital scheme."""
+    import csv
+
+    out: dict = {"what": "image loss of the digital baseline (HEVC + 5G LDPC + QAM) per channel and SNR",
+                 "source": "docs/eval/results.csv (codec-eval): n_fallback / n_images",
+                 "command": f"python -m autonomy.map_source --digital-from docs/eval/results.csv --scheme {scheme} "
+                            f"--channel-uses {channel_uses}",
+                 "scheme": scheme, "channel_uses": channel_uses, "image_loss": {}}
+    with open(results_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["scheme"] == scheme and int(row["channel_uses"]) == channel_uses:
+                out["image_loss"].setdefault(row["channel"], []).append(
+                    [float(row["snr_db"]), int(row["n_fallback"]) / max(int(row["n_images"]), 1)])
+    if not out["image_loss"]:
+        raise ValueError(f"{results_csv}: no rows for {scheme} at {channel_uses} channel uses")
+    for v in out["image_loss"].values():
+        v.sort()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m autonomy.map_source",
+                                description="Write models/digital_link.json from codec-eval's results.csv.")
+    p.add_argument("--digital-from", required=True, help="codec-eval results.csv")
+    p.add_argument("--scheme", default="ldpc23_16qam", help="digital scheme (the launcher's default)")
+    p.add_argument("--channel-uses", type=int, default=512)
+    p.add_argument("--out", default=str(MODELS_DIR / "digital_link.json"))
+    a = p.parse_args(argv)
+    try:
+        table = build_digital_link_table(a.digital_from, scheme=a.scheme, channel_uses=a.channel_uses)
+    except (OSError, ValueError, KeyError) as e:
+        p.exit(2, f"error: {e}\n")
+    Path(a.out).write_text(json.dumps(table, indent=1) + "\n")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,285 @@
+"""Route planning on the obstacle map a UAV knows: the waypoint the formation policy flies to.
+
+Owns :func:`route_targets`, the one planner that training, evaluation and flight share. It
+turns (own position, mission target, known obstacles) into a *route target*: a point in the
+direction of the next waypoint of the shortest path round the known obstacles, at the
+path's remaining length. The policy's observation takes that point where it used to take the
+mission target, so its target block reads "direction to follow, distance still to go":
+
+- with nothing known in the way (the straight line to the target clears every known disc
+  by ``inflate_m``) the route target *is* the mission target: the observation is exactly
+  the one the policy was first trained on;
+- otherwise a grid shortest path (8-connected, ``resolution_m``) from the target over free
+  cells, unknown space counting as free (optimistic planning: a wall whose end has not been
+  seen is assumed to end just past what has been seen, so the swarm flies along it and the
+  leader's camera sees more). The grid is a window over the known obstacles, the querying
+  UAVs and a margin, clipped to the arena; cells on its border that see the target in a
+  straight line are seeded with that straight distance, so the window is exact for
+  optimistic planning up to the grid.
+
+What a UAV knows decides what the planner can do: the leader's broadcast map (SemanticBC-
+DecAF) shows walls, gaps and dead ends up to the camera footprint's reach; local sensing
+(DecAF) shows only what lies within 1.5 m, so its route bends only round what it already
+touches. The planner is the same for both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+__all__ = ["RouteConfig", "route_targets", "segment_blocked", "geodesic_field", "GeodesicField"]
+
+_SQRT2 = float(np.sqrt(2.0))
+_NBR = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
+_NBR_W = np.where(np.abs(_NBR).sum(1) == 2, _SQRT2, 1.0)
+
+
+@dataclass(frozen=True)
+class RouteConfig:
+    """Planner settings (one set for training, evaluation and flight)."""
+
+    resolution_m: float = 0.5
+    """Grid cell size. The narrowest route of the scenes (2.5 m between disc surfaces, 1.6 m
+    after inflation) is three cells wide."""
+    inflate_m: float = 0.45
+    """Known discs grow by this much (0.1 m body + 0.2 m safety distance + 0.15 m margin)."""
+    lookahead_m: float = 2.0
+    """The waypoint lies this far along the path (fewer grid zig-zags, an earlier turn)."""
+    margin_m: float = 2.0
+    """The planning window extends this far beyond the known discs and the UAVs."""
+
+    def __post_init__(self) -> None:
+        for n in ("resolution_m", "lookahead_m", "margin_m"):
+            if not (np.isfinite(getattr(self, n)) and getattr(self, n) > 0):
+                raise ValueError(f"RouteConfig.{n} must be a finite positive number, got {getattr(self, n)!r}")
+        if not (np.isfinite(self.inflate_m) and self.inflate_m >= 0):
+            raise ValueError(f"RouteConfig.inflate_m must be >= 0, got {self.inflate_m!r}")
+
+
+def segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray,
+                    inflate_m: float) -> np.ndarray:
+    """Whether the segment ``p0 -> p1`` ``[..., 2]`` passes within ``radius + inflate_m`` of a
+    valid disc ``centres [..., K, 2]``; ``[...]`` bool."""
+    d = p1 - p0
+    L2 = np.maximum((d * d).sum(-1), 1e-12)[..., None]
+    rel = centres - p0[..., None, :]
+    t = np.clip((rel * d[..., None, :]).sum(-1) / L2, 0.0, 1.0)
+    closest = p0[..., None, :] + t[..., None] * d[..., None, :]
+    gap2 = ((centres - closest) ** 2).sum(-1)
+    rr = radii + inflate_m
+    return (valid & (gap2 < rr * rr)).any(-1)
+
+
+@dataclass
+class GeodesicField:
+    """Shortest-path distances to the target over one grid window."""
+
+    origin_ne: np.ndarray   # centre of cell (0, 0)
+    res: float
+    shape: tuple[int, int]
+    dist: np.ndarray        # [H*W] (inf: blocked or cut off)
+    pred: np.ndarray        # [H*W] next cell towards the target (-9999: none; == H*W: the seed node)
+    free: np.ndarray        # [H*W] bool
+    target_ne: np.ndarray
+
+    def cell_of(self, p: np.ndarray) -> np.ndarray:
+        ij = np.rint((p - self.origin_ne) / self.res).astype(np.int64)
+        ij[..., 0] = np.clip(ij[..., 0], 0, self.shape[0] - 1)
+        ij[..., 1] = np.clip(ij[..., 1], 0, self.shape[1] - 1)
+        return ij[..., 0] * self.shape[1] + ij[..., 1]
+
+    def contains(self, p: np.ndarray) -> bool:
+        """Whether every point ``p [M, 2]`` lies inside the window (one cell in from its edges)."""
+        hi = self.origin_ne + self.res * (np.array(self.shape) - 2)
+        return bool(((p >= self.origin_ne + self.res) & (p <= hi)).all())
+
+    def centre(self, idx: np.ndarray) -> np.ndarray:
+        return self.origin_ne + self.res * np.stack((idx // self.shape[1], idx % self.shape[1]), -1)
+
+    def distance_at(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(remaining path length [M], the cell the path leaves from [M]) for points ``p [M, 2]``:
+        the best of the 5 x 5 cells round ``p`` by cell distance + straight hop (so a UAV inside
+        an inflated disc still gets the way out)."""
+        h, w = self.shape
+        ij = np.rint((p - self.origin_ne) / self.res).astype(np.int64)
+        best = np.full(len(p), np.inf)
+        cell = np.full(len(p), -1, np.int64)
+        for di in range(-2, 3):
+            for dj in range(-2, 3):
+                i, j = ij[:, 0] + di, ij[:, 1] + dj
+                ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+                idx = np.where(ok, i * w + j, 0)
+                c = self.origin_ne + self.res * np.stack((i, j), -1)
+                v = np.where(ok, self.dist[idx], np.inf) + np.linalg.norm(p - c, axis=-1)
+                better = v < best
+                best, cell = np.where(better, v, best), np.where(better, idx, cell)
+        return best, cell
+
+
+def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray, include_ne: np.ndarray,
+                   arena_north: tuple[float, float], arena_east: tuple[float, float], cfg: RouteConfig,
+                   *, window: bool = True) -> GeodesicField:
+    """Shortest-path distances to ``target_ne`` round the discs ``centres [K, 2]``/``radii [K]``.
+
+    The grid covers the discs, the points ``include_ne [M, 2]`` and ``margin_m`` (or the whole
+    arena with ``window=False``), clipped to the arena (whose edges block)."""
+    res, infl = cfg.resolution_m, cfg.inflate_m
+    target_ne = np.asarray(target_ne, np.float64)
+    a_lo = np.array([arena_north[0], arena_east[0]]) + infl
+    a_hi = np.array([arena_north[1], arena_east[1]]) - infl
+    if window:
+        pts = [np.asarray(include_ne, np.float64).reshape(-1, 2)]
+        if len(centres):
+            r = (radii + infl + cfg.margin_m)[:, None]
+            pts += [centres - r, centres + r]
+        allp = np.concatenate(pts)
+        lo = np.maximum(allp.min(0) - cfg.margin_m, a_lo)
+        hi = np.minimum(allp.max(0) + cfg.margin_m, a_hi)
+    else:
+        lo, hi = a_lo, a_hi
+    shape = (max(int(np.floor((hi[0] - lo[0]) / res)) + 1, 2), max(int(np.floor((hi[1] - lo[1]) / res)) + 1, 2))
+    h, w = shape
+    ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    cells = lo + res * np.stack((ii, jj), -1).reshape(-1, 2)          # [HW, 2]
+    free = np.ones(h * w, bool)
+    if len(centres):
+        d2 = ((cells[:, None, :] - centres[None]) ** 2).sum(-1)
+        free = ~(d2 < (radii + infl)[None] ** 2).any(-1)
+    # 8-connected edges between free cells; a diagonal needs both side cells free (no corner cutting)
+    src, dst, wt = [], [], []
+    idx = np.arange(h * w).reshape(h, w)
+    f2 = free.reshape(h, w)
+    for (di, dj), wgt in zip(_NBR, _NBR_W):
+        i0, i1 = max(0, -di), h - max(0, di)
+        j0, j1 = max(0, -dj), w - max(0, dj)
+        a = idx[i0:i1, j0:j1]
+        b = idx[i0 + di:i1 + di, j0 + dj:j1 + dj]
+        ok = f2[i0:i1, j0:j1] & f2[i0 + di:i1 + di, j0 + dj:j1 + dj]
+        if di and dj:
+            ok &= f2[i0 + di:i1 + di, j0:j1] & f2[i0:i1, j0 + dj:j1 + dj]
+        src.append(a[ok])
+        dst.append(b[ok])
+        wt.append(np.full(int(ok.sum()), wgt * res))
+    # the seed node S = h*w: edges S -> seed cells. The target cell (cost: the hop to it) and,
+    # when the window does not reach the arena edge, border cells that see the target straight
+    seeds, cost = [], []
+    tij = np.rint((target_ne - lo) / res).astype(int)
+    if 0 <= tij[0] < h and 0 <= tij[1] < w and free[tij[0] * w + tij[1]]:
+        seeds.append(np.array([tij[0] * w + tij[1]]))
+        cost.append(np.array([np.linalg.norm(cells[tij[0] * w + tij[1]] - target_ne)]))
+    border = np.zeros((h, w), bool)
+    if lo[0] > a_lo[0] + 1e-9:
+        border[0] = True
+    if hi[0] < a_hi[0] - 1e-9:
+        border[-1] = True
+    if lo[1] > a_lo[1] + 1e-9:
+        border[:, 0] = True
+    if hi[1] < a_hi[1] - 1e-9:
+        border[:, -1] = True
+    bcells = np.flatnonzero(border.ravel() & free)
+    if len(bcells):
+        bp = cells[bcells]
+        if len(centres):
+            blocked = segment_blocked(bp, np.broadcast_to(target_ne, bp.shape), np.broadcast_to(centres, (len(bp),) + centres.shape),
+                                      np.broadcast_to(radii, (len(bp), len(radii))), np.ones((len(bp), len(radii)), bool), infl)
+            bcells, bp = bcells[~blocked], bp[~blocked]
+        seeds.append(bcells)
+        cost.append(np.linalg.norm(bp - target_ne, axis=-1))
+    n = h * w
+    if seeds:
+        s = np.concatenate(seeds)
+        src.append(np.full(len(s), n))
+        dst.append(s)
+        wt.append(np.concatenate(cost) + 1e-9)  # csgraph drops explicit zeros
+    # grid edges go both ways, so distances from S along S -> seed -> ... are distances to the
+    # target, and pred[i] (i's predecessor on the path from S) is i's next cell towards it
+    g = csr_matrix((np.concatenate(wt), (np.concatenate(src), np.concatenate(dst))), shape=(n + 1, n + 1))
+    dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
+    return GeodesicField(origin_ne=lo, res=res, shape=shape, dist=dist[:n], pred=pred[:n], free=free,
+                         target_ne=target_ne)
+
+
+def _waypoints(field: GeodesicField, p: np.ndarray, cfg: RouteConfig, centres: np.ndarray,
+               radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(waypoint [M, 2], remaining path length [M]) for points ``p`` on one field: the farthest
+    cell of the path within ``lookahead_m`` that ``p`` sees past every inflated disc (so a
+    straight flight to it cuts no corner), at least the path's first cell."""
+    dist, cell = field.distance_at(p)
+    n = field.shape[0] * field.shape[1]
+    cur = cell.copy()
+    wp = field.centre(np.maximum(cur, 0)).astype(np.float64)
+    done = np.zeros(len(p), bool)   # the path ended at a seed (then it runs straight to the target)
+    ok = np.ones(len(p), bool)      # still seeing every cell so far
+    for j in range(max(int(round(cfg.lookahead_m / cfg.resolution_m)), 1)):
+        nxt = np.where((cur >= 0) & (cur < n), field.pred[np.clip(cur, 0, n - 1)], -9999)
+        moved = (nxt >= 0) & (nxt < n) & ~done
+        done |= nxt == n
+        cur = np.where(moved, nxt, cur)
+        c = field.centre(np.maximum(cur, 0)).astype(np.float64)
+        seen = ~segment_blocked(p, c, np.broadcast_to(centres, (len(p),) + centres.shape),
+                                np.broadcast_to(radii, (len(p), len(radii))), np.ones((len(p), len(radii)), bool),
+                                cfg.inflate_m) if len(radii) else np.ones(len(p), bool)
+        take = moved & (seen | (j == 0)) & ok
+        ok &= seen | (j == 0)
+        wp = np.where(take[:, None], c, wp)
+    # the path's last cell is a seed next to the target: aim at the target itself
+    at_target = done & ok & (np.linalg.norm(wp - field.target_ne, axis=-1) < 1.5 * field.res)
+    wp[at_target] = field.target_ne
+    unreachable = ~np.isfinite(dist) | (cell < 0)
+    wp[unreachable] = field.target_ne
+    dist = np.where(unreachable, np.linalg.norm(p - field.target_ne, axis=-1), dist)
+    return wp, dist
+
+
+def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                  valid: np.ndarray, *, arena_north: tuple[float, float], arena_east: tuple[float, float],
+                  cfg: RouteConfig, groups: np.ndarray | None = None, stats: dict | None = None,
+                  cache: dict | None = None, versions: np.ndarray | None = None) -> np.ndarray:
+    """Route targets ``[M, 2]`` for the queries ``own_ne [M, 2]``, ``target_ne [M, 2]``.
+
+    ``centres [M, K, 2]``/``radii [M, K]``/``valid [M, K]`` are what each query knows.
+    Queries with the same ``groups`` id share one map (the same known obstacles and target:
+    the followers of one broadcast), so one field serves them all; None: each its own.
+    With ``cache`` (a dict kept by the caller) and ``versions`` (per group id: a number that
+    changes whenever that group's map or target does), a group's field is re-used until its
+    version changes or a query leaves its window.
+    """
+    own = np.asarray(own_ne, np.float64).reshape(-1, 2)
+    tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
+    m = len(own)
+    out = tgt.copy()
+    if m == 0 or centres.shape[-2] == 0:
+        return out
+    blocked = segment_blocked(own, tgt, centres, radii, valid, cfg.inflate_m)
+    if stats is not None:
+        stats["queries"] = stats.get("queries", 0) + m
+        stats["blocked"] = stats.get("blocked", 0) + int(blocked.sum())
+    if not blocked.any():
+        return out
+    gid = np.arange(m) if groups is None else np.asarray(groups).reshape(-1)
+    for g in np.unique(gid[blocked]):
+        q = np.flatnonzero((gid == g) & blocked)
+        r0 = q[0]
+        keep = valid[r0]
+        field = None
+        if cache is not None and versions is not None:
+            hit = cache.get(g)
+            if hit is not None and hit[0] == versions[g] and hit[1].contains(own[q]):
+                field = hit[1]
+        if field is None:
+            field = geodesic_field(centres[r0][keep], radii[r0][keep], tgt[r0], own[q], arena_north, arena_east, cfg)
+            if stats is not None:
+                stats["fields"] = stats.get("fields", 0) + 1
+            if cache is not None and versions is not None:
+                cache[g] = (versions[g], field)
+        wp, length = _waypoints(field, own[q], cfg, centres[r0][keep], radii[r0][keep])
+        d = wp - own[q]
+        nd = np.linalg.norm(d, axis=-1, keepdims=True)
+        direction = np.where(nd > 1e-6, d / np.maximum(nd, 1e-9), (tgt[q] - own[q]) / np.maximum(
+            np.linalg.norm(tgt[q] - own[q], axis=-1, keepdims=True), 1e-9))
+        out[q] = own[q] + direction * length[:, None]
+    return out
