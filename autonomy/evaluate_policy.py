@@ -43,11 +43,17 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,
-                      obstacle_source: str | None = None, formation_tolerance_m: float | None = None) -> EnvConfig:
-    """The environment the policy was trained for (from its manifest), at one setting."""
+                      obstacle_source: str | None = None, formation_tolerance_m: float | None = None,
+                      condition: dict | None = None) -> EnvConfig:
+    """The environment the policy was trained for (from its manifest), at one setting.
+
+    ``condition`` overrides env fields such as the footprint source's ``perception_scheme``,
+    ``channel`` and ``snr_db``, or ``planner``."""
     base = EnvConfig.from_dict(policy.manifest.get("config", {}).get("env", {}))
     if formation_tolerance_m is not None:
         base = dataclasses.replace(base, formation_tolerance_m=formation_tolerance_m)
+    if condition:
+        base = dataclasses.replace(base, **condition)
     src = obstacle_source or policy.manifest.get("config", {}).get("obstacle_source", base.obstacle_source)
     return dataclasses.replace(base, n_uavs=n_uavs, batch_size=episodes, scenario=scenario,
                                obstacle_source=src if scenario != "empty" else "none", autoreset=False,
@@ -56,10 +62,16 @@ def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, ep
 
 def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int, seed: int,
              obstacle_source: str | None = None, formation_tolerance_m: float | None = None,
-             record: bool = False) -> dict:
-    """Run ``episodes`` seeded episodes in parallel (one world each) until all end."""
+             record: bool = False, condition: dict | None = None, chunk: int = 100) -> dict:
+    """Run ``episodes`` seeded episodes (one world each, ``chunk`` in parallel) until all end."""
+    if episodes > chunk and not record:
+        # large batches in chunks: the same seeded stream per chunk index, bounded memory
+        parts = [evaluate(policy, scenario=scenario, n_uavs=n_uavs, episodes=min(chunk, episodes - i), seed=seed + 7919 * (i // chunk),
+                          obstacle_source=obstacle_source, formation_tolerance_m=formation_tolerance_m,
+                          condition=condition, chunk=chunk) for i in range(0, episodes, chunk)]
+        return _merge(parts)
     cfg = policy_env_config(policy, scenario=scenario, n_uavs=n_uavs, episodes=episodes, obstacle_source=obstacle_source,
-                            formation_tolerance_m=formation_tolerance_m)
+                            formation_tolerance_m=formation_tolerance_m, condition=condition)
     env = FormationEnv(cfg, np.random.default_rng(seed))
     obs = env.reset()
     done = np.zeros(episodes, bool)
@@ -81,7 +93,12 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
     lo, hi = wilson_interval(int(success.sum()), episodes)
     out = {"scenario": scenario, "n_uavs": n_uavs, "episodes": episodes, "seed": seed,
            "formation_tolerance_m": cfg.formation_tolerance_m,
-           "obstacle_source": cfg.obstacle_source,
+           "obstacle_source": cfg.obstacle_source, "planner": cfg.planner,
+           "perception_scheme": cfg.perception_scheme if cfg.obstacle_source == "footprint" else None,
+           "channel": cfg.channel if cfg.obstacle_source == "footprint" else None,
+           "snr_db": cfg.snr_db if cfg.obstacle_source == "footprint" else None,
+           "_n_success": int(success.sum()), "_n_collision": int(collision.sum()),
+           "_time_sum": float(steps[success].sum() * cfg.dt_s), "_form_sum": float(form.sum()),
            "success_rate": float(success.mean()), "success_ci95": [lo, hi],
            "collision_rate": float(collision.mean()),
            "time_to_target_s": float(steps[success].mean() * cfg.dt_s) if success.any() else None,
@@ -92,6 +109,35 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
         out["_world"] = world
         out["_steps"] = steps
     return out
+
+
+def _merge(parts: list[dict]) -> dict:
+    n = sum(p["episodes"] for p in parts)
+    k, c = sum(p["_n_success"] for p in parts), sum(p["_n_collision"] for p in parts)
+    out = dict(parts[0])
+    lo, hi = wilson_interval(k, n)
+    out.update(episodes=n, success_rate=k / n, success_ci95=[lo, hi], collision_rate=c / n,
+               time_to_target_s=sum(p["_time_sum"] for p in parts) / k if k else None,
+               formation_error_m=sum(p["_form_sum"] for p in parts) / n, _n_success=k, _n_collision=c,
+               _time_sum=sum(p["_time_sum"] for p in parts), _form_sum=sum(p["_form_sum"] for p in parts))
+    out.pop("formation_error_success_m", None)
+    return out
+
+
+GAIN_SET = {"scenario": "wall", "n_uavs": 8, "episodes": 48, "seed": 424242}
+"""The seeded set on which the shipped pair's recorded gain (SemanticBC-DecAF over DecAF, wall
+scene) is re-measured by the tests; a validation-side seed, not one of policy-eval's."""
+
+
+def measure_gain(informed: FormationPolicy, baseline: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,
+                 seed: int) -> dict:
+    """Success of each policy with its own knowledge (manifest) on the same seeded worlds."""
+    a = evaluate(informed, scenario=scenario, n_uavs=n_uavs, episodes=episodes, seed=seed)
+    b = evaluate(baseline, scenario=scenario, n_uavs=n_uavs, episodes=episodes, seed=seed)
+    return {"set": {"scenario": scenario, "n_uavs": n_uavs, "episodes": episodes, "seed": seed},
+            "informed_success": a["success_rate"], "baseline_success": b["success_rate"],
+            "informed_collision": a["collision_rate"], "baseline_collision": b["collision_rate"],
+            "gain": a["success_rate"] - b["success_rate"]}
 
 
 def quality_check(policy: FormationPolicy) -> dict:
@@ -105,7 +151,10 @@ def _table(rows: list[dict]) -> str:
     lines = []
     for r in rows:
         t = "-" if r["time_to_target_s"] is None else f"{r['time_to_target_s']:.1f}"
-        lines.append(f"| {r['policy']} | {r['obstacle_source']} | {r['scenario']} | {r['n_uavs']} | "
+        src = r["obstacle_source"] + ("" if r.get("planner", True) else ", no planner")
+        if r["obstacle_source"] == "footprint":
+            src = f"footprint: {r['perception_scheme']} {r['channel']} {r['snr_db']:g} dB" + ("" if r.get("planner", True) else ", no planner")
+        lines.append(f"| {r['policy']} | {src} | {r['scenario']} | {r['n_uavs']} | "
                      f"{100 * r['success_rate']:.1f} % | {100 * r['success_ci95'][0]:.0f}-{100 * r['success_ci95'][1]:.0f} % | "
                      f"{100 * r['collision_rate']:.1f} % | {t} | {r['formation_error_m']:.2f} |")
     return head + "\n".join(lines) + "\n"
@@ -164,54 +213,143 @@ def _trajectory_plot(runs: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
+SCENE_SEED_OFFSET = {"sparse": 0, "dense": 500, "wall": 600, "cul_de_sac": 700, "lane": 800, "corridor": 900, "empty": 0}
+"""Per-scene seed offsets of policy-eval (the test set: training uses its own seeds, the kept
+iterates are picked on seed 10000 and the shipped run on seed 20000)."""
+CROSS = {"footprint": ["local", "global"], "global": ["local"], "local": ["footprint"]}
+
+
+def _scene_offset(scene: str) -> int:
+    if scene in SCENE_SEED_OFFSET:
+        return SCENE_SEED_OFFSET[scene]
+    import zlib
+    return 1000 + zlib.crc32(Path(scene).stem.encode()) % 97 * 10
+
+
+def _label(path: str, row: dict) -> str:
+    src = row["obstacle_source"]
+    if src == "footprint":
+        src = f"{row['perception_scheme']} {row['channel']} {row['snr_db']:g} dB"
+    return f"{Path(path).stem} ({src}{'' if row['planner'] else ', no planner'})"
+
+
+def _snr_plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sweep = [r for r in rows if r.get("sweep")]
+    keys = sorted({(r["scenario"], r["n_uavs"]) for r in sweep})
+    if not keys:
+        return
+    fig, axes = plt.subplots(len(keys), 2, figsize=(10, 3.4 * len(keys)), squeeze=False)
+    for row_ax, (sc, n) in zip(axes, keys):
+        for ax, ch in zip(row_ax, ("awgn", "rayleigh")):
+            for scheme, style in (("codec_ppo", "o-"), ("codec_mse", "s--"), ("digital", "^:")):
+                rs = sorted((r for r in sweep if r["scenario"] == sc and r["n_uavs"] == n and r["channel"] == ch
+                             and r["perception_scheme"] == scheme), key=lambda r: r["snr_db"])
+                if rs:
+                    ax.errorbar([r["snr_db"] for r in rs], [r["success_rate"] for r in rs],
+                                yerr=np.array([[r["success_rate"] - r["success_ci95"][0], r["success_ci95"][1] - r["success_rate"]]
+                                               for r in rs]).T, fmt=style, capsize=3, label=f"SemanticBC-DecAF, {scheme}")
+            for r in rows:
+                if r["obstacle_source"] == "local" and r["scenario"] == sc and r["n_uavs"] == n:
+                    ax.axhspan(r["success_ci95"][0], r["success_ci95"][1], color="0.85")
+                    ax.axhline(r["success_rate"], color="k", lw=1, label=f"{r['policy']} (local)")
+                    break
+            ax.set_title(f"{sc}, N = {n}, {ch}")
+            ax.set_xlabel("broadcast SNR (dB)")
+            ax.set_ylabel("success rate")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Evaluate shipped formation policies on seeded episodes.")
+    p = argparse.ArgumentParser(
+        prog="policy-eval", description="Evaluate shipped formation policies on seeded episodes (the test set).",
+        epilog="Each policy flies with the knowledge its manifest names (SemanticBC-DecAF: the leader-footprint "
+               "map at its manifest's codec, channel and SNR; DecAF: local sensing). --cross adds the other "
+               "sources (the omniscient 'global' list is an ablation); --sweep adds SemanticBC-DecAF rows over "
+               "schemes x channels x SNRs.")
     p.add_argument("policies", nargs="+", help="policy .pt files (each with its manifest)")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--n-uavs", type=int, nargs="+", default=[4, 8, 12, 16])
-    p.add_argument("--scenes", nargs="+", default=["sparse", "dense"])
+    p.add_argument("--scenes", nargs="+", default=["sparse", "dense", "wall", "cul_de_sac", "lane"],
+                   help="scenario names or .toml/.json scenario files")
     p.add_argument("--seed", type=int, default=7, help="base seed; each setting adds its own offset")
-    p.add_argument("--cross", action="store_true", help="also run each policy with the other obstacle source")
+    p.add_argument("--cross", action="store_true", help="also run each policy with the other obstacle sources")
+    p.add_argument("--planner-ablation", action="store_true", help="also run each policy with the planner toggled")
+    p.add_argument("--sweep", action="store_true",
+                   help="footprint policies: also every --sweep-schemes x --sweep-channels x --sweep-snr condition")
+    p.add_argument("--sweep-schemes", nargs="+", default=["codec_ppo", "codec_mse", "digital"])
+    p.add_argument("--sweep-channels", nargs="+", default=["awgn", "rayleigh"])
+    p.add_argument("--sweep-snr", type=float, nargs="+", default=[-5.0, 0.0, 5.0, 10.0, 20.0])
+    p.add_argument("--sweep-n-uavs", type=int, nargs="+", default=[8], help="swarm sizes of the sweep rows")
+    p.add_argument("--sweep-scenes", nargs="+", default=["wall"], help="scenes of the sweep rows")
+    p.add_argument("--sweep-episodes", type=int, default=100)
     p.add_argument("--out", default="", help="folder for policy_eval.json/.md and img/ plots")
     p.add_argument("--formation-tolerance-m", type=float, default=None,
                    help="override the success tolerance of the policy's manifest (e.g. 0.5 for the strict figure)")
     a = p.parse_args(argv)
-    if a.episodes < 1:
-        p.error("--episodes must be >= 1")
+    if a.episodes < 1 or a.sweep_episodes < 1:
+        p.error("--episodes and --sweep-episodes must be >= 1")
+    from tqdm import tqdm
     rows = []
     try:
-        for path in a.policies:
-            pol = FormationPolicy.load(path)
+        pols = {path: FormationPolicy.load(path) for path in a.policies}
+        jobs = []
+        for path, pol in pols.items():
             own = pol.manifest["config"].get("obstacle_source", "global")
-            sources = [own] + ([{"global": "local", "local": "global"}[own]] if a.cross else [])
-            for src in sources:
+            own_planner = EnvConfig.from_dict(pol.manifest["config"].get("env", {})).planner
+            variants = [(own, {})] + ([(s_, {}) for s_ in CROSS.get(own, [])] if a.cross else [])
+            if a.planner_ablation:
+                variants += [(own, {"planner": not own_planner})]
+            for src, cond in variants:
                 for sc in a.scenes:
                     for n in a.n_uavs:
-                        # the same seed for every policy: both face the same worlds
-                        seed = a.seed + 1000 * n + (0 if sc == "sparse" else 500)
-                        r = evaluate(pol, scenario=sc, n_uavs=n, episodes=a.episodes, seed=seed, obstacle_source=src,
-                                     formation_tolerance_m=a.formation_tolerance_m)
-                        r["policy"] = Path(path).stem
-                        r["label"] = f"{Path(path).stem} ({src})"
-                        rows.append(r)
-                        print(f"{r['label']:34s} {sc:7s} N={n:2d}: success {r['success_rate']:.3f} "
-                              f"collision {r['collision_rate']:.3f} time {r['time_to_target_s']} "
-                              f"formation {r['formation_error_m']:.2f} m", flush=True)
-    except (ValueError, RuntimeError) as e:
+                        jobs.append((path, src, cond, sc, n, a.episodes, False))
+            if a.sweep and own == "footprint":
+                for scheme in a.sweep_schemes:
+                    for ch in a.sweep_channels:
+                        for snr in a.sweep_snr:
+                            for sc in a.sweep_scenes:
+                                for n in a.sweep_n_uavs:
+                                    jobs.append((path, own, {"perception_scheme": scheme, "channel": ch, "snr_db": snr},
+                                                 sc, n, a.sweep_episodes, True))
+        for path, src, cond, sc, n, eps, sweep in tqdm(jobs, desc="policy-eval", unit="row", file=sys.stderr):
+            # the same seed for every policy: all face the same worlds
+            seed = a.seed + 1000 * n + _scene_offset(sc)
+            r = evaluate(pols[path], scenario=sc, n_uavs=n, episodes=eps, seed=seed, obstacle_source=src,
+                         formation_tolerance_m=a.formation_tolerance_m, condition=cond)
+            r["policy"] = Path(path).stem
+            r["label"] = _label(path, r)
+            r["sweep"] = sweep
+            rows.append(r)
+            tqdm.write(f"{r['label']:58s} {sc:10s} N={n:2d}: success {r['success_rate']:.3f} "
+                       f"({r['success_ci95'][0]:.2f}-{r['success_ci95'][1]:.2f}) collision {r['collision_rate']:.3f}",
+                       file=sys.stderr)
+    except (ValueError, RuntimeError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    table = _table(rows)
+    table = _table([r for r in rows if not r["sweep"]])
     print(table)
+    if any(r["sweep"] for r in rows):
+        print(_table([r for r in rows if r["sweep"]]))
     if a.out:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "policy_eval.json").write_text(json.dumps(rows, indent=1))
-        (out / "policy_eval.md").write_text(table)
-        _plots(rows, out / "img")
+        clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+        (out / "policy_eval.json").write_text(json.dumps(clean, indent=1))
+        (out / "policy_eval.md").write_text(table + ("\n" + _table([r for r in rows if r["sweep"]]) if any(r["sweep"] for r in rows) else ""))
+        _plots([r for r in rows if not r["sweep"]], out / "img")
+        _snr_plot(rows, out / "img" / "policy_success_vs_snr.png")
         runs = {}
-        for path in a.policies:
-            pol = FormationPolicy.load(path)
-            runs[Path(path).stem] = evaluate(pol, scenario="dense", n_uavs=8, episodes=1, seed=a.seed, record=True)
+        for path, pol in pols.items():
+            runs[Path(path).stem] = evaluate(pol, scenario="wall", n_uavs=8, episodes=1, seed=a.seed, record=True)
         _trajectory_plot(runs, out / "img" / "policy_trajectories.png")
     return 0
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
 from .formation_env import EnvConfig, formation_error
@@ -119,6 +120,8 @@ class Mission:
     centroid_distance_m: list = field(default_factory=list)
     times_s: list = field(default_factory=list)
     last_row: dict | None = None
+    leader_ne_m: list = field(default_factory=list)
+    """The leader's (UAV 0) airborne positions: its camera footprint history for the map metric."""
 
     def feed(self, row: dict) -> None:
         self.last_row = row
@@ -130,6 +133,7 @@ class Mission:
             return
         if self.started_s is None:
             self.started_s = row["t_s"]
+        self.leader_ne_m.append(pos[0].copy())
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
         self.min_separation_m = min(self.min_separation_m, float(d.min()))
         h, _ = formation_error(pos, self.spacing_m)
@@ -188,24 +192,55 @@ class _Children:
                 p.wait()
 
 
-def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray) -> dict:
-    """Mean distance from each final map track to the nearest true obstacle, and coverage."""
-    errs, counts = [], []
+def covered_obstacles(leader_ne_m: np.ndarray, obstacles_ne: np.ndarray, half_width_m: float,
+                      margin_m: float = 0.6) -> np.ndarray:
+    """bool [K]: obstacles whose centre came at least ``margin_m`` inside the leader's square
+    camera footprint (half width ``half_width_m``, north-up) at some airborne position: the
+    ones a follower's map can know (the obstacle map counts a miss from the same margin in)."""
+    lead = np.asarray(leader_ne_m, np.float64).reshape(-1, 2)
+    if len(lead) == 0 or len(obstacles_ne) == 0:
+        return np.zeros(len(obstacles_ne), bool)
+    d = np.abs(obstacles_ne[None, :, :] - lead[:, None, :]).max(-1)  # Chebyshev distance [T, K]
+    return (d <= half_width_m - margin_m).any(0)
+
+
+def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray, covered: np.ndarray | None = None,
+               match_m: float = 0.5) -> dict:
+    """Per follower (the leader's own map is left out): its final map against the truth.
+
+    error: mean distance from each track to the nearest true obstacle; precision: tracks
+    within ``match_m`` of a true obstacle; recall: covered obstacles (``covered``, the
+    leader's footprint history) with a track within ``match_m``. A follower that never
+    decoded a payload has no map: recall 0. Summaries are over followers; ``map_recall_min``
+    is the worst follower's."""
+    errs, counts, recalls, precisions = [], [], [], []
+    n_cov = int(covered.sum()) if covered is not None else 0
     for f in agent_files:
+        if f.stem == "agent_0":
+            continue  # the leader perceives its own camera: not what the broadcast delivered
         last = None
         for line in f.read_text().splitlines():
             if line.startswith('{"t_s"') and '"map": [' in line:
                 last = json.loads(line).get("map", last)
-        if last is None or len(obstacles_ne) == 0:
-            continue
-        ne = np.array([t["ne_m"] for t in last]).reshape(-1, 2)
-        if len(ne):
-            d = np.linalg.norm(ne[:, None] - obstacles_ne[None], axis=-1).min(1)
-            errs.extend(d.tolist())
+        ne = np.array([t["ne_m"] for t in (last or [])]).reshape(-1, 2)
         counts.append(len(ne))
+        if len(obstacles_ne) == 0:
+            continue
+        if len(ne):
+            d = np.linalg.norm(ne[:, None] - obstacles_ne[None], axis=-1)
+            errs.extend(d.min(1).tolist())
+            precisions.append(float((d.min(1) <= match_m).mean()))
+        if n_cov:
+            hit = (np.linalg.norm(obstacles_ne[covered][:, None] - ne[None], axis=-1) <= match_m).any(1) if len(ne) \
+                else np.zeros(n_cov, bool)
+            recalls.append(float(hit.mean()))
     return {"map_error_mean_m": float(np.mean(errs)) if errs else None,
             "map_error_p95_m": float(np.percentile(errs, 95)) if errs else None,
-            "map_tracks_mean": float(np.mean(counts)) if counts else None}
+            "map_tracks_mean": float(np.mean(counts)) if counts else None,
+            "map_recall_mean": float(np.mean(recalls)) if recalls else None,
+            "map_recall_min": float(np.min(recalls)) if recalls else None,
+            "map_precision_mean": float(np.mean(precisions)) if precisions else None,
+            "map_obstacles_covered": n_cov}
 
 
 def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
@@ -308,7 +343,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     pending_faults.remove((name, at))
                     print(f"swarm-launch: fault injected: killed {name} at t_sim {t_sim:.1f} s", flush=True)
             if mission.success_s is not None:
-                reason = "success"
+                # a mission with any contact is not a success: it reached the target with contacts
+                reason = "reached with contacts" if mission.collisions else "success"
                 break
             if cfg.end_on_collision and mission.collisions:
                 reason = "collision"
@@ -359,7 +395,11 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "closest_to_target_m": round(min(mission.centroid_distance_m), 3) if mission.centroid_distance_m else None,
         "formation_error_final_m": round(mission.formation_error_m[-1], 3) if mission.formation_error_m else None,
         "formation_error_mean_m": round(float(np.mean(mission.formation_error_m)), 3) if mission.formation_error_m else None,
-        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _map_error(agent_files, obs).items()},
+        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _map_error(
+            agent_files, obs, covered_obstacles(np.array(mission.leader_ne_m), obs,
+                                                world.config.altitude_m * float(np.tan(0.5 * CameraModel().hfov_rad)))
+            if cfg.scheme != "none" else None).items()},
+        "reached_target": mission.success_s is not None,
         "payloads_sent": sum(s.get("payloads_sent", 0) for s in agent_summaries.values()),
         "payloads_received": sum(s.get("payloads_received", 0) for s in agent_summaries.values()),
         "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
@@ -403,7 +443,9 @@ def format_summary(s: dict) -> str:
         f"shield active {s.get('shield_steps', 0)} steps",
         f"formation        final error {f(s['formation_error_final_m'], ' m')} (mean {f(s['formation_error_mean_m'], ' m')}), "
         f"closest to target {f(s.get('closest_to_target_m'), ' m')}",
-        f"perception       map error {f(s['map_error_mean_m'], ' m', 3)} mean, {f(s['map_tracks_mean'])} tracks per UAV",
+        f"perception       map error {f(s['map_error_mean_m'], ' m', 3)} mean, {f(s['map_tracks_mean'])} tracks per "
+        f"follower, recall {f(s.get('map_recall_mean'))} (worst follower {f(s.get('map_recall_min'))}) of "
+        f"{s.get('map_obstacles_covered', 0)} obstacles the leader's camera covered",
         f"comms            payloads {s['payloads_sent']} sent / {s['payloads_received']} received "
         f"({s['payloads_incomplete']} incomplete), {s['fallback_events']} fallbacks, radio {s['radio_bytes_sent']} B",
         f"agents           step {f(s['step_ms_median'], ' ms')} median, capture->map "

@@ -63,6 +63,8 @@ class Args:
     critic_warmup_iters: int = 0
     """Iterations at the start of the first stage that update only the critic (a fresh critic
     behind a trained actor would otherwise steer the first updates at random)."""
+    world_pool: int = 1024
+    """Worlds drawn once per training scenario and re-used on reset (a 'lane' world takes ~50 ms)."""
     eval_scenarios: str = ""
     """Scenarios of the periodic evaluation that picks the kept iterate (empty: the stage's)."""
     seed: int = 1
@@ -176,8 +178,10 @@ class Args:
     def __post_init__(self) -> None:
         if not self.stages or any(s not in "abc" for s in self.stages) or list(self.stages) != sorted(set(self.stages)):
             raise ValueError(f"--stages must be an ordered subset of 'abc' such as 'abc' or 'bc', got {self.stages!r}")
-        if self.obstacle_source not in ("global", "local"):
-            raise ValueError(f"--obstacle-source must be 'global' or 'local', got {self.obstacle_source!r}")
+        if self.obstacle_source not in ("footprint", "global", "local"):
+            raise ValueError(f"--obstacle-source must be 'footprint', 'global' or 'local', got {self.obstacle_source!r}")
+        if self.critic_warmup_iters < 0:
+            raise ValueError("--critic-warmup-iters must be >= 0")
         if not (2 <= self.n_uavs_min <= self.n_uavs_max <= 64):
             raise ValueError("need 2 <= --n-uavs-min <= --n-uavs-max <= 64")
         for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "groups_per_iter", "epochs", "minibatches", "eval_episodes",
@@ -300,7 +304,7 @@ class EnvSet:
         if key not in self.envs:
             cfg = env_config(self.args, scenario, n, self.args.num_envs, train=True)
             if scenario not in self.pools:
-                self.pools[scenario] = WorldPool(cfg.scenario_config, 1024, self.rng)
+                self.pools[scenario] = WorldPool(cfg.scenario_config, self.args.world_pool, self.rng)
             env = FormationEnv(cfg, self.rng, pool=self.pools[scenario])
             self.envs[key] = (env, env.reset())
         return self.envs[key]

@@ -36,6 +36,7 @@ __all__ = ["RouteConfig", "route_targets", "segment_blocked", "geodesic_field", 
 _SQRT2 = float(np.sqrt(2.0))
 _NBR = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 _NBR_W = np.where(np.abs(_NBR).sum(1) == 2, _SQRT2, 1.0)
+_BOX5 = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij"), -1).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -105,18 +106,16 @@ class GeodesicField:
         the best of the 5 x 5 cells round ``p`` by cell distance + straight hop (so a UAV inside
         an inflated disc still gets the way out)."""
         h, w = self.shape
-        ij = np.rint((p - self.origin_ne) / self.res).astype(np.int64)
-        best = np.full(len(p), np.inf)
-        cell = np.full(len(p), -1, np.int64)
-        for di in range(-2, 3):
-            for dj in range(-2, 3):
-                i, j = ij[:, 0] + di, ij[:, 1] + dj
-                ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-                idx = np.where(ok, i * w + j, 0)
-                c = self.origin_ne + self.res * np.stack((i, j), -1)
-                v = np.where(ok, self.dist[idx], np.inf) + np.linalg.norm(p - c, axis=-1)
-                better = v < best
-                best, cell = np.where(better, v, best), np.where(better, idx, cell)
+        ij = np.rint((p - self.origin_ne) / self.res).astype(np.int64)[:, None, :] + _BOX5[None]   # [M, 25, 2]
+        ok = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
+        idx = np.where(ok, ij[..., 0] * w + ij[..., 1], 0)
+        c = self.origin_ne + self.res * ij
+        hop = np.sqrt(((p[:, None, :] - c) ** 2).sum(-1))
+        v = np.where(ok, self.dist[idx], np.inf) + hop
+        k = np.argmin(v, axis=1)
+        rows = np.arange(len(p))
+        best = v[rows, k]
+        cell = np.where(np.isfinite(best), idx[rows, k], -1)
         return best, cell
 
 

@@ -36,6 +36,7 @@ def test_launcher_n4_sparse_lockstep_flies_the_mission_safely(tmp_path):
     assert s["collisions"] == 0 and s["collisions_by_kind"] == {"obstacle": 0, "uav": 0, "bounds": 0}, s
     assert s["min_separation_m"] >= 0.2 and s["formation_error_final_m"] <= 0.6
     assert s["map_error_mean_m"] is not None and s["map_error_mean_m"] < 0.3
+    assert s["map_recall_min"] is not None and s["map_recall_min"] >= 0.8, s  # every follower mapped what the leader saw
     assert s["payloads_sent"] > 5 and s["payloads_received"] >= 3 * s["payloads_sent"] - 6
     assert s["crashed"] is None and s["faults_injected"] == []
     # a valid recording: every process wrote one, and they merge and verify

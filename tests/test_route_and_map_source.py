@@ -212,3 +212,26 @@ def test_time_limit_scales_with_the_route_the_scene_forces():
     flat = FormationEnv(dataclasses.replace(cfg, scenario="empty", obstacle_source="none"), np.random.default_rng(0))
     flat.reset()
     assert (flat.max_steps_w == 400).all()
+
+
+def test_map_metric_counts_per_follower_recall_of_what_the_leader_covered(tmp_path):
+    import json
+
+    from autonomy.launcher import _map_error, covered_obstacles
+
+    obstacles = np.array([[5.0, 0.0], [5.0, 3.0], [20.0, 9.0]])
+    leader = np.array([[0.0, 0.0], [2.0, 0.0]])  # 10 m footprint: covers the first two only
+    cov = covered_obstacles(leader, obstacles, 5.0)
+    assert cov.tolist() == [True, True, False]
+    rows = {"agent_0": [[5.0, 0.0], [5.0, 3.0]],   # the leader: left out of the metric
+            "agent_1": [[5.02, 0.01], [5.0, 3.05]],  # a follower that decoded: recall 1
+            "agent_2": []}                           # a follower that decoded nothing: recall 0
+    files = []
+    for name, tracks in rows.items():
+        f = tmp_path / f"{name}.jsonl"
+        f.write_text(json.dumps({"t_s": 1.0, "map": [{"id": i, "ne_m": t} for i, t in enumerate(tracks)]}) + "\n")
+        files.append(f)
+    m = _map_error(files, obstacles, cov)
+    assert m["map_recall_mean"] == pytest.approx(0.5) and m["map_recall_min"] == 0.0
+    assert m["map_precision_mean"] == 1.0 and m["map_obstacles_covered"] == 2
+    assert m["map_error_mean_m"] < 0.06
