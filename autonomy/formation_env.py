@@ -463,8 +463,10 @@ class FormationEnv:
             sc = self.scenario
             for w in idx:
                 c, r = self.obstacle_ne_m[w][self.obstacle_valid[w]], self.obstacle_radius_m[w][self.obstacle_valid[w]]
+                # path length, no clearance cost: the reward pays metres of progress
                 self._true_fields[w] = (geodesic_field(c, r, self.target_ne_m[w], self.state.pos_ned_m[w, :, :2],
-                                                       sc.arena_north_m, sc.arena_east_m, cfg.route, window=False)
+                                                       sc.arena_north_m, sc.arena_east_m,
+                                                       replace(cfg.route, clearance_weight=0.0), window=False)
                                         if len(c) else None)
                 if cfg.route_time_scale:
                     start = self.state.pos_ned_m[w, :, :2].mean(0)

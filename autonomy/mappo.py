@@ -513,8 +513,10 @@ def train(args: Args, command: str = "") -> dict:
         best_score, best_state = -np.inf, None
         if it0 == 0 and args.keep_best and args.eval_at_start:
             # the stage's starting point competes too: a stage that only makes things worse keeps it
-            best_score = _periodic_eval(actor, args, stage, 0, scenarios, avoid_on, {})
+            row0 = {"stage": stage, "iteration": 0}
+            best_score = _periodic_eval(actor, args, stage, 0, scenarios, avoid_on, row0)
             best_state = _snapshot(actor, critic, vnorm, 0)
+            history.append(row0)
         for it in bar:
             if args.anneal_lr:
                 for g, g_lr in zip(opt_a.param_groups, lr0):

@@ -52,13 +52,21 @@ class RouteConfig:
     """The waypoint lies this far along the path (fewer grid zig-zags, an earlier turn)."""
     margin_m: float = 2.0
     """The planning window extends this far beyond the known discs and the UAVs."""
+    clearance_m: float = 1.0
+    """Soft band beyond the inflated discs where a step costs more (a cost map): routes keep
+    off the surfaces where they can, where the policy's avoidance part pushes away (it acts
+    out to 1 m), and still pass a gap that leaves less."""
+    clearance_weight: float = 2.0
+    """Extra cost of a step at the inflated surface (x (1 + weight)), falling linearly to 0 at
+    ``clearance_m`` beyond it."""
 
     def __post_init__(self) -> None:
         for n in ("resolution_m", "lookahead_m", "margin_m"):
             if not (np.isfinite(getattr(self, n)) and getattr(self, n) > 0):
                 raise ValueError(f"RouteConfig.{n} must be a finite positive number, got {getattr(self, n)!r}")
-        if not (np.isfinite(self.inflate_m) and self.inflate_m >= 0):
-            raise ValueError(f"RouteConfig.inflate_m must be >= 0, got {self.inflate_m!r}")
+        for n in ("inflate_m", "clearance_m", "clearance_weight"):
+            if not (np.isfinite(getattr(self, n)) and getattr(self, n) >= 0):
+                raise ValueError(f"RouteConfig.{n} must be a finite number >= 0, got {getattr(self, n)!r}")
 
 
 def segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray,
@@ -145,9 +153,13 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
     ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     cells = lo + res * np.stack((ii, jj), -1).reshape(-1, 2)          # [HW, 2]
     free = np.ones(h * w, bool)
+    cost = np.ones(h * w)
     if len(centres):
         d2 = ((cells[:, None, :] - centres[None]) ** 2).sum(-1)
         free = ~(d2 < (radii + infl)[None] ** 2).any(-1)
+        if cfg.clearance_m > 0 and cfg.clearance_weight > 0:
+            gap = (np.sqrt(d2) - (radii + infl)[None]).min(-1)  # beyond the inflated surface
+            cost += cfg.clearance_weight * np.clip(1.0 - gap / cfg.clearance_m, 0.0, 1.0)
     # 8-connected edges between free cells; a diagonal needs both side cells free (no corner cutting)
     src, dst, wt = [], [], []
     idx = np.arange(h * w).reshape(h, w)
@@ -162,14 +174,14 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
             ok &= f2[i0 + di:i1 + di, j0:j1] & f2[i0:i1, j0 + dj:j1 + dj]
         src.append(a[ok])
         dst.append(b[ok])
-        wt.append(np.full(int(ok.sum()), wgt * res))
+        wt.append(wgt * res * 0.5 * (cost[a[ok]] + cost[b[ok]]))
     # the seed node S = h*w: edges S -> seed cells. The target cell (cost: the hop to it) and,
     # when the window does not reach the arena edge, border cells that see the target straight
-    seeds, cost = [], []
+    seeds, seed_cost = [], []
     tij = np.rint((target_ne - lo) / res).astype(int)
     if 0 <= tij[0] < h and 0 <= tij[1] < w and free[tij[0] * w + tij[1]]:
         seeds.append(np.array([tij[0] * w + tij[1]]))
-        cost.append(np.array([np.linalg.norm(cells[tij[0] * w + tij[1]] - target_ne)]))
+        seed_cost.append(np.array([np.linalg.norm(cells[tij[0] * w + tij[1]] - target_ne)]))
     border = np.zeros((h, w), bool)
     if lo[0] > a_lo[0] + 1e-9:
         border[0] = True
@@ -187,13 +199,13 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
                                       np.broadcast_to(radii, (len(bp), len(radii))), np.ones((len(bp), len(radii)), bool), infl)
             bcells, bp = bcells[~blocked], bp[~blocked]
         seeds.append(bcells)
-        cost.append(np.linalg.norm(bp - target_ne, axis=-1))
+        seed_cost.append(np.linalg.norm(bp - target_ne, axis=-1))
     n = h * w
     if seeds:
         s = np.concatenate(seeds)
         src.append(np.full(len(s), n))
         dst.append(s)
-        wt.append(np.concatenate(cost) + 1e-9)  # csgraph drops explicit zeros
+        wt.append(np.concatenate(seed_cost) + 1e-9)  # csgraph drops explicit zeros
     # grid edges go both ways, so distances from S along S -> seed -> ... are distances to the
     # target, and pred[i] (i's predecessor on the path from S) is i's next cell towards it
     g = csr_matrix((np.concatenate(wt), (np.concatenate(src), np.concatenate(dst))), shape=(n + 1, n + 1))

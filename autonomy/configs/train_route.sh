@@ -13,10 +13,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SEEDS=${SEEDS:-"11 12 13"}
-ITERS=${ITERS:-60}
+ITERS=${ITERS:-50}
 POLICY="--action velocity --avoidance-gain 2 --avoidance-arch per_obstacle --formation-bounded"
 COMMON="--stages c --gamma 0.97 $POLICY --critic-warmup-iters 10 --eval-at-start --eval-n-uavs 8 \
-  --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 20 --iters-c $ITERS --lr-c 3e-4 \
+  --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 25 --iters-c $ITERS --lr-c 3e-4 \
   --c-avoidance-lr-scale 0.1 --groups-per-iter 2 --num-envs 16 --world-pool 256 --final-eval-episodes 32 \
   --scenarios-bc sparse,dense,wall,cul_de_sac,lane,configs/empty_wide.toml --no-progress"
 for seed in $SEEDS; do
