@@ -6,11 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autonomy.evaluate_policy import QUALITY_SET, quality_check
+import json
+
+from autonomy.evaluate_policy import GAIN_SET, QUALITY_SET, measure_gain, quality_check
 from autonomy.policy import FormationPolicy
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-SHIPPED = {"policy_semanticbc.pt": "global", "policy_decaf.pt": "local"}
+SHIPPED = {"policy_semanticbc.pt": "footprint", "policy_decaf.pt": "local"}
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -49,3 +51,19 @@ def test_shipped_policy_parts_add_up(name):
         full = (v_des - v) * gain + pol.cfg.drag_per_s * v
     scale = np.minimum(1.0, 2.0 / np.linalg.norm(full, axis=1, keepdims=True))
     np.testing.assert_allclose(pol.act(obs), full * scale, atol=1e-5)
+
+
+def test_shipped_pair_reproduces_its_recorded_gain_on_the_wall_scene():
+    """The reason the leader broadcasts: on the wall scene (one gap at a random offset, beyond
+    local sensing) SemanticBC-DecAF, with the leader-footprint map through measured perception,
+    succeeds more often than DecAF with local sensing. The recorded figures (models/policy_gain.json)
+    must be reproduced on the same seeded worlds, and the gain must be at least 10 points."""
+    rec = json.loads((MODELS / "policy_gain.json").read_text())
+    assert rec["set"] == GAIN_SET
+    sem = FormationPolicy.load(MODELS / "policy_semanticbc.pt")
+    dec = FormationPolicy.load(MODELS / "policy_decaf.pt")
+    got = measure_gain(sem, dec, **GAIN_SET)
+    slack = 2 / GAIN_SET["episodes"]
+    assert abs(got["informed_success"] - rec["informed_success"]) <= slack, (got, rec)
+    assert abs(got["baseline_success"] - rec["baseline_success"]) <= slack, (got, rec)
+    assert got["gain"] >= 0.10, got

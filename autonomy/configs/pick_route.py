@@ -67,6 +67,19 @@ def main(argv: list[str] | None = None) -> int:
             (Path(a.models) / f"{dest}.manifest.json").write_text(json.dumps(man, indent=1) + "\n")
     if not a.dry_run:
         (Path(a.runs) / "selection.json").write_text(json.dumps(report, indent=1))
+        # the figure the tests re-measure (tests/test_shipped_policies.py): the picked pair on
+        # the wall scene, a seeded set of its own
+        import torch
+
+        from autonomy.evaluate_policy import GAIN_SET, measure_gain
+        from autonomy.policy import FormationPolicy
+        torch.set_num_threads(1)
+        m = Path(a.models)
+        gain = measure_gain(FormationPolicy.load(m / "policy_semanticbc.pt"), FormationPolicy.load(m / "policy_decaf.pt"),
+                            **GAIN_SET)
+        gain["command"] = "python autonomy/configs/pick_route.py"
+        (m / "policy_gain.json").write_text(json.dumps(gain, indent=1) + "\n")
+        print(f"wall gain (seeded set {GAIN_SET}): {gain['informed_success']:.3f} vs {gain['baseline_success']:.3f}")
     return 0
 
 

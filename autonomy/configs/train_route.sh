@@ -6,25 +6,29 @@
 #   SemanticBC-DecAF: the leader-footprint map through the measured perception of the PPO
 #                     codec at AWGN 10 dB and the EKF map, the route planner on that map;
 #   DecAF:            local sensing (1.5 m); no planner (with local knowledge it hurt: see docs/policy.md).
-# Three training seeds each; the kept iterate of each run is its best periodic evaluation on the
+# Three training seeds each, 20 iterations (the budget this 2-core machine allowed beside other
+# work; see docs/policy.md); the kept iterate of each run is its best periodic evaluation on the
 # validation worlds (seed 10000: wall, cul_de_sac, dense at N = 8), never on policy-eval's test seeds.
 # Then autonomy/configs/pick_route.py picks one run per policy on a second validation set and
 # copies it to models/.  SEEDS and ITERS may be overridden from the environment.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SEEDS=${SEEDS:-"11 12 13"}
-ITERS=${ITERS:-50}
+ITERS=${ITERS:-20}
 POLICY="--action velocity --avoidance-gain 2 --avoidance-arch per_obstacle --formation-bounded"
-COMMON="--stages c --gamma 0.97 $POLICY --critic-warmup-iters 10 --eval-at-start --eval-n-uavs 8 \
-  --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 25 --iters-c $ITERS --lr-c 3e-4 \
-  --c-avoidance-lr-scale 0.1 --groups-per-iter 2 --num-envs 16 --world-pool 256 --final-eval-episodes 32 \
+COMMON="--stages c --gamma 0.97 $POLICY --critic-warmup-iters 5 --eval-n-uavs 8 \
+  --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 10 --iters-c $ITERS --lr-c 3e-4 \
+  --c-avoidance-lr-scale 0.1 --groups-per-iter 2 --num-envs 16 --world-pool 256 --final-eval-episodes 8 \
   --scenarios-bc sparse,dense,wall,cul_de_sac,lane,configs/empty_wide.toml --no-progress"
+FIRST=${SEEDS%% *}
 for seed in $SEEDS; do
-    .venv/bin/policy-train $COMMON --init-weights models/policy_semanticbc_session2.pt --obstacle-source footprint \
+    # the common starting point is evaluated once (in the first seed's run), not once per seed
+    START=""; [ "$seed" = "$FIRST" ] && START="--eval-at-start"
+    .venv/bin/policy-train $COMMON $START --init-weights models/policy_semanticbc_session2.pt --obstacle-source footprint \
         --perception-scheme codec_ppo --channel awgn --snr-db 10 --planner \
         --run-dir runs/route/semanticbc_s$seed --seed $seed --out runs/route/semanticbc_s$seed/policy.pt \
         > runs/route/semanticbc_s$seed.log 2>&1 &
-    .venv/bin/policy-train $COMMON --init-weights models/policy_decaf_session2.pt --obstacle-source local --no-planner \
+    .venv/bin/policy-train $COMMON $START --init-weights models/policy_decaf_session2.pt --obstacle-source local --no-planner \
         --run-dir runs/route/decaf_s$seed --seed $seed --out runs/route/decaf_s$seed/policy.pt \
         > runs/route/decaf_s$seed.log 2>&1 &
 done

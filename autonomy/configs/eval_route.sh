@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Issue 11's evaluation of the shipped pair (docs/policy.md), on policy-eval's test seeds only.
+# Three jobs side by side: N = 8 (EPISODES per row), N = 16 (EPISODES16 per row), and the SNR sweep
+# of SemanticBC-DecAF (PPO codec, MSE codec, digital baseline; AWGN and Rayleigh) beside DecAF on the
+# wall scene, with the planner ablation. Lower the counts from the environment for a quick look.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+EPISODES=${EPISODES:-200}
+EPISODES16=${EPISODES16:-100}
+SWEEP_EPISODES=${SWEEP_EPISODES:-50}
+PAIR="models/policy_semanticbc.pt models/policy_decaf.pt"
+SCENES="wall cul_de_sac lane dense sparse"
+mkdir -p docs/eval_policy/n8 docs/eval_policy/n16 docs/eval_policy/sweep
+.venv/bin/policy-eval $PAIR --episodes "$EPISODES" --n-uavs 8 --scenes $SCENES --out docs/eval_policy/n8 \
+    > docs/eval_policy/n8/log.txt 2>&1 &
+.venv/bin/policy-eval $PAIR --episodes "$EPISODES16" --n-uavs 16 --scenes $SCENES --out docs/eval_policy/n16 \
+    > docs/eval_policy/n16/log.txt 2>&1 &
+.venv/bin/policy-eval $PAIR --episodes "$SWEEP_EPISODES" --n-uavs 8 --scenes wall --sweep \
+    --sweep-episodes "$SWEEP_EPISODES" --planner-ablation --out docs/eval_policy/sweep \
+    > docs/eval_policy/sweep/log.txt 2>&1 &
+wait
