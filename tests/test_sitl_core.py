@@ -197,7 +197,7 @@ def test_scenario_files_and_errors(tmp_path):
     with pytest.raises(ScenarioError, match=r"unknown field.*n_obstacle.*allowed fields.*n_obstacles"):
         load_scenario(bad)
     bad.write_text('layout = "spiral"\n')
-    with pytest.raises(ScenarioError, match=r"layout must be one of \('random', 'corridor'\)"):
+    with pytest.raises(ScenarioError, match=r"layout must be one of \('random', 'corridor', 'cul_de_sac', 'lane'\)"):
         load_scenario(bad)
     bad.write_text('arena_north_m = [5, 1]\n')
     with pytest.raises(ScenarioError, match="arena_north_m"):
