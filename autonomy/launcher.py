@@ -33,7 +33,7 @@ import numpy as np
 
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
-from .formation_env import EnvConfig, formation_error
+from .formation_env import EnvConfig, formation_error, template_ne_m
 
 __all__ = ["LaunchConfig", "Mission", "format_summary", "launch", "main"]
 
@@ -228,10 +228,14 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     if cfg.rerun:
         from viz.rerun_log import RunLogger
         logger = RunLogger(recording_id=rec_id, process="launcher", path=run / "rrd" / "launcher.rrd",
-                           n_uavs=cfg.n_uavs)
+                           n_uavs=cfg.n_uavs, arena_north_m=scen.arena_north_m, arena_east_m=scen.arena_east_m)
         obs, rad = world.obstacles(0)
         logger.world(obstacle_ne_m=obs, obstacle_radius_m=rad, target_ne_m=world.target_ne_m[0],
-                     altitude_m=scen.altitude_m, arena_north_m=scen.arena_north_m, arena_east_m=scen.arena_east_m)
+                     altitude_m=scen.altitude_m, arena_north_m=scen.arena_north_m, arena_east_m=scen.arena_east_m,
+                     target_template_ne_m=template_ne_m(cfg.n_uavs, env.formation_spacing_m))
+        logger.time(0.0)
+        logger.text("run/events", f"run started: N={cfg.n_uavs} {cfg.scenario} seed {cfg.seed}, scheme {cfg.scheme}; "
+                                  "the swarm takes off, the mission clock starts once every UAV is at altitude")
     kids = _Children(run / "logs")
     truth = run / "truth.jsonl"
     reason, crashed = "timeout", None
@@ -294,11 +298,11 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                 mission.feed(row)
                 if logger is not None and (k % 5 == 0 or k == len(rows) - 1):
                     logger.time(row["t_s"])
-                    logger.vehicles(np.asarray(row["pos_ned_m"]), np.asarray(row["vel_ned_m_s"]))
-                    if mission.formation_error_m:
-                        logger.scalars("summary", {"formation_error_m": mission.formation_error_m[-1],
-                                                   "centroid_to_target_m": mission.centroid_distance_m[-1],
-                                                   "min_separation_m": mission.min_separation_m})
+                    pos = np.asarray(row["pos_ned_m"])
+                    logger.vehicles(pos, np.asarray(row["vel_ned_m_s"]))
+                    logger.formation(template_ne_m(cfg.n_uavs, env.formation_spacing_m), pos[:, :2].mean(0),
+                                     scen.altitude_m)
+                    logger.mission(mission)
             t_sim = mission.last_row["t_s"] if mission.last_row else 0.0
             for name, at in list(pending_faults):
                 if mission.started_s is not None and t_sim - mission.started_s >= at:
@@ -333,6 +337,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         kids.stop(agents)
         kids.stop([n for n in kids.procs if n not in agents])
         if logger is not None:
+            logger.text("run/events", f"run ended: {reason}", level="INFO" if reason == "success" else "WARN")
             logger.close()
     wall = time.monotonic() - t_wall0
     sim_summary = json.loads((run / "sitl_summary.json").read_text()) if (run / "sitl_summary.json").exists() else {}
