@@ -160,9 +160,11 @@ class WebViewer:
     Use as a context manager; :meth:`control` runs ``fn(rr.Viewer)`` against the viewer in the page.
     """
 
-    def __init__(self, rrd: str | Path, *, chromium: str | None = None, width: int = 1600, height: int = 1000,
+    def __init__(self, rrd: str | Path | list, *, chromium: str | None = None, width: int = 1600, height: int = 1000,
                  log: Path | None = None) -> None:
-        self.rrd, self.width, self.height = Path(rrd), width, height
+        """``rrd``: one recording, or several files the viewer opens together (``rrd/*.rrd``)."""
+        self.rrds = [Path(p) for p in (rrd if isinstance(rrd, (list, tuple)) else [rrd])]
+        self.width, self.height = width, height
         self.chromium = chromium or find_chromium()
         if self.chromium is None:
             raise RuntimeError("no chromium found (apt-get install chromium, or set $CHROMIUM)")
@@ -179,7 +181,7 @@ class WebViewer:
         env = {**os.environ, "BROWSER": "true"}  # the CLI must not try to open a browser itself
         self._log = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
         # its own process group: `.venv/bin/rerun` is a wrapper that starts the real binary as a child
-        self.server = subprocess.Popen([_rerun_cli(), str(self.rrd), "--web-viewer", "--bind", "127.0.0.1",
+        self.server = subprocess.Popen([_rerun_cli(), *map(str, self.rrds), "--web-viewer", "--bind", "127.0.0.1",
                                         "--port", str(self.grpc_port), "--web-viewer-port", str(self.web_port)],
                                        stdout=self._log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
         try:
@@ -337,27 +339,38 @@ class _Relay:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m viz.web_check", description=__doc__.split("\n\n")[0])
-    ap.add_argument("rrd", help="a recording, e.g. runs/<run>/run.rrd")
+    ap.add_argument("rrd", nargs="+", help="a recording, e.g. runs/<run>/run.rrd, or files to open together")
     ap.add_argument("--screenshot", help="write a PNG of the page here")
     ap.add_argument("--time", type=float, help="put the time cursor here (sim_time seconds) before the screenshot")
     ap.add_argument("--size", default="1600x1000", help="browser viewport WxH")
     a = ap.parse_args(argv)
-    if not Path(a.rrd).is_file():
-        print(f"web_check: error: no such recording: {a.rrd}", file=sys.stderr)
-        return 2
+    for path in a.rrd:
+        if not Path(path).is_file():
+            print(f"web_check: error: no such recording: {path}", file=sys.stderr)
+            return 2
     if find_chromium() is None:
         print("web_check: error: no chromium installed (apt-get install chromium)", file=sys.stderr)
         return 2
-    w, h = (int(x) for x in a.size.lower().split("x"))
-    with WebViewer(a.rrd, width=w, height=h) as wv:
-        paths, end = recording_contents(a.rrd)
-        wv.wait_loaded(timeline="sim_time", until_ns=end or 0, entities=paths)
-        if a.time is not None:
-            wv.set_time("sim_time", a.time)
-            time.sleep(3.0)
-        r = wv.report()
-        if a.screenshot:
-            wv.screenshot(a.screenshot)
+    try:
+        w, h = (int(x) for x in a.size.lower().split("x"))
+    except ValueError:
+        print(f"web_check: error: --size must be WIDTHxHEIGHT, got {a.size!r}", file=sys.stderr)
+        return 2
+    try:
+        with WebViewer(a.rrd, width=w, height=h) as wv:
+            contents = [recording_contents(p) for p in a.rrd]
+            paths = sorted({e for c, _ in contents for e in c})
+            end = max((t for _, t in contents if t is not None), default=0)
+            wv.wait_loaded(timeline="sim_time", until_ns=end, entities=paths)
+            if a.time is not None:
+                wv.set_time("sim_time", a.time)
+                time.sleep(3.0)
+            r = wv.report()
+            if a.screenshot:
+                wv.screenshot(a.screenshot)
+    except (RuntimeError, TimeoutError) as e:
+        print(f"web_check: error: {e}", file=sys.stderr)
+        return 1
     print(json.dumps({k: r[k] for k in ("views", "filters_matching_nothing", "warnings")}, indent=1))
     return 0
 
