@@ -1,0 +1,55 @@
+"""How long Rerun's web viewer (headless Chromium, software WebGL) takes to hold a whole run.
+
+    .venv/bin/python bench/bench_viewer_load.py runs/<run>            # run.rrd (compacted by swarm-review)
+    .venv/bin/python bench/bench_viewer_load.py runs/<run> --parts    # + the per-process rrd/*.rrd together
+
+Prints, per case, the file size, the chunk count and the wall seconds from opening the page
+until the viewer holds every entity and the last sim_time of the file(s). A figure, never a test.
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from rerun.chunk import RrdReader
+
+from viz.web_check import WebViewer, find_chromium, recording_contents
+
+
+def load_time(paths: list[Path], timeout_s: float) -> float:
+    contents = [recording_contents(p) for p in paths]
+    entities = sorted({e for c, _ in contents for e in c})
+    end = max(t for _, t in contents if t is not None)
+    t0 = time.monotonic()
+    with WebViewer(paths) as wv:
+        wv.wait_loaded(timeline="sim_time", until_ns=end, entities=entities, timeout_s=timeout_s)
+    return time.monotonic() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dir")
+    ap.add_argument("--parts", action="store_true", help="also the per-process files opened together")
+    ap.add_argument("--timeout", type=float, default=900.0)
+    a = ap.parse_args()
+    run = Path(a.run_dir)
+    if not (run / "run.rrd").exists() or find_chromium() is None:
+        print("bench_viewer_load: error: needs RUN_DIR/run.rrd (swarm-review) and chromium", file=sys.stderr)
+        return 2
+    cases = [("run.rrd (optimized)", [run / "run.rrd"])]
+    if a.parts:
+        cases.append(("rrd/*.rrd together", sorted((run / "rrd").glob("*.rrd"))))
+    for name, paths in cases:
+        size = sum(p.stat().st_size for p in paths) / 2**20
+        chunks = sum(1 for p in paths for _ in RrdReader(p).stream())
+        try:
+            s = f"{load_time(paths, a.timeout):.0f} s"
+        except TimeoutError:
+            s = f"> {a.timeout:.0f} s (not loaded)"
+        print(f"{name:24s} {size:5.1f} MiB {chunks:6d} chunks  loaded in {s}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
