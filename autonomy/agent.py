@@ -598,7 +598,16 @@ class Agent:
         nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        route_t = self.route_target(pos, ob_ne, ob_r)
+        route_t = self.route_target(pos, ob_ne, ob_r)  # planned on the broadcast map (or local discs)
+        if source == "map":
+            # the observation rows add the proximity sensor's discs that the map lacks, as in
+            # training (formation_env's footprint source): outside the leader's footprint a
+            # follower is not blind
+            loc_ne, loc_r = self._local_discs(ap)
+            if len(loc_r):
+                new = np.ones(len(loc_r), bool) if not len(ob_r) else \
+                    (np.linalg.norm(loc_ne[:, None] - ob_ne[None], axis=-1) >= 0.5).all(1)
+                ob_ne, ob_r = np.concatenate((ob_ne, loc_ne[new])), np.concatenate((ob_r, loc_r[new]))
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), route_t,
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
         form, avoid = self.policy.act_parts(obs[None])

@@ -514,11 +514,21 @@ class FormationEnv:
         source = self.cfg.obstacle_source if source is None else source
         b, n, k = self.b, self.n, self.k
         ctr, rad, val = self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid
-        if source == "footprint":
+        if source in ("footprint", "footprint_map"):
+            # the broadcast map (shared by the world's followers) and, for the observation rows,
+            # the UAV's own local sensing (the proximity sensor every airframe flies with): a
+            # follower the swarm has carried outside the leader's footprint is not blind. A local
+            # disc already in the map (a track within 0.5 m) is left to the map's row.
             c, r, v = self.maps.arrays()
             km = c.shape[1]
-            return (np.broadcast_to(c[:, None], (b, n, km, 2)), np.broadcast_to(r[:, None], (b, n, km)),
-                    np.broadcast_to(v[:, None], (b, n, km)))
+            mc, mr, mv = (np.broadcast_to(c[:, None], (b, n, km, 2)), np.broadcast_to(r[:, None], (b, n, km)),
+                          np.broadcast_to(v[:, None], (b, n, km)))
+            if source == "footprint_map" or k == 0:
+                return mc, mr, mv
+            lc, lr, lv = self.visible_obstacles("local")
+            dup = ((np.linalg.norm(ctr[:, :, None] - c[:, None], axis=-1) < 0.5) & v[:, None]).any(-1)  # [B, K]
+            lv = lv & ~dup[:, None]
+            return (np.concatenate((mc, lc), axis=2), np.concatenate((mr, lr), axis=2), np.concatenate((mv, lv), axis=2))
         if source == "global":
             pe = self.cfg.perception
             if pe.position_std_m > 0:
@@ -554,6 +564,8 @@ class FormationEnv:
         shared = source in ("footprint", "global", "truth")
         if source == "global":  # the ablation plans on what it knows: the truth
             ctr, rad, val = self.visible_obstacles("truth")
+        if source == "footprint":  # the route is planned on the broadcast map (one field per world)
+            ctr, rad, val = self.visible_obstacles("footprint_map")
         if shared:
             groups = np.repeat(np.arange(b), n)
             if source == "footprint":
