@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=float, default=d.lockstep_timeout_s,
                    help="lockstep: wall s to wait for a silent controller")
     p.add_argument("--telemetry-hz", type=float, default=d.telemetry_hz, help="LOCAL_POSITION_NED/ATTITUDE rate")
+    p.add_argument("--estimator-delay", type=float, default=None,
+                   help="simulated s until the position estimate is ready (LOCAL_POSITION_NED, GPS health, "
+                        "arming); default: the flavour's realistic figure (ardupilot 40, px4 5)")
     p.add_argument("--camera-hz", type=float, default=d.camera_hz, help="camera frames to the leader, per sim s")
     p.add_argument("--camera-vehicle", type=int, default=d.camera_vehicle, help="index of the camera vehicle, -1 none")
     p.add_argument("--airframe", choices=sorted(AIRFRAMES), default=d.airframe)
@@ -58,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                            telemetry_hz=a.telemetry_hz, camera_hz=a.camera_hz, camera_vehicle=a.camera_vehicle,
                            airframe=a.airframe, setpoint_timeout_s=a.setpoint_timeout, link_timeout_s=a.link_timeout,
                            wind_gust_std_m_s=a.wind_gust, proximity_range_m=a.proximity_range,
-                           truth_log=a.truth_log)
+                           truth_log=a.truth_log, estimator_delay_s=a.estimator_delay)
         server = SimServer(cfg)
     except (ScenarioError, ValueError, OSError) as e:
         print(f"sitl: error: {e}", file=sys.stderr)

@@ -62,7 +62,11 @@ class ServerConfig:
     """Simulated time per lockstep step: the controllers' period (10 Hz policy)."""
     lockstep_timeout_s: float = 1.0
     telemetry_hz: float = 10.0
-    """Rate of LOCAL_POSITION_NED and ATTITUDE (others keep their defaults)."""
+    """Rate of LOCAL_POSITION_NED and ATTITUDE where the flavour streams them unasked (PX4);
+    ArduPilot streams them only at the rates a client asks for, as ArduCopter does."""
+    estimator_delay_s: float | None = None
+    """Simulated s from start until the vehicles have a position estimate; None: the flavour's
+    realistic figure (ArduPilot 40 s, PX4 5 s)."""
     camera_hz: float = 2.0
     camera_vehicle: int = 0
     """Index of the vehicle whose link receives camera frames (the leader); -1 for none."""
@@ -163,12 +167,13 @@ class SimServer:
         unix0 = time.time()
         self.vehicles = [
             MavVehicle(VehicleConfig(sysid=i + 1, flavour=cfg.flavour, setpoint_timeout_s=cfg.setpoint_timeout_s,
-                                     link_timeout_s=cfg.link_timeout_s, takeoff_alt_m=self.scenario.altitude_m),
+                                     link_timeout_s=cfg.link_timeout_s, takeoff_alt_m=self.scenario.altitude_m,
+                                     estimator_delay_s=cfg.estimator_delay_s),
                        self.airframe, starts[0, i], start_wall_s=self.start_wall_s, unix_epoch_s=unix0)
             for i in range(cfg.n_vehicles)]
         for v in self.vehicles:
             for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
-                v.intervals_s[msg_id] = 1.0 / cfg.telemetry_hz
+                v.set_default_interval(msg_id, 1.0 / cfg.telemetry_hz)
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         self.sel = selectors.DefaultSelector()
         self.socks: list[socket.socket] = []

@@ -62,6 +62,8 @@ class Flavour:
     # parameter name -> (VehicleConfig / Airframe field, scale from param units to SI, min, max)
     params: dict
     takeoff_param: str  # the parameter that gives the take-off altitude when param7 is NaN
+    unasked_s: dict  # message id -> interval (s) streamed before anyone asks (the rest: stream rates)
+    estimator_delay_s: float  # boot to a position estimate (EKF using GPS), realistic default
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode]
@@ -89,9 +91,15 @@ FLAVOURS: dict[str, Flavour] = {
             "GUID_TIMEOUT": ("setpoint_timeout_s", 1.0, 0.1, 5.0),
             "FS_GCS_TIMEOUT": ("link_timeout_s", 1.0, 2.0, 120.0),
             "TKOFF_ALT": ("takeoff_alt_m", 1.0, 0.5, 50.0),
-            "SYSID_THISMAV": ("sysid", 1.0, 1.0, 255.0),
+            "SYSID_THISMAV": ("sysid", 1.0, 1.0, 255.0),   # ArduPilot <= 4.6
+            "MAV_SYSID": ("sysid", 1.0, 1.0, 255.0),       # ArduPilot 4.7 / master
         },
-        takeoff_param="TKOFF_ALT"),
+        takeoff_param="TKOFF_ALT",
+        # ArduCopter with stream rates 0 sends HEARTBEAT (and TIMESYNC, GPS_GLOBAL_ORIGIN) and
+        # HOME_POSITION once home is set; everything else waits for SRn_*/MAVn_* stream rates,
+        # REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL
+        unasked_s={M.MAVLINK_MSG_ID_HOME_POSITION: 5.0},
+        estimator_delay_s=40.0),  # ArduCopter SITL with copter.parm: EKF uses GPS ~40 s after boot
     "px4": Flavour(
         name="px4", autopilot=M.MAV_AUTOPILOT_PX4,
         # PX4: main mode << 16 | sub mode << 24. POSCTL 3, AUTO 4 (TAKEOFF 2, LOITER 3, RTL 5, LAND 6), OFFBOARD 6
@@ -107,8 +115,44 @@ FLAVOURS: dict[str, Flavour] = {
             "MIS_TAKEOFF_ALT": ("takeoff_alt_m", 1.0, 0.5, 50.0),
             "MAV_SYS_ID": ("sysid", 1.0, 1.0, 255.0),
         },
-        takeoff_param="MIS_TAKEOFF_ALT"),
+        takeoff_param="MIS_TAKEOFF_ALT",
+        # PX4's onboard MAVLink mode streams these unasked (faster, for some, than here)
+        unasked_s={M.MAVLINK_MSG_ID_SYS_STATUS: 0.2, M.MAVLINK_MSG_ID_ATTITUDE: 0.1,
+                   M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.2,
+                   M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.2,
+                   M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0, M.MAVLINK_MSG_ID_HOME_POSITION: 2.0},
+        estimator_delay_s=5.0),  # PX4 SIH: ready for take-off ~5 s after start
 }
+
+# ArduPilot stream groups (GCS_Mavlink.cpp of ArduCopter) as far as this simulator sends
+# their messages; the group's rate (Hz) comes from the stream-rate parameter of the port:
+# SRn_<name> up to ArduPilot 4.6, MAV(n+1)_<name> since (SERIAL2 = SR2 = MAV3).
+STREAM_GROUPS = {
+    "RAW_SENS": (M.MAV_DATA_STREAM_RAW_SENSORS, ()),
+    "EXT_STAT": (M.MAV_DATA_STREAM_EXTENDED_STATUS, (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+                                                     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)),
+    "RC_CHAN": (M.MAV_DATA_STREAM_RC_CHANNELS, ()),
+    "RAW_CTRL": (M.MAV_DATA_STREAM_RAW_CONTROLLER, ()),
+    "POSITION": (M.MAV_DATA_STREAM_POSITION, (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                              M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)),
+    "EXTRA1": (M.MAV_DATA_STREAM_EXTRA1, (M.MAVLINK_MSG_ID_ATTITUDE,)),
+    "EXTRA2": (M.MAV_DATA_STREAM_EXTRA2, ()),
+    "EXTRA3": (M.MAV_DATA_STREAM_EXTRA3, (M.MAVLINK_MSG_ID_SYSTEM_TIME,)),
+    "PARAMS": (10, ()),
+    "ADSB": (11, ()),
+}
+STREAM_PORTS = (0, 1, 2)  # SERIAL0..2; the simulator's one link per vehicle is VehicleConfig.serial_port
+
+
+def stream_param_names(port: int, group: str) -> tuple[str, str]:
+    """(current name, ArduPilot <= 4.6 name) of one stream-rate parameter."""
+    return f"MAV{port + 1}_{group}", f"SR{port}_{group}"
+
+
+for _port in STREAM_PORTS:
+    for _g in STREAM_GROUPS:
+        for _name in stream_param_names(_port, _g):
+            FLAVOURS["ardupilot"].params[_name] = (f"stream:{_port}:{_g}", 1.0, 0.0, 50.0)
 
 # The physical limits a parameter can change live on the Airframe.
 _AIRFRAME_FIELDS = ("max_speed_m_s", "max_accel_m_s2", "max_climb_m_s", "max_descent_m_s")
@@ -122,12 +166,18 @@ class VehicleConfig:
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
     setpoint_timeout_s: float = 1.0
-    """Offboard/guided setpoints older than this: brake and hold."""
+    """Offboard/guided setpoints older than this: brake and hold. PX4: COM_OF_LOSS_T, which
+    decides both OFFBOARD entry (the latest setpoint younger than this) and its loss;
+    ArduPilot: GUID_TIMEOUT."""
     link_timeout_s: float = 5.0
     """No message at all from any controller for this long while flying: land."""
     takeoff_alt_m: float = 5.0
-    offboard_min_rate_hz: float = 2.0
-    """PX4 enters OFFBOARD only after setpoints streamed above this rate for ~1 s."""
+    estimator_delay_s: float | None = None
+    """Simulated s from boot until the estimator has a position (LOCAL_POSITION_NED,
+    GLOBAL_POSITION_INT, HOME_POSITION, GPS health and the pre-arm bit); None: the flavour's
+    realistic figure (ArduPilot 40 s, PX4 5 s)."""
+    serial_port: int = 2
+    """ArduPilot: the SERIALn port this link stands for (its SRn_* / MAV(n+1)_* stream rates)."""
 
     def __post_init__(self) -> None:
         if self.flavour not in FLAVOURS:
@@ -136,6 +186,15 @@ class VehicleConfig:
             raise ValueError(f"sysid must be in 1..250, got {self.sysid}")
         if not self.link_timeout_s > self.setpoint_timeout_s > 0:
             raise ValueError("need link_timeout_s > setpoint_timeout_s > 0")
+        if self.estimator_delay_s is not None and not 0 <= self.estimator_delay_s <= 600:
+            raise ValueError(f"estimator_delay_s must be in 0..600 s, got {self.estimator_delay_s}")
+        if self.serial_port not in STREAM_PORTS:
+            raise ValueError(f"serial_port must be one of {STREAM_PORTS}, got {self.serial_port}")
+
+    @property
+    def estimator_ready_s(self) -> float:
+        d = self.estimator_delay_s
+        return FLAVOURS[self.flavour].estimator_delay_s if d is None else d
 
 
 @dataclass
@@ -157,6 +216,13 @@ class ControlRow:
     yaw_rad: float
 
 
+def global_to_ned(cfg: VehicleConfig, lat_deg: float, lon_deg: float) -> np.ndarray:
+    """North, east (m) of a latitude/longitude from home (flat earth; far points are far)."""
+    n = math.radians(lat_deg - cfg.home_lat_deg) * EARTH_RADIUS_M
+    e = math.radians(lon_deg - cfg.home_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))
+    return np.array([n, e])
+
+
 def ned_to_global(cfg: VehicleConfig, pos_ned_m: np.ndarray) -> tuple[int, int, int, int]:
     """(lat e7, lon e7, alt AMSL mm, relative alt mm) for a local NED position (flat earth)."""
     lat = cfg.home_lat_deg + math.degrees(pos_ned_m[0] / EARTH_RADIUS_M)
@@ -165,8 +231,8 @@ def ned_to_global(cfg: VehicleConfig, pos_ned_m: np.ndarray) -> tuple[int, int, 
     return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(cfg.home_alt_m * 1000)) + rel_mm, rel_mm
 
 
-# Default telemetry: message id -> interval in seconds (simulated time). SET_MESSAGE_INTERVAL
-# and REQUEST_DATA_STREAM change them per vehicle.
+# The telemetry this simulator can stream, with the interval (s) SET_MESSAGE_INTERVAL's
+# "default rate" (interval 0) restores where the flavour has no rate of its own for it.
 DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
     M.MAVLINK_MSG_ID_ATTITUDE: 0.1,
@@ -177,13 +243,13 @@ DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
 }
-# REQUEST_DATA_STREAM groups (legacy ground stations) -> the messages they switch.
-_STREAM_GROUPS = {
-    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
-    M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
-    M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
-    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
-}
+# Messages that exist only once the estimator has a position (and home is set).
+_NEEDS_POSITION = (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                   M.MAVLINK_MSG_ID_HOME_POSITION)
+PX4_TAKEOFF_REACH_M = 1000.0
+"""PX4 NAV_TAKEOFF with a finite param5/param6 takes off towards that latitude/longitude; one
+farther than this (e.g. 0, 0: what a client sending zeros for "here" asks for) is not flown:
+the vehicle rises ~0.5 m, sinks back and is disarmed, as PX4 SIH SITL was seen to do."""
 
 
 @dataclass
@@ -224,10 +290,14 @@ class MavVehicle:
         self.hold_yaw_rad = 0.0
         self.takeoff_target_m: float | None = None
         self.setpoint: _Setpoint | None = None
-        self.setpoint_times: list[float] = []   # recent setpoint arrival times (PX4 offboard rule)
+        self.last_offboard_sp_s: float | None = None  # latest setpoint that controls something (PX4 rule)
+        self.takeoff_abort = False  # PX4: a take-off towards an unreachable lat/lon
         self.braking = False
-        self.intervals_s = dict(DEFAULT_INTERVALS_S)
-        self.next_due_s = {k: 0.0 for k in self.intervals_s}
+        self.t_now_s = 0.0  # simulated time of the latest call in (estimator readiness)
+        self.unasked_s = dict(self.flavour.unasked_s)
+        self.interval_override: dict[int, float] = {}  # SET_MESSAGE_INTERVAL (0: off)
+        self.intervals_s: dict[int, float] = {}
+        self.next_due_s = {k: 0.0 for k in DEFAULT_INTERVALS_S}
         self.last_heard_wall_s: float | None = None
         self.next_heartbeat_wall_s = start_wall_s
         self.unix_epoch_s = unix_epoch_s
@@ -235,6 +305,7 @@ class MavVehicle:
         self.counters = Counters()
         self.collided = False
         self.params = self._initial_params()
+        self._refresh_streams()
 
     # ---- small helpers ----------------------------------------------------------------
 
@@ -246,9 +317,47 @@ class MavVehicle:
     def _initial_params(self) -> dict[str, float]:
         out = {}
         for name, (fld, scale, _lo, _hi) in self.flavour.params.items():
+            if fld.startswith("stream:"):
+                out[name] = 0.0  # stock stream rates: nothing until a client asks
+                continue
             src = self.airframe if fld in _AIRFRAME_FIELDS else self.cfg
             out[name] = float(getattr(src, fld)) / scale
         return out
+
+    # ---- streams ------------------------------------------------------------------------
+
+    @property
+    def estimator_ready(self) -> bool:
+        return self.t_now_s >= self.cfg.estimator_ready_s
+
+    def stream_rate_hz(self, group: str) -> float:
+        """ArduPilot: the stream rate of ``group`` on this vehicle's port."""
+        return self.params.get(stream_param_names(self.cfg.serial_port, group)[0], 0.0)
+
+    def set_default_interval(self, msg_id: int, interval_s: float) -> None:
+        """Change the rate of a message the flavour streams unasked (the server's --telemetry-hz);
+        one it does not stream unasked stays off until a client asks."""
+        if msg_id in self.unasked_s:
+            self.unasked_s[msg_id] = interval_s
+            self._refresh_streams()
+
+    def _refresh_streams(self) -> None:
+        eff = {}
+        for msg_id in DEFAULT_INTERVALS_S:
+            if msg_id in self.interval_override:
+                eff[msg_id] = self.interval_override[msg_id]
+                continue
+            interval = self.unasked_s.get(msg_id, 0.0)
+            if self.flavour.name == "ardupilot":
+                rates = [self.stream_rate_hz(g) for g, (_sid, ids) in STREAM_GROUPS.items() if msg_id in ids]
+                rate = max(rates, default=0.0)
+                if rate > 0:
+                    interval = 1.0 / rate
+            eff[msg_id] = interval
+        for msg_id, interval in eff.items():
+            if interval > 0 and self.intervals_s.get(msg_id, 0.0) <= 0:
+                self.next_due_s[msg_id] = 0.0  # newly on: due at once
+        self.intervals_s = eff
 
     def _set_param(self, name: str, value: float) -> bool:
         spec = self.flavour.params.get(name)
@@ -257,6 +366,12 @@ class MavVehicle:
         fld, scale, lo, hi = spec
         if not lo <= value <= hi:
             return False
+        if fld.startswith("stream:"):
+            _, port, group = fld.split(":")
+            for n in stream_param_names(int(port), group):  # one value, both names
+                self.params[n] = float(value)
+            self._refresh_streams()
+            return True
         if fld == "sysid":
             return value == self.cfg.sysid  # changing identity live would orphan the link
         self.params[name] = float(value)
@@ -309,6 +424,8 @@ class MavVehicle:
 
     def _message(self, msg_id: int, t_sim_s: float, kin: Kinematics):
         boot_ms = int(t_sim_s * 1000) & 0xFFFFFFFF
+        if msg_id in _NEEDS_POSITION and not self.estimator_ready:
+            return None
         p, v, a = kin.pos_ned_m, kin.vel_ned_m_s, kin.accel_ned_m_s2
         if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return self.mav.local_position_ned_encode(boot_ms, *map(float, p), *map(float, v))
@@ -330,7 +447,8 @@ class MavVehicle:
             return self.mav.gps_raw_int_encode(int(t_sim_s * 1e6), M.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 80, 120,
                                                speed, cog, 14)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
-            health = _SENSORS | (_PREARM if self.armable() else 0)
+            health = _SENSORS & ~(0 if self.estimator_ready else M.MAV_SYS_STATUS_SENSOR_GPS)
+            health |= _PREARM if self.armable() else 0
             return self.mav.sys_status_encode(_SENSORS | _PREARM, _SENSORS | _PREARM, health, 200, 12600, 1000, 95,
                                               0, 0, 0, 0, 0, 0)
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -361,6 +479,7 @@ class MavVehicle:
 
     def periodic(self, t_sim_s: float, now_wall_s: float, kin: Kinematics, *, connected: bool) -> list[bytes]:
         """Telemetry due at ``t_sim_s`` (and the wall-clock heartbeat). Empty when nobody listens."""
+        self.t_now_s = t_sim_s
         out, self.pending = self.pending, []
         if now_wall_s >= self.next_heartbeat_wall_s:
             # 1 Hz in wall time: clients drop a system after ~3 s of wall time without one
@@ -380,10 +499,11 @@ class MavVehicle:
     # ---- flight logic ----------------------------------------------------------------------
 
     def armable(self) -> bool:
-        return not self.armed and not self.airborne and self.mode not in (LAND, RTL)
+        return self.estimator_ready and not self.armed and not self.airborne and self.mode not in (LAND, RTL)
 
     def control(self, t_sim_s: float, now_wall_s: float, kin: Kinematics) -> ControlRow:
         """This vehicle's setpoint row for the next physics step; runs failsafes and phases."""
+        self.t_now_s = t_sim_s
         z = np.zeros(3)
         if not self.armed:
             return ControlRow(MODE_IDLE, kin.pos_ned_m.copy(), z, z.copy(), kin.yaw_rad)
@@ -396,6 +516,10 @@ class MavVehicle:
                 self.takeoff_target_m = None
                 self.landed_state = M.MAV_LANDED_STATE_IN_AIR
                 self.hold_ned_m = target
+                if self.takeoff_abort:
+                    self.hold_ned_m = kin.pos_ned_m.copy()
+                    self._set_mode(LAND, kin)  # sinks back; disarmed on the ground
+                    return self._descend_or_return(kin)
                 if self.mode == TAKEOFF:
                     self._set_mode(HOLD, kin)
                 self._statustext(M.MAV_SEVERITY_INFO, "Takeoff complete")
@@ -425,7 +549,9 @@ class MavVehicle:
             self.landed_state = M.MAV_LANDED_STATE_ON_GROUND
             self.armed = False
             self.setpoint = None
-            self._statustext(M.MAV_SEVERITY_INFO, "Landed, disarmed")
+            self._statustext(M.MAV_SEVERITY_INFO, "Disarmed by auto preflight disarming" if self.takeoff_abort
+                             else "Landed, disarmed")
+            self.takeoff_abort = False
             self.pending.append(self.heartbeat())
             return ControlRow(MODE_IDLE, kin.pos_ned_m.copy(), z, z.copy(), kin.yaw_rad)
         self.landed_state = M.MAV_LANDED_STATE_LANDING
@@ -461,6 +587,7 @@ class MavVehicle:
     def handle(self, msg, t_sim_s: float, now_wall_s: float, kin: Kinematics) -> list[bytes]:
         """Process one decoded message from a peer; returns replies (pending output included)."""
         self.counters.messages_in += 1
+        self.t_now_s = t_sim_s
         self.last_heard_wall_s = now_wall_s
         target = getattr(msg, "target_system", None)
         if target not in (None, 0, self.cfg.sysid):
@@ -485,7 +612,7 @@ class MavVehicle:
     def _on_command(self, msg, t_sim_s: float, kin: Kinematics) -> None:
         self.counters.commands += 1
         if msg.get_type() == "COMMAND_INT":
-            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]  # x, y: deg E7
         else:
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         before = len(self.pending)
@@ -501,6 +628,9 @@ class MavVehicle:
                 if self.armed:
                     return R.MAV_RESULT_ACCEPTED  # idempotent under retries
                 if not self.armable():
+                    if not self.estimator_ready:
+                        self._statustext(R.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate"
+                                         if self.flavour.name == "ardupilot" else "Arming denied: no position estimate")
                     return R.MAV_RESULT_FAILED
                 self.armed = True
                 self.hold_ned_m = kin.pos_ned_m.copy()
@@ -518,7 +648,7 @@ class MavVehicle:
                 return R.MAV_RESULT_ACCEPTED
             return R.MAV_RESULT_DENIED
         if cmd == R.MAV_CMD_NAV_TAKEOFF:
-            return self._takeoff(p[6], kin)
+            return self._takeoff(p[6], kin, lat_deg=p[4], lon_deg=p[5])
         if cmd == R.MAV_CMD_NAV_LAND:
             if not self.armed:
                 return R.MAV_RESULT_DENIED
@@ -544,16 +674,17 @@ class MavVehicle:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
                 return R.MAV_RESULT_DENIED
             msg_id, interval_us = int(p[0]), p[1]
-            if self._message(msg_id, t_sim_s, kin) is None and msg_id not in self.intervals_s:
+            if msg_id not in DEFAULT_INTERVALS_S:
                 return R.MAV_RESULT_UNSUPPORTED
             if interval_us < -1:
                 return R.MAV_RESULT_DENIED
             if interval_us == -1:
-                self.intervals_s[msg_id] = 0.0
+                self.interval_override[msg_id] = 0.0
             elif interval_us == 0:
-                self.intervals_s[msg_id] = DEFAULT_INTERVALS_S.get(msg_id, 1.0)
+                self.interval_override.pop(msg_id, None)  # back to the flavour's own rate
             else:
-                self.intervals_s[msg_id] = max(interval_us * 1e-6, 0.002)
+                self.interval_override[msg_id] = max(interval_us * 1e-6, 0.002)
+            self._refresh_streams()
             self.next_due_s[msg_id] = t_sim_s
             return R.MAV_RESULT_ACCEPTED
         if cmd in (R.MAV_CMD_REQUEST_MESSAGE, R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, R.MAV_CMD_GET_HOME_POSITION):
@@ -563,29 +694,44 @@ class MavVehicle:
                 return R.MAV_RESULT_DENIED
             msg = self._message(int(msg_id), t_sim_s, kin)
             if msg is None:
-                return R.MAV_RESULT_UNSUPPORTED
+                # known but not available yet (no position estimate, no home): FAILED
+                return R.MAV_RESULT_FAILED if int(msg_id) in _NEEDS_POSITION else R.MAV_RESULT_UNSUPPORTED
             self.pending.append(self._pack(msg))
             return R.MAV_RESULT_ACCEPTED
         return R.MAV_RESULT_UNSUPPORTED
 
-    def _takeoff(self, alt_param: float, kin: Kinematics) -> int:
+    def _takeoff(self, alt_param: float, kin: Kinematics, *, lat_deg: float = math.nan,
+                 lon_deg: float = math.nan) -> int:
         R = M
+        px4 = self.flavour.name == "px4"
         if not self.armed:
             return R.MAV_RESULT_DENIED
         alt = self.cfg.takeoff_alt_m if math.isnan(alt_param) else alt_param
         if not (math.isfinite(alt) and 0.5 <= alt <= 100.0):
             return R.MAV_RESULT_DENIED
         if self.takeoff_target_m is not None:
-            return R.MAV_RESULT_ACCEPTED  # a retry of the take-off in progress
+            if px4 or kin.pos_ned_m[2] > self.home_ned_m[2] - 0.25:
+                return R.MAV_RESULT_ACCEPTED  # a retry of the take-off in progress
+            return R.MAV_RESULT_FAILED  # ArduCopter: no take-off once off the ground (land_complete false)
         if self.airborne:
-            return R.MAV_RESULT_DENIED if self.flavour.name == "px4" else R.MAV_RESULT_FAILED
-        if self.flavour.name == "ardupilot" and self.mode != GUIDED:
+            return R.MAV_RESULT_DENIED if px4 else R.MAV_RESULT_FAILED
+        if not px4 and self.mode != GUIDED:
             return R.MAV_RESULT_FAILED  # ArduCopter takes off from GUIDED
-        self.takeoff_target_m = float(alt)
-        self.landed_state = M.MAV_LANDED_STATE_TAKEOFF
         self.hold_ned_m = kin.pos_ned_m.copy()
         self.hold_yaw_rad = kin.yaw_rad
-        if self.flavour.name == "px4":
+        self.takeoff_abort = False
+        if px4 and math.isfinite(lat_deg) and math.isfinite(lon_deg):
+            # PX4 reads param5/param6 literally: a take-off towards that latitude/longitude
+            # (only NaN means "here")
+            ne = global_to_ned(self.cfg, lat_deg, lon_deg)
+            if math.hypot(*(ne - kin.pos_ned_m[:2])) > PX4_TAKEOFF_REACH_M:
+                self.takeoff_abort = True
+                alt = 0.5
+            else:
+                self.hold_ned_m[:2] = ne
+        self.takeoff_target_m = float(alt)
+        self.landed_state = M.MAV_LANDED_STATE_TAKEOFF
+        if px4:
             self._set_mode(TAKEOFF, kin)
         return R.MAV_RESULT_ACCEPTED
 
@@ -595,11 +741,11 @@ class MavVehicle:
             return M.MAV_RESULT_DENIED
         if mode == self.mode:
             return M.MAV_RESULT_ACCEPTED
-        if mode == GUIDED and self.flavour.name == "px4":
-            recent = [t for t in self.setpoint_times if t_sim_s - t <= 1.0]
-            if len(recent) < self.cfg.offboard_min_rate_hz + 1:
-                self._statustext(M.MAV_SEVERITY_WARNING, "Offboard: no setpoint stream")
-                return M.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == GUIDED and self.flavour.name == "px4" and not self.offboard_available(t_sim_s):
+            # PX4 (commander's offboardCheck): OFFBOARD is available while the latest offboard
+            # setpoint that controls something is younger than COM_OF_LOSS_T; one is enough
+            self._statustext(M.MAV_SEVERITY_WARNING, "Switching to Offboard is currently not available")
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == TAKEOFF:
             return self._takeoff(float("nan"), kin)
         if mode in (LAND, RTL) and not self.airborne:
@@ -609,6 +755,10 @@ class MavVehicle:
         if keep_setpoint is not None:
             self.setpoint = keep_setpoint  # PX4 flies the setpoint that was streaming
         return M.MAV_RESULT_ACCEPTED
+
+    def offboard_available(self, t_sim_s: float) -> bool:
+        t = self.last_offboard_sp_s
+        return t is not None and t_sim_s - t <= self.cfg.setpoint_timeout_s
 
     def _on_set_mode(self, msg, t_sim_s: float, kin: Kinematics) -> None:
         self._request_mode(int(msg.custom_mode), t_sim_s, kin)
@@ -633,7 +783,8 @@ class MavVehicle:
         if (vec is not None and not np.all(np.isfinite(vec))) or (yaw is not None and not math.isfinite(yaw)):
             self.counters.bad_setpoints += 1
             return
-        self.setpoint_times = [t for t in self.setpoint_times if t_sim_s - t <= 1.0][-50:] + [t_sim_s]
+        if kind is not None or yaw is not None:
+            self.last_offboard_sp_s = t_sim_s
         if kind is None:
             if self.setpoint is not None and yaw is not None:
                 self.setpoint.yaw_rad, self.setpoint.t_sim_s = yaw, t_sim_s
@@ -684,14 +835,18 @@ class MavVehicle:
         self.pending.append(self._param_value(name, list(self.params).index(name)))
 
     def _on_request_data_stream(self, msg, t_sim_s: float, kin: Kinematics) -> None:
-        groups = list(_STREAM_GROUPS) if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else [msg.req_stream_id]
+        sid = msg.req_stream_id
+        groups = [g for g, (gid, _ids) in STREAM_GROUPS.items() if sid in (gid, M.MAV_DATA_STREAM_ALL)]
+        rate = 0.0 if msg.start_stop == 0 else float(min(msg.req_message_rate, 50))
         for g in groups:
-            for msg_id in _STREAM_GROUPS.get(g, ()):
-                if msg.start_stop == 0:
-                    self.intervals_s[msg_id] = 0.0
-                elif msg.req_message_rate > 0:
-                    self.intervals_s[msg_id] = 1.0 / min(msg.req_message_rate, 200)
-                    self.next_due_s[msg_id] = t_sim_s
+            if self.flavour.name == "ardupilot":
+                # ArduPilot sets the port's stream-rate parameter of the group
+                for n in stream_param_names(self.cfg.serial_port, g):
+                    self.params[n] = rate
+            else:
+                for msg_id in STREAM_GROUPS[g][1]:
+                    self.interval_override[msg_id] = 1.0 / rate if rate > 0 else 0.0
+        self._refresh_streams()
 
     def _on_timesync(self, msg, t_sim_s: float, kin: Kinematics) -> None:
         if msg.tc1 == 0:

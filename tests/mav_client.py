@@ -37,6 +37,8 @@ def free_port_block(n: int) -> int:
 
 def start_sitl(n: int, *args: str) -> tuple[subprocess.Popen, int]:
     base = free_port_block(n)
+    if "--estimator-delay" not in args:
+        args = ("--estimator-delay", "0", *args)  # tests not about the estimator's start-up skip it
     p = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet", *args],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 30
@@ -132,8 +134,22 @@ class Gcs:
                     return m
         return None
 
-    def connect(self, timeout_s: float = 5.0):
-        return self.wait("HEARTBEAT", timeout_s=timeout_s)
+    def connect(self, timeout_s: float = 5.0, *, streams: bool = True):
+        """First heartbeat; then (``streams``) ask for the telemetry the tests read, as any
+        client of a stock ArduPilot must (it streams none of it unasked)."""
+        hb = self.wait("HEARTBEAT", timeout_s=timeout_s)
+        if hb is not None and streams:
+            self.request_streams()
+        return hb
+
+    STREAMS_HZ = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0, mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+                  mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+                  mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+                  mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0, mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.2}
+
+    def request_streams(self) -> None:
+        for msg_id, hz in self.STREAMS_HZ.items():
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, retries=1)
 
     def command(self, cmd: int, *params: float, retries: int = 3, use_int: bool = False):
         p = list(params) + [0.0] * (7 - len(params))
@@ -159,5 +175,6 @@ class Gcs:
         alt = alt_m if flavour == "ardupilot" else math.nan
         if flavour == "px4":
             self.send(self.mav.param_set_encode(self.target, 1, b"MIS_TAKEOFF_ALT", alt_m, mavlink.MAV_PARAM_TYPE_REAL32))
-        assert self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt).result == 0
+        nan = math.nan  # latitude/longitude "here", yaw "keep": PX4 reads 0, 0 as latitude 0, longitude 0
+        assert self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt).result == 0
         return self.wait("LOCAL_POSITION_NED", lambda m: m.z < -alt_m + 0.15, timeout_s=15)

@@ -1,6 +1,8 @@
 """MAVLink conformance of the simulator over real UDP, with pymavlink as the client, both flavours."""
 
 import math
+
+NAN = math.nan  # NAV_TAKEOFF latitude, longitude, yaw: "here", "keep heading"
 import random
 import time
 
@@ -75,7 +77,9 @@ def test_requests_home_version_interval_timesync_and_ftp_nak(sim):
     g.send(g.mav.file_transfer_protocol_encode(0, 1, 1, ftp_open))
     nak = g.wait("FILE_TRANSFER_PROTOCOL")
     assert nak.payload[3] == 129 and int.from_bytes(bytes(nak.payload[0:2]), "little") == 8
-    # legacy stream request switches a group off
+    # legacy stream request switches a group off (interval 0 first: back from connect's
+    # explicit interval to the stream's own rate, which the legacy request then sets)
+    assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0).result == 0
     g.send(g.mav.request_data_stream_encode(1, 1, M.MAV_DATA_STREAM_POSITION, 0, 0))
     g.pump(0.3)
     assert not [m for m in g.pump(0.8) if m.get_type() == "GLOBAL_POSITION_INT"]
@@ -97,8 +101,8 @@ def test_arm_takeoff_move_land_disarm(sim):
     if flavour == "px4":
         g.send(g.mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 3.0, M.MAV_PARAM_TYPE_REAL32))
         assert g.wait("PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value == 3.0
-    assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt).result == 0
-    assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt).result == 0
+    assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, alt).result == 0
+    assert g.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, alt).result == 0
     assert g.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_TAKEOFF) is not None
     lp = g.wait("LOCAL_POSITION_NED", lambda m: m.z < -2.85, timeout_s=10)
     assert lp is not None
