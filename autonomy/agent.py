@@ -51,6 +51,11 @@ __all__ = ["AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "Folde
            "Agent", "NullHooks"]
 
 ACCEL_ONLY = 0x0C3F
+POLICY_DT_S = 0.1
+ALT_KP, ALT_KD, ALT_ACCEL_MAX = 1.0, 1.6, 1.5
+"""Altitude loop of the acceleration setpoints: az = KP * z error - KD * vz (m/s^2), clipped."""
+ALT_KV = 1.0
+"""Altitude loop of the velocity setpoints: vz = KV * z error (1/s), clipped to 0.5 m/s."""
 VEL_ONLY = 0x0DC7
 POS_ONLY = 0x0DF8
 ROLES = ("leader", "follower")
@@ -109,6 +114,10 @@ class AgentConfig:
     """After take-off, hold position until every other UAV broadcasts that it is at altitude,
     or this many seconds have passed (then fly with whoever is up)."""
     heartbeat_timeout_s: float = 15.0
+    """Wall s to wait for the autopilot's first heartbeat."""
+    ready_timeout_s: float = 180.0
+    """Wall s to wait for the estimator (LOCAL_POSITION_NED) and the pre-arm checks after the
+    heartbeat: ArduCopter's EKF uses GPS ~40 s after boot in SITL, longer on hardware."""
     takeoff_timeout_s: float = 60.0
     camera: str = "mavlink"
     """'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
@@ -123,6 +132,8 @@ class AgentConfig:
             raise ValueError(f"setpoint must be one of {SETPOINTS}, got {self.setpoint!r}")
         if not 0 <= self.uav_index < self.n_uavs <= 250:
             raise ValueError(f"need 0 <= uav_index < n_uavs <= 250, got {self.uav_index}, {self.n_uavs}")
+        if not (self.heartbeat_timeout_s > 0 and self.ready_timeout_s > 0 and self.takeoff_timeout_s > 0):
+            raise ValueError("heartbeat, ready and take-off timeouts must be > 0 s")
         if not (self.state_rate_hz >= 0 and self.image_rate_hz > 0):
             raise ValueError(f"need state_rate_hz >= 0 (0: automatic) and image_rate_hz > 0, got "
                              f"{self.state_rate_hz}, {self.image_rate_hz}")
@@ -244,6 +255,27 @@ def make_camera(spec: str):
 
 # ---- autopilot link -----------------------------------------------------------------------------
 
+# What the agent needs from a stock autopilot, and at what rate (Hz). ArduPilot streams none
+# of it on a port whose stream rates are 0, so it is asked for before anything waits for it.
+WANTED_STREAMS = {
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+# REQUEST_DATA_STREAM fallback (autopilots without SET_MESSAGE_INTERVAL): stream id, Hz
+_LEGACY_STREAM = {
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (M.MAV_DATA_STREAM_POSITION, 10),
+    M.MAVLINK_MSG_ID_ATTITUDE: (M.MAV_DATA_STREAM_EXTRA1, 10),
+    M.MAVLINK_MSG_ID_SYS_STATUS: (M.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (M.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+    M.MAVLINK_MSG_ID_HOME_POSITION: (M.MAV_DATA_STREAM_EXTRA3, 2),
+}
+REQUEST_EVERY_S = 2.0
+"""Re-request a wanted message not heard for this long (autopilot busy, rebooted, or a lost request)."""
+
+
 class AutopilotLink:
     """The companion computer's MAVLink connection to its flight controller."""
 
@@ -268,6 +300,38 @@ class AutopilotLink:
         self.proximity: Any = None
         self.texts: list[str] = []
         self.next_hb = 0.0
+        self.streams_on = False
+        self.heard_s: dict[int, float] = {}     # message id -> wall time last heard
+        self.asked: dict[int, int] = {}          # message id -> how many times requested
+        self.next_ask_s = 0.0
+        self.home_seen = False
+
+    def request_streams(self) -> None:
+        """Ask for every wanted message now and keep asking (from :meth:`recv`) for any that
+        does not arrive: SET_MESSAGE_INTERVAL, then also REQUEST_DATA_STREAM from the second
+        round on. Fire-and-forget: an autopilot that refuses still gets the legacy request."""
+        self.streams_on = True
+        self.next_ask_s = 0.0
+        self._ask()
+
+    def missing_streams(self, max_age_s: float = 3.0) -> list[int]:
+        now = time.monotonic()
+        return [i for i in WANTED_STREAMS if now - self.heard_s.get(i, -1e9) > max_age_s]
+
+    def _ask(self) -> None:
+        now = time.monotonic()
+        if not self.streams_on or now < self.next_ask_s:
+            return
+        self.next_ask_s = now + REQUEST_EVERY_S
+        legacy = set()
+        for msg_id in self.missing_streams(REQUEST_EVERY_S + 1.0):
+            self.m.mav.command_long_send(self.target, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                         1e6 / WANTED_STREAMS[msg_id], 0, 0, 0, 0, 0)
+            if self.asked.get(msg_id, 0) >= 1:
+                legacy.add(_LEGACY_STREAM[msg_id])
+            self.asked[msg_id] = self.asked.get(msg_id, 0) + 1
+        for stream_id, hz in sorted(legacy):
+            self.m.mav.request_data_stream_send(self.target, 1, stream_id, hz, 1)
 
     def heartbeat(self) -> None:
         self.m.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
@@ -278,6 +342,7 @@ class AutopilotLink:
         if now >= self.next_hb:
             self.next_hb = now + 1.0
             self.heartbeat()
+        self._ask()
         out = []
         end = now + timeout_s
         while True:
@@ -296,6 +361,7 @@ class AutopilotLink:
 
     def _track(self, msg) -> None:
         t = msg.get_type()
+        self.heard_s[msg.get_msgId()] = time.monotonic()
         if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
             self.flavour = {M.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", M.MAV_AUTOPILOT_PX4: "px4"}.get(msg.autopilot)
             self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -312,6 +378,8 @@ class AutopilotLink:
             self.gps_ok = bool(h & msg.onboard_control_sensors_present & M.MAV_SYS_STATUS_SENSOR_GPS)
         elif t == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
+        elif t == "HOME_POSITION":
+            self.home_seen = True
         elif t == "COMMAND_ACK":
             self.acks[msg.command] = msg.result
         elif t == "OBSTACLE_DISTANCE":
@@ -341,6 +409,16 @@ class AutopilotLink:
         self.m.mav.set_position_target_local_ned_send(int(self.t_boot_s * 1000) & 0xFFFFFFFF, self.target, 1,
                                                       M.MAV_FRAME_LOCAL_NED, mask, *map(float, pos), *map(float, vel),
                                                       *map(float, acc), 0.0, 0.0)
+
+    @property
+    def airborne(self) -> bool:
+        """Armed and in the air: EXTENDED_SYS_STATE's landed state, else 1 m above the origin."""
+        if not self.armed:
+            return False
+        if self.landed_state not in (None, M.MAV_LANDED_STATE_UNDEFINED):
+            return self.landed_state in (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF,
+                                         M.MAV_LANDED_STATE_LANDING)
+        return self.pos is not None and self.pos[2] < -1.0
 
     def in_offboard_mode(self) -> bool:
         if self.flavour == "ardupilot":
@@ -427,6 +505,8 @@ class Agent:
         self.next_image_s = 0.0
         self.vel_cmd = np.zeros(2)
         self.stop_requested = False
+        self.in_control = False
+        """True once this agent armed the vehicle or took it over: it must not leave it flying."""
         self.radio: RadioLink | None = None
         self.log_file = None
         if cfg.log_dir:
@@ -480,7 +560,7 @@ class Agent:
             return
         captured = time.monotonic()
         self.stats.frames_captured += 1
-        pose = frame.pose or CameraPose(float(ap.pos[0]), float(ap.pos[1]), float(min(ap.pos[2], -0.5)), float(ap.yaw))
+        pose = frame.pose or CameraPose(float(ap.pos[0]), float(ap.pos[1]), float(ap.pos[2]), float(ap.yaw))
         self.hooks.camera(self, t_s, frame.image_rgb)
         if pose.down_m > -0.5:
             return
@@ -534,9 +614,17 @@ class Agent:
             image = self.codec.decode(values[None], receiver=self.receiver, erasure_mask=erased[None, :n])[0]
         h = rp.header
         pose = CameraPose(h.pose.north_m, h.pose.east_m, h.pose.down_m, h.pose.yaw_rad)
-        dets = self._perceive(image, pose, t_s, captured)
+        dets = self._perceive(image, pose, self._map_time(h.capture_time_us * 1e-6, t_s), captured)
         self.hooks.decoded(self, t_s, image, dets)
         self.last_payload_s = t_s
+
+    def _map_time(self, capture_s: float, t_s: float) -> float:
+        """The time a payload's obstacles are put in the map at: the capture time in its header
+        where it reads on our clock (SITL, or clocks synchronised by GPS: it lies within the
+        fallback window before now), else the receive time; never before the map's own time."""
+        t = capture_s if t_s - self.cfg.payload_fallback_s <= capture_s <= t_s else t_s
+        mt = self.map.time_s
+        return t if mt is None else max(t, mt)
 
     # -- control ---------------------------------------------------------------------------
 
@@ -572,6 +660,43 @@ class Agent:
                                                      max_distance_cm=prox.max_distance)
         return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m)
 
+    def _act(self, obs: np.ndarray):
+        """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
+        'velocity' policy) the desired velocity it stands for."""
+        import torch
+        actor = self.policy.actor
+        with torch.no_grad():
+            o = self.policy.check(obs[None])
+            f, a = actor.parts(o)
+            u = f + a
+            accel = actor.to_accel(u, o).numpy().astype(np.float64)[0]
+        cfg = self.policy.cfg
+        scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
+        v_des = None
+        if cfg.action == "velocity":
+            v_des = u.numpy().astype(np.float64)[0] * cfg.observation.max_speed_m_s
+            n = np.linalg.norm(v_des)
+            v_des *= min(1.0, cfg.observation.max_speed_m_s / max(n, 1e-9))
+        return f.numpy().astype(np.float64) * scale, a.numpy().astype(np.float64) * scale, accel, v_des
+
+    def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, shielded: bool) -> np.ndarray:
+        """The velocity setpoint: the policy's own desired velocity (a 'velocity' policy), or the
+        velocity the shield's acceleration leads to through the airframe's velocity loop; an
+        'accel' policy integrates its accelerations on the command, not on the measured velocity
+        (measured + a*dt brakes weakly behind a lagging velocity loop: 18 m became 22.8 m on PX4)."""
+        vmax = self.obs_cfg.max_speed_m_s
+        actor = self.policy.actor
+        if self.policy.cfg.action == "velocity":
+            if v_des is not None and not shielded:
+                cmd = v_des
+            else:  # invert the action model: a = (v_cmd - v) * gain + drag * v
+                cmd = vel + (accel - float(actor.drag) * vel) / float(actor.loop_gain)
+        else:
+            base = self.vel_cmd if self.stats.steps else vel
+            cmd = np.clip(base + accel * POLICY_DT_S, vel - 1.0, vel + 1.0)  # never far from what it flies
+        n = np.linalg.norm(cmd)
+        return cmd * min(1.0, vmax / max(n, 1e-9))
+
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
         pos, vel = ap.pos[:2], ap.vel[:2]
         live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
@@ -580,8 +705,7 @@ class Agent:
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), np.asarray(self.cfg.target_ne_m),
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
-        form, avoid = self.policy.act_parts(obs[None])
-        policy_accel = self.policy.act(obs[None])[0]
+        form, avoid, policy_accel, v_des = self._act(obs)
         # the shield sees what the policy saw plus the proximity sensor, which is always there
         loc_ne, loc_r = self._local_discs(ap)
         accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
@@ -589,15 +713,15 @@ class Agent:
                                            obstacle_radius_m=np.concatenate((ob_r, loc_r)),
                                            fence_ne_m=self.cfg.geofence_ne_m, cfg=self.shield)
         self.stats.shield_steps += acted > 0
-        alt_err = -self.cfg.altitude_m - ap.pos[2]
+        z_err = -self.cfg.altitude_m - float(ap.pos[2])  # NED: > 0 means too high
         if self.cfg.setpoint == "accel":
-            ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], 0.0))
+            # an acceleration-only setpoint leaves nothing holding altitude on PX4 (it crept
+            # 1 m in a minute there): the vertical component is our own altitude loop
+            az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
+            ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
-            dt = 0.1
-            self.vel_cmd = vel + accel * dt
-            sp = np.linalg.norm(self.vel_cmd)
-            self.vel_cmd *= min(1.0, self.obs_cfg.max_speed_m_s / max(sp, 1e-9))
-            ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(alt_err, -0.5, 0.5))))
+            self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
+            ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
         self.stats.steps += 1
         return {"t_s": round(t_s, 3), "pos_ned_m": np.round(ap.pos, 3).tolist(), "vel_ned_m_s": np.round(ap.vel, 3).tolist(),
                 "accel_cmd": np.round(accel, 3).tolist(), "policy_accel": np.round(policy_accel, 3).tolist(),
@@ -609,57 +733,132 @@ class Agent:
 
     def _wait_heartbeat(self, ap: AutopilotLink) -> None:
         end = time.monotonic() + self.cfg.heartbeat_timeout_s
-        while ap.flavour is None or ap.pos is None:
+        while ap.flavour is None:
             if time.monotonic() > end:
-                what = "no heartbeat" if ap.flavour is None and ap.custom_mode is None else "no LOCAL_POSITION_NED"
-                raise AgentError(f"{what} from system {ap.target} on {self.cfg.autopilot} within "
+                raise AgentError(f"no heartbeat from system {ap.target} on {self.cfg.autopilot} within "
                                  f"{self.cfg.heartbeat_timeout_s:.0f} s: check the connection string, baud and system id")
             ap.recv(0.2)
             if self.stop_requested:
                 raise KeyboardInterrupt
 
-    def _preflight(self, ap: AutopilotLink) -> None:
-        end = time.monotonic() + 5.0
-        while not (ap.prearm_ok and ap.gps_ok):
-            if time.monotonic() > end:
-                raise AgentError("autopilot is not armable (SYS_STATUS pre-arm check or GPS health missing)")
-            ap.recv(0.1)
+    def _waiting_for(self, ap: AutopilotLink, *, prearm: bool) -> list[str]:
+        what = []
+        if ap.pos is None:
+            what.append("LOCAL_POSITION_NED (the estimator has no position yet, or the autopilot ignores the "
+                        "stream requests: set its stream rates, e.g. MAVn_POSITION / SRn_POSITION)")
+        if ap.missing_streams(1e9).count(M.MAVLINK_MSG_ID_SYS_STATUS):
+            what.append("SYS_STATUS")
+        elif prearm and not ap.gps_ok:
+            what.append("GPS health in SYS_STATUS")
+        elif prearm and not ap.prearm_ok:
+            what.append("the pre-arm checks (SYS_STATUS pre-arm bit)")
+        return what
+
+    def _wait_ready(self, ap: AutopilotLink) -> None:
+        """Position estimate, health and (unless armed already) the pre-arm checks, with a
+        generous timeout and a progress line every 10 s saying what is still awaited."""
+        t0 = time.monotonic()
+        end, next_note = t0 + self.cfg.ready_timeout_s, t0 + 10.0
+        while True:
+            msgs = ap.recv(0.2)
+            if self.stop_requested:
+                raise KeyboardInterrupt
+            waiting = self._waiting_for(ap, prearm=not ap.armed)
+            if not waiting:
+                # EXTENDED_SYS_STATE (landed state) is wanted but optional: give it a moment
+                if ap.landed_state is not None or time.monotonic() - t0 > 3.0:
+                    return
+            now = time.monotonic()
+            if now > end:
+                raise AgentError(f"autopilot not ready within {self.cfg.ready_timeout_s:.0f} s: waiting for "
+                                 + "; ".join(waiting or ["EXTENDED_SYS_STATE"]) + " (--ready-timeout sets the wait)")
+            if now >= next_note and waiting:
+                next_note = now + 10.0
+                self._event(ap.t_boot_s, f"waiting for {'; '.join(waiting)} ({now - t0:.0f} s)")
+            if msgs:
+                ap.heartbeat()  # in lockstep SITL, answers the step so that simulated time moves on
+
+    def _climbing(self, ap: AutopilotLink, z0: float) -> bool:
+        return ap.landed_state in (M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_IN_AIR) or (
+            ap.pos is not None and ap.pos[2] < z0 - 0.3)
 
     def _take_off(self, ap: AutopilotLink) -> None:
         if ap.flavour == "ardupilot" and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
             raise AgentError("autopilot refused GUIDED mode")
         if ap.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
-            raise AgentError("autopilot refused to arm")
+            raise AgentError("autopilot refused to arm: " + (ap.texts[-1] if ap.texts else "no reason given"))
+        self.in_control = True  # from here on, a stop or an error lands the vehicle
         if ap.flavour == "px4":
             ap.m.mav.param_set_send(ap.target, 1, b"MIS_TAKEOFF_ALT", self.cfg.altitude_m, M.MAV_PARAM_TYPE_REAL32)
         alt = self.cfg.altitude_m if ap.flavour == "ardupilot" else math.nan
-        if ap.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) != 0:
-            raise AgentError("autopilot refused to take off")
+        z0 = float(ap.pos[2])
+        # NaN latitude/longitude: "here" (PX4 reads 0, 0 as a take-off towards latitude 0,
+        # longitude 0); NaN yaw: keep the heading
+        nan = math.nan
+        res = ap.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt)
+        if res != 0:
+            ap.recv(0.5)
+            if not self._climbing(ap, z0):  # a retry refused because the first one is climbing is fine
+                raise AgentError(f"autopilot refused to take off (result {res})")
         self._event(ap.t_boot_s, f"armed, taking off to {self.cfg.altitude_m:.1f} m ({ap.flavour})")
         end = time.monotonic() + self.cfg.takeoff_timeout_s
-        hold = None
-        streamed = 0
         while True:
             msgs = ap.recv(0.2)
             if time.monotonic() > end:
-                raise AgentError(f"take-off did not reach {self.cfg.altitude_m} m in {self.cfg.takeoff_timeout_s:.0f} s")
+                raise AgentError(f"take-off did not reach {self.cfg.altitude_m} m in {self.cfg.takeoff_timeout_s:.0f} s"
+                                 + (f" (last autopilot text: {ap.texts[-1]!r})" if ap.texts else ""))
             if self.stop_requested:
                 raise KeyboardInterrupt
             if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
                 continue
-            climbed = ap.pos[2] < -self.cfg.altitude_m + 0.2
-            if not climbed:
-                ap.heartbeat()  # answers the lockstep step while climbing
-                continue
-            if ap.flavour == "ardupilot":
+            if ap.pos[2] < -self.cfg.altitude_m + 0.2:
+                break
+            ap.heartbeat()  # answers the lockstep step while climbing
+        self._engage(ap)
+
+    def _engage(self, ap: AutopilotLink) -> None:
+        """Into the mode that takes our setpoints: GUIDED (ArduPilot), OFFBOARD (PX4). PX4 makes
+        OFFBOARD available once it holds a setpoint younger than COM_OF_LOSS_T: send a hold
+        setpoint, ask, and keep streaming while it refuses."""
+        hold = ap.pos.copy()
+        if ap.flavour == "ardupilot":
+            if not ap.in_offboard_mode() and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
+                raise AgentError("autopilot refused GUIDED mode")
+            return
+        end = time.monotonic() + 10.0
+        while not ap.in_offboard_mode():
+            ap.setpoint(POS_ONLY, pos=hold)
+            if ap.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0:
                 return
-            hold = ap.pos.copy() if hold is None else hold
-            ap.setpoint(POS_ONLY, pos=hold)  # PX4: stream before asking for OFFBOARD
-            streamed += 1
-            if streamed >= 12:
-                if ap.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0:
-                    return
-                streamed = 0
+            if time.monotonic() > end:
+                raise AgentError("autopilot refused OFFBOARD for 10 s with setpoints streaming")
+            if self.stop_requested:
+                raise KeyboardInterrupt
+            ap.recv(0.1)
+
+    def _take_over(self, ap: AutopilotLink) -> None:
+        """An agent (re)started while the vehicle flies: take it over in GUIDED/OFFBOARD without a
+        take-off; in any other mode the pilot has it, and we leave it alone."""
+        if not ap.airborne:
+            raise AgentError("the vehicle is armed on the ground by someone else: not taking it over "
+                             "(disarm it, or let its pilot fly)")
+        if not ap.in_offboard_mode():
+            raise AgentError(f"the vehicle is flying in custom_mode {ap.custom_mode}, not GUIDED/OFFBOARD: its "
+                             "pilot has it; not taking over")
+        self.in_control = True
+        self._event(ap.t_boot_s, f"vehicle already airborne at {-ap.pos[2]:.1f} m in GUIDED/OFFBOARD: taking over "
+                                 "without a take-off")
+        ap.setpoint(POS_ONLY, pos=ap.pos.copy())  # hold where it is until the policy runs
+        self._engage(ap)
+
+    def _land(self, ap: AutopilotLink) -> None:
+        self._event(ap.t_boot_s, "commanding LAND")
+        try:
+            res = ap.command(M.MAV_CMD_NAV_LAND, timeout_s=0.5, retries=3)
+            if res != 0:
+                self._event(ap.t_boot_s, f"LAND refused (result {res})", "WARN")
+        except AgentError as e:
+            self._event(ap.t_boot_s, f"LAND not acknowledged: {e}", "ERROR")
 
     def run(self) -> int:
         cfg = self.cfg
@@ -679,12 +878,14 @@ class Agent:
         code = 0
         try:
             ap.heartbeat()
+            ap.request_streams()  # before waiting for any of it: a stock ArduPilot streams nothing unasked
             self._wait_heartbeat(ap)
             self._event(ap.t_boot_s, f"autopilot {ap.flavour} system {ap.target} found")
-            for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE):
-                ap.set_interval(msg_id, 10.0)
-            self._preflight(ap)
-            self._take_off(ap)
+            self._wait_ready(ap)
+            if ap.armed:
+                self._take_over(ap)
+            else:
+                self._take_off(ap)
             self._event(ap.t_boot_s, "at altitude, waiting for the swarm to assemble")
             hold = ap.pos.copy()
             assemble_until = ap.t_boot_s + cfg.assemble_timeout_s
@@ -739,16 +940,20 @@ class Agent:
                     self._log({"t_s": round(t, 3), "map": [{"id": tr.id, "ne_m": np.round(tr.ne_m, 3).tolist(),
                                                            "radius_m": round(float(tr.radius_m), 3)}
                                                           for tr in self.map.tracks()]})
-            if self.stop_requested and ap.armed:
-                try:
-                    ap.command(M.MAV_CMD_NAV_LAND, timeout_s=0.3, retries=1)
-                except AgentError:
-                    pass
         except AgentError as e:
             self._event(ap.t_boot_s, str(e), "ERROR")
             code = 2
         except KeyboardInterrupt:
             pass
+        except Exception:
+            if self.in_control:  # a bug must not leave the vehicle flying either
+                self._land(ap)
+            raise
+        try:
+            # every phase after arming (or a take-over): a stop or an error lands the vehicle;
+            # a pilot's take-over (the loop's break) leaves it to the pilot
+            if self.in_control and (self.stop_requested or code != 0):
+                self._land(ap)
         finally:
             summary = asdict(self.stats)
             lat = summary.pop("capture_to_map_ms")
@@ -818,7 +1023,13 @@ def build_parser():
     p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
     p.add_argument("--geofence", default="", help="n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside")
     p.add_argument("--camera", default=d.camera, help="leader: mavlink, a folder of images, or a cv2 device/file")
-    p.add_argument("--heartbeat-timeout", type=float, default=d.heartbeat_timeout_s)
+    p.add_argument("--heartbeat-timeout", type=float, default=d.heartbeat_timeout_s,
+                   help="wall s to wait for the autopilot's first heartbeat")
+    p.add_argument("--ready-timeout", type=float, default=d.ready_timeout_s,
+                   help="wall s to wait for the position estimate and the pre-arm checks after it")
+    p.add_argument("--assemble-timeout", type=float, default=d.assemble_timeout_s,
+                   help="s at altitude to wait for the rest of the swarm before flying with whoever is up")
+    p.add_argument("--takeoff-timeout", type=float, default=d.takeoff_timeout_s, help="wall s to reach altitude")
     p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
     p.add_argument("--rrd", default="", help="write this process's Rerun recording here")
     p.add_argument("--recording-id", default="", help="Rerun recording id shared by the run's processes")
@@ -839,6 +1050,7 @@ def main(argv: list[str] | None = None) -> int:
                           payload_fallback_s=a.fallback,
                           setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera,
                           geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
+                          ready_timeout_s=a.ready_timeout, assemble_timeout_s=a.assemble_timeout, takeoff_timeout_s=a.takeoff_timeout,
                           log_dir=a.log_dir)
     except ValueError as e:
         print(f"swarm-agent: error: {e}", file=sys.stderr)

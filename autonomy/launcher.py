@@ -33,6 +33,9 @@ import numpy as np
 
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
+ESTIMATOR_DELAY_S = 1.0
+"""Simulated s until sitl's vehicles have a position (their realistic 40/5 s would only lengthen runs)."""
+
 from .formation_env import EnvConfig, formation_error
 
 __all__ = ["LaunchConfig", "Mission", "format_summary", "launch", "main"]
@@ -250,7 +253,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         sim_first = kids.start("sitl", [py, "-m", "sitl", "-n", str(cfg.n_uavs), "--scenario", cfg.scenario, "--seed",
                                         str(cfg.seed), "--flavour", cfg.flavour, "--clock", cfg.clock, "--base-port",
                                         str(cfg.base_port), "--truth-log", str(truth), "--summary",
-                                        str(run / "sitl_summary.json"), "--quiet"], capture_first_line=True)
+                                        str(run / "sitl_summary.json"), "--quiet",
+                                        # a short estimator start-up: the agents wait for it, the mission need not
+                                        "--estimator-delay", str(ESTIMATOR_DELAY_S)], capture_first_line=True)
         if not sim_first or not sim_first.startswith("sitl:"):
             raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)

@@ -1,0 +1,152 @@
+"""Real autopilots as software in the loop, for the companion-mode tests: a stock ArduCopter
+SITL and a stock PX4 SIH SITL, never copied into the project (GPL / a separate build).
+
+Found through ``SWARM_ARDUPILOT_SITL`` (the ``arducopter`` binary; ``copter.parm`` beside it,
+or ``SWARM_ARDUPILOT_PARM``) and ``SWARM_PX4_SITL`` (``px4-sitl.tar.gz``, or a folder holding
+``bin/px4`` and ``etc/``), else in a ``shared/autopilots`` folder beside the repository (or
+above it). Tests skip with a message saying so where neither exists."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+from pymavlink import mavutil
+
+from tests.mav_client import free_port_block
+
+ROOT = Path(__file__).resolve().parents[1]
+ARDU_LAND, PX4_LAND = 9, (4 << 16) | (6 << 24)
+
+
+def _shared() -> Path | None:
+    for d in ROOT.parents:
+        if (d / "shared" / "autopilots").is_dir():
+            return d / "shared" / "autopilots"
+    return None
+
+
+def ardupilot_sitl() -> tuple[Path, Path] | str:
+    """(arducopter, copter.parm), or why not."""
+    env = os.environ.get("SWARM_ARDUPILOT_SITL")
+    exe = Path(env) if env else ((_shared() or Path("/nonexistent")) / "arducopter")
+    parm = Path(os.environ.get("SWARM_ARDUPILOT_PARM", exe.parent / "copter.parm"))
+    if not exe.is_file():
+        return ("no ArduCopter SITL: set SWARM_ARDUPILOT_SITL to an arducopter binary (copter.parm beside it) "
+                "or put shared/autopilots/ beside the repository")
+    if not parm.is_file():
+        return f"ArduCopter SITL {exe} has no copter.parm beside it (or set SWARM_ARDUPILOT_PARM)"
+    return exe, parm
+
+
+def px4_sitl(cache: Path) -> Path | str:
+    """A folder with bin/px4 and etc/ (the tarball extracted into ``cache``), or why not."""
+    env = os.environ.get("SWARM_PX4_SITL")
+    src = Path(env) if env else ((_shared() or Path("/nonexistent")) / "px4-sitl.tar.gz")
+    if src.is_dir() and (src / "bin" / "px4").is_file():
+        return src
+    if not src.is_file():
+        return ("no PX4 SITL: set SWARM_PX4_SITL to px4-sitl.tar.gz (or its extracted folder) or put "
+                "shared/autopilots/ beside the repository")
+    out = cache / "px4"
+    if not (out / "bin" / "px4").is_file():
+        out.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(src) as t:
+            t.extractall(out, filter="tar")
+    return out
+
+
+class Autopilot:
+    """One running autopilot: its process, the companion connection string, a GCS observer."""
+
+    def __init__(self, flavour: str, proc: subprocess.Popen, companion: str, gcs_port: int, sysid: int, uav: int):
+        self.flavour, self.proc, self.companion, self.sysid, self.uav = flavour, proc, companion, sysid, uav
+        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=250, source_component=190)
+
+    def heartbeats(self, seconds: float) -> list:
+        out, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if m is not None and m.get_srcSystem() == self.sysid and m.get_srcComponent() == 1:
+                out.append(m)
+        return out
+
+    def wait_mode(self, custom_mode: int, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if any(h.custom_mode == custom_mode for h in self.heartbeats(0.5)):
+                return True
+        return False
+
+    def close(self) -> None:
+        self.gcs.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def start_ardupilot(run_dir: Path, speedup: float = 5.0) -> Autopilot:
+    found = ardupilot_sitl()
+    assert not isinstance(found, str), found
+    exe, parm = found
+    run_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port_block(3)
+    cmd = [str(exe), "--model", "+", "--speedup", f"{speedup:g}", "--defaults", str(parm), "-w",
+           "-I", str(random.randint(20, 60)), "--sysid", "1", "--home", "-35.363261,149.165230,584,353",
+           "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", f"udpclient:127.0.0.1:{port + 1}",
+           "--serial2", f"udpclient:127.0.0.1:{port + 2}"]
+    proc = subprocess.Popen(cmd, cwd=run_dir, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
+    # the companion computer on SERIAL2 (TELEM2), stock stream rates, as the README says
+    return Autopilot("ardupilot", proc, f"udpin:127.0.0.1:{port + 2}", port, sysid=1, uav=0)
+
+
+def start_px4(run_dir: Path, px4_dir: Path, speedup: float = 4.0) -> Autopilot:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    k = random.randint(1, 3)  # instance: ports shift by k and MAV_SYS_ID is k + 1
+    env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
+    proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(run_dir), str(px4_dir / "etc")],
+                            cwd=run_dir, env=env, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
+    # onboard link: PX4 sends to 14540 + k, where a companion listens
+    return Autopilot("px4", proc, f"udpin:127.0.0.1:{14540 + k}", 14550 + k, sysid=k + 1, uav=k)
+
+
+def start_agent(ap: Autopilot, log_dir: Path, *, target: tuple[float, float], tag: str,
+                extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, Path]:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    out = log_dir / f"{tag}.out"
+    role = "leader" if ap.uav == 0 else "follower"
+    cmd = [sys.executable, "-m", "autonomy.agent", "--role", role, "--uav", str(ap.uav), "--n-uavs", "4",
+           "--assemble-timeout", "0", "--scheme", "none", "--autopilot", ap.companion,
+           "--target", "%g,%g" % target, "--log-dir", str(log_dir / tag), *extra]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out, "w"), stderr=subprocess.STDOUT)
+    return proc, out
+
+
+def wait_text(path: Path, text: str, timeout_s: float, proc: subprocess.Popen | None = None) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if path.exists() and text in path.read_text():
+            return True
+        if proc is not None and proc.poll() is not None:
+            return path.exists() and text in path.read_text()
+        time.sleep(0.3)
+    return False
+
+
+def interrupt(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return -9

@@ -1,0 +1,140 @@
+"""The agent as a companion computer (issue 14): it asks a stock autopilot for what it needs,
+waits for the estimator, lands on SIGINT in every phase after arming, takes over a vehicle that
+already flies; and three agent defects (the ground guard of the capture pose, the map's time,
+one actor pass per step). Real sitl processes over UDP, the real shipped models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from autonomy.agent import Agent, AgentConfig, AutopilotLink, FolderCamera
+from tests import autopilots as aps
+from tests.mav_client import free_port_block, start_sitl, stop
+
+
+class _SitlAutopilot(aps.Autopilot):
+    """sitl as the autopilot: the agent and an observing GCS share the vehicle's one link."""
+
+    def __init__(self, proc, base: int, flavour: str):
+        from pymavlink import mavutil
+        self.flavour, self.proc, self.companion, self.sysid, self.uav = flavour, proc, f"udpout:127.0.0.1:{base}", 1, 0
+        self.gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=250, source_component=190)
+        self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+
+    def heartbeats(self, seconds: float) -> list:
+        self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+        return super().heartbeats(seconds)
+
+    def close(self) -> None:
+        self.gcs.close()
+        stop(self.proc)
+
+
+@pytest.fixture(params=["ardupilot", "px4"])
+def sitl_ap(request):
+    # a stock start-up: streams as the flavour has them, a 3 s estimator start
+    p, base = start_sitl(1, "--flavour", request.param, "--speedup", "2", "--estimator-delay", "3")
+    ap = _SitlAutopilot(p, base, request.param)
+    yield ap
+    ap.close()
+
+
+@pytest.mark.slow
+def test_sigint_during_the_climb_lands(sitl_ap, tmp_path):
+    agent, out = aps.start_agent(sitl_ap, tmp_path, target=(6.0, 0.0), tag="climb")
+    try:
+        assert aps.wait_text(out, "taking off", 120, agent), out.read_text()[-2000:]
+        assert aps.interrupt(agent) == 0
+        assert "commanding LAND" in out.read_text()
+        land = aps.ARDU_LAND if sitl_ap.flavour == "ardupilot" else aps.PX4_LAND
+        assert sitl_ap.wait_mode(land, 10)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+
+
+@pytest.mark.slow
+def test_restarted_agent_takes_over_an_airborne_vehicle_and_lands_on_sigint(sitl_ap, tmp_path):
+    first, out = aps.start_agent(sitl_ap, tmp_path, target=(6.0, 0.0), tag="first")
+    try:
+        assert aps.wait_text(out, "flying the formation policy", 120, first), out.read_text()[-2000:]
+        first.kill()  # a crash: no LAND, the vehicle keeps flying
+        first.wait()
+        second, out2 = aps.start_agent(sitl_ap, tmp_path, target=(6.0, 0.0), tag="second")
+        assert aps.wait_text(out2, "taking over without a take-off", 120, second), out2.read_text()[-2000:]
+        assert aps.wait_text(out2, "flying the formation policy", 30, second)
+        assert aps.interrupt(second) == 0
+        text = out2.read_text()
+        assert "refused to take off" not in text and "commanding LAND" in text
+        land = aps.ARDU_LAND if sitl_ap.flavour == "ardupilot" else aps.PX4_LAND
+        assert sitl_ap.wait_mode(land, 10)
+    finally:
+        for p in (first,):
+            if p.poll() is None:
+                p.kill()
+
+
+def test_agent_asks_for_its_streams_and_says_what_it_waits_for(tmp_path, capsys):
+    """A stock ArduPilot whose estimator is not ready within the (short) ready timeout: the
+    agent's error names what it waited for; before it, it asked for the streams (SYS_STATUS
+    arrived although sitl streams nothing unasked)."""
+    p, base = start_sitl(1, "--estimator-delay", "600")
+    try:
+        cfg = AgentConfig(role="leader", uav_index=0, n_uavs=4, scheme="none",
+                          autopilot=f"udpout:127.0.0.1:{base}", ready_timeout_s=4.0)
+        code = Agent(cfg).run()
+        out = capsys.readouterr().out
+        assert code == 2
+        assert "not ready within 4 s" in out and "LOCAL_POSITION_NED" in out
+        assert "GPS health in SYS_STATUS" in out  # SYS_STATUS came: the agent asked for it
+    finally:
+        stop(p)
+
+
+# ---- the three defects ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def agent():
+    return Agent(AgentConfig(role="leader", uav_index=0, n_uavs=4, scheme="semantic"))
+
+
+def _link(pos, vel=(0.0, 0.0, 0.0)) -> AutopilotLink:
+    ap = AutopilotLink(f"udpout:127.0.0.1:{free_port_block(1)}", sysid=1)  # a real socket; nobody answers
+    ap.pos, ap.vel, ap.yaw = np.array(pos, float), np.array(vel, float), 0.0
+    return ap
+
+
+def test_leader_on_the_ground_does_not_perceive_with_a_fallback_pose(agent, tmp_path):
+    """A frame without a pose on a vehicle still on the ground: the fallback pose used to clamp
+    the altitude to 0.5 m, so the on-the-ground guard never fired and the map was fed."""
+    from PIL import Image
+    Image.fromarray(np.full((64, 64, 3), 128, np.uint8)).save(tmp_path / "a.png")
+    cam = FolderCamera(str(tmp_path))
+    ap = _link((0.0, 0.0, -0.1))
+    before = agent.stats.capture_to_map_ms[:]
+    agent.leader_step(ap, agent.radio, cam, 1.0)
+    assert agent.stats.frames_captured >= 1 and agent.stats.capture_to_map_ms == before
+    ap.close()
+
+
+def test_payload_obstacles_enter_the_map_at_their_capture_time(agent):
+    agent.map.predict(0.0) if agent.map.time_s is None else None
+    t0 = agent.map.time_s
+    assert agent._map_time(t0 + 2.0, t0 + 2.4) == pytest.approx(t0 + 2.0)  # our clock: the capture time
+    assert agent._map_time(t0 + 1e6, t0 + 2.4) == pytest.approx(t0 + 2.4)   # another clock: receive time
+    assert agent._map_time(t0 - 1.0, t0 + 0.5) == pytest.approx(t0)        # never before the map's time
+
+
+def test_one_actor_pass_per_control_step(agent):
+    calls = []
+    parts = agent.policy.actor.parts
+    agent.policy.actor.parts = lambda o: calls.append(1) or parts(o)
+    try:
+        ap = _link((0.0, 0.0, -5.0), (0.2, 0.0, 0.0))
+        rec = agent.control(ap, 3.0)
+        ap.close()
+    finally:
+        agent.policy.actor.parts = parts
+    assert len(calls) == 1
+    assert len(rec["policy_accel"]) == 2
