@@ -51,6 +51,9 @@ __all__ = ["AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "Folde
            "Agent", "NullHooks"]
 
 ACCEL_ONLY = 0x0C3F
+ACCEL_XY_POS_Z = 0x0D3B
+"""North/east acceleration + altitude as a position: PX4 takes each axis on its own (ArduPilot
+would read a used z as a position setpoint in all three axes, so it gets ACCEL_ONLY)."""
 POLICY_DT_S = 0.1
 ALT_KP, ALT_KD, ALT_ACCEL_MAX = 1.0, 1.6, 1.5
 """Altitude loop of the acceleration setpoints: az = KP * z error - KD * vz (m/s^2), clipped."""
@@ -717,8 +720,11 @@ class Agent:
         if self.cfg.setpoint == "accel":
             # an acceleration-only setpoint leaves nothing holding altitude on PX4 (it crept
             # 1 m in a minute there): the vertical component is our own altitude loop
-            az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
-            ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
+            if ap.flavour == "px4":
+                ap.setpoint(ACCEL_XY_POS_Z, pos=(0.0, 0.0, -self.cfg.altitude_m), acc=(accel[0], accel[1], 0.0))
+            else:  # ArduPilot integrates the acceleration into its targets: az closes our loop
+                az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
+                ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
             self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
             ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
@@ -843,8 +849,8 @@ class Agent:
             raise AgentError("the vehicle is armed on the ground by someone else: not taking it over "
                              "(disarm it, or let its pilot fly)")
         if not ap.in_offboard_mode():
-            raise AgentError(f"the vehicle is flying in custom_mode {ap.custom_mode}, not GUIDED/OFFBOARD: its "
-                             "pilot has it; not taking over")
+            raise AgentError(f"the vehicle is flying in custom_mode {ap.custom_mode}, not GUIDED/OFFBOARD: a pilot "
+                             "or a failsafe (PX4: offboard loss) has it; not taking over")
         self.in_control = True
         self._event(ap.t_boot_s, f"vehicle already airborne at {-ap.pos[2]:.1f} m in GUIDED/OFFBOARD: taking over "
                                  "without a take-off")

@@ -771,6 +771,11 @@ class MavVehicle:
             self.counters.bad_setpoints += 1  # other frames, and force setpoints, are not supported
             return
         pos_used, vel_used, acc_used = (mask & 0x7) != 0x7, (mask & 0x38) != 0x38, (mask & 0x1C0) != 0x1C0
+        z_only = None
+        if self.flavour.name == "px4" and (mask & 0x3) == 0x3 and not mask & 0x4 and (vel_used or acc_used):
+            # PX4 takes each axis on its own (NaN where ignored): north/east from the velocity or
+            # acceleration, altitude from z. ArduPilot takes position as all three or none.
+            z_only, pos_used = float(msg.z), False
         if pos_used:
             kind, vec = MODE_POSITION, np.array([msg.x, msg.y, msg.z], np.float64)
         elif vel_used:
@@ -802,6 +807,11 @@ class MavVehicle:
             z_hold = float(kin.pos_ned_m[2])  # velocity/acceleration setpoints keep the current altitude
         if kind == MODE_POSITION:
             z_hold = float(vec[2])
+        if z_only is not None:
+            if not math.isfinite(z_only):
+                self.counters.bad_setpoints += 1
+                return
+            z_hold = z_only
         if self.flavour.name == "ardupilot" and (self.mode != GUIDED or not self.armed):
             return  # ArduPilot ignores guided setpoints outside GUIDED
         self.setpoint = _Setpoint(kind, vec, z_hold, yaw, t_sim_s)

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import tarfile
+import threading
 import time
 from pathlib import Path
 
@@ -65,26 +66,45 @@ def px4_sitl(cache: Path) -> Path | str:
 class Autopilot:
     """One running autopilot: its process, the companion connection string, a GCS observer."""
 
-    def __init__(self, flavour: str, proc: subprocess.Popen, companion: str, gcs_port: int, sysid: int, uav: int):
+    def __init__(self, flavour: str, proc: subprocess.Popen, companion: str, gcs: str, sysid: int, uav: int):
         self.flavour, self.proc, self.companion, self.sysid, self.uav = flavour, proc, companion, sysid, uav
-        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=250, source_component=190)
+        self.gcs = mavutil.mavlink_connection(gcs, source_system=250, source_component=190)
+        self.announce = gcs.startswith("udpout:")  # the autopilot answers a GCS once it has heard one
+        self.seen: list[tuple[float, int, bool]] = []  # (wall time, custom_mode, armed) of every heartbeat
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
 
-    def heartbeats(self, seconds: float) -> list:
-        out, end = [], time.monotonic() + seconds
-        while time.monotonic() < end:
-            m = self.gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+    def _watch(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.announce and now >= next_hb:
+                next_hb = now + 0.5
+                self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            try:
+                m = self.gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+            except OSError:
+                continue
             if m is not None and m.get_srcSystem() == self.sysid and m.get_srcComponent() == 1:
-                out.append(m)
-        return out
+                self.seen.append((time.monotonic(), m.custom_mode, bool(m.base_mode & 128)))
 
-    def wait_mode(self, custom_mode: int, timeout_s: float) -> bool:
+    def mark(self) -> float:
+        return time.monotonic()
+
+    def wait_mode(self, custom_mode: int, timeout_s: float, since: float = 0.0) -> bool:
+        """Whether a heartbeat with this custom_mode came (after ``since``), waiting up to timeout_s."""
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if any(h.custom_mode == custom_mode for h in self.heartbeats(0.5)):
+        while True:
+            if any(t >= since and mode == custom_mode for t, mode, _armed in list(self.seen)):
                 return True
-        return False
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.2)
 
     def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
         self.gcs.close()
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -95,10 +115,11 @@ class Autopilot:
                 self.proc.wait()
 
 
-def start_ardupilot(run_dir: Path, speedup: float = 5.0) -> Autopilot:
+def start_ardupilot(run_dir: Path, speedup: float | None = None) -> Autopilot:
     found = ardupilot_sitl()
     assert not isinstance(found, str), found
     exe, parm = found
+    speedup = float(os.environ.get("SWARM_ARDUPILOT_SPEEDUP", 5.0)) if speedup is None else speedup
     run_dir.mkdir(parents=True, exist_ok=True)
     port = free_port_block(3)
     cmd = [str(exe), "--model", "+", "--speedup", f"{speedup:g}", "--defaults", str(parm), "-w",
@@ -107,17 +128,24 @@ def start_ardupilot(run_dir: Path, speedup: float = 5.0) -> Autopilot:
            "--serial2", f"udpclient:127.0.0.1:{port + 2}"]
     proc = subprocess.Popen(cmd, cwd=run_dir, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
     # the companion computer on SERIAL2 (TELEM2), stock stream rates, as the README says
-    return Autopilot("ardupilot", proc, f"udpin:127.0.0.1:{port + 2}", port, sysid=1, uav=0)
+    return Autopilot("ardupilot", proc, f"udpin:127.0.0.1:{port + 2}", f"udpin:127.0.0.1:{port}", sysid=1, uav=0)
 
 
-def start_px4(run_dir: Path, px4_dir: Path, speedup: float = 4.0) -> Autopilot:
+_px4_instance = random.randint(0, 2)
+
+
+def start_px4(run_dir: Path, px4_dir: Path, speedup: float | None = None) -> Autopilot:
     run_dir.mkdir(parents=True, exist_ok=True)
-    k = random.randint(1, 3)  # instance: ports shift by k and MAV_SYS_ID is k + 1
+    speedup = float(os.environ.get("SWARM_PX4_SPEEDUP", 2.0)) if speedup is None else speedup
+    global _px4_instance
+    _px4_instance = _px4_instance % 3 + 1  # instance k (1..3, never the last one's): ports shift by k, MAV_SYS_ID k + 1
+    k = _px4_instance
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
     proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(run_dir), str(px4_dir / "etc")],
                             cwd=run_dir, env=env, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
     # onboard link: PX4 sends to 14540 + k, where a companion listens
-    return Autopilot("px4", proc, f"udpin:127.0.0.1:{14540 + k}", 14550 + k, sysid=k + 1, uav=k)
+    # GCS link: PX4 listens on 18570 + k (and sends to 14550 for every instance): talk to it
+    return Autopilot("px4", proc, f"udpin:127.0.0.1:{14540 + k}", f"udpout:127.0.0.1:{18570 + k}", sysid=k + 1, uav=k)
 
 
 def start_agent(ap: Autopilot, log_dir: Path, *, target: tuple[float, float], tag: str,

@@ -17,14 +17,7 @@ class _SitlAutopilot(aps.Autopilot):
     """sitl as the autopilot: the agent and an observing GCS share the vehicle's one link."""
 
     def __init__(self, proc, base: int, flavour: str):
-        from pymavlink import mavutil
-        self.flavour, self.proc, self.companion, self.sysid, self.uav = flavour, proc, f"udpout:127.0.0.1:{base}", 1, 0
-        self.gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=250, source_component=190)
-        self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
-
-    def heartbeats(self, seconds: float) -> list:
-        self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
-        return super().heartbeats(seconds)
+        super().__init__(flavour, proc, f"udpout:127.0.0.1:{base}", f"udpout:127.0.0.1:{base}", sysid=1, uav=0)
 
     def close(self) -> None:
         self.gcs.close()
@@ -55,13 +48,19 @@ def test_sigint_during_the_climb_lands(sitl_ap, tmp_path):
 
 
 @pytest.mark.slow
-def test_restarted_agent_takes_over_an_airborne_vehicle_and_lands_on_sigint(sitl_ap, tmp_path):
+def test_restarted_agent_takes_over_in_guided_or_leaves_it_to_the_pilot(sitl_ap, tmp_path):
     first, out = aps.start_agent(sitl_ap, tmp_path, target=(6.0, 0.0), tag="first")
     try:
         assert aps.wait_text(out, "flying the formation policy", 120, first), out.read_text()[-2000:]
         first.kill()  # a crash: no LAND, the vehicle keeps flying
         first.wait()
         second, out2 = aps.start_agent(sitl_ap, tmp_path, target=(6.0, 0.0), tag="second")
+        if sitl_ap.flavour == "px4":
+            # PX4 left OFFBOARD (HOLD) on the setpoint loss: the new agent leaves it to the pilot
+            assert second.wait(timeout=120) == 2
+            text = out2.read_text()
+            assert "not taking over" in text and "commanding LAND" not in text
+            return
         assert aps.wait_text(out2, "taking over without a take-off", 120, second), out2.read_text()[-2000:]
         assert aps.wait_text(out2, "flying the formation policy", 30, second)
         assert aps.interrupt(second) == 0
