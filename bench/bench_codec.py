@@ -37,7 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("codecs", nargs="*", default=sorted(str(x) for x in Path("models").glob("codec_*.pt")))
     p.add_argument("--repeats", type=int, default=300)
+    p.add_argument("--quick", action="store_true", help="smoke run: 5 repeats (figures are not meaningful)")
     args = p.parse_args(argv)
+    if args.quick:
+        args.repeats = 5
     torch.set_num_threads(1)  # the per-image target is on one thread
     rng = np.random.default_rng(0)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")

@@ -42,9 +42,18 @@ def bench_formation(batch: int, n_uavs: int, steps: int, *, critic_state: bool) 
 
 
 def bench_mpe2(n_agents: int, steps: int) -> float:
-    from mpe2 import simple_spread_v3
+    import importlib
 
-    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, continuous_actions=True)
+    # mpe2 1.2 renamed simple_spread_v3 to simple_spread_v4 (same task): take what is installed
+    for name in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            simple_spread = importlib.import_module(f"mpe2.{name}")
+            break
+        except ImportError:
+            continue
+    else:
+        raise SystemExit("bench_env: mpe2 has neither simple_spread_v4 nor simple_spread_v3")
+    env = simple_spread.parallel_env(N=n_agents, max_cycles=25, continuous_actions=True)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     count = 0
@@ -64,7 +73,10 @@ def main() -> None:
     p.add_argument("--n-uavs", type=int, default=8)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--mpe-steps", type=int, default=2000)
+    p.add_argument("--quick", action="store_true", help="smoke run: tiny sizes (figures are not meaningful)")
     a = p.parse_args()
+    if a.quick:
+        a.batch, a.n_uavs, a.steps, a.mpe_steps = 16, 4, 5, 50
     import torch
     torch.set_num_threads(1)
     load = os.getloadavg()[0]

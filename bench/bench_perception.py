@@ -30,7 +30,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", default=str(DEFAULT_DETECTOR_PATH))
     ap.add_argument("--n", type=int, default=200, help="images to time")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 12 images, 5 map frames")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.n = 12
     torch.set_num_threads(1)
     cam = CameraModel()
     det = load_detector(args.detector)
@@ -47,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SCENARIOS["dense"]
     obs, rad = generate_worlds(cfg, 1, rng).obstacles(0)
     frames = []
-    for k in range(40):
+    for k in range(5 if args.quick else 40):
         pose = CameraPose(0.5 * k, 2.0 * np.sin(0.2 * k), -cfg.altitude_m, 0.0)
         frames.append((pose, det.detect(render_camera(cam, pose, obs, rad, arena=cfg, rng=rng))))
     omap = ObstacleMap()

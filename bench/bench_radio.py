@@ -272,7 +272,10 @@ def main() -> None:
     ap.add_argument("--rates", type=lambda s: tuple(int(x) for x in s.split(",")),
                     default=(1000, 3000, 8000, 12000),
                     help="offered ingress rates (messages/s, all agents together)")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 4 agents, 0.3 s at one rate")
     args = ap.parse_args()
+    if args.quick:
+        args.agents, args.seconds, args.rates = 4, 0.3, (1000,)
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs")
     if args.only in (None, "budget"):
         bench_budget()

@@ -47,7 +47,10 @@ def main() -> None:
     ap.add_argument("--n-lockstep", type=int, default=8)
     ap.add_argument("--n-realtime", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds of flight per run")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 4 UAVs, 3 simulated s each")
     a = ap.parse_args()
+    if a.quick:
+        a.n_lockstep, a.n_realtime, a.seconds = 4, 4, 3.0
     print(f"== 1. lockstep, N = {a.n_lockstep}, semantic scheme, perception + policy in the loop ==")
     s = run_once(a.n_lockstep, "lockstep", a.seconds, "semantic")
     print(f"{s['airborne_sim_s']} simulated s in {s['airborne_wall_s']} wall s while airborne: "
