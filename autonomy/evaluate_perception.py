@@ -68,6 +68,17 @@ class Condition:
         return {"name": self.name, "channel": self.channel, "snr_db": self.snr_db}
 
 
+
+def _repo_relative(path) -> str:
+    """A path as the repository names it (no machine paths in shipped files)."""
+    from pathlib import Path
+    p = Path(path)
+    root = Path(__file__).resolve().parents[1]
+    try:
+        return str(p.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
+
 def ground_truth_in_image(cam: CameraModel, pose: CameraPose, obs_ne_m: np.ndarray, obs_r_m: np.ndarray):
     """(circles with centre in the image [g,3], their ne [g,2] and radius [g], border-cut circles [c,3])."""
     circles = project_obstacles(cam, pose, obs_ne_m, obs_r_m)
@@ -383,8 +394,9 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "what": "measured perception error of the shipped detector (+ codec), for the policy's perception model",
         "command": shlex.join(["perception-eval", *(sys.argv[1:] if argv is None else argv)]),
-        "detector": {"path": args.detector, "sha256": detector.manifest.get("sha256")},
-        "codecs": [{"path": c.path, "kind": k, "sha256": c.manifest.get("sha256")} for k, c in codecs.items()],
+        "detector": {"path": _repo_relative(args.detector), "sha256": detector.manifest.get("sha256")},
+        "codecs": [{"path": _repo_relative(c.path), "kind": k, "sha256": c.manifest.get("sha256")}
+                   for k, c in codecs.items()],
         "altitude_m": 5.0,
         "notes": ("position_error_std_m is the per-axis RMS of matched detections (metres at 5 m altitude; "
                   "scales with altitude); miss_rate = 1 - recall over obstacles whose centre is in the image; "

@@ -98,7 +98,7 @@ class TrainConfig:
     """Start from these detector weights (fine-tuning); empty = random init."""
     box_weight: float = 5.0
     """Weight of the centre/radius regression against the objectness loss."""
-    cache_dir: str = "/tmp/det_cache"
+    cache_dir: str = "runs/det_cache"
     out: str = "models/detector.pt"
     threads: int = 1
     """torch threads; the CPUs are shared, so one."""

@@ -517,7 +517,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"codec-train: {e}", file=sys.stderr)
         return 2
-    command = "codec-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    # the manifest's command rebuilds the file from the repository alone: --resume continues
+    # the same seeded schedule, so the command recorded is the from-scratch one
+    command = "codec-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+                                        if a != "--resume")
     man = train(run, resume=args.resume, command=command, progress=not args.no_progress)
     print(json.dumps({"out": run.train.out, "sha256": man["sha256"], "size_bytes": man["size_bytes"],
                       "quality_floor_psnr_db": man["metrics"]["quality_floor_psnr_db"]}, indent=2))
