@@ -10,6 +10,6 @@ if [ ! -x "$tools/bin/pip-compile" ]; then
     "${PYTHON:-python3}" -m venv "$tools"
     "$tools/bin/python" -m pip install -q pip-tools 2>&1 | grep -v "is ignored" || true
 fi
-"$tools/bin/pip-compile" --quiet --extra test --generate-hashes --strip-extras --no-emit-index-url --no-emit-find-links \
+"$tools/bin/pip-compile" --quiet --extra test --generate-hashes --strip-extras --allow-unsafe --no-emit-index-url --no-emit-find-links \
     -c scripts/lock-constraints.txt --output-file requirements.lock pyproject.toml 2>&1 | grep -v "is ignored" || true
 echo "requirements.lock: $(grep -c '==' requirements.lock) pinned packages"

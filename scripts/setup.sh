@@ -10,12 +10,23 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
+pipq() {  # pip, quiet; its whole output (less the local index's "is ignored" noise) on failure
+    local log
+    log=$(mktemp)
+    if ! .venv/bin/python -m pip "$@" >"$log" 2>&1; then
+        grep -v "is ignored" "$log" >&2
+        rm -f "$log"
+        echo "setup.sh: pip $* failed" >&2
+        exit 1
+    fi
+    rm -f "$log"
+}
 stamp=.venv/.installed-$(cat pyproject.toml requirements.lock | sha1sum | cut -c1-12)
 if [ ! -f "$stamp" ]; then
-    .venv/bin/python -m pip install -q --require-hashes -r requirements.lock 2>&1 | grep -v "is ignored" || true
-    .venv/bin/python -m pip install -q --no-deps -e . 2>&1 | grep -v "is ignored" || true
+    pipq install -q --require-hashes -r requirements.lock
+    pipq install -q --no-deps -e .
     .venv/bin/python -c "import sitl, torch, pymavlink, cv2, filterpy, rerun, mpe2, pytest"
-    .venv/bin/python -m pip check 2>&1 | grep -v "is ignored" || true
+    pipq check
     rm -f .venv/.installed-*
     touch "$stamp"
 fi
