@@ -159,3 +159,22 @@ def test_px4_offboard_refused_without_any_setpoint_and_lost_after_com_of_loss_t(
         g.close()
     finally:
         stop(p)
+
+
+def test_px4_takes_each_setpoint_axis_on_its_own():
+    """North/east acceleration with the altitude as a z position (mask 0x0D3B), as the agent
+    sends PX4: the vehicle accelerates north and goes to the commanded altitude."""
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "4")
+    try:
+        g = Gcs(base)
+        _offboard_session(g)
+        g.setpoint(0x0D3B, pos=(0.0, 0.0, -3.0), acc=(1.0, 0.0, 0.0))
+        assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == M.MAV_RESULT_ACCEPTED
+        for _ in range(40):
+            g.setpoint(0x0D3B, pos=(0.0, 0.0, -3.0), acc=(1.0, 0.0, 0.0))
+            g.pump(0.05)
+        lp = g.wait(LPN, fresh=True)
+        assert lp.vx > 0.3 and abs(lp.z + 3.0) < 0.3
+        g.close()
+    finally:
+        stop(p)
