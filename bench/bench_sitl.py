@@ -87,6 +87,8 @@ def bench_realtime(n: int, seconds: float) -> dict:
         summ = Path(d) / "s.json"
         sim = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet",
                                 "--telemetry-hz", "50", "--physics-hz", "50", "--camera-hz", "0",
+                                # PX4 streams its telemetry unasked (a stock ArduPilot would not)
+                                "--flavour", "px4", "--estimator-delay", "0",
                                 "--duration", str(seconds + 3), "--summary", str(summ)], stdout=subprocess.PIPE, text=True)
         while "ready" not in sim.stdout.readline():
             pass
@@ -102,7 +104,8 @@ def bench_lockstep(n: int = 8) -> dict:
     with tempfile.TemporaryDirectory() as d:
         truth = Path(d) / "truth.jsonl"
         sim = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet",
-                                "--clock", "lockstep", "--camera-hz", "0", "--truth-log", str(truth)],
+                                "--clock", "lockstep", "--camera-hz", "0", "--truth-log", str(truth),
+                                "--estimator-delay", "1"],
                                stdout=subprocess.PIPE, text=True)
         while "ready" not in sim.stdout.readline():
             pass

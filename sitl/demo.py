@@ -23,7 +23,8 @@ __all__ = ["main"]
 def _start_sim(args, summary_path: Path, truth_path: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "sitl", "-n", str(args.vehicles), "--scenario", args.scenario, "--seed",
            str(args.seed), "--flavour", args.flavour, "--base-port", str(args.base_port), "--clock", args.clock,
-           "--summary", str(summary_path), "--truth-log", str(truth_path), "--quiet", "--camera-hz", "0"]
+           "--summary", str(summary_path), "--truth-log", str(truth_path), "--quiet", "--camera-hz", "0",
+           "--estimator-delay", "1"]  # a short estimator start-up: the controllers wait for it
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:

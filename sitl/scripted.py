@@ -87,10 +87,22 @@ class ScriptedController:
         self._send(self.mav.set_position_target_local_ned_encode(0, self.target, 1, M.MAV_FRAME_LOCAL_NED, VEL_ONLY,
                                                                   0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0))
 
+    def _ask_streams(self) -> None:
+        # a stock ArduPilot streams none of this unasked: ask (fire and forget; asked again
+        # until it comes, the position only once the estimator is ready)
+        for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_SYS_STATUS):
+            self._send(self.mav.command_long_encode(self.target, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                                    100_000, 0, 0, 0, 0, 0))
+
     def fly(self) -> dict:
+        next_ask = 0.0
         while self.custom_mode is None or self.pos is None:
             self._check_time()
-            self._poll()
+            if time.monotonic() >= next_ask:
+                next_ask = time.monotonic() + 2.0
+                self._ask_streams()
+            if self._poll():  # answer the lockstep step while the estimator starts
+                self._send(self.mav.heartbeat_encode(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
         if self.flavour == "ardupilot" and self.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
             raise RuntimeError("GUIDED refused")
         if self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
@@ -99,7 +111,8 @@ class ScriptedController:
             self._send(self.mav.param_set_encode(self.target, 1, b"MIS_TAKEOFF_ALT", self.alt_m,
                                                  M.MAV_PARAM_TYPE_REAL32))
         alt = self.alt_m if self.flavour == "ardupilot" else math.nan
-        if self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) != 0:
+        # NaN latitude, longitude, yaw: "here", "keep heading" (PX4 reads 0, 0 as latitude 0, longitude 0)
+        if self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt) != 0:
             raise RuntimeError("take-off refused")
         home = self.pos
         offboard = self.flavour == "ardupilot"
