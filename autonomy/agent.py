@@ -52,6 +52,7 @@ __all__ = ["AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "Folde
 
 ACCEL_ONLY = 0x0C3F
 ACCEL_XY_POS_Z = 0x0D3B
+VEL_XY_POS_Z = 0x0DE3
 """North/east acceleration + altitude as a position: PX4 takes each axis on its own (ArduPilot
 would read a used z as a position setpoint in all three axes, so it gets ACCEL_ONLY)."""
 POLICY_DT_S = 0.1
@@ -748,7 +749,10 @@ class Agent:
                 ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
             self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
-            ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
+            if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position
+                ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, -self.cfg.altitude_m), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
+            else:
+                ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
         self.stats.steps += 1
         return {"t_s": round(t_s, 3), "pos_ned_m": np.round(ap.pos, 3).tolist(), "vel_ned_m_s": np.round(ap.vel, 3).tolist(),
                 "accel_cmd": np.round(accel, 3).tolist(), "policy_accel": np.round(policy_accel, 3).tolist(),

@@ -259,6 +259,7 @@ class _Setpoint:
     z_hold_m: float         # altitude to hold when z is not commanded
     yaw_rad: float | None
     t_sim_s: float
+    hold_z: bool = False    # PX4 per-axis setpoint: altitude from z_hold_m, not from the vector
 
 
 @dataclass
@@ -533,7 +534,10 @@ class MavVehicle:
             if sp.kind == MODE_POSITION:
                 return ControlRow(MODE_POSITION, sp.vec_ned.copy(), z, z.copy(), yaw)
             if sp.kind == MODE_VELOCITY:
-                return ControlRow(MODE_VELOCITY, pos, sp.vec_ned.copy(), z.copy(), yaw)
+                vel = sp.vec_ned.copy()
+                if sp.hold_z:
+                    vel[2] = (sp.z_hold_m - kin.pos_ned_m[2]) * self.airframe.pos_gain_per_s
+                return ControlRow(MODE_VELOCITY, pos, vel, z.copy(), yaw)
             return ControlRow(MODE_ACCEL, pos, z, sp.vec_ned.copy(), yaw)
         return ControlRow(MODE_POSITION, self.hold_ned_m.copy(), z, z.copy(), self.hold_yaw_rad)
 
@@ -814,7 +818,7 @@ class MavVehicle:
             z_hold = z_only
         if self.flavour.name == "ardupilot" and (self.mode != GUIDED or not self.armed):
             return  # ArduPilot ignores guided setpoints outside GUIDED
-        self.setpoint = _Setpoint(kind, vec, z_hold, yaw, t_sim_s)
+        self.setpoint = _Setpoint(kind, vec, z_hold, yaw, t_sim_s, hold_z=z_only is not None)
         if self.braking:
             self.braking = False
             self._statustext(M.MAV_SEVERITY_INFO, "Setpoint stream resumed")

@@ -134,12 +134,12 @@ def start_ardupilot(run_dir: Path, speedup: float | None = None) -> Autopilot:
 _px4_instance = random.randint(0, 2)
 
 
-def start_px4(run_dir: Path, px4_dir: Path, speedup: float | None = None) -> Autopilot:
+def start_px4(run_dir: Path, px4_dir: Path, speedup: float | None = None, instance: int | None = None) -> Autopilot:
     run_dir.mkdir(parents=True, exist_ok=True)
     speedup = float(os.environ.get("SWARM_PX4_SPEEDUP", 2.0)) if speedup is None else speedup
     global _px4_instance
     _px4_instance = _px4_instance % 3 + 1  # instance k (1..3, never the last one's): ports shift by k, MAV_SYS_ID k + 1
-    k = _px4_instance
+    k = _px4_instance if instance is None else instance
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
     proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(run_dir), str(px4_dir / "etc")],
                             cwd=run_dir, env=env, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
@@ -153,7 +153,7 @@ def start_agent(ap: Autopilot, log_dir: Path, *, target: tuple[float, float], ta
     log_dir.mkdir(parents=True, exist_ok=True)
     out = log_dir / f"{tag}.out"
     role = "leader" if ap.uav == 0 else "follower"
-    cmd = [sys.executable, "-m", "autonomy.agent", "--role", role, "--uav", str(ap.uav), "--n-uavs", "4",
+    cmd = [sys.executable, "-m", "autonomy.agent", "--role", role, "--uav", str(ap.uav), "--n-uavs", str(max(4, ap.uav + 1)),
            "--assemble-timeout", "0", "--scheme", "none", "--autopilot", ap.companion,
            "--target", "%g,%g" % target, "--log-dir", str(log_dir / tag), *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out, "w"), stderr=subprocess.STDOUT)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from pymavlink.dialects.v20 import common as M
 
 from tests.mav_client import Gcs, start_sitl, stop
@@ -161,17 +162,19 @@ def test_px4_offboard_refused_without_any_setpoint_and_lost_after_com_of_loss_t(
         stop(p)
 
 
-def test_px4_takes_each_setpoint_axis_on_its_own():
-    """North/east acceleration with the altitude as a z position (mask 0x0D3B), as the agent
-    sends PX4: the vehicle accelerates north and goes to the commanded altitude."""
-    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "4")
+@pytest.mark.parametrize("mask", [0x0D3B, 0x0DE3])
+def test_px4_takes_each_setpoint_axis_on_its_own(mask):
+    """North/east acceleration (0x0D3B) or velocity (0x0DE3) with the altitude as a z position,
+    as the agent sends PX4: the vehicle flies north and goes to the commanded altitude.
+    Real time: COM_OF_LOSS_T (1 s) must not pass between two setpoints on a loaded machine."""
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "1")
     try:
         g = Gcs(base)
         _offboard_session(g)
-        g.setpoint(0x0D3B, pos=(0.0, 0.0, -3.0), acc=(1.0, 0.0, 0.0))
+        g.setpoint(mask, pos=(0.0, 0.0, -3.0), vel=(0.6, 0.0, 0.0), acc=(1.0, 0.0, 0.0))
         assert g.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0).result == M.MAV_RESULT_ACCEPTED
-        for _ in range(40):
-            g.setpoint(0x0D3B, pos=(0.0, 0.0, -3.0), acc=(1.0, 0.0, 0.0))
+        for _ in range(60):
+            g.setpoint(mask, pos=(0.0, 0.0, -3.0), vel=(0.6, 0.0, 0.0), acc=(1.0, 0.0, 0.0))
             g.pump(0.05)
         lp = g.wait(LPN, fresh=True)
         assert lp.vx > 0.3 and abs(lp.z + 3.0) < 0.3
