@@ -309,6 +309,7 @@ class AutopilotLink:
         self.asked: dict[int, int] = {}          # message id -> how many times requested
         self.next_ask_s = 0.0
         self.home_seen = False
+        self.home_z: float | None = None
 
     def request_streams(self) -> None:
         """Ask for every wanted message now and keep asking (from :meth:`recv`) for any that
@@ -384,6 +385,7 @@ class AutopilotLink:
             self.landed_state = msg.landed_state
         elif t == "HOME_POSITION":
             self.home_seen = True
+            self.home_z = float(msg.z)
         elif t == "COMMAND_ACK":
             self.acks[msg.command] = msg.result
         elif t == "OBSTACLE_DISTANCE":
@@ -515,6 +517,8 @@ class Agent:
         self.next_image_s = 0.0
         self.vel_cmd = np.zeros(2)
         self.stop_requested = False
+        self.ground_z = 0.0
+        """Local z of the ground (the take-off point; on a take-over, home's z when known)."""
         self.in_control = False
         """True once this agent armed the vehicle or took it over: it must not leave it flying."""
         self.radio: RadioLink | None = None
@@ -738,19 +742,20 @@ class Agent:
                                            obstacle_radius_m=np.concatenate((ob_r, loc_r)),
                                            fence_ne_m=self.cfg.geofence_ne_m, cfg=self.shield)
         self.stats.shield_steps += acted > 0
-        z_err = -self.cfg.altitude_m - float(ap.pos[2])  # NED: > 0 means too high
+        z_target = self.ground_z - self.cfg.altitude_m  # local NED: the estimator's origin need not be the ground
+        z_err = z_target - float(ap.pos[2])  # > 0 means too high
         if self.cfg.setpoint == "accel":
             # an acceleration-only setpoint leaves nothing holding altitude on PX4 (it crept
             # 1 m in a minute there): the vertical component is our own altitude loop
             if ap.flavour == "px4":
-                ap.setpoint(ACCEL_XY_POS_Z, pos=(0.0, 0.0, -self.cfg.altitude_m), acc=(accel[0], accel[1], 0.0))
+                ap.setpoint(ACCEL_XY_POS_Z, pos=(0.0, 0.0, z_target), acc=(accel[0], accel[1], 0.0))
             else:  # ArduPilot integrates the acceleration into its targets: az closes our loop
                 az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
                 ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
             self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
             if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position
-                ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, -self.cfg.altitude_m), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
+                ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, z_target), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
             else:
                 ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
         self.stats.steps += 1
@@ -824,6 +829,7 @@ class Agent:
             ap.m.mav.param_set_send(ap.target, 1, b"MIS_TAKEOFF_ALT", self.cfg.altitude_m, M.MAV_PARAM_TYPE_REAL32)
         alt = self.cfg.altitude_m if ap.flavour == "ardupilot" else math.nan
         z0 = float(ap.pos[2])
+        self.ground_z = z0  # altitudes are above the take-off point (PX4's local origin sits off the ground)
         # NaN latitude/longitude: "here" (PX4 reads 0, 0 as a take-off towards latitude 0,
         # longitude 0); NaN yaw: keep the heading
         nan = math.nan
@@ -843,7 +849,7 @@ class Agent:
                 raise KeyboardInterrupt
             if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
                 continue
-            if ap.pos[2] < -self.cfg.altitude_m + 0.2:
+            if ap.pos[2] < self.ground_z - self.cfg.altitude_m + 0.2:
                 break
             ap.heartbeat()  # answers the lockstep step while climbing
         self._engage(ap)
@@ -878,6 +884,7 @@ class Agent:
             raise AgentError(f"the vehicle is flying in custom_mode {ap.custom_mode}, not GUIDED/OFFBOARD: a pilot "
                              "or a failsafe (PX4: offboard loss) has it; not taking over")
         self.in_control = True
+        self.ground_z = ap.home_z if ap.home_z is not None else 0.0
         self._event(ap.t_boot_s, f"vehicle already airborne at {-ap.pos[2]:.1f} m in GUIDED/OFFBOARD: taking over "
                                  "without a take-off")
         ap.setpoint(POS_ONLY, pos=ap.pos.copy())  # hold where it is until the policy runs
