@@ -118,8 +118,9 @@ def _offboard_session(g: Gcs) -> None:
 
 def test_px4_offboard_one_setpoint_then_the_mode_request_is_enough():
     """What the SDKs' offboard examples do: one setpoint, then DO_SET_MODE OFFBOARD. Accepted
-    within 1 s of simulated time after the first setpoint."""
-    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "4")
+    within 1 s of simulated time after the first setpoint. Real time: COM_OF_LOSS_T (1 s) must
+    not pass between two setpoints on a loaded machine."""
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "1")
     try:
         g = Gcs(base)
         _offboard_session(g)
@@ -129,7 +130,7 @@ def test_px4_offboard_one_setpoint_then_the_mode_request_is_enough():
         hb = g.wait("HEARTBEAT", lambda m: m.custom_mode == OFFBOARD, timeout_s=2.0)
         t1 = g.wait(LPN, fresh=True).time_boot_ms
         assert hb is not None and (t1 - t0) < 1000 + 200  # one telemetry period of slack
-        for _ in range(20):  # the stream continues: the vehicle flies it
+        for _ in range(40):  # the stream continues: the vehicle flies it
             g.setpoint(0x0DC7, vel=(0.5, 0.0, 0.0))
             g.pump(0.05)
         assert g.wait(LPN).vx > 0.3
@@ -139,7 +140,7 @@ def test_px4_offboard_one_setpoint_then_the_mode_request_is_enough():
 
 
 def test_px4_offboard_refused_without_any_setpoint_and_lost_after_com_of_loss_t():
-    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "2")
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "1")
     try:
         g = Gcs(base)
         _offboard_session(g)
