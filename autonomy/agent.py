@@ -359,7 +359,15 @@ class AutopilotLink:
             self._track(msg)
             out.append(msg)
             if msg.get_type() == "LOCAL_POSITION_NED":
-                break  # a control step is due
+                # a control step is due, on the newest state: what queued up behind this one
+                # (the agent fell behind: a loaded CPU, an autopilot faster than real time) is
+                # read now, or every later step would act on stale positions (seen diverge in
+                # altitude against ArduCopter SITL at --speedup 5 on a loaded machine)
+                while (more := self.m.recv_match(blocking=False)) is not None:
+                    if more.get_type() != "BAD_DATA" and more.get_srcSystem() == self.target:
+                        self._track(more)
+                        out.append(more)
+                break
             if time.monotonic() >= end:
                 break
         return out
