@@ -137,3 +137,27 @@ def test_one_actor_pass_per_control_step(agent):
         agent.policy.actor.parts = parts
     assert len(calls) == 1
     assert len(rec["policy_accel"]) == 2
+
+
+def test_a_control_step_acts_on_the_newest_queued_position():
+    """Positions that queued up while the agent was busy: one recv returns with the newest as
+    the state (it used to return at the oldest, and every later step lagged further)."""
+    import socket
+
+    from pymavlink.dialects.v20 import common as M
+    port = free_port_block(1)
+    ap = AutopilotLink(f"udpin:127.0.0.1:{port}", sysid=1)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    try:
+        for k in range(5):
+            tx.sendto(mav.local_position_ned_encode(100 * k, float(k), 0.0, -5.0, 0.0, 0.0, 0.0).pack(mav),
+                      ("127.0.0.1", port))
+        import time
+        time.sleep(0.2)
+        msgs = ap.recv(1.0)
+        assert sum(m.get_type() == "LOCAL_POSITION_NED" for m in msgs) == 5
+        assert ap.pos[0] == 4.0
+    finally:
+        tx.close()
+        ap.close()
