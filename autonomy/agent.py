@@ -53,6 +53,7 @@ __all__ = ["AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "Folde
 ACCEL_ONLY = 0x0C3F
 ACCEL_XY_POS_Z = 0x0D3B
 VEL_XY_POS_Z = 0x0DE3
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
 """North/east acceleration + altitude as a position: PX4 takes each axis on its own (ArduPilot
 would read a used z as a position setpoint in all three axes, so it gets ACCEL_ONLY)."""
 POLICY_DT_S = 0.1
@@ -858,6 +859,11 @@ class Agent:
             if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
                 continue
             if ap.pos[2] < self.ground_z - self.cfg.altitude_m + 0.2:
+                break
+            # PX4 ends its take-off in AUTO LOITER at MIS_TAKEOFF_ALT above home, which may sit
+            # a few decimetres off our take-off point: done when it says so and is near
+            if (ap.flavour == "px4" and ap.custom_mode == PX4_AUTO_LOITER and ap.landed_state == M.MAV_LANDED_STATE_IN_AIR
+                    and ap.pos[2] < self.ground_z - self.cfg.altitude_m + 0.8):
                 break
             ap.heartbeat()  # answers the lockstep step while climbing
         self._engage(ap)
