@@ -157,7 +157,7 @@ class NullHooks:
     """Logging hooks the agent calls; the entry point passes a Rerun-backed implementation."""
 
     def step(self, agent: "Agent", t_s: float, record: dict) -> None: ...
-    def camera(self, agent: "Agent", t_s: float, image: np.ndarray) -> None: ...
+    def camera(self, agent: "Agent", t_s: float, image: np.ndarray, pose: CameraPose | None = None) -> None: ...
     def decoded(self, agent: "Agent", t_s: float, image: np.ndarray, dets: np.ndarray) -> None: ...
     def obstacle_map(self, agent: "Agent", t_s: float, tracks: list) -> None: ...
     def event(self, agent: "Agent", t_s: float, text: str, level: str = "INFO") -> None: ...
@@ -584,7 +584,7 @@ class Agent:
         captured = time.monotonic()
         self.stats.frames_captured += 1
         pose = frame.pose or CameraPose(float(ap.pos[0]), float(ap.pos[1]), float(ap.pos[2]), float(ap.yaw))
-        self.hooks.camera(self, t_s, frame.image_rgb)
+        self.hooks.camera(self, t_s, frame.image_rgb, pose)
         if pose.down_m > -0.5:
             return
         dets = self._perceive(frame.image_rgb, pose, t_s, captured)
@@ -740,7 +740,16 @@ class Agent:
         nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        route_t = self.route_target(pos, ob_ne, ob_r)
+        route_t = self.route_target(pos, ob_ne, ob_r)  # planned on the broadcast map (or local discs)
+        if source == "map":
+            # the observation rows add the proximity sensor's discs that the map lacks, as in
+            # training (formation_env's footprint source): outside the leader's footprint a
+            # follower is not blind
+            loc_ne, loc_r = self._local_discs(ap)
+            if len(loc_r):
+                new = np.ones(len(loc_r), bool) if not len(ob_r) else \
+                    (np.linalg.norm(loc_ne[:, None] - ob_ne[None], axis=-1) >= 0.5).all(1)
+                ob_ne, ob_r = np.concatenate((ob_ne, loc_ne[new])), np.concatenate((ob_r, loc_r[new]))
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), route_t,
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
         form, avoid, policy_accel, v_des = self._act(obs)
