@@ -15,10 +15,17 @@ velocity in metres and m/s plus a time stamp, in 28 bytes; our whole stack is lo
 GLOBAL_POSITION_INT would add a lat/lon round trip and centimetre integers for nothing. The
 sender is the frame's system id, which every MAVLink parser reports. ``time_boot_ms`` holds
 the simulation time in milliseconds (it wraps after 49 days).
+
+What a receiver believes (``RadioProtocol.receive``): each datagram is parsed on its own;
+with a signing key only correctly signed, fresh frames count (``comms.signing``); payload
+fragments only from the leader's system id, states only from UAVs 1..``n_uavs`` and only
+with finite, bounded fields. Everything else is counted in :class:`RadioStats` and dropped,
+never raised.
 """
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -27,9 +34,11 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from comms.datagram import new_parser, parse_datagram
 from comms.framing import encode_payload_frames
 from comms.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
 from comms.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
+from comms.signing import LINK_RADIO, Verifier, sign_outgoing
 
 __all__ = [
     "COMPANION_COMPID",
@@ -61,6 +70,13 @@ class RadioConfig:
     max_datagram_bytes: int = 1472
     """A payload burst is sent as few datagrams up to this size (whole frames only)."""
     reassembly: ReassemblyConfig = field(default_factory=ReassemblyConfig)
+    n_uavs: int = 0
+    """The swarm's size: states only from system ids 1..n_uavs (0: any id)."""
+    leader_sysid: int = 1
+    """Payload fragments are accepted only from this system id."""
+    max_position_m: float = 1.0e4
+    max_speed_m_s: float = 100.0
+    """States with a coordinate or speed beyond these (or non-finite) are dropped."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.compid <= 255:
@@ -103,6 +119,9 @@ class RadioStats:
     frames_out: int = 0
     bytes_out: int = 0
     send_errors: int = 0
+    refused: dict = field(default_factory=dict)
+    """Frames dropped and why: unsigned, bad_signature, replayed, stale (signing),
+    not_leader, unknown_sysid, bad_state."""
 
 
 def _period_s(rate_hz: float) -> float:
@@ -133,7 +152,7 @@ class RadioProtocol:
     send, :meth:`receive` turns received datagrams into events, :meth:`poll_timeouts` delivers
     images whose fragments stopped coming."""
 
-    def __init__(self, sysid: int, config: RadioConfig = RadioConfig()) -> None:
+    def __init__(self, sysid: int, config: RadioConfig = RadioConfig(), *, signing_key: bytes | None = None) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be 1..255, got {sysid}")
         self.sysid = sysid
@@ -141,7 +160,10 @@ class RadioProtocol:
         self.stats = RadioStats()
         self.reassembler = Reassembler(config.reassembly)
         self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=config.compid)
-        self._parser = self._new_parser()
+        self._verifier = Verifier(signing_key) if signing_key else None
+        if signing_key:
+            sign_outgoing(self._mav, signing_key, LINK_RADIO)
+        self._parser = new_parser()
         self._state_timer = _Timer(config.state_rate_hz)
         self._heartbeat_timer = _Timer(config.heartbeat_rate_hz)
 
@@ -186,32 +208,37 @@ class RadioProtocol:
     def receive(self, datagram: bytes, now_s: float) -> list[NeighbourState | ReceivedPayload]:
         """Events in one datagram from the shim; bad frames are counted, never raised."""
         self.stats.datagrams_in += 1
-        try:
-            msgs = self._parser.parse_buffer(datagram) or []
-        except Exception:  # pymavlink's robust mode still raises on a few malformed inputs
-            msgs = []
-            self.stats.bad_frames += 1
-            self._parser = self._new_parser()
-        if self._parser.buf_len():
-            self.stats.bad_frames += 1  # truncated frame at the end of the datagram
-            self._parser = self._new_parser()
+        msgs, bad, _ = parse_datagram(self._parser, datagram)  # a frame never spans two datagrams
+        self.stats.bad_frames += bad
         events: list[NeighbourState | ReceivedPayload] = []
+        cfg, refused = self.config, self.stats.refused
         for msg in msgs:
-            if isinstance(msg, (mavlink2.MAVLink_bad_data, mavlink2.MAVLink_unknown)):
-                self.stats.bad_frames += 1  # unknown ids cannot be CRC-checked: treat as bad
-                continue
+            if self._verifier is not None:
+                reason = self._verifier.check(msg)
+                if reason is not None:
+                    refused[reason] = refused.get(reason, 0) + 1
+                    continue
             sysid = msg.get_srcSystem()
             if sysid == self.sysid:
                 continue
             self.stats.frames_in += 1
             msgid = msg.get_msgId()
             if msgid == mavlink2.MAVLINK_MSG_ID_ENCAPSULATED_DATA:
+                if sysid != cfg.leader_sysid:
+                    refused["not_leader"] = refused.get("not_leader", 0) + 1
+                    continue
                 events.extend(self.reassembler.push(sysid, bytes(msg.data), now_s))
             elif msgid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                if cfg.n_uavs and not 1 <= sysid <= cfg.n_uavs:
+                    refused["unknown_sysid"] = refused.get("unknown_sysid", 0) + 1
+                    continue
+                pos, vel = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+                if not (all(math.isfinite(v) and abs(v) <= cfg.max_position_m for v in pos)
+                        and all(math.isfinite(v) and abs(v) <= cfg.max_speed_m_s for v in vel)):
+                    refused["bad_state"] = refused.get("bad_state", 0) + 1
+                    continue
                 self.stats.states_in += 1
-                events.append(NeighbourState(sysid, UavState(
-                    msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)),
-                    now_s))
+                events.append(NeighbourState(sysid, UavState(msg.time_boot_ms / 1000.0, pos, vel), now_s))
             elif msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
                 self.stats.heartbeats_in += 1
             elif msgid == mavlink2.MAVLINK_MSG_ID_DATA_TRANSMISSION_HANDSHAKE:
@@ -252,8 +279,9 @@ class RadioLink:
 
     def __init__(self, shim_host: str, shim_port: int, *, sysid: int,
                  config: RadioConfig = RadioConfig(),
-                 clock: Callable[[], float] = time.monotonic, bind_host: str = "127.0.0.1") -> None:
-        self.protocol = RadioProtocol(sysid, config)
+                 clock: Callable[[], float] = time.monotonic, bind_host: str = "127.0.0.1",
+                 signing_key: bytes | None = None) -> None:
+        self.protocol = RadioProtocol(sysid, config, signing_key=signing_key)
         self.config = config
         self._clock = clock
         self._own_state: UavState | None = None

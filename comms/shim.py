@@ -20,6 +20,25 @@ latency and bandwidth are real seconds. Every link draws from its own generator 
 ``(seed, sender sysid, receiver sysid)``, so a run is reproducible whatever order the OS
 delivers datagrams from different agents in. Bad input (garbage, bad CRCs, malformed
 fragments) is counted per sender and dropped; the shim never stops for it.
+
+Trust (the shim believes nobody it does not have to):
+
+- With a signing key (``--signing-key``) only correctly signed, fresh frames count at all
+  (``comms.signing``); payload symbols it re-frames are signed again with link id
+  ``LINK_SHIM``, so each receiver sees two monotonic streams per sender.
+- Parsing is per datagram; an address registers only with a valid frame, keeps the first
+  system id it used (a frame under another id is refused, as is a second live address
+  claiming a bound id), and only ids 1..``n_uavs`` register when the run's size is known.
+- Payload traffic (handshakes and ENCAPSULATED_DATA) is accepted only from the leader's
+  system id; states only with finite, bounded fields.
+- The sim clock follows the median of the live endpoints' own clocks, each of which moves
+  only forward and by at most ``max_clock_step_s`` per state: one forged time stamp cannot
+  stop the air, nor can one sender alone drive the clock.
+- At most ``max_endpoints`` endpoints (silent ones time out; live ones are never evicted);
+  links are built incrementally (no rebuild of every pair per newcomer).
+- Fair share of the shared air: a sender may hold at most its share of the transmit queue
+  (``queue_limit_bytes / live senders``, at least ``fair_share_min_bytes``), so one flooder
+  cannot tail-drop everyone else's frames.
 """
 
 from __future__ import annotations
@@ -34,13 +53,16 @@ import signal
 import socket
 import sys
 import time
-from collections import Counter, OrderedDict, defaultdict
+from collections import Counter, OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+
+from comms.datagram import new_parser, parse_datagram
+from comms.signing import LINK_SHIM, KeyError_, Verifier, load_key, sign_outgoing
 
 from comms.framing import (DataFragment, HeaderFragment, build_data_fragment,
                            encapsulated_frame, fragment_symbol_range, parse_fragment)
@@ -54,6 +76,9 @@ __all__ = ["DEFAULT_PORT", "ShimConfig", "ShimCore", "load_config", "serve", "ma
 DEFAULT_PORT = 14600
 _MSG_LOCAL_POSITION_NED = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _MSG_ENCAPSULATED_DATA = mavlink2.MAVLINK_MSG_ID_ENCAPSULATED_DATA
+_MSG_HANDSHAKE = mavlink2.MAVLINK_MSG_ID_DATA_TRANSMISSION_HANDSHAKE
+_MAX_POSITION_M = 1.0e5
+_MAX_SPEED_M_S = 1.0e3
 _MAX_UDP_BYTES = 65507
 
 Addr = tuple[str, int]
@@ -76,6 +101,17 @@ class ShimConfig:
     MTU payload), which saves system calls without changing what arrives."""
     stats_interval_s: float = 5.0
     """Period of the statistics printout and JSONL record; 0 turns both off."""
+    n_uavs: int = 0
+    """The run's swarm size: only system ids 1..n_uavs register. 0 = any id 1..250 (unknown size)."""
+    leader_sysid: int = 1
+    """The only system id whose payload traffic (handshake, ENCAPSULATED_DATA) goes on air."""
+    max_endpoints: int = 64
+    """Endpoints at most; newcomers beyond are refused until a silent one times out."""
+    max_clock_step_s: float = 1.0
+    """Largest step one state broadcast may move its sender's clock (sim clock mode)."""
+    fair_share_min_bytes: int = 2048
+    """Each sender's share of the shared transmit queue is queue_limit_bytes / live senders,
+    but never less than this (one image burst of the leader is ~1.5 kB)."""
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     snr: SnrConfig = field(default_factory=SnrConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -91,6 +127,12 @@ class ShimConfig:
             raise ValueError(f"max_datagram_bytes must be in 300..{_MAX_UDP_BYTES}")
         if self.stats_interval_s < 0:
             raise ValueError("stats_interval_s must be >= 0 (0 = off)")
+        if not (0 <= self.n_uavs <= 250 and 1 <= self.leader_sysid <= 250):
+            raise ValueError("n_uavs must be in 0..250 and leader_sysid in 1..250")
+        if not 2 <= self.max_endpoints <= 4096:
+            raise ValueError("max_endpoints must be in 2..4096")
+        if not (self.max_clock_step_s > 0 and self.fair_share_min_bytes >= 300):
+            raise ValueError("max_clock_step_s must be > 0 and fair_share_min_bytes >= 300")
 
 
 @dataclass
@@ -129,6 +171,11 @@ class _Endpoint:
     # image ids already sent on -> their header (None if none came), the last 64
     released: OrderedDict = field(default_factory=OrderedDict)
     queue: TxQueue | None = None
+    clock_s: float | None = None
+    """This sender's own clock (its states' time stamps, moved forward in bounded steps)."""
+    in_air: deque = field(default_factory=deque)
+    """(end of transmission, bytes) of its frames still in the shared queue (fair share)."""
+    in_air_bytes: int = 0
 
 
 @dataclass
@@ -153,11 +200,14 @@ class _HeldImage:
 class ShimCore:
     """The shim without sockets: :meth:`ingest` datagrams, :meth:`poll_due` what to send."""
 
-    def __init__(self, config: ShimConfig) -> None:
+    def __init__(self, config: ShimConfig, *, signing_key: bytes | None = None) -> None:
         from comms.channel import apply_channel_np  # noqa: F401  (fail at start, not mid-run)
 
         self.config = config
-        self._parser = self._new_parser()
+        self._key = signing_key
+        self._verifier = Verifier(signing_key) if signing_key else None
+        self._by_sysid: dict[int, Addr] = {}
+        self._parser = new_parser()
         self._endpoints: dict[Addr, _Endpoint] = {}
         self._links: dict[tuple[Addr, Addr], _Link] = {}
         self._retired_links: list[tuple[int, int, _LinkStats]] = []
@@ -191,17 +241,11 @@ class ShimCore:
         if known:
             ep.datagrams += 1
             ep.bytes += len(datagram)
-            ep.last_seen_s = now_s
-        try:
-            msgs = self._parser.parse_buffer(datagram) or []
-        except Exception:  # pymavlink's robust mode still raises on a few malformed inputs
-            msgs = []
-            self._parser = self._new_parser()
-            self._count_bad(ep, "parse_error")
-        if self._parser.buf_len():
-            # a datagram holds whole frames; a partial one is truncated, not "to be continued"
-            self._parser = self._new_parser()
+        msgs, bad, truncated = parse_datagram(self._parser, datagram)  # whole frames only, nothing carried over
+        if truncated:
             self._count_bad(ep, "truncated_frame")
+        for _ in range(bad - truncated):
+            self._count_bad(ep, "bad_frame")
         for msg in msgs:
             try:
                 ep = self._handle(msg, addr, ep, now_s)
@@ -218,29 +262,37 @@ class ShimCore:
         (self.garbage_reasons if ep is None else ep.dropped)[reason] += 1
 
     def _handle(self, msg: Any, addr: Addr, ep: _Endpoint | None, now_s: float) -> _Endpoint | None:
-        if isinstance(msg, mavlink2.MAVLink_bad_data):
-            self._count_bad(ep, "bad_frame")
-            return ep
-        if isinstance(msg, mavlink2.MAVLink_unknown):
-            # an id outside the common dialect has no CRC_EXTRA to check it by: random bytes
-            # pass as such frames, so they neither register an agent nor go on air
-            self._count_bad(ep, "unknown_msgid")
-            return ep
+        if self._verifier is not None:
+            reason = self._verifier.check(msg)
+            if reason is not None:
+                self._count_bad(ep, reason)  # unsigned, bad_signature, replayed, stale
+                return ep
         sysid = msg.get_srcSystem()
         if ep is None:
             ep = self._register(addr, sysid, now_s)
+            if ep is None:
+                return None
         elif ep.sysid != sysid:
-            ep.dropped["sysid_changed"] += 1
-            ep.sysid = sysid
+            ep.dropped["sysid_changed"] += 1  # one address, one system id: the first one
+            return ep
+        ep.last_seen_s = now_s
         ep.frames += 1
         msgid = msg.get_msgId()
+        if msgid in (_MSG_ENCAPSULATED_DATA, _MSG_HANDSHAKE) and sysid != self.config.leader_sysid:
+            ep.dropped["not_leader"] += 1  # only the leader broadcasts payloads
+            return ep
         frame = bytes(msg.get_msgbuf())
         if msgid == _MSG_ENCAPSULATED_DATA and self.config.channel.kind != "none":
             self._on_fragment(ep, msg, frame, now_s)
             return ep
         if msgid == _MSG_LOCAL_POSITION_NED:
-            ep.pos_ned_m = (float(msg.x), float(msg.y), float(msg.z))
-            self.sim_time_s = max(self.sim_time_s, msg.time_boot_ms / 1000.0)
+            pos, vel = (float(msg.x), float(msg.y), float(msg.z)), (float(msg.vx), float(msg.vy), float(msg.vz))
+            if not (all(math.isfinite(v) and abs(v) <= _MAX_POSITION_M for v in pos)
+                    and all(math.isfinite(v) and abs(v) <= _MAX_SPEED_M_S for v in vel)):
+                ep.dropped["bad_state"] += 1  # non-finite or absurd: never on air, never a clock
+                return ep
+            ep.pos_ned_m = pos
+            self._advance_clock(ep, msg.time_boot_ms / 1000.0)
         elif msgid == _MSG_ENCAPSULATED_DATA:  # channel "none": still refuse malformed fragments
             try:
                 parse_fragment(bytes(msg.data))
@@ -250,33 +302,78 @@ class ShimCore:
         self._transmit(ep, frame, len(frame), now_s)
         return ep
 
-    def _register(self, addr: Addr, sysid: int, now_s: float) -> _Endpoint:
-        ep = _Endpoint(addr=addr, sysid=sysid, last_seen_s=now_s,
-                       packer=mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=0))
+    def _register(self, addr: Addr, sysid: int, now_s: float) -> _Endpoint | None:
+        """A new endpoint for ``addr`` under ``sysid``, or None (counted) if that is refused."""
+        n = self.config.n_uavs
+        if not (1 <= sysid <= (n or 250)):
+            self.garbage_reasons["unknown_sysid"] += 1
+            return None
+        holder = self._endpoints.get(self._by_sysid.get(sysid))
+        if holder is not None and now_s - holder.last_seen_s <= self.config.endpoint_timeout_s:
+            self.garbage_reasons["sysid_taken"] += 1  # a live address already flies this id
+            return None
+        if holder is not None:
+            self._remove([holder.addr])
+        if len(self._endpoints) >= self.config.max_endpoints:
+            self._expire(now_s)
+            if len(self._endpoints) >= self.config.max_endpoints:
+                self.garbage_reasons["endpoints_full"] += 1
+                return None
+        packer = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=0)
+        if self._key:
+            sign_outgoing(packer, self._key, LINK_SHIM)
+        ep = _Endpoint(addr=addr, sysid=sysid, last_seen_s=now_s, packer=packer)
         if self.config.bandwidth.medium == "per_sender":
             ep.queue = TxQueue(self.config.bandwidth)
         self._endpoints[addr] = ep
-        self._rebuild_links()
+        self._by_sysid[sysid] = addr
+        self._add_links(ep)
         return ep
 
-    def _rebuild_links(self) -> None:
-        seed = self.config.seed
-        self._out_links = {}
-        for a, src in self._endpoints.items():
-            links = []
-            for b, dst in self._endpoints.items():
-                if a == b:
-                    continue
-                link = self._links.get((a, b))
-                if link is None:
-                    # one stream per (sender, receiver, purpose): reproducible per link
-                    ss = np.random.SeedSequence([seed, src.sysid, dst.sysid])
-                    r_loss, r_lat, r_chan = (np.random.default_rng(s) for s in ss.spawn(3))
-                    link = _Link(src, dst, LossModel(self.config.loss, r_loss),
-                                 LatencyModel(self.config.latency, r_lat), r_chan)
-                    self._links[(a, b)] = link
-                links.append(link)
-            self._out_links[a] = links
+    def _new_link(self, src: _Endpoint, dst: _Endpoint) -> _Link:
+        # one stream per (sender, receiver, purpose): reproducible per link
+        ss = np.random.SeedSequence([self.config.seed, src.sysid, dst.sysid])
+        r_loss, r_lat, r_chan = (np.random.default_rng(s) for s in ss.spawn(3))
+        link = _Link(src, dst, LossModel(self.config.loss, r_loss), LatencyModel(self.config.latency, r_lat), r_chan)
+        self._links[(src.addr, dst.addr)] = link
+        return link
+
+    def _add_links(self, ep: _Endpoint) -> None:
+        """Links from and to a newcomer only: O(N) per registration, not a rebuild of all pairs."""
+        out = []
+        for other in self._endpoints.values():
+            if other is ep:
+                continue
+            out.append(self._new_link(ep, other))
+            self._out_links.setdefault(other.addr, []).append(self._new_link(other, ep))
+        self._out_links[ep.addr] = out
+
+    def _remove(self, gone: list[Addr]) -> None:
+        gone_set = set(gone)
+        for a in gone:
+            ep = self._endpoints.pop(a)
+            if self._by_sysid.get(ep.sysid) == a:
+                del self._by_sysid[ep.sysid]
+            self._out_links.pop(a, None)
+        for a in self._out_links:
+            self._out_links[a] = [l for l in self._out_links[a] if l.dst.addr not in gone_set]
+        for key in [k for k in self._links if k[0] in gone_set or k[1] in gone_set]:
+            link = self._links.pop(key)
+            self._retired_links.append((link.src.sysid, link.dst.sysid, link.stats))
+        del self._retired_links[:-1024]  # bounded: statistics of the last links gone
+
+    def _advance_clock(self, ep: _Endpoint, t_s: float) -> None:
+        """The sender's clock moves only forward, by at most max_clock_step_s per state; the sim
+        clock is the median of the live senders' clocks and never goes back."""
+        if not math.isfinite(t_s):
+            return
+        if ep.clock_s is None:
+            ep.clock_s = t_s
+        elif t_s > ep.clock_s:
+            ep.clock_s = min(t_s, ep.clock_s + self.config.max_clock_step_s)
+        clocks = sorted(e.clock_s for e in self._endpoints.values() if e.clock_s is not None)
+        median = clocks[(len(clocks) - 1) // 2]  # the lower median: a single sender cannot lead
+        self.sim_time_s = max(self.sim_time_s, median)
 
     # ---- payload fragments -----------------------------------------------------------------
 
@@ -385,11 +482,28 @@ class ShimCore:
 
     # ---- the air -------------------------------------------------------------------------
 
+    def _fair_share_ok(self, ep: _Endpoint, air_bytes: int, now_s: float) -> bool:
+        """A sender may hold at most its share of the shared queue (module docstring)."""
+        while ep.in_air and ep.in_air[0][0] <= now_s:
+            ep.in_air_bytes -= ep.in_air.popleft()[1]
+        live = sum(1 for e in self._endpoints.values() if now_s - e.last_seen_s <= 1.0) or 1
+        share = max(self.config.bandwidth.queue_limit_bytes / live, self.config.fair_share_min_bytes)
+        return ep.in_air_bytes + air_bytes <= share
+
     def _transmit(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
                   now_s: float) -> None:
         queue = ep.queue or self._shared_queue
         links = self._out_links.get(ep.addr, [])
+        shared_air = ep.queue is None and self.config.bandwidth.rate_bps > 0
+        if shared_air and not self._fair_share_ok(ep, air_bytes, now_s):
+            ep.dropped["air_share"] += 1
+            for link in links:
+                link.stats.drops_queue += 1
+            return
         sent_s = queue.admit(now_s, air_bytes)
+        if sent_s is not None and shared_air:
+            ep.in_air.append((sent_s, air_bytes))
+            ep.in_air_bytes += air_bytes
         if sent_s is None:
             ep.dropped["queue_full"] += 1
             for link in links:
@@ -455,14 +569,8 @@ class ShimCore:
         self._last_expiry_s = now_s
         gone = [a for a, ep in self._endpoints.items()
                 if now_s - ep.last_seen_s > self.config.endpoint_timeout_s]
-        if not gone:
-            return
-        for a in gone:
-            del self._endpoints[a]
-        for key in [k for k in self._links if k[0] in gone or k[1] in gone]:
-            link = self._links.pop(key)
-            self._retired_links.append((link.src.sysid, link.dst.sysid, link.stats))
-        self._rebuild_links()
+        if gone:
+            self._remove(gone)
 
     # ---- statistics ----------------------------------------------------------------------
 
@@ -476,7 +584,8 @@ class ShimCore:
         endpoints = [{"sysid": ep.sysid, "addr": f"{ep.addr[0]}:{ep.addr[1]}",
                       "datagrams": ep.datagrams, "frames": ep.frames, "bytes": ep.bytes,
                       "dropped": dict(ep.dropped)} for ep in self._endpoints.values()]
-        return {"endpoints": endpoints, "links": links,
+        return {"endpoints": endpoints, "links": links, "signing": self._verifier is not None,
+                "signing_counters": self._verifier.counters() if self._verifier else None,
                 "garbage_unknown_source": self.garbage_unknown_source,
                 "garbage_reasons": dict(self.garbage_reasons),
                 "ingest_errors": self.ingest_errors,
@@ -537,7 +646,8 @@ def load_config(path: str | os.PathLike | None = None,
 def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
           duration_s: float | None = None, stats_jsonl: str | None = None,
           on_ready: Callable[[Addr], None] | None = None,
-          clock: Callable[[], float] = time.monotonic, clock_mode: str = "wall") -> dict:
+          clock: Callable[[], float] = time.monotonic, clock_mode: str = "wall",
+          signing_key: bytes | None = None) -> dict:
     """Run the shim on a UDP socket until SIGINT/SIGTERM or ``duration_s``; returns stats.
 
     ``clock_mode="sim"`` runs latency, the bandwidth cap and hold times on the simulation
@@ -546,13 +656,17 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
     """
     if clock_mode not in ("wall", "sim"):
         raise ValueError(f"clock_mode must be 'wall' or 'sim', got {clock_mode!r}")
-    core = ShimCore(config)
+    core = ShimCore(config, signing_key=signing_key)
     if clock_mode == "sim":
         clock = lambda: core.sim_time_s  # noqa: E731  (advances as state broadcasts arrive)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
         sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)  # bursts of 16 agents at full rate
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+    except (OSError, OverflowError) as e:
+        sock.close()
+        raise OSError(f"cannot bind {host}:{port} ({getattr(e, 'strerror', None) or e}); choose another --port") from None
     sock.setblocking(False)
     bound = sock.getsockname()
     running = [True]
@@ -606,7 +720,8 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
                     send_errors += 1  # a full buffer or a vanished agent: that copy is lost
             if clock() >= next_stats:
                 report(clock())
-                next_stats += config.stats_interval_s
+                # from now, not from the missed slot: a clock that jumped must not make this spin
+                next_stats = max(next_stats + config.stats_interval_s, clock() + config.stats_interval_s)
     finally:
         final = core.stats() | {"elapsed_s": clock() - start, "send_errors": send_errors}
         if config.stats_interval_s:
@@ -632,6 +747,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a config key, e.g. --set snr.snr_db=5 --set channel.kind=rayleigh")
     ap.add_argument("--stats-jsonl", help="append a statistics record per interval to this file")
     ap.add_argument("--duration-s", type=float, help="exit after this many seconds")
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing key (64 hex digits or 32 bytes; /dev/fd/N for an inherited pipe): only "
+                         "correctly signed, fresh frames go on air")
+    ap.add_argument("--n-uavs", type=int, help="the run's swarm size: only system ids 1..N register (config n_uavs)")
     ap.add_argument("--clock", choices=("wall", "sim"), default="wall",
                     help="wall: real time (real radios); sim: the simulation time in the agents' state "
                          "broadcasts (SITL in lockstep or sped up)")
@@ -644,18 +763,31 @@ def main(argv: list[str] | None = None) -> int:
         overrides[key.strip()] = _parse_value(value.strip())
     if args.seed is not None:
         overrides["seed"] = args.seed
+    if args.n_uavs is not None:
+        overrides["n_uavs"] = args.n_uavs
+    if not 0 <= args.port <= 65535:
+        ap.error(f"--port must be in 0..65535, got {args.port}")
     try:
         config = load_config(args.config, overrides)
+        key = load_key(args.signing_key) if args.signing_key else None
+    except KeyError_ as err:
+        print(f"comms-shim: error: {err}", file=sys.stderr)
+        return 2
     except (ValueError, OSError) as err:
         print(f"comms-shim: bad configuration: {err}", file=sys.stderr)
         return 2
 
     def ready(addr: Addr) -> None:
         print(f"comms-shim listening on {addr[0]}:{addr[1]}", flush=True)
+        print(f"comms-shim signing {'on' if key else 'off'}", flush=True)
         print(f"comms-shim config {json.dumps(config_to_mapping(config))}", flush=True)
 
-    serve(config, host=args.host, port=args.port, duration_s=args.duration_s,
-          stats_jsonl=args.stats_jsonl, on_ready=ready, clock_mode=args.clock)
+    try:
+        serve(config, host=args.host, port=args.port, duration_s=args.duration_s,
+              stats_jsonl=args.stats_jsonl, on_ready=ready, clock_mode=args.clock, signing_key=key)
+    except OSError as err:
+        print(f"comms-shim: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

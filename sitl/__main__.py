@@ -7,6 +7,8 @@ import json
 import signal
 import sys
 
+from comms.signing import KeyError_, load_key
+
 from .dynamics import AIRFRAMES
 from .server import CLOCKS, ServerConfig, SimServer
 from .vehicle import FLAVOURS
@@ -45,6 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-log", default="", help="write ground truth as JSON lines to this file")
     p.add_argument("--summary", default="", help="write a JSON summary here on exit")
     p.add_argument("--quiet", action="store_true", help="no status line")
+    p.add_argument("--signing-key", default="", metavar="FILE",
+                   help="MAVLink 2 signing key (64 hex digits or 32 bytes; /dev/fd/N for an inherited pipe): vehicles "
+                        "sign all they send and act only on correctly signed, fresh frames")
+    p.add_argument("--sysid-enforce", action="store_true",
+                   help="ArduPilot flavour: SYSID_ENFORCE=1, obey only --gcs-sysid and the vehicle's own system id")
+    p.add_argument("--gcs-sysid", type=int, default=d.gcs_sysid, help="ArduPilot flavour: SYSID_MYGCS")
     return p
 
 
@@ -52,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         scenario_by_name(a.scenario)
-        cfg = ServerConfig(n_vehicles=a.vehicles, scenario=a.scenario, seed=a.seed, flavour=a.flavour, host=a.host,
+        key = load_key(a.signing_key) if a.signing_key else None
+        cfg = ServerConfig(signing_key=key, sysid_enforce=a.sysid_enforce, gcs_sysid=a.gcs_sysid,
+                           n_vehicles=a.vehicles, scenario=a.scenario, seed=a.seed, flavour=a.flavour, host=a.host,
                            base_port=a.base_port, clock=a.clock, speedup=a.speedup, physics_hz=a.physics_hz,
                            lockstep_period_s=a.lockstep_period, lockstep_timeout_s=a.lockstep_timeout,
                            telemetry_hz=a.telemetry_hz, camera_hz=a.camera_hz, camera_vehicle=a.camera_vehicle,
@@ -60,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                            wind_gust_std_m_s=a.wind_gust, proximity_range_m=a.proximity_range,
                            truth_log=a.truth_log)
         server = SimServer(cfg)
-    except (ScenarioError, ValueError, OSError) as e:
+    except (ScenarioError, KeyError_, ValueError, OSError) as e:
         print(f"sitl: error: {e}", file=sys.stderr)
         return 2
     stopping = {"flag": False}
@@ -71,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     print(f"sitl: {cfg.n_vehicles} {cfg.flavour} vehicles, scenario {server.scenario.name!r}, seed {cfg.seed}, "
-          f"clock {cfg.clock}", flush=True)
+          f"clock {cfg.clock}, signing {'on' if key else 'off'}"
+          + (f", SYSID_ENFORCE on (SYSID_MYGCS {cfg.gcs_sysid})" if cfg.sysid_enforce else ""), flush=True)
     for i, port in enumerate(server.ports):
         print(f"sitl: vehicle {i + 1}: udp {cfg.host}:{port}" + ("  (camera)" if i == cfg.camera_vehicle else ""),
               flush=True)
@@ -84,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         server.close()
         if a.summary:
             with open(a.summary, "w") as f:
-                json.dump(summary, f, indent=2)
+                json.dump(summary, f, indent=2, allow_nan=False)
         print("sitl: stopped at t_sim %.2f s, %d steps, %d bad datagrams" % (
             summary["t_sim_s"], summary["steps"], summary["bad_datagrams"]), flush=True)
     return 0

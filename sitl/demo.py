@@ -81,7 +81,8 @@ def run(args) -> dict:
         "t_sim_s": round(sim_summary.get("t_sim_s", 0.0), 2), "wall_s": round(wall, 2),
         "sim_s_per_wall_s": round(sim_summary.get("t_sim_s", 0.0) / wall, 2),
         "collisions": sum(sim_summary.get(k, 0) for k in ("collisions_obstacle", "collisions_uav", "collisions_bounds")),
-        "min_separation_m": round(sim_summary.get("min_separation_m", float("inf")), 3),
+        "min_separation_m": (None if sim_summary.get("min_separation_m") is None
+                             else round(sim_summary["min_separation_m"], 3)),
         "lockstep_stalls": sim_summary.get("lockstep_stalls"),
         "bad_datagrams": sim_summary.get("bad_datagrams"),
         "run_dir": str(out_dir),

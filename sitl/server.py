@@ -23,15 +23,21 @@ that is what ground stations time out on.
 from __future__ import annotations
 
 import json
+import math
 import selectors
 import socket
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from comms.datagram import new_parser, parse_datagram
+from comms.signing import LINK_AUTOPILOT, Verifier, sign_outgoing
+
+from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
 from .dynamics import AIRFRAMES, Command, WindConfig, detect_collisions, initial_state, step
 from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
@@ -43,7 +49,13 @@ __all__ = ["ServerConfig", "SimServer", "proximity_ranges", "CLOCKS",
 CLOCKS = ("realtime", "lockstep")
 ENCAPSULATED_DATA_BYTES = 253
 _MAX_PEERS = 16
+"""Peers per vehicle link; a new address is taken only while there is room (live peers are
+never evicted: a flood from many ports must not cut the ground station off)."""
 _PEER_TIMEOUT_S = 10.0
+# replies that belong to the link a request came from (COMMAND_ACK, TIMESYNC, FTP): never
+# broadcast, so a station does not receive acknowledgements for commands it never sent
+_REPLY_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_TIMESYNC,
+                            mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL})
 
 
 @dataclass(frozen=True)
@@ -76,8 +88,29 @@ class ServerConfig:
     proximity_hz: float = 10.0
     truth_log: str = ""
     """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
+    signing_key: bytes | None = field(default=None, repr=False)
+    """MAVLink 2 signing key (32 bytes): every vehicle signs what it sends and acts only on
+    correctly signed, fresh frames (comms.signing). None: unsigned links, as stock autopilots."""
+    sysid_enforce: bool = False
+    """ArduPilot flavour: SYSID_ENFORCE = 1 at boot (obey only gcs_sysid and the vehicle's own id)."""
+    gcs_sysid: int = 255
+    """ArduPilot flavour: SYSID_MYGCS at boot."""
 
     def __post_init__(self) -> None:
+        for name in ("speedup", "physics_hz", "lockstep_period_s", "lockstep_timeout_s", "telemetry_hz", "camera_hz",
+                     "setpoint_timeout_s", "link_timeout_s", "wind_gust_std_m_s", "proximity_range_m", "proximity_hz"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)}")
+        if not self.telemetry_hz > 0:
+            raise ValueError(f"telemetry_hz must be > 0, got {self.telemetry_hz}")
+        if self.camera_hz < 0 or self.proximity_hz <= 0 or self.proximity_range_m < 0 or self.wind_gust_std_m_s < 0:
+            raise ValueError("camera_hz, proximity_range_m and wind_gust_std_m_s must be >= 0 and proximity_hz > 0")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError("signing_key must be 32 bytes")
+        if self.sysid_enforce and self.flavour != "ardupilot":
+            raise ValueError("GCS system-id enforcement is an ArduPilot option; PX4 relies on signing")
+        if not 1 <= self.gcs_sysid <= 255:
+            raise ValueError(f"gcs_sysid must be in 1..255, got {self.gcs_sysid}")
         if not 1 <= self.n_vehicles <= 250:
             raise ValueError(f"n_vehicles must be in 1..250, got {self.n_vehicles}")
         if self.clock not in CLOCKS:
@@ -123,7 +156,6 @@ def proximity_ranges(pos_ne_m: np.ndarray, obstacle_ne_m: np.ndarray, obstacle_r
 
 @dataclass
 class _Peer:
-    parser: mavlink.MAVLink
     last_seen_wall_s: float
 
 
@@ -163,13 +195,21 @@ class SimServer:
         unix0 = time.time()
         self.vehicles = [
             MavVehicle(VehicleConfig(sysid=i + 1, flavour=cfg.flavour, setpoint_timeout_s=cfg.setpoint_timeout_s,
-                                     link_timeout_s=cfg.link_timeout_s, takeoff_alt_m=self.scenario.altitude_m),
+                                     link_timeout_s=cfg.link_timeout_s, takeoff_alt_m=self.scenario.altitude_m,
+                                     sysid_enforce=float(cfg.sysid_enforce), gcs_sysid=float(cfg.gcs_sysid)),
                        self.airframe, starts[0, i], start_wall_s=self.start_wall_s, unix_epoch_s=unix0)
             for i in range(cfg.n_vehicles)]
         for v in self.vehicles:
             for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
                 v.intervals_s[msg_id] = 1.0 / cfg.telemetry_hz
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
+        self.parser = new_parser()  # reset for every datagram: frames never span two
+        self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
+        if cfg.signing_key:
+            for v in self.vehicles:
+                sign_outgoing(v.mav, cfg.signing_key, LINK_AUTOPILOT)
+        # per vehicle: frames refused by signing or authorisation, peers refused, ...
+        self.security: list[Counter] = [Counter() for _ in self.vehicles]
         self.sel = selectors.DefaultSelector()
         self.socks: list[socket.socket] = []
         for i in range(cfg.n_vehicles):
@@ -218,17 +258,36 @@ class SimServer:
         if not bufs:
             return
         peers = self.peers[i]
-        sock = self.socks[i]
         for addr, peer in list(peers.items()):
             if now_wall_s - peer.last_seen_wall_s > _PEER_TIMEOUT_S:
                 del peers[addr]
                 continue
-            for b in bufs:
-                try:
-                    sock.sendto(b, addr)
-                    self.stats.datagrams_out += 1
-                except (BlockingIOError, ConnectionRefusedError, OSError):
-                    pass  # a full buffer or a vanished peer must not stop the simulator
+            self._send_to(i, bufs, addr)
+
+    def _send_to(self, i: int, bufs: list[bytes], addr) -> None:
+        sock = self.socks[i]
+        for b in bufs:
+            try:
+                sock.sendto(b, addr)
+                self.stats.datagrams_out += 1
+            except (BlockingIOError, ConnectionRefusedError, OSError):
+                pass  # a full buffer or a vanished peer must not stop the simulator
+
+    def _peer(self, i: int, addr, now: float) -> _Peer | None:
+        """The peer for ``addr``, created if there is room; None (counted) if the table is full
+        of live peers. Only called for a datagram that held a valid, authorised frame."""
+        peers = self.peers[i]
+        peer = peers.get(addr)
+        if peer is not None:
+            return peer
+        if len(peers) >= _MAX_PEERS:
+            for a in [a for a, p in peers.items() if now - p.last_seen_wall_s > _PEER_TIMEOUT_S]:
+                del peers[a]
+            if len(peers) >= _MAX_PEERS:
+                self.security[i]["peers_refused"] += 1
+                return None
+        peer = peers[addr] = _Peer(now)
+        return peer
 
     def poll(self, timeout_s: float) -> None:
         """Receive and handle every datagram that arrives within ``timeout_s``."""
@@ -247,29 +306,30 @@ class SimServer:
     def _datagram(self, i: int, data: bytes, addr) -> None:
         now = time.monotonic()
         self.stats.datagrams_in += 1
-        peers = self.peers[i]
-        peer = peers.get(addr)
-        if peer is None:
-            if len(peers) >= _MAX_PEERS:
-                oldest = min(peers, key=lambda a: peers[a].last_seen_wall_s)
-                del peers[oldest]
-            parser = mavlink.MAVLink(None, srcSystem=self.vehicles[i].cfg.sysid, srcComponent=1)
-            parser.robust_parsing = True
-            peer = peers[addr] = _Peer(parser, now)
-        try:
-            msgs = peer.parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises several types on malformed input
-            msgs = []
-            peer.parser.buf = bytearray()
-            peer.parser.buf_index = 0
-        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
-        if len(good) < len(msgs) or not msgs:
-            self.stats.bad_datagrams += 1
-            self.vehicles[i].counters.bad_datagrams += 1
-        if not good:
-            return  # garbage keeps neither the link nor the lockstep alive
-        peer.last_seen_wall_s = now
         v = self.vehicles[i]
+        msgs, bad, _ = parse_datagram(self.parser, data)
+        if bad or not msgs:
+            self.stats.bad_datagrams += 1
+            v.counters.bad_datagrams += 1
+        good = []
+        verifier, sec = self.verifiers[i], self.security[i]
+        enforce = v.flavour.name == "ardupilot" and v.cfg.sysid_enforce >= 0.5
+        for m in msgs:
+            if verifier is not None:
+                reason = verifier.check(m)
+                if reason is not None:
+                    sec[reason] += 1
+                    continue
+            if not sender_allowed(own_sysid=v.cfg.sysid, enforce=enforce, gcs_sysid=int(v.cfg.gcs_sysid), msg=m):
+                sec["sysid_refused"] += 1
+                continue
+            good.append(m)
+        if not good:
+            return  # garbage, forgeries and refused senders keep neither the link nor the lockstep alive
+        peer = self._peer(i, addr, now)
+        if peer is None:
+            return
+        peer.last_seen_wall_s = now
         kin = self.kin(i)
         out: list[bytes] = []
         for m in good:
@@ -280,7 +340,9 @@ class SimServer:
                 self.stats.extra["handler_errors"] = self.stats.extra.get("handler_errors", 0) + 1
                 self.stats.extra["last_handler_error"] = f"{m.get_type()}: {e!r}"
         self.answered[i] = True
-        self._send(i, out, now)
+        replies = [b for b in out if _msg_id(b) in _REPLY_MSG_IDS]
+        self._send_to(i, replies, addr)  # acknowledgements go back on the link the request came from
+        self._send(i, [b for b in out if _msg_id(b) not in _REPLY_MSG_IDS], now)
 
     # ---- simulation -----------------------------------------------------------------------
 
@@ -460,5 +522,15 @@ class SimServer:
         d = asdict(self.stats)
         d["t_sim_s"] = self.t_sim_s
         d["vehicles"] = [{"sysid": v.cfg.sysid, "armed": v.armed, "mode": v.mode, "collided": v.collided,
-                          **asdict(v.counters)} for v in self.vehicles]
+                          **asdict(v.counters), "refused": dict(self.security[i]), "peers": len(self.peers[i])}
+                         for i, v in enumerate(self.vehicles)]
+        d["signing"] = bool(self.cfg.signing_key)
+        d["refused"] = dict(sum(self.security, Counter()))
+        if not math.isfinite(d["min_separation_m"]):
+            d["min_separation_m"] = None  # strict JSON has no Infinity
         return d
+
+
+def _msg_id(frame: bytes) -> int:
+    """Message id of one packed MAVLink 2 frame (our own output: always v2)."""
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16) if len(frame) > 9 and frame[0] == 0xFD else -1

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from .authorise import command_params_refusal, settle_disarmed
 from .dynamics import MODE_ACCEL, MODE_IDLE, MODE_POSITION, MODE_VELOCITY, Airframe
 
 __all__ = [
@@ -90,6 +91,9 @@ FLAVOURS: dict[str, Flavour] = {
             "FS_GCS_TIMEOUT": ("link_timeout_s", 1.0, 2.0, 120.0),
             "TKOFF_ALT": ("takeoff_alt_m", 1.0, 0.5, 50.0),
             "SYSID_THISMAV": ("sysid", 1.0, 1.0, 255.0),
+            # GCS system-id enforcement, ArduCopter 4.5 names (sitl.authorise)
+            "SYSID_ENFORCE": ("sysid_enforce", 1.0, 0.0, 1.0),
+            "SYSID_MYGCS": ("gcs_sysid", 1.0, 1.0, 255.0),
         },
         takeoff_param="TKOFF_ALT"),
     "px4": Flavour(
@@ -128,6 +132,10 @@ class VehicleConfig:
     takeoff_alt_m: float = 5.0
     offboard_min_rate_hz: float = 2.0
     """PX4 enters OFFBOARD only after setpoints streamed above this rate for ~1 s."""
+    sysid_enforce: float = 0.0
+    """ArduPilot SYSID_ENFORCE: 1 = obey only the GCS system id and our own (sitl.authorise)."""
+    gcs_sysid: float = 255.0
+    """ArduPilot SYSID_MYGCS: the ground station's system id."""
 
     def __post_init__(self) -> None:
         if self.flavour not in FLAVOURS:
@@ -386,6 +394,7 @@ class MavVehicle:
         """This vehicle's setpoint row for the next physics step; runs failsafes and phases."""
         z = np.zeros(3)
         if not self.armed:
+            settle_disarmed(self, float(kin.pos_ned_m[2]))  # a forced disarm must not leave it "airborne" for good
             return ControlRow(MODE_IDLE, kin.pos_ned_m.copy(), z, z.copy(), kin.yaw_rad)
         self._failsafes(t_sim_s, now_wall_s, kin)
         if self.landed_state == M.MAV_LANDED_STATE_ON_GROUND and self.takeoff_target_m is None:
@@ -489,7 +498,8 @@ class MavVehicle:
         else:
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         before = len(self.pending)
-        result = self._command(int(msg.command), p, t_sim_s, kin)
+        refusal = command_params_refusal(int(msg.command), [float(x) for x in p])
+        result = refusal if refusal is not None else self._command(int(msg.command), p, t_sim_s, kin)
         self._ack(msg, msg.command, result)
         # the ACK goes first, then whatever the command produced (the requested message)
         self.pending.insert(before, self.pending.pop())

@@ -62,12 +62,18 @@ def stop(p: subprocess.Popen) -> int:
 class Gcs:
     """Ground station on one vehicle link: heartbeats at 1 Hz, commands with retries."""
 
-    def __init__(self, port: int, sysid: int = 255, compid: int = 190, target: int = 1):
+    def __init__(self, port: int, sysid: int = 255, compid: int = 190, target: int = 1, *, key: bytes | None = None):
+        from comms.signing import LINK_STATION, Verifier, sign_outgoing
+
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.settimeout(0.05)
         self.addr = ("127.0.0.1", port)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        # with a key: sign what we send, and keep only what the vehicle signed correctly
+        self.verifier = Verifier(key) if key else None
+        if key:
+            sign_outgoing(self.mav, key, LINK_STATION)
         self.target = target
         self.next_hb = 0.0
         self.seen: list = []
@@ -105,6 +111,8 @@ class Gcs:
                 data, _ = self.sock.recvfrom(65535)
                 for m in self.mav.parse_buffer(data) or []:
                     if m.get_type() == "BAD_DATA":
+                        continue
+                    if self.verifier is not None and self.verifier.check(m) is not None:
                         continue
                     out.append(m)
                     self.last[m.get_type()] = m

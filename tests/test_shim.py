@@ -271,7 +271,8 @@ def test_round_trip_through_a_real_shim_process(tmp_path):
                 leader.send_payload(payload_of(sent[i], i, bits=12))
                 leader.send_state(UavState(0.5 * i, (1.0, 2.0, -10.0), (0.5, 0.0, 0.0)))
                 f2.send_state(UavState(0.5 * i, (3.0, 2.0, -10.0), (0.0, 0.5, 0.0)))
-                time.sleep(0.05)
+                # the leader's real image rate (2/s): faster bursts exceed its fair share of the air
+                time.sleep(0.5)
 
             def done(ev):
                 return (all(sum(isinstance(e, ReceivedPayload) for e in ev[s]) == 4 for s in (2, 3))

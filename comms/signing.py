@@ -1,0 +1,215 @@
+"""MAVLink 2 message signing for every link of the stack: keys, signing out, checking in.
+
+One 32-byte secret key per run signs every frame on every link (autopilot <-> agent,
+station <-> sitl, agent <-> shim <-> agent). The MAVLink signing spec
+(https://mavlink.io/en/guide/message_signing.html) fixes the frame: incompat flag 0x01 and
+a 13-byte trailer (link id, 48-bit timestamp in 10 us units since 2015-01-01, the first 48
+bits of SHA-256(key + frame up to and including the timestamp)).
+
+Outgoing frames are signed by pymavlink (:func:`sign_outgoing`). Incoming frames are checked
+by our own :class:`Verifier`, not by pymavlink's ``check_signature``: that one (pymavlink
+2.4.x) stores a new stream's timestamp *before* it checks the signature, so one forged frame
+with a timestamp of 2^48 - 1 silences the genuine stream it names for good. The rules here
+are the spec's, in the order that makes them safe:
+
+1. an unsigned frame is refused (counted ``unsigned``) unless its message id is in
+   ``accept_unsigned`` (empty by default: our vehicles accept nothing unsigned);
+2. the signature is checked first, in constant time (``bad_signature``); a frame that fails
+   changes no state at all;
+3. then the timestamp, per stream (system id, component id, link id): it must be greater
+   than the last one accepted on that stream (``replayed``); a stream seen for the first
+   time may start at most one minute behind the local timestamp (``stale``);
+4. an accepted frame moves its stream's timestamp, and the local timestamp, forward.
+
+So a forger (no key) cannot move any timestamp, and a replay of a genuine frame is refused
+because its stream has already passed its timestamp. Streams are created only by correctly
+signed frames, so their table is bounded by the key holders (and capped regardless).
+
+Keys reach processes as files (``--signing-key FILE``): 64 hex digits, or 32 raw bytes.
+``swarm-launch`` hands each child the key through an inherited pipe (``/dev/fd/N``), so the
+key is never on a command line, in the environment, in a log or in the run folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import secrets
+import struct
+import time
+from collections import Counter, OrderedDict
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+__all__ = ["KEY_BYTES", "LINK_AUTOPILOT", "LINK_RADIO", "LINK_SHIM", "LINK_STATION", "KeyError_",
+           "new_key", "load_key", "parse_key", "mavlink_timestamp", "sign_outgoing", "Verifier",
+           "frame_is_signed", "key_pipe"]
+
+KEY_BYTES = 32
+SIGNATURE_BYTES = 13
+IFLAG_SIGNED = 0x01
+MAVLINK_EPOCH_UNIX_S = 1420070400          # 2015-01-01T00:00:00Z
+NEW_STREAM_WINDOW = 60 * 100_000           # one minute in 10 us units (the spec, pymavlink, C library)
+MAX_STREAMS = 4096
+
+# Link ids (the trailer's first byte): one per kind of link, so that a process's frames on
+# different links form different streams and their timestamps never collide.
+LINK_AUTOPILOT = 1   # a vehicle (sitl) and the agent's autopilot link
+LINK_RADIO = 2       # an agent's frames to the swarm radio
+LINK_SHIM = 3        # frames the shim re-frames (payload symbols after the channel)
+LINK_STATION = 4     # ground stations and test clients
+
+
+class KeyError_(ValueError):
+    """A signing key that cannot be used; the message says why."""
+
+
+def new_key() -> bytes:
+    """A fresh random 32-byte key (``secrets``: the OS's CSPRNG)."""
+    return secrets.token_bytes(KEY_BYTES)
+
+
+def parse_key(data: bytes) -> bytes:
+    """32 raw bytes, or 64 hex digits (surrounding whitespace ignored)."""
+    text = data.strip()
+    if len(text) == 2 * KEY_BYTES:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(data) == KEY_BYTES:
+        return bytes(data)
+    raise KeyError_(f"a signing key is {KEY_BYTES} raw bytes or {2 * KEY_BYTES} hex digits, got {len(data)} bytes")
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """The key in ``path`` (a file, or ``/dev/fd/N`` for an inherited pipe); one-line errors."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(4 * KEY_BYTES + 1)
+    except OSError as e:
+        raise KeyError_(f"cannot read signing key {path}: {e.strerror or e}") from None
+    try:
+        key = parse_key(data)
+    except KeyError_ as e:
+        raise KeyError_(f"signing key {path}: {e}") from None
+    if key == bytes(KEY_BYTES):
+        raise KeyError_(f"signing key {path} is all zeros (that key disables signing in MAVLink)")
+    return key
+
+
+def key_pipe(key: bytes) -> int:
+    """A pipe holding ``key`` as hex; returns the read end (inheritable) for a child to
+    open as ``/dev/fd/N``. The write end is closed, so the child reads the key then EOF."""
+    r, w = os.pipe()
+    os.write(w, key.hex().encode())
+    os.close(w)
+    os.set_inheritable(r, True)
+    return r
+
+
+def mavlink_timestamp(unix_s: float | None = None) -> int:
+    """Now (or ``unix_s``) in the signing clock: 10 us units since 2015-01-01."""
+    t = time.time() if unix_s is None else unix_s
+    return max(int((t - MAVLINK_EPOCH_UNIX_S) * 100_000), 0)
+
+
+def _accept_all(_mav, _msg_id) -> bool:
+    return True
+
+
+def sign_outgoing(mav: mavlink2.MAVLink, key: bytes, link_id: int) -> mavlink2.MAVLink:
+    """Make ``mav`` sign every frame it packs, with ``link_id`` and a timestamp starting at
+    the current time (pymavlink then adds one per frame, as the spec asks).
+
+    pymavlink's own inbound check is switched off on this object (it is unsafe, see the
+    module docstring): frames it parses come back whether signed or not, and the caller runs
+    them through a :class:`Verifier`."""
+    if len(key) != KEY_BYTES:
+        raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
+    mav.signing.secret_key = bytes(key)
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = int(link_id) & 0xFF
+    mav.signing.timestamp = max(mav.signing.timestamp, mavlink_timestamp())
+    mav.signing.allow_unsigned_callback = _accept_all
+    mav.check_signature = lambda *_a, **_k: True  # the Verifier decides, after parsing
+    return mav
+
+
+def frame_is_signed(frame: bytes) -> bool:
+    return len(frame) > SIGNATURE_BYTES and frame[0] == 0xFD and bool(frame[2] & IFLAG_SIGNED)
+
+
+_TS = struct.Struct("<IH")
+
+
+class Verifier:
+    """Checks parsed frames against one key, the spec's rules (module docstring); counts why
+    frames were refused in :attr:`refused`.
+
+    ``check(msg)`` takes a pymavlink message (its ``get_msgbuf()`` is the frame as received)
+    and returns ``None`` if it may be acted on, else the reason it was refused.
+    """
+
+    def __init__(self, key: bytes, *, accept_unsigned: frozenset[int] = frozenset(),
+                 clock=time.time) -> None:
+        if len(key) != KEY_BYTES:
+            raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
+        self.key = bytes(key)
+        self.accept_unsigned = frozenset(accept_unsigned)
+        self._clock = clock
+        self.timestamp = mavlink_timestamp(clock())
+        self.streams: OrderedDict[tuple[int, int, int], int] = OrderedDict()
+        self.accepted = 0
+        self.accepted_unsigned = 0
+        self.refused: Counter = Counter()
+
+    def check_frame(self, frame: bytes, msg_id: int, sysid: int, compid: int) -> str | None:
+        if not frame_is_signed(frame):
+            if msg_id in self.accept_unsigned:
+                self.accepted_unsigned += 1
+                return None
+            self.refused["unsigned"] += 1
+            return "unsigned"
+        h = hashlib.sha256(self.key)
+        h.update(memoryview(frame)[:-6])
+        if not hmac.compare_digest(h.digest()[:6], bytes(frame[-6:])):
+            self.refused["bad_signature"] += 1
+            return "bad_signature"
+        link_id = frame[-13]
+        lo, hi = _TS.unpack_from(frame, len(frame) - 12)
+        ts = lo | (hi << 32)
+        key = (sysid, compid, link_id)
+        last = self.streams.get(key)
+        if last is not None:
+            if ts <= last:
+                self.refused["replayed"] += 1
+                return "replayed"
+            self.streams.move_to_end(key)
+        else:
+            self.timestamp = max(self.timestamp, mavlink_timestamp(self._clock()))
+            if ts + NEW_STREAM_WINDOW < self.timestamp:
+                self.refused["stale"] += 1
+                return "stale"
+            if len(self.streams) >= MAX_STREAMS:
+                self.streams.popitem(last=False)
+        self.streams[key] = ts
+        self.timestamp = max(self.timestamp, ts)
+        self.accepted += 1
+        return None
+
+    def check(self, msg) -> str | None:
+        return self.check_frame(msg.get_msgbuf(), msg.get_msgId(), msg.get_srcSystem(), msg.get_srcComponent())
+
+    def counters(self) -> dict:
+        return {"accepted": self.accepted, "accepted_unsigned": self.accepted_unsigned, **dict(self.refused)}
+
+
+def key_file_for_tests(path: Path, key: bytes) -> Path:
+    """Write ``key`` as hex to ``path`` with owner-only permissions (tests and tools)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex())
+    return path
