@@ -41,6 +41,7 @@ from comms.channel import complex_to_real, real_to_complex
 from comms.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
 from comms.reassembly import ReceivedPayload
+from comms.signing import LINK_AUTOPILOT, KeyError_, Verifier, load_key, sign_outgoing
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, read_png_pose
 
 from .observation import build_observation
@@ -113,6 +114,8 @@ class AgentConfig:
     camera: str = "mavlink"
     """'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
     log_dir: str = ""
+    signing_key: bytes | None = field(default=None, repr=False)
+    """MAVLink 2 signing key for both links (autopilot and radio); None: unsigned links."""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:
@@ -242,17 +245,71 @@ def make_camera(spec: str):
     return VideoCamera(spec)
 
 
+# ---- what the agent believes ------------------------------------------------------------------
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+MAX_POSITION_M = 1.0e4
+MAX_SPEED_M_S = 100.0
+
+
+def resolve_model_path(path: str) -> str:
+    """A model path as given if it exists (absolute, or relative to the working directory),
+    else relative to the installed project (where ``models/`` ships), so the defaults work
+    from any directory."""
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return str(p)
+    q = REPO_ROOT / p
+    return str(q) if q.exists() else str(p)
+
+
+def _finite(*xs, bound: float) -> bool:
+    return all(math.isfinite(x) and abs(x) <= bound for x in xs)
+
+
+def autopilot_message_ok(msg) -> bool:
+    """Whether a message from the autopilot has usable fields: the ones the agent flies on
+    must be finite and bounded; anything else is dropped and counted, never raised."""
+    t = msg.get_type()
+    if t == "LOCAL_POSITION_NED":
+        return _finite(msg.x, msg.y, msg.z, bound=MAX_POSITION_M) and _finite(msg.vx, msg.vy, msg.vz,
+                                                                            bound=MAX_SPEED_M_S)
+    if t == "ATTITUDE":
+        return _finite(msg.yaw, msg.roll, msg.pitch, bound=100.0)
+    if t == "OBSTACLE_DISTANCE":
+        return _finite(msg.increment_f, msg.angle_offset, bound=360.0)
+    return True
+
+
+def payload_header_ok(h) -> bool:
+    """The leader pose and footprint a payload carries must be finite and bounded."""
+    pose = (h.pose.north_m, h.pose.east_m, h.pose.down_m, h.pose.yaw_rad)
+    corners = [c for xy in h.footprint.corners_ne_m for c in xy] if hasattr(h.footprint, "corners_ne_m") else []
+    return _finite(*pose, *corners, bound=MAX_POSITION_M) and -MAX_POSITION_M < h.pose.down_m < 0.0
+
+
 # ---- autopilot link -----------------------------------------------------------------------------
 
 class AutopilotLink:
     """The companion computer's MAVLink connection to its flight controller."""
 
-    def __init__(self, conn: str, *, sysid: int, baud: int = 57600) -> None:
+    def __init__(self, conn: str, *, sysid: int, baud: int = 57600, signing_key: bytes | None = None) -> None:
+        if signing_key and mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+            # mavutil starts in MAVLink 1 (which cannot be signed) and swaps its parser for a new,
+            # unsigned one when the first MAVLink 2 frame arrives: pick MAVLink 2 from the start
+            import os
+            os.environ["MAVLINK20"] = "1"
+            mavutil.set_dialect(mavutil.current_dialect)
         try:
             self.m = mavutil.mavlink_connection(conn, baud=baud, source_system=sysid,
                                                 source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER, autoreconnect=False)
         except Exception as e:  # pymavlink raises OSError, SerialException, ValueError...
             raise AgentError(f"cannot open autopilot connection {conn!r}: {e}") from None
+        # signed both ways: we sign what we send; only frames the autopilot signed correctly count
+        self.verifier = Verifier(signing_key) if signing_key else None
+        if signing_key:
+            sign_outgoing(self.m.mav, signing_key, LINK_AUTOPILOT)
+        self.refused: dict[str, int] = {}
         self.target = sysid
         self.flavour: str | None = None
         self.armed = False
@@ -285,6 +342,12 @@ class AutopilotLink:
             if msg is None:
                 break
             if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
+                continue
+            reason = self.verifier.check(msg) if self.verifier is not None else None
+            if reason is None and not autopilot_message_ok(msg):
+                reason = "bad_field"
+            if reason is not None:
+                self.refused[reason] = self.refused.get(reason, 0) + 1
                 continue
             self._track(msg)
             out.append(msg)
@@ -387,6 +450,8 @@ class AgentStats:
     """Wall time from a control step's telemetry to its setpoint (perception included)."""
     deadline_misses: int = 0
     """Steps whose processing took longer than the 100 ms policy period."""
+    payloads_rejected: int = 0
+    """Payloads not from the leader or with a non-finite / out-of-range pose or footprint."""
     state_rate_hz: float = 0.0
     """The state broadcast rate this agent used (AgentConfig.state_rate_hz or the automatic one)."""
 
@@ -403,16 +468,20 @@ class Agent:
 
         self.cfg = cfg
         self.hooks = hooks or NullHooks()
-        self.policy = FormationPolicy.load(cfg.policy_path)
+        self.policy = FormationPolicy.load(resolve_model_path(cfg.policy_path))
+        lo, hi = self.policy.cfg.n_uavs_min, self.policy.cfg.n_uavs_max
+        if not lo <= cfg.n_uavs <= hi:
+            raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
+                             f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
         self.obs_cfg = self.policy.cfg.observation
         self.use_payload = cfg.scheme in ("semantic", "digital")
-        self.codec = load_codec(cfg.codec_path) if cfg.scheme == "semantic" else None
+        self.codec = load_codec(resolve_model_path(cfg.codec_path)) if cfg.scheme == "semantic" else None
         self.digital = None
         if cfg.scheme == "digital":
             from comms.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
             self.digital = DigitalImageLink(cfg.digital_scheme, cfg.channel_uses)
             self.digital_rng = np.random.default_rng(cfg.sysid)
-        self.detector = load_detector(cfg.detector_path) if (self.use_payload or cfg.role == "leader") else None
+        self.detector = load_detector(resolve_model_path(cfg.detector_path)) if (self.use_payload or cfg.role == "leader") else None
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
         self.map = ObstacleMap()
@@ -512,6 +581,9 @@ class Agent:
     def follower_payload(self, rp: ReceivedPayload, t_s: float) -> None:
         want = Scheme.DIGITAL if self.digital is not None else Scheme.SEMANTIC
         if not self.use_payload or rp.header.scheme != want:
+            return
+        if rp.source_sysid != 1 or not payload_header_ok(rp.header):
+            self.stats.payloads_rejected += 1  # only the leader's, with a usable pose
             return
         captured = time.monotonic()
         self.stats.payloads_received += 1
@@ -665,7 +737,7 @@ class Agent:
         cfg = self.cfg
         signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
         signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
-        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud)
+        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.signing_key)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
         # the radio's timers (state rate, heartbeats, reassembly time-outs) run on the autopilot's
         # clock: in SITL faster than real time (lockstep) a wall-clock state timer sent 2-3x the
@@ -673,7 +745,8 @@ class Agent:
         # and 15 % of control steps lost a neighbour for a second; on a real autopilot the two
         # clocks run at the same rate
         radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid,
-                                       config=RadioConfig(state_rate_hz=rate), clock=lambda: ap.t_boot_s)
+                                       config=RadioConfig(state_rate_hz=rate, n_uavs=cfg.n_uavs, leader_sysid=1),
+                                       clock=lambda: ap.t_boot_s, signing_key=cfg.signing_key)
         self.stats.state_rate_hz = rate
         camera = make_camera(cfg.camera) if cfg.role == "leader" else None
         code = 0
@@ -700,7 +773,7 @@ class Agent:
                 self.own_ne = ap.pos[:2].copy()
                 for ev in radio.poll(own_state=own):
                     if isinstance(ev, NeighbourState):
-                        if ev.sysid != cfg.sysid:
+                        if ev.sysid != cfg.sysid and 1 <= ev.sysid <= cfg.n_uavs:  # known UAVs only
                             self.neighbours[ev.sysid] = _Neighbour(np.array(ev.state.pos_ned_m[:2]),
                                                                    np.array(ev.state.vel_ned_m_s[:2]), t,
                                                                    float(ev.state.pos_ned_m[2]))
@@ -758,6 +831,7 @@ class Agent:
             summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
             summary.update(_memory_mb())
             summary["radio"] = asdict(radio.stats)
+            summary["autopilot_refused"] = dict(ap.refused)
             self._log({"summary": summary})
             if self.log_file:
                 self.log_file.close()
@@ -822,15 +896,31 @@ def build_parser():
     p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
     p.add_argument("--rrd", default="", help="write this process's Rerun recording here")
     p.add_argument("--recording-id", default="", help="Rerun recording id shared by the run's processes")
+    p.add_argument("--signing-key", default="", metavar="FILE",
+                   help="MAVLink 2 signing key for the autopilot and radio links (64 hex digits or 32 bytes; "
+                        "/dev/fd/N for an inherited pipe)")
     return p
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--radio wants HOST:PORT with a port in 1..65535, got {text!r}")
+    return host, int(port)
 
 
 def main(argv: list[str] | None = None) -> int:
     import sys
     a = build_parser().parse_args(argv)
     try:
-        host, port = a.radio.rsplit(":", 1)
-        tn, te = (float(x) for x in a.target.split(","))
+        host, port = _host_port(a.radio)
+        try:
+            tn, te = (float(x) for x in a.target.split(","))
+        except ValueError:
+            raise ValueError(f"--target wants NORTH,EAST in metres, got {a.target!r}") from None
+        if not (math.isfinite(tn) and math.isfinite(te)):
+            raise ValueError(f"--target must be finite, got {a.target!r}")
+        key = load_key(a.signing_key) if a.signing_key else None
         cfg = AgentConfig(role=a.role, uav_index=a.uav, n_uavs=a.n_uavs, autopilot=a.autopilot, baud=a.baud,
                           radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
                           channel_uses=a.channel_uses, target_ne_m=(tn, te),
@@ -839,8 +929,8 @@ def main(argv: list[str] | None = None) -> int:
                           payload_fallback_s=a.fallback,
                           setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera,
                           geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
-                          log_dir=a.log_dir)
-    except ValueError as e:
+                          log_dir=a.log_dir, signing_key=key)
+    except (KeyError_, ValueError) as e:
         print(f"swarm-agent: error: {e}", file=sys.stderr)
         return 2
     hooks = None
@@ -854,6 +944,9 @@ def main(argv: list[str] | None = None) -> int:
     from comms.weights import WeightsError
     try:
         agent = Agent(cfg, hooks=hooks)
+    except AgentError as e:
+        print(f"swarm-agent: error: {e}", file=sys.stderr)
+        return 2
     except (WeightsError, FileNotFoundError, ValueError) as e:
         print(f"swarm-agent: error: cannot load a model: {e}", file=sys.stderr)
         return 2

@@ -14,6 +14,13 @@ child (SIGTERM, then SIGKILL) and writes the run folder:
     runs/<name>/agents/*.jsonl     each agent's per-step record
     runs/<name>/truth.jsonl        the simulator's ground truth
     runs/<name>/rrd/*.rrd          one Rerun recording per process, one recording id
+
+Trust: every link is MAVLink 2 signed with a key made fresh for the run (``secrets``), or
+the one in ``--signing-key FILE`` (to let a ground station holding it take over). Each child
+gets the key through its own inherited pipe, named on its command line only as
+``/dev/fd/N``: not in argv (``ps`` shows that to every user), not in the environment
+(inherited by every grandchild and often dumped into crash reports), never in a log or the
+run folder. ArduPilot vehicles also boot with SYSID_ENFORCE = 1 (SYSID_MYGCS 255).
 """
 
 from __future__ import annotations
@@ -31,8 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
+from comms.signing import KeyError_, key_pipe, load_key, new_key
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
+from .agent import resolve_model_path
 from .formation_env import EnvConfig, formation_error
 
 __all__ = ["LaunchConfig", "Mission", "format_summary", "launch", "main"]
@@ -66,6 +75,10 @@ class LaunchConfig:
     shield: bool = True
     """The agents' collision shield (autonomy.safety); off flies the policy alone."""
     extra_shim: tuple[str, ...] = ()
+    signing_key_file: str = ""
+    """A signing key file to use instead of a fresh one (a ground station that holds it can take over)."""
+    signing: bool = True
+    """Sign every link (off only to measure what signing costs)."""
     faults: tuple[str, ...] = ()
     """Fault injection, ``"agent2@15"``: kill that child at 15 simulated seconds after take-off
     (robustness experiments; a killed child is not reported as a crash)."""
@@ -75,8 +88,10 @@ class LaunchConfig:
             raise ValueError(f"scheme must be 'semantic', 'digital' or 'none' (DecAF), got {self.scheme!r}")
         if self.channel not in ("awgn", "rayleigh"):
             raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
-        if not 2 <= self.n_uavs <= 16:
-            raise ValueError(f"n_uavs must be in 2..16 (the shipped policies' range), got {self.n_uavs}")
+        lo, hi = policy_n_range(self.policy)
+        if not lo <= self.n_uavs <= hi:
+            raise ValueError(f"n_uavs must be in {lo}..{hi} (the range the policy {self.policy} was trained for), "
+                             f"got {self.n_uavs}")
         for f in self.faults:
             name, _, at = f.partition("@")
             valid = name in ("sitl", "shim") or (name.startswith("agent") and name[5:].isdigit()
@@ -98,6 +113,21 @@ class LaunchConfig:
         if self.policy_path:
             return self.policy_path
         return "models/policy_decaf.pt" if self.scheme == "none" else "models/policy_semanticbc.pt"
+
+
+def policy_n_range(policy_path: str) -> tuple[int, int]:
+    """The swarm sizes a policy was trained for, from its manifest (no torch needed); the
+    shipped policies' 4..16 when the manifest cannot be read (the agent checks again)."""
+    from .agent import resolve_model_path
+    from .policy import PolicyConfig
+
+    pt = Path(resolve_model_path(policy_path))
+    try:
+        manifest = json.loads(pt.with_suffix(".manifest.json").read_text())
+        pc = manifest["config"]["policy"]
+        return int(pc.get("n_uavs_min", PolicyConfig.n_uavs_min)), int(pc.get("n_uavs_max", PolicyConfig.n_uavs_max))
+    except (OSError, ValueError, KeyError, TypeError):
+        return PolicyConfig.n_uavs_min, PolicyConfig.n_uavs_max
 
 
 @dataclass
@@ -147,11 +177,26 @@ class _Children:
         self.logs: dict[str, Path] = {}
         self.log_dir = log_dir
 
-    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False) -> str | None:
+    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False, key: bytes | None = None) -> str | None:
+        """Start a child; with ``key`` it gets ``--signing-key /dev/fd/N``, N an inherited pipe
+        holding the key (module docstring)."""
         path = self.log_dir / f"{name}.log"
         self.logs[name] = path
+        fds: tuple[int, ...] = ()
+        if key is not None:
+            fd = key_pipe(key)
+            fds = (fd,)
+            cmd = [*cmd, "--signing-key", f"/dev/fd/{fd}"]
+        try:
+            return self._start(name, cmd, path, capture_first_line, fds)
+        finally:
+            for fd in fds:
+                os.close(fd)  # the child holds its own copy
+
+    def _start(self, name: str, cmd: list[str], path: Path, capture_first_line: bool, fds: tuple[int, ...]) -> str | None:
         if capture_first_line:
-            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                 pass_fds=fds)
             first = p.stdout.readline()
             # keep draining into the log file in the background
             log = open(path, "w")
@@ -160,7 +205,7 @@ class _Children:
             threading.Thread(target=lambda: [log.write(line) or log.flush() for line in p.stdout], daemon=True).start()
             self.procs[name] = p
             return first
-        self.procs[name] = subprocess.Popen(cmd, stdout=open(path, "w"), stderr=subprocess.STDOUT)
+        self.procs[name] = subprocess.Popen(cmd, stdout=open(path, "w"), stderr=subprocess.STDOUT, pass_fds=fds)
         return None
 
     def dead(self) -> list[tuple[str, int]]:
@@ -217,8 +262,10 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                   *(run / "agents").glob("*.jsonl")]:
         stale.unlink(missing_ok=True)  # a reused --out folder must not mix two runs
     rec_id = str(uuid.uuid4())
-    (run / "config.json").write_text(json.dumps({**asdict(cfg), "policy": cfg.policy, "recording_id": rec_id},
-                                                indent=2))
+    # a fresh key per run (or the given one): only in memory and in the children's pipes
+    key = (load_key(cfg.signing_key_file) if cfg.signing_key_file else new_key()) if cfg.signing else None
+    (run / "config.json").write_text(json.dumps({**asdict(cfg), "policy": cfg.policy, "recording_id": rec_id,
+                                                 "signing": key is not None}, indent=2))
     scen = scenario_by_name(cfg.scenario)
     world = generate_worlds(scen, 1, np.random.default_rng(cfg.seed), n_uavs=cfg.n_uavs)  # the sim's draw
     env = EnvConfig()
@@ -240,17 +287,19 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     try:
         shim_cmd = [py, "-m", "comms.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
                     "--set", f"channel.kind={cfg.channel}", "--set", f"snr.snr_db={cfg.snr_db}",
-                    "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim"]
+                    "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim", "--n-uavs", str(cfg.n_uavs)]
         for kv in cfg.extra_shim:
             shim_cmd += ["--set", kv]
-        first = kids.start("shim", shim_cmd, capture_first_line=True)
+        first = kids.start("shim", shim_cmd, capture_first_line=True, key=key)
         if not first or "listening on" not in first:
             raise RuntimeError(f"the radio shim did not start: {first!r} {kids.tail('shim')}")
         shim_addr = first.strip().rsplit(" ", 1)[-1]
         sim_first = kids.start("sitl", [py, "-m", "sitl", "-n", str(cfg.n_uavs), "--scenario", cfg.scenario, "--seed",
                                         str(cfg.seed), "--flavour", cfg.flavour, "--clock", cfg.clock, "--base-port",
                                         str(cfg.base_port), "--truth-log", str(truth), "--summary",
-                                        str(run / "sitl_summary.json"), "--quiet"], capture_first_line=True)
+                                        str(run / "sitl_summary.json"), "--quiet"]
+                               + (["--sysid-enforce"] if cfg.flavour == "ardupilot" else []),
+                               capture_first_line=True, key=key)
         if not sim_first or not sim_first.startswith("sitl:"):
             raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)
@@ -259,7 +308,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                    "--n-uavs", str(cfg.n_uavs), "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}",
                    "--radio", shim_addr, "--scheme", cfg.scheme, "--digital-scheme", cfg.digital_scheme,
                    "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
-                   "--policy", cfg.policy, "--codec", cfg.codec_path, "--detector", cfg.detector_path,
+                   "--policy", resolve_model_path(cfg.policy), "--codec", resolve_model_path(cfg.codec_path),
+                   "--detector", resolve_model_path(cfg.detector_path),
                    "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
             if cfg.rerun:
                 cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
@@ -268,7 +318,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             else:  # the arena is the geofence: leaving it counts as a collision
                 # one token with '=': the value starts with '-', which argparse would take for an option
                 cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
-            kids.start(f"agent{i}", cmd)
+            kids.start(f"agent{i}", cmd, key=key)
         # follow the mission
         pos_in_file = 0
         last_print = 0.0
@@ -444,6 +494,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
     p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
     p.add_argument("--no-shield", action="store_true", help="agents fly the policy without the collision shield")
+    p.add_argument("--signing-key", default="", metavar="FILE",
+                   help="sign every link with this key (64 hex digits or 32 bytes) instead of a fresh one per run, "
+                        "so that a ground station holding it can take over")
+    p.add_argument("--no-signing", action="store_true", help="unsigned links (only to measure what signing costs)")
     p.add_argument("--kill", action="append", default=[], metavar="NAME@SECONDS",
                    help="fault injection: kill agent<i>, shim or sitl this many simulated s after take-off")
     return p
@@ -457,12 +511,15 @@ def main(argv: list[str] | None = None) -> int:
                            snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
-                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield)
+                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield,
+                           signing_key_file=a.signing_key, signing=not a.no_signing)
+        if cfg.signing_key_file:
+            load_key(cfg.signing_key_file)
         scenario_by_name(cfg.scenario)
         for path in (cfg.policy, cfg.detector_path) + ((cfg.codec_path,) if cfg.scheme == "semantic" else ()):
-            if not Path(path).exists():
+            if not Path(resolve_model_path(path)).exists():
                 raise ValueError(f"model file {path} is missing (restore it from git, or train it: see README)")
-    except ValueError as e:
+    except (KeyError_, ValueError) as e:
         print(f"swarm-launch: error: {e}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
