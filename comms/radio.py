@@ -38,7 +38,7 @@ from comms.datagram import new_parser, parse_datagram
 from comms.framing import encode_payload_frames
 from comms.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
 from comms.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
-from comms.signing import LINK_RADIO, Verifier, sign_outgoing
+from comms.signing import LINK_RADIO, Verifier, sign_outgoing, verified_messages
 
 __all__ = [
     "COMPANION_COMPID",
@@ -208,16 +208,18 @@ class RadioProtocol:
     def receive(self, datagram: bytes, now_s: float) -> list[NeighbourState | ReceivedPayload]:
         """Events in one datagram from the shim; bad frames are counted, never raised."""
         self.stats.datagrams_in += 1
-        msgs, bad, _ = parse_datagram(self._parser, datagram)  # a frame never spans two datagrams
+        cfg, refused = self.config, self.stats.refused
+        if self._verifier is not None:  # signatures checked on the raw frames, before parsing
+            before = dict(self._verifier.refused)
+            msgs, bad, _ = verified_messages(self._parser, self._verifier, datagram)
+            for reason, n in self._verifier.refused.items():
+                if n != before.get(reason, 0):
+                    refused[reason] = refused.get(reason, 0) + n - before.get(reason, 0)
+        else:
+            msgs, bad, _ = parse_datagram(self._parser, datagram)  # a frame never spans two datagrams
         self.stats.bad_frames += bad
         events: list[NeighbourState | ReceivedPayload] = []
-        cfg, refused = self.config, self.stats.refused
         for msg in msgs:
-            if self._verifier is not None:
-                reason = self._verifier.check(msg)
-                if reason is not None:
-                    refused[reason] = refused.get(reason, 0) + 1
-                    continue
             sysid = msg.get_srcSystem()
             if sysid == self.sysid:
                 continue

@@ -62,7 +62,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from comms.datagram import new_parser, parse_datagram
-from comms.signing import LINK_SHIM, KeyError_, Verifier, load_key, sign_outgoing
+from comms.signing import LINK_SHIM, KeyError_, Verifier, load_key, sign_outgoing, verified_messages
 
 from comms.framing import (DataFragment, HeaderFragment, build_data_fragment,
                            encapsulated_frame, fragment_symbol_range, parse_fragment)
@@ -241,7 +241,14 @@ class ShimCore:
         if known:
             ep.datagrams += 1
             ep.bytes += len(datagram)
-        msgs, bad, truncated = parse_datagram(self._parser, datagram)  # whole frames only, nothing carried over
+        if self._verifier is not None:  # signed air: signatures checked on raw frames, before parsing
+            before = dict(self._verifier.refused)
+            msgs, bad, truncated = verified_messages(self._parser, self._verifier, datagram)
+            for reason, n in self._verifier.refused.items():
+                for _ in range(n - before.get(reason, 0)):
+                    self._count_bad(ep, reason)
+        else:
+            msgs, bad, truncated = parse_datagram(self._parser, datagram)  # whole frames only, nothing carried over
         if truncated:
             self._count_bad(ep, "truncated_frame")
         for _ in range(bad - truncated):
@@ -262,11 +269,6 @@ class ShimCore:
         (self.garbage_reasons if ep is None else ep.dropped)[reason] += 1
 
     def _handle(self, msg: Any, addr: Addr, ep: _Endpoint | None, now_s: float) -> _Endpoint | None:
-        if self._verifier is not None:
-            reason = self._verifier.check(msg)
-            if reason is not None:
-                self._count_bad(ep, reason)  # unsigned, bad_signature, replayed, stale
-                return ep
         sysid = msg.get_srcSystem()
         if ep is None:
             ep = self._register(addr, sysid, now_s)

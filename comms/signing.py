@@ -213,3 +213,44 @@ def key_file_for_tests(path: Path, key: bytes) -> Path:
     with os.fdopen(fd, "w") as f:
         f.write(key.hex())
     return path
+
+
+def verified_messages(parser, verifier: Verifier, datagram: bytes) -> tuple[list, int, bool]:
+    """The messages of one datagram that a signed link may act on, checked *before* parsing.
+
+    A signed link's datagram is whole MAVLink 2 frames back to back (as every sender of
+    ours, pymavlink's and the ground stations' UDP links send them). Each frame's signature
+    and timestamp are checked on its raw bytes (a SHA-256, microseconds), and only accepted
+    frames go to pymavlink's parser; garbage stops the walk (the rest of that datagram is
+    dropped). So a flood of forgeries costs a hash each, not a full parse. Returns
+    (messages, bad pieces, ended in a truncated frame); refusals are counted in
+    ``verifier.refused`` (unsigned, bad_signature, replayed, stale)."""
+    from comms.datagram import parse_datagram
+
+    out: list = []
+    bad, i, n = 0, 0, len(datagram)
+    while i < n:
+        magic = datagram[i]
+        if magic == 0xFE and i + 8 <= n:                      # MAVLink 1: can never be signed
+            flen = 8 + datagram[i + 1]
+            if i + flen > n:
+                return out, bad + 1, True
+            verifier.refused["unsigned"] += 1
+            i += flen
+            continue
+        if magic != 0xFD or i + 10 > n:
+            return out, bad + 1, magic == 0xFD
+        plen, flags = datagram[i + 1], datagram[i + 2]
+        signed = bool(flags & IFLAG_SIGNED)
+        flen = 12 + plen + (SIGNATURE_BYTES if signed else 0)
+        if i + flen > n:
+            return out, bad + 1, True
+        frame = datagram[i:i + flen]
+        i += flen
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        if verifier.check_frame(frame, msg_id, frame[5], frame[6]) is not None:
+            continue
+        msgs, b, _ = parse_datagram(parser, frame)
+        bad += b
+        out += msgs
+    return out, bad, False

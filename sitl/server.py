@@ -35,7 +35,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from comms.datagram import new_parser, parse_datagram
-from comms.signing import LINK_AUTOPILOT, Verifier, sign_outgoing
+from comms.signing import LINK_AUTOPILOT, Verifier, sign_outgoing, verified_messages
 
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
@@ -307,19 +307,21 @@ class SimServer:
         now = time.monotonic()
         self.stats.datagrams_in += 1
         v = self.vehicles[i]
-        msgs, bad, _ = parse_datagram(self.parser, data)
+        verifier, sec = self.verifiers[i], self.security[i]
+        if verifier is not None:  # signature and timestamp checked on the raw frames, before parsing
+            before = dict(verifier.refused)
+            msgs, bad, _ = verified_messages(self.parser, verifier, data)
+            for k, n in verifier.refused.items():
+                if n != before.get(k, 0):
+                    sec[k] += n - before.get(k, 0)
+        else:
+            msgs, bad, _ = parse_datagram(self.parser, data)
         if bad or not msgs:
             self.stats.bad_datagrams += 1
             v.counters.bad_datagrams += 1
         good = []
-        verifier, sec = self.verifiers[i], self.security[i]
         enforce = v.flavour.name == "ardupilot" and v.cfg.sysid_enforce >= 0.5
         for m in msgs:
-            if verifier is not None:
-                reason = verifier.check(m)
-                if reason is not None:
-                    sec[reason] += 1
-                    continue
             if not sender_allowed(own_sysid=v.cfg.sysid, enforce=enforce, gcs_sysid=int(v.cfg.gcs_sysid), msg=m):
                 sec["sysid_refused"] += 1
                 continue
