@@ -832,6 +832,9 @@ class Agent:
             summary.update(_memory_mb())
             summary["radio"] = asdict(radio.stats)
             summary["autopilot_refused"] = dict(ap.refused)
+            # MAVLink sequence gaps on the autopilot link (pymavlink counts them per source)
+            summary["autopilot_link"] = {"frames_sent": ap.m.mav.total_packets_sent, "frames_received": ap.m.mav_count,
+                                         "seq_lost": ap.m.mav_loss}
             self._log({"summary": summary})
             if self.log_file:
                 self.log_file.close()

@@ -43,7 +43,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["KEY_BYTES", "LINK_AUTOPILOT", "LINK_RADIO", "LINK_SHIM", "LINK_STATION", "KeyError_",
+__all__ = ["FrameSigner", "KEY_BYTES", "LINK_AUTOPILOT", "LINK_RADIO", "LINK_SHIM", "LINK_STATION", "KeyError_",
            "new_key", "load_key", "parse_key", "mavlink_timestamp", "sign_outgoing", "Verifier",
            "frame_is_signed", "key_pipe"]
 
@@ -136,6 +136,45 @@ def sign_outgoing(mav: mavlink2.MAVLink, key: bytes, link_id: int) -> mavlink2.M
     mav.signing.allow_unsigned_callback = _accept_all
     mav.check_signature = lambda *_a, **_k: True  # the Verifier decides, after parsing
     return mav
+
+
+class FrameSigner:
+    """Signs already packed MAVLink 2 frames at the moment they are sent.
+
+    The spec wants a stream's timestamps to rise in the order the receiver gets its frames.
+    A sender that packs frames in one order and sends them in another (the simulator puts a
+    command's ACK before the message the command produced) must therefore sign at the
+    socket, not when packing: this sets the signed flag, recomputes the CRC (the flag is
+    covered by it) and appends link id, timestamp and signature. The timestamp is the later
+    of the previous one + 1 and the clock, so it tracks real time and never repeats."""
+
+    def __init__(self, key: bytes, link_id: int, *, clock=time.time, resequence: bool = False) -> None:
+        if len(key) != KEY_BYTES:
+            raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
+        self.key, self.link_id, self._clock = bytes(key), int(link_id) & 0xFF, clock
+        self.timestamp = mavlink_timestamp(clock())
+        self.resequence = resequence
+        """Also renumber the MAVLink sequence in sending order (it counts frames on the link),
+        so receivers' loss counters see no gap where the sender only reordered."""
+        self.seq = 0
+
+    def sign(self, frame: bytes) -> bytes:
+        if len(frame) < 12 or frame[0] != 0xFD or frame[2] & IFLAG_SIGNED:
+            return frame  # MAVLink 1 cannot be signed; a signed frame stays as it is
+        from pymavlink.dialects.v20.common import mavlink_map, x25crc
+
+        body = bytearray(frame[:10 + frame[1]])
+        body[2] |= IFLAG_SIGNED
+        if self.resequence:
+            body[4] = self.seq
+            self.seq = (self.seq + 1) & 0xFF
+        msg_id = body[7] | (body[8] << 8) | (body[9] << 16)
+        crc = x25crc(body[1:])
+        crc.accumulate(bytes([mavlink_map[msg_id].crc_extra]))
+        body += struct.pack("<H", crc.crc)
+        self.timestamp = max(self.timestamp + 1, mavlink_timestamp(self._clock()))
+        body += bytes([self.link_id]) + self.timestamp.to_bytes(6, "little")
+        return bytes(body + hashlib.sha256(self.key + body).digest()[:6])
 
 
 def frame_is_signed(frame: bytes) -> bool:

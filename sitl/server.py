@@ -35,7 +35,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from comms.datagram import new_parser, parse_datagram
-from comms.signing import LINK_AUTOPILOT, Verifier, sign_outgoing, verified_messages
+from comms.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_messages
 
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
@@ -205,11 +205,12 @@ class SimServer:
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         self.parser = new_parser()  # reset for every datagram: frames never span two
         self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
-        if cfg.signing_key:
-            for v in self.vehicles:
-                sign_outgoing(v.mav, cfg.signing_key, LINK_AUTOPILOT)
+        # frames are signed at the socket, in the order they leave (comms.signing.FrameSigner)
+        self.signers = [FrameSigner(cfg.signing_key, LINK_AUTOPILOT, resequence=True) if cfg.signing_key else None
+                        for _ in self.vehicles]
         # per vehicle: frames refused by signing or authorisation, peers refused, ...
         self.security: list[Counter] = [Counter() for _ in self.vehicles]
+        self.companion_seq: list[dict[int, int]] = [{} for _ in self.vehicles]
         self.sel = selectors.DefaultSelector()
         self.socks: list[socket.socket] = []
         for i in range(cfg.n_vehicles):
@@ -258,13 +259,21 @@ class SimServer:
         if not bufs:
             return
         peers = self.peers[i]
-        for addr, peer in list(peers.items()):
-            if now_wall_s - peer.last_seen_wall_s > _PEER_TIMEOUT_S:
-                del peers[addr]
-                continue
-            self._send_to(i, bufs, addr)
+        for addr in [a for a, p in peers.items() if now_wall_s - p.last_seen_wall_s > _PEER_TIMEOUT_S]:
+            del peers[addr]
+        if not peers:
+            return
+        bufs = self._signed(i, bufs)  # once, in sending order: every peer gets the same stream
+        for addr in list(peers):
+            self._send_to(i, bufs, addr, signed=True)
 
-    def _send_to(self, i: int, bufs: list[bytes], addr) -> None:
+    def _signed(self, i: int, bufs: list[bytes]) -> list[bytes]:
+        signer = self.signers[i]
+        return bufs if signer is None else [signer.sign(b) for b in bufs]
+
+    def _send_to(self, i: int, bufs: list[bytes], addr, *, signed: bool = False) -> None:
+        if not signed:
+            bufs = self._signed(i, bufs)
         sock = self.socks[i]
         for b in bufs:
             try:
@@ -322,6 +331,12 @@ class SimServer:
         good = []
         enforce = v.flavour.name == "ardupilot" and v.cfg.sysid_enforce >= 0.5
         for m in msgs:
+            if m.get_srcSystem() == v.cfg.sysid:  # our own companion: count sequence gaps (lost frames)
+                comp, seq = m.get_srcComponent(), m.get_seq()
+                last = self.companion_seq[i].get(comp)
+                if last is not None and (seq - last - 1) % 256:
+                    sec["companion_seq_lost"] += (seq - last - 1) % 256
+                self.companion_seq[i][comp] = seq
             if not sender_allowed(own_sysid=v.cfg.sysid, enforce=enforce, gcs_sysid=int(v.cfg.gcs_sysid), msg=m):
                 sec["sysid_refused"] += 1
                 continue

@@ -424,3 +424,19 @@ def test_agent_checks_the_swarm_size_against_the_policy_and_finds_models_from_an
     r = _run("autonomy.agent", "--n-uavs", "2", "--uav", "1", "--autopilot", f"udpout:127.0.0.1:{port}",
              "--heartbeat-timeout", "1", cwd=tmp_path)
     assert r.returncode == 2 and "4..16" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_frames_signed_at_the_socket_verify_in_sending_order():
+    """The simulator packs a command's output before its ACK but sends the ACK first: frames
+    are signed when sent, so the receiver sees rising timestamps (signed at packing, the
+    later-sent frame was refused as a replay)."""
+    from comms.signing import FrameSigner
+
+    key = new_key()
+    mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    packed = [heartbeat(mav), mav.command_ack_encode(400, 0, 0, 0, 255, 190).pack(mav)]
+    signer, v = FrameSigner(key, 1), Verifier(key)
+    for frame in reversed(packed):  # sent in the other order
+        msg = parse_one(signer.sign(frame))
+        assert v.check(msg) is None
+    assert v.accepted == 2
