@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sample", type=float, default=10.0, help="seconds between memory samples")
     ap.add_argument("--warmup", type=float, default=-1.0,
                     help="seconds after start-up before the RSS baseline (default: 10 %% of --duration, >= 60 s)")
+    ap.add_argument("--startup-timeout", type=float, default=900.0, help="wall seconds for the swarm to take off")
     ap.add_argument("--base-port", type=int, default=18760)
     ap.add_argument("--out", default="runs/soak", help="folder for logs and soak.jsonl")
     a = ap.parse_args(argv)
@@ -84,6 +85,16 @@ def main(argv=None) -> int:
             "--scheme", a.scheme, "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
             "--policy", policy, "--log-dir", str(out / "agents"),
             "--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)], key=key)
+    # the measured period starts once the whole swarm flies the policy (16 agents loading torch
+    # on a busy 2-core machine take minutes to start)
+    t_start = time.monotonic()
+    while time.monotonic() - t_start < a.startup_timeout:
+        flying = sum("swarm assembled" in kids.tail(f"agent{i}", 400) for i in range(a.uavs))
+        if flying == a.uavs or kids.dead():
+            break
+        time.sleep(2.0)
+    startup_s = time.monotonic() - t_start
+    print(f"soak: {flying} of {a.uavs} agents flying after {startup_s:.0f} s of start-up", flush=True)
     t0 = time.monotonic()
     samples = []
     log = open(out / "soak.jsonl", "w")
@@ -114,6 +125,8 @@ def main(argv=None) -> int:
         kids.stop(["sitl", "shim"])
         log.close()
     report = summarise(out, samples, warmup, died, a)
+    report["startup_s"] = round(startup_s, 1)
+    report["agents_flying_at_start"] = flying
     (out / "soak_summary.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return 0
