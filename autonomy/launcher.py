@@ -515,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = LaunchConfig()
     p = argparse.ArgumentParser(prog="swarm-launch", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("-n", "--uavs", type=int, default=d.n_uavs, help="swarm size (2..16)")
+    p.add_argument("-n", "--uavs", type=int, default=d.n_uavs, help="swarm size (the policy's trained range: 4..16 for the shipped ones)")
     p.add_argument("--scenario", default=d.scenario)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--scheme", choices=("semantic", "digital", "none"), default=d.scheme,
