@@ -440,3 +440,20 @@ def test_frames_signed_at_the_socket_verify_in_sending_order():
         msg = parse_one(signer.sign(frame))
         assert v.check(msg) is None
     assert v.accepted == 2
+
+
+def test_the_launcher_hands_each_child_the_key_through_a_pipe_never_argv_or_log(tmp_path):
+    import hashlib
+
+    from autonomy.launcher import _Children
+
+    key = new_key()
+    kids = _Children(tmp_path)
+    child = ("import hashlib, os, sys; from comms.signing import load_key; "
+             "print(hashlib.sha256(load_key(sys.argv[-1])).hexdigest(), sys.argv[1:], 'SIGNING' in str(os.environ))")
+    kids.start("child", [sys.executable, "-c", child], key=key)
+    assert kids.procs["child"].wait(timeout=60) == 0
+    log = (tmp_path / "child.log").read_text()
+    assert hashlib.sha256(key).hexdigest() in log          # the child got the key
+    assert key.hex() not in log and "/dev/fd/" in log      # by an inherited pipe, not in argv
+    assert kids.procs["child"].args[-1].startswith("/dev/fd/") and key.hex() not in " ".join(kids.procs["child"].args)
