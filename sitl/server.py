@@ -493,6 +493,10 @@ class SimServer:
                     self.stats.ticks += 1
                     if now - next_tick > 0.5 * dt / self.cfg.speedup:
                         self.stats.late_ticks += 1
+                    # read what has arrived first: a simulator running behind (CPU starved) must not
+                    # step physics on stale input, nor take controllers queued in its socket for
+                    # silent ones (the link-loss failsafe landed a whole 16-UAV swarm that way)
+                    self.poll(0.0)
                     self.physics_step(dt)
                     self.emit_telemetry()
                     next_tick += dt / self.cfg.speedup
