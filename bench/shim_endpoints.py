@@ -52,7 +52,8 @@ def main(argv=None) -> int:
         s.setblocking(False)
         crowd.append((s, RadioProtocol(3 + k % 248)))
     t0 = time.monotonic()
-    sent = got = 0
+    sent = 0
+    got: set = set()
     next_state = next_crowd = t0
     peak = rss0
     try:
@@ -74,10 +75,10 @@ def main(argv=None) -> int:
                 next_crowd += 0.5
                 peak = max(peak, rss_mb(shim.pid))
             leader.poll(0.0)
-            got += sum(isinstance(e, NeighbourState) and e.sysid == 1 for e in follower.poll(0.005))
+            got |= {e.state.time_s for e in follower.poll(0.005) if isinstance(e, NeighbourState) and e.sysid == 1}
         end = time.monotonic() + 1.0
         while time.monotonic() < end:
-            got += sum(isinstance(e, NeighbourState) and e.sysid == 1 for e in follower.poll(0.05))
+            got |= {e.state.time_s for e in follower.poll(0.05) if isinstance(e, NeighbourState) and e.sysid == 1}
         alive = shim.poll() is None
     finally:
         for s, _ in crowd:
@@ -85,11 +86,15 @@ def main(argv=None) -> int:
         leader.close()
         follower.close()
         shim.terminate()
-        out = shim.communicate(timeout=20)[0]
+        try:
+            out = shim.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            shim.kill()
+            out = shim.communicate()[0]
     held = [ln.strip() for ln in out.splitlines() if "] endpoints" in ln]
     print(f"shim: {a.endpoints} would-be endpoints (cap {a.max_endpoints or 'default 64'}), alive {alive}, "
-          f"RSS {rss0:.1f} MB at start, peak {peak:.1f} MB; leader states at the follower {got}/{sent} "
-          f"({100 * got / max(sent, 1):.1f} %); last stats line: {held[-1] if held else '-'}")
+          f"RSS {rss0:.1f} MB at start, peak {peak:.1f} MB; leader states at the follower {len(got)}/{sent} "
+          f"({100 * len(got) / max(sent, 1):.1f} %); last stats line: {held[-1] if held else '-'}")
     return 0
 
 

@@ -189,16 +189,23 @@ class BandwidthConfig:
 
 
 class _Uniforms:
-    """Uniform [0, 1) draws from one generator, fetched in blocks (one numpy call per 512)."""
+    """Uniform [0, 1) draws from one generator, fetched in blocks (one numpy call per block).
+
+    Blocks start at 16 draws and double up to ``block``, held as a float64 array: the shim
+    keeps one of these per link and purpose (N^2 of them), and 512 Python floats each made
+    64 endpoints cost 165 MB. The stream of draws does not depend on the block sizes."""
 
     def __init__(self, rng: np.random.Generator, block: int = 512) -> None:
         self._rng, self._block = rng, block
-        self._buf: list[float] = []
+        self._buf = np.empty(0)
+        self._i = 0
 
     def next(self) -> float:
-        if not self._buf:
-            self._buf = self._rng.random(self._block).tolist()[::-1]
-        return self._buf.pop()
+        if self._i >= len(self._buf):
+            self._buf = self._rng.random(min(max(2 * len(self._buf), 16), self._block))
+            self._i = 0
+        self._i += 1
+        return float(self._buf[self._i - 1])
 
 
 class LossModel:

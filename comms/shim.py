@@ -36,9 +36,10 @@ Trust (the shim believes nobody it does not have to):
   stop the air, nor can one sender alone drive the clock.
 - At most ``max_endpoints`` endpoints (silent ones time out; live ones are never evicted);
   links are built incrementally (no rebuild of every pair per newcomer).
-- Fair share of the shared air: a sender may hold at most its share of the transmit queue
-  (``queue_limit_bytes / live senders``, at least ``fair_share_min_bytes``), so one flooder
-  cannot tail-drop everyone else's frames.
+- Fair share of the shared air: the leader (whose payload is about half the air's traffic
+  by design, comms/RADIO.md) may hold half of the transmit queue, the other live senders
+  share the other half equally, so neither one flooder nor a crowd
+  of endpoints can tail-drop the leader's payload or another UAV's states.
 """
 
 from __future__ import annotations
@@ -109,9 +110,6 @@ class ShimConfig:
     """Endpoints at most; newcomers beyond are refused until a silent one times out."""
     max_clock_step_s: float = 1.0
     """Largest step one state broadcast may move its sender's clock (sim clock mode)."""
-    fair_share_min_bytes: int = 2048
-    """Each sender's share of the shared transmit queue is queue_limit_bytes / live senders,
-    but never less than this (one image burst of the leader is ~1.5 kB)."""
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     snr: SnrConfig = field(default_factory=SnrConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -131,8 +129,8 @@ class ShimConfig:
             raise ValueError("n_uavs must be in 0..250 and leader_sysid in 1..250")
         if not 2 <= self.max_endpoints <= 4096:
             raise ValueError("max_endpoints must be in 2..4096")
-        if not (self.max_clock_step_s > 0 and self.fair_share_min_bytes >= 300):
-            raise ValueError("max_clock_step_s must be > 0 and fair_share_min_bytes >= 300")
+        if not self.max_clock_step_s > 0:
+            raise ValueError("max_clock_step_s must be > 0")
 
 
 @dataclass
@@ -485,12 +483,23 @@ class ShimCore:
     # ---- the air -------------------------------------------------------------------------
 
     def _fair_share_ok(self, ep: _Endpoint, air_bytes: int, now_s: float) -> bool:
-        """A sender may hold at most its share of the shared queue (module docstring)."""
-        while ep.in_air and ep.in_air[0][0] <= now_s:
-            ep.in_air_bytes -= ep.in_air.popleft()[1]
-        live = sum(1 for e in self._endpoints.values() if now_s - e.last_seen_s <= 1.0) or 1
-        share = max(self.config.bandwidth.queue_limit_bytes / live, self.config.fair_share_min_bytes)
-        return ep.in_air_bytes + air_bytes <= share
+        """Whether ``ep`` may queue another frame on the shared air (module docstring): the
+        leader may hold half the queue, the other live senders share the other half equally;
+        a sender alone on the air may use the whole queue."""
+        limit = self.config.bandwidth.queue_limit_bytes
+        leader_live, others, others_bytes = False, 0, 0
+        for e in self._endpoints.values():
+            while e.in_air and e.in_air[0][0] <= now_s:
+                e.in_air_bytes -= e.in_air.popleft()[1]
+            if e.sysid == self.config.leader_sysid:
+                leader_live = leader_live or now_s - e.last_seen_s <= 1.0 or e is ep
+            else:
+                others += e is ep or now_s - e.last_seen_s <= 1.0
+                others_bytes += e.in_air_bytes
+        if ep.sysid == self.config.leader_sysid:
+            return ep.in_air_bytes + air_bytes <= (limit / 2 if others else limit)
+        pool = limit / 2 if leader_live else limit
+        return ep.in_air_bytes + air_bytes <= pool / max(others, 1) and others_bytes + air_bytes <= pool
 
     def _transmit(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
                   now_s: float) -> None:
@@ -498,7 +507,9 @@ class ShimCore:
         links = self._out_links.get(ep.addr, [])
         shared_air = ep.queue is None and self.config.bandwidth.rate_bps > 0
         if shared_air and not self._fair_share_ok(ep, air_bytes, now_s):
-            ep.dropped["air_share"] += 1
+            cfg = self.config.bandwidth
+            full = queue.backlog_bytes(now_s) + air_bytes + cfg.frame_overhead_bytes > cfg.queue_limit_bytes
+            ep.dropped["queue_full" if full else "air_share"] += 1
             for link in links:
                 link.stats.drops_queue += 1
             return

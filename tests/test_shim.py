@@ -154,7 +154,9 @@ def test_bandwidth_cap_and_latency_against_config():
 def test_queue_overflow_and_loss_are_counted_per_link():
     sw = Swarm([1, 2, 3], **{"bandwidth.rate_bps": 8000.0, "bandwidth.queue_limit_bytes": 400,
                              "loss.kind": "bernoulli", "loss.loss_rate": 0.25})
-    sw.run_until(0.5)  # the registration heartbeats have left the air
+    # the registration heartbeats have left the air, and 2 and 3 are silent (> 1 s): 1 has the
+    # whole queue (with others live it would hold only its fair share)
+    sw.run_until(1.5)
     sw.send(1, [sw.protos[1].encode_state(UavState(i, (1, 2, 3), (1, 1, 1))) for i in range(30)])
     sw.run_until(2.0)
     links = {(l["src"], l["dst"]): l for l in sw.core.stats()["links"]}
