@@ -13,11 +13,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MACHINE_PATH = re.compile(r"(?<![\w.~-])(?:/(?:work|home|tmp|Users|root|mnt|opt|var|private|scratch)/|[A-Za-z]:\\\\)")
 OUTPUT_FLAGS = {"--out", "--run-dir", "--log-dir", "--output"}
-# the lead retrains the policies (issue 11) and regenerates their manifests: today each names
-# an --init-from run folder that is not shipped. Marked as expected failures (not strict: some
-# may be fixed before others) until then; remove the mark with the fix.
 def _not_yet(name: str) -> bool:
-    return name.startswith("policy_")
+    return False  # every manifest rebuilds from the repository (the policies since issue 11)
 
 
 def _shipped_text_files():

@@ -2,12 +2,13 @@
 # Issue 11's evaluation of the shipped pair (docs/policy.md), on policy-eval's test seeds only.
 # Three jobs side by side: N = 8 (EPISODES per row), N = 16 (EPISODES16 per row), and the SNR sweep
 # of SemanticBC-DecAF (PPO codec, MSE codec, digital baseline; AWGN and Rayleigh) beside DecAF on the
-# wall scene, with the planner ablation. Lower the counts from the environment for a quick look.
+# wall scene, with the planner ablation. The counts are what this shared 2-core machine allowed in
+# session 3 (the issue asks for 200 per row: EPISODES=200 EPISODES16=200 for the full figure).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-EPISODES=${EPISODES:-200}
-EPISODES16=${EPISODES16:-100}
-SWEEP_EPISODES=${SWEEP_EPISODES:-50}
+EPISODES=${EPISODES:-100}
+EPISODES16=${EPISODES16:-50}
+SWEEP_EPISODES=${SWEEP_EPISODES:-40}
 PAIR="models/policy_semanticbc.pt models/policy_decaf.pt"
 SCENES="wall cul_de_sac lane dense sparse"
 mkdir -p docs/eval_policy/n8 docs/eval_policy/n16 docs/eval_policy/sweep
