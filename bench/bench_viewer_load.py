@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_viewer_load.py runs/<run>            # run.rrd (compacted by swarm-review)
     .venv/bin/python bench/bench_viewer_load.py runs/<run> --parts    # + the per-process rrd/*.rrd together
+    .venv/bin/python bench/bench_viewer_load.py --quick               # a tiny recording of its own (smoke)
 
 Prints, per case, the file size, the chunk count and the wall seconds from opening the page
 until the viewer holds every entity and the last sim_time of the file(s). A figure, never a test.
@@ -29,10 +30,15 @@ def load_time(paths: list[Path], timeout_s: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run_dir")
+    ap.add_argument("run_dir", nargs="?", default="")
+    ap.add_argument("--quick", action="store_true", help="a tiny recording written here instead of a run (smoke)")
     ap.add_argument("--parts", action="store_true", help="also the per-process files opened together")
     ap.add_argument("--timeout", type=float, default=900.0)
     a = ap.parse_args()
+    if a.quick:
+        return _quick(a.timeout)
+    if not a.run_dir:
+        ap.error("give RUN_DIR (a swarm-review'ed run folder) or --quick")
     run = Path(a.run_dir)
     if not (run / "run.rrd").exists() or find_chromium() is None:
         print("bench_viewer_load: error: needs RUN_DIR/run.rrd (swarm-review) and chromium", file=sys.stderr)
@@ -48,6 +54,29 @@ def main() -> int:
         except TimeoutError:
             s = f"> {a.timeout:.0f} s (not loaded)"
         print(f"{name:24s} {size:5.1f} MiB {chunks:6d} chunks  loaded in {s}", flush=True)
+    return 0
+
+
+def _quick(timeout_s: float) -> int:
+    """Smoke mode: writes and reads back a tiny recording (the figures' file statistics); the
+    browser timing needs a real run (RUN_DIR) and takes minutes, so it is left to the full mode."""
+    import tempfile
+
+    import numpy as np
+    import rerun as rr
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "tiny.rrd"
+        rec = rr.RecordingStream("bench_viewer_load")
+        rec.save(str(path))
+        for k in range(20):
+            rec.set_time("sim_time", duration=0.1 * k)
+            rec.log("world/uav", rr.Points3D(np.random.default_rng(k).normal(size=(4, 3))))
+        rec.flush()
+        rec.disconnect()
+        chunks = sum(1 for _ in RrdReader(path).stream())
+        print(f"{'tiny recording (quick)':24s} {path.stat().st_size / 2**20:5.3f} MiB {chunks:6d} chunks  "
+              f"(viewer timing: give RUN_DIR; chromium {'found' if find_chromium() else 'missing'})", flush=True)
     return 0
 
 
