@@ -20,15 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
+from autonomy.evaluate_policy import wilson_interval as wilson
 
 
 def main(argv: list[str] | None = None) -> int:
