@@ -67,6 +67,7 @@ def _quick(timeout_s: float) -> int:
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "tiny.rrd"
+        t0 = time.perf_counter()
         rec = rr.RecordingStream("bench_viewer_load")
         rec.save(str(path))
         for k in range(20):
@@ -74,8 +75,11 @@ def _quick(timeout_s: float) -> int:
             rec.log("world/uav", rr.Points3D(np.random.default_rng(k).normal(size=(4, 3))))
         rec.flush()
         rec.disconnect()
+        t1 = time.perf_counter()
         chunks = sum(1 for _ in RrdReader(path).stream())
-        print(f"{'tiny recording (quick)':24s} {path.stat().st_size / 2**20:5.3f} MiB {chunks:6d} chunks  "
+        t2 = time.perf_counter()
+        print(f"{'tiny recording (quick)':24s} {path.stat().st_size / 2**20:5.3f} MiB written in {1e3 * (t1 - t0):.1f} ms, "
+              f"{chunks} chunks read back in {1e3 * (t2 - t1):.1f} ms "
               f"(viewer timing: give RUN_DIR; chromium {'found' if find_chromium() else 'missing'})", flush=True)
     return 0
 
