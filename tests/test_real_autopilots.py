@@ -124,6 +124,11 @@ def test_flies_to_the_target_takes_over_after_a_restart_and_lands_on_sigint(tmp_
         assert "commanding LAND" in text and "refused to take off" not in text
         assert ap.wait_mode(_land_mode(ap), 30, since=mark), f"{flavour} never reported LAND after SIGINT in flight"
     finally:
+        running = [locals().get("agent"), locals().get("agent2")]
+        for proc in running:
+            if proc is not None and proc.poll() is None:  # a failed assertion must not leave an agent running
+                proc.kill()
+                proc.wait()
         ap.close()
 
 
