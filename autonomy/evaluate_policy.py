@@ -145,6 +145,27 @@ def quality_check(policy: FormationPolicy) -> dict:
     return evaluate(policy, **QUALITY_SET)
 
 
+def quality_record(policy: FormationPolicy) -> dict:
+    """The manifest's ``metrics.quality_check``: the quality set's figures and floors a little
+    below them (the test re-runs the same seeded set; the margin only absorbs float differences
+    between machines)."""
+    q = quality_check(policy)
+    return {"set": QUALITY_SET, "success_rate": q["success_rate"], "collision_rate": q["collision_rate"],
+            "success_floor": round(max(0.0, q["success_rate"] - 0.1), 3),
+            "collision_ceiling": round(min(1.0, q["collision_rate"] + 0.05), 3)}
+
+
+def record_gain(models_dir: str | Path, command: str) -> dict:
+    """Measure the shipped pair's gain on GAIN_SET and write ``models/policy_gain.json``, the
+    figure tests/test_shipped_policies.py re-measures."""
+    m = Path(models_dir)
+    gain = measure_gain(FormationPolicy.load(m / "policy_semanticbc.pt"), FormationPolicy.load(m / "policy_decaf.pt"),
+                        **GAIN_SET)
+    gain["command"] = command
+    (m / "policy_gain.json").write_text(json.dumps(gain, indent=1) + "\n")
+    return gain
+
+
 def _table(rows: list[dict]) -> str:
     head = ("| policy | source | scene | N | success | 95 % CI | collision episodes | time to target (s) | "
             "final formation error (m) |\n|---|---|---|---|---|---|---|---|---|\n")

@@ -620,18 +620,12 @@ def train(args: Args, command: str = "") -> dict:
               "avoidance_prior": prior_fit}
     (run_dir / "history.json").write_text(json.dumps(history, indent=1))
     if args.out:
-        from .evaluate_policy import QUALITY_SET, evaluate, quality_check
+        from .evaluate_policy import evaluate, quality_record
         from .policy import FormationPolicy
         config = {"policy": pcfg.to_dict(), "obstacle_source": args.obstacle_source,
                   "env": env_config(args, "sparse", 8, 1, train=False).to_dict()}
         pol = FormationPolicy(pcfg, actor, {"config": config})  # the flight path, before saving
-        q = quality_check(pol)
-        # floors a little below what this file measured: the test re-runs the same seeded set,
-        # the margin only absorbs float differences between machines
-        metrics = {"quality_check": {"set": QUALITY_SET, "success_rate": q["success_rate"],
-                                     "collision_rate": q["collision_rate"],
-                                     "success_floor": round(max(0.0, q["success_rate"] - 0.1), 3),
-                                     "collision_ceiling": round(min(1.0, q["collision_rate"] + 0.05), 3)}}
+        metrics = {"quality_check": quality_record(pol)}
         for sc in args.scenarios_bc.split(","):
             m = evaluate(pol, scenario=sc, n_uavs=8, episodes=args.final_eval_episodes, seed=123)
             metrics[f"{sc}_n8"] = {k: m[k] for k in ("success_rate", "collision_rate", "time_to_target_s",

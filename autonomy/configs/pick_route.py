@@ -71,14 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         # the wall scene, a seeded set of its own
         import torch
 
-        from autonomy.evaluate_policy import GAIN_SET, measure_gain
-        from autonomy.policy import FormationPolicy
+        from autonomy.evaluate_policy import GAIN_SET, record_gain
         torch.set_num_threads(1)
-        m = Path(a.models)
-        gain = measure_gain(FormationPolicy.load(m / "policy_semanticbc.pt"), FormationPolicy.load(m / "policy_decaf.pt"),
-                            **GAIN_SET)
-        gain["command"] = "python autonomy/configs/pick_route.py"
-        (m / "policy_gain.json").write_text(json.dumps(gain, indent=1) + "\n")
+        gain = record_gain(a.models, "python autonomy/configs/pick_route.py")
         print(f"wall gain (seeded set {GAIN_SET}): {gain['informed_success']:.3f} vs {gain['baseline_success']:.3f}")
     return 0
 
