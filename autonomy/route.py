@@ -92,14 +92,7 @@ class GeodesicField:
     shape: tuple[int, int]
     dist: np.ndarray        # [H*W] (inf: blocked or cut off)
     pred: np.ndarray        # [H*W] next cell towards the target (-9999: none; == H*W: the seed node)
-    free: np.ndarray        # [H*W] bool
     target_ne: np.ndarray
-
-    def cell_of(self, p: np.ndarray) -> np.ndarray:
-        ij = np.rint((p - self.origin_ne) / self.res).astype(np.int64)
-        ij[..., 0] = np.clip(ij[..., 0], 0, self.shape[0] - 1)
-        ij[..., 1] = np.clip(ij[..., 1], 0, self.shape[1] - 1)
-        return ij[..., 0] * self.shape[1] + ij[..., 1]
 
     def contains(self, p: np.ndarray) -> bool:
         """Whether every point ``p [M, 2]`` lies inside the window (one cell in from its edges)."""
@@ -210,7 +203,7 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
     # target, and pred[i] (i's predecessor on the path from S) is i's next cell towards it
     g = csr_matrix((np.concatenate(wt), (np.concatenate(src), np.concatenate(dst))), shape=(n + 1, n + 1))
     dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
-    return GeodesicField(origin_ne=lo, res=res, shape=shape, dist=dist[:n], pred=pred[:n], free=free,
+    return GeodesicField(origin_ne=lo, res=res, shape=shape, dist=dist[:n], pred=pred[:n],
                          target_ne=target_ne)
 
 
