@@ -158,6 +158,8 @@ class Mission:
     """The leader's (UAV 0) airborne positions: its camera footprint history for the map metric."""
 
     def feed(self, row: dict) -> None:
+        if self.success_s is not None:
+            return  # the mission ended at its success: rows read in the same chunk come after its end
         self.last_row = row
         pos = np.asarray(row["pos_ned_m"])[:, :2]
         airborne = np.asarray(row["pos_ned_m"])[:, 2] < -(self.altitude_m - 0.5)
