@@ -42,6 +42,25 @@ def test_discs_recovered_from_proximity_ranges():
     assert np.mean(errors) < 0.08 and np.max(errors) < 0.4
 
 
+def test_a_row_of_touching_discs_is_recovered_disc_by_disc():
+    """A wall of touching discs is one run of hits; one circle fitted across several landed
+    between them, nearer than either (0.8 m mean centre error), and made the policy swerve."""
+    bearing = np.deg2rad(np.arange(PROXIMITY_SECTORS) * PROXIMITY_SECTOR_DEG)
+    wall = np.array([[7.45, e] for e in np.arange(-6.0, 6.01, 1.2)])
+    rad = np.full(len(wall), 0.6)
+    rng = np.random.default_rng(1)
+    errors = []
+    for _ in range(200):
+        pos = np.array([rng.uniform(4.5, 6.3), rng.uniform(-3, 3)])
+        r = proximity_ranges(pos[None], wall, rad, 3.0)[0]
+        ne, rr = discs_from_ranges(pos, bearing, r, sensing_radius_m=1.5, max_range_m=3.0)
+        for c, x in zip(ne, rr):
+            errors.append(np.linalg.norm(wall - c, axis=1).min())
+            # no disc reaches into space a ray saw through: its surface is no nearer than the wall's
+            assert np.linalg.norm(c - pos) - x >= (np.linalg.norm(wall - pos, axis=1) - 0.6).min() - 0.06
+    assert np.mean(errors) < 0.1 and np.max(errors) < 0.3
+
+
 def test_far_obstacles_are_outside_local_sensing():
     bearing = np.deg2rad(np.arange(PROXIMITY_SECTORS) * PROXIMITY_SECTOR_DEG)
     r = proximity_ranges(np.zeros((1, 2)), np.array([[2.9, 0.0]]), np.array([0.6]), 3.0)[0]
@@ -102,3 +121,26 @@ def test_configs_refuse_bad_values():
         AgentConfig(scheme="carrier-pigeon")
     with pytest.raises(ValueError, match="n_uavs"):
         LaunchConfig(n_uavs=40)
+
+
+def test_neighbour_states_are_reckoned_from_when_they_were_sampled():
+    """States queue on a busy shared radio (0.3-0.4 s in N = 8 flights); reckoning only from
+    the receive time left every neighbour 0.35 m behind where it was."""
+    from autonomy.agent import _Neighbour, _SenderClock
+    clock = _SenderClock()
+    offset = 1000.0  # the sender's autopilot booted 1000 s after ours: clocks are not shared
+    rng = np.random.default_rng(0)
+    for k in range(50):  # mostly 20 ms on the air, now and then queued 0.4 s
+        stamp = 0.1 * k
+        delay = 0.02 + (0.4 if rng.random() < 0.3 else 0.0)
+        sent = clock.sent_at(stamp, stamp + offset + delay)
+    assert sent == pytest.approx(stamp + offset + 0.02, abs=1e-9)  # the fastest delivery seen
+    stamp += 0.1
+    recv = stamp + offset + 0.42  # this one queued
+    nb = _Neighbour(np.array([0.0, 0.0]), np.array([1.0, 0.0]), recv, sent_s=clock.sent_at(stamp, recv))
+    truth = 1.0 * (recv + 0.05 - (stamp + offset))  # where it is 50 ms after we heard it
+    assert nb.pos_at(recv + 0.05)[0] == pytest.approx(truth - 0.02, abs=1e-6)
+    old = _Neighbour(np.array([0.0, 0.0]), np.array([1.0, 0.0]), recv)  # receive-time reckoning
+    assert abs(old.pos_at(recv + 0.05)[0] - truth) > abs(nb.pos_at(recv + 0.05)[0] - truth)
+    # a reboot (stamps start again) drops the old offset
+    assert clock.sent_at(0.5, recv + 1.0) == pytest.approx(recv + 1.0)
