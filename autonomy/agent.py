@@ -128,6 +128,8 @@ class AgentConfig:
     camera: str = "mavlink"
     """'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
     log_dir: str = ""
+    log_observation: bool = False
+    """Also log each step's policy observation vector (for debugging a policy in flight)."""
     signing_key: bytes | None = field(default=None, repr=False)
     """MAVLink 2 signing key for both links (autopilot and radio); None: unsigned links."""
 
@@ -515,12 +517,44 @@ class _Neighbour:
     vel: np.ndarray
     t_s: float
     down_m: float = 0.0
+    sent_s: float | None = None
+    """When the sender sampled this state, on our clock (:class:`_SenderClock`); None: unknown."""
 
-    def pos_at(self, t_s: float, max_age_s: float = 0.5) -> np.ndarray:
-        """Dead reckoning from the last state received: states come at 5-10 Hz, so the one in
-        hand is up to 0.1-0.2 s old (0.1-0.4 m at the closing speeds of two UAVs). Our own
-        receive time, not the sender's stamp: companion computers' clocks are not synchronised."""
-        return self.pos + self.vel * min(max(t_s - self.t_s, 0.0), max_age_s)
+    def pos_at(self, t_s: float, max_age_s: float = 1.0) -> np.ndarray:
+        """Dead reckoning from the time the state was sampled. Its age is the time since it
+        arrived plus the time it spent on the air: states come at 5-10 Hz through a shared
+        57.6 kbit/s radio that the leader's payload keeps busy, and queueing held them there
+        0.3-0.4 s in an N = 8 flight (0.35 m of error at 1 m/s, from a receive-time-only
+        reckoning that made the swarm compress into contacts)."""
+        since = self.t_s if self.sent_s is None else min(self.sent_s, self.t_s)
+        return self.pos + self.vel * min(max(t_s - since, 0.0), max_age_s)
+
+
+class _SenderClock:
+    """A neighbour's state stamps (its autopilot's time since boot) mapped onto our clock.
+
+    Companion computers' clocks are not synchronised, so the offset is estimated: the
+    smallest (receive time - stamp) seen is the clock offset plus the fastest delivery, and
+    every state's time on the air beyond that fastest one is then known. The minimum is
+    kept over two windows of ``window_s`` (so a drifting clock is followed) and restarts when
+    the stamps go backwards (the sender rebooted)."""
+
+    def __init__(self, window_s: float = 30.0) -> None:
+        self.window_s = window_s
+        self.last_stamp: float | None = None
+        self.cur: float = math.inf
+        self.prev: float = math.inf
+        self.window_start: float | None = None
+
+    def sent_at(self, stamp_s: float, received_s: float) -> float:
+        if self.last_stamp is not None and stamp_s < self.last_stamp - 1.0:
+            self.cur = self.prev = math.inf  # a reboot: the old offset means nothing
+            self.window_start = None
+        self.last_stamp = stamp_s
+        if self.window_start is None or received_s - self.window_start > self.window_s:
+            self.prev, self.cur, self.window_start = self.cur, math.inf, received_s
+        self.cur = min(self.cur, received_s - stamp_s)
+        return stamp_s + min(self.cur, self.prev)
 
 
 @dataclass
@@ -570,8 +604,10 @@ class Agent:
         from .route import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})
         # the planner as the policy was trained with it (its manifest's env); one design for both
+        from .formation_env import EnvConfig
         self.planner = bool(env.get("planner", True))
         self.route_cfg = RouteConfig(**env.get("route", {}))
+        self.route_reference = env.get("route_reference", EnvConfig.route_reference)
         self._route_cache: dict = {}
         self.use_payload = cfg.scheme in ("semantic", "digital")
         self.codec = load_codec(resolve_model_path(cfg.codec_path)) if cfg.scheme == "semantic" else None
@@ -587,6 +623,7 @@ class Agent:
         self.shield = ShieldConfig(enabled=cfg.shield)
         self.cam_model = CameraModel()
         self.neighbours: dict[int, _Neighbour] = {}
+        self._sender_clocks: dict[int, _SenderClock] = {}
         self.own_ne: np.ndarray | None = None
         self.stats = AgentStats()
         self.last_payload_s: float | None = None
@@ -753,7 +790,8 @@ class Agent:
         bearing, rng = ranges_from_obstacle_distance(prox.distances, increment_deg=prox.increment_f or prox.increment,
                                                      angle_offset_deg=prox.angle_offset,
                                                      max_distance_cm=prox.max_distance)
-        return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m)
+        return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m,
+                                 max_range_m=prox.max_distance / 100.0)
 
     def _act(self, obs: np.ndarray):
         """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
@@ -792,19 +830,27 @@ class Agent:
         n = np.linalg.norm(cmd)
         return cmd * min(1.0, vmax / max(n, 1e-9))
 
-    def route_target(self, pos: np.ndarray, ob_ne: np.ndarray, ob_r: np.ndarray) -> np.ndarray:
+    def route_target(self, pos: np.ndarray, ob_ne: np.ndarray, ob_r: np.ndarray,
+                     nb_pos: np.ndarray | None = None) -> np.ndarray:
         """The point the policy's target block takes: the mission target, or with the planner
-        the route target round the obstacles this UAV knows (autonomy.route, as in training)."""
+        the route target round the obstacles this UAV knows (autonomy.route, as in training):
+        with ``route_reference`` 'centroid' on the swarm's path, from the centroid of this UAV
+        and the neighbours ``nb_pos`` it hears."""
         target = np.asarray(self.cfg.target_ne_m, np.float64)
         if not self.planner or len(ob_r) == 0:
             return target
         from .route import route_targets
         g = self.cfg.geofence_ne_m or (-1e3, 1e3, -1e3, 1e3)
+        ref = None
+        if self.route_reference == "centroid":
+            swarm = pos[None] if nb_pos is None or not len(nb_pos) else np.concatenate((pos[None], nb_pos))
+            ref = swarm.mean(0)[None]
         # the map changes at the camera rate, the plan is re-used in between (same known discs)
         version = np.array([hash((ob_ne.tobytes(), ob_r.tobytes())) % (1 << 62)])
         return route_targets(pos[None], target[None], ob_ne[None], ob_r[None], np.ones((1, len(ob_r)), bool),
                              arena_north=(g[0], g[1]), arena_east=(g[2], g[3]), cfg=self.route_cfg,
-                             groups=np.zeros(1, np.int64), cache=self._route_cache, versions=version)[0]
+                             groups=np.zeros(1, np.int64), cache=self._route_cache, versions=version,
+                             reference_ne=ref)[0]
 
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
         pos, vel = ap.pos[:2], ap.vel[:2]
@@ -812,7 +858,7 @@ class Agent:
         nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        route_t = self.route_target(pos, ob_ne, ob_r)  # planned on the broadcast map (or local discs)
+        route_t = self.route_target(pos, ob_ne, ob_r, nb_pos)  # planned on the broadcast map (or local discs)
         if source == "map":
             # the observation rows add the proximity sensor's discs that the map lacks, as in
             # training (formation_env's footprint source): outside the leader's footprint a
@@ -854,7 +900,7 @@ class Agent:
                 "shield": int(acted), "formation_part": np.round(form[0], 3).tolist(),
                 "avoidance_part": np.round(avoid[0], 3).tolist(), "neighbours": len(live), "obstacles": len(ob_r),
                 "route_target": np.round(route_t, 2).tolist(),
-                "source": source}
+                "source": source, **({"obs": np.round(obs, 3).tolist()} if self.cfg.log_observation else {})}
 
     # -- the mission -----------------------------------------------------------------------
 
@@ -1037,9 +1083,11 @@ class Agent:
                 for ev in radio.poll(own_state=own):
                     if isinstance(ev, NeighbourState):
                         if ev.sysid != cfg.sysid and 1 <= ev.sysid <= cfg.n_uavs:  # known UAVs only
+                            clock = self._sender_clocks.setdefault(ev.sysid, _SenderClock())
                             self.neighbours[ev.sysid] = _Neighbour(np.array(ev.state.pos_ned_m[:2]),
                                                                    np.array(ev.state.vel_ned_m_s[:2]), t,
-                                                                   float(ev.state.pos_ned_m[2]))
+                                                                   float(ev.state.pos_ned_m[2]),
+                                                                   clock.sent_at(ev.state.time_s, t))
                     elif isinstance(ev, ReceivedPayload) and cfg.role == "follower":
                         self.follower_payload(ev, t)
                 if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
@@ -1170,6 +1218,7 @@ def build_parser():
                    help="s at altitude to wait for the rest of the swarm before flying with whoever is up")
     p.add_argument("--takeoff-timeout", type=float, default=d.takeoff_timeout_s, help="wall s to reach altitude")
     p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
+    p.add_argument("--log-obs", action="store_true", help="also log each step's policy observation vector")
     p.add_argument("--rrd", default="", help="write this process's Rerun recording here")
     p.add_argument("--recording-id", default="", help="Rerun recording id shared by the run's processes")
     p.add_argument("--signing-key", default="", metavar="FILE",
@@ -1203,7 +1252,7 @@ def main(argv: list[str] | None = None) -> int:
                           altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
                           receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
                           payload_fallback_s=a.fallback,
-                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera,
+                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, log_observation=a.log_obs,
                           geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
                           ready_timeout_s=a.ready_timeout, assemble_timeout_s=a.assemble_timeout, takeoff_timeout_s=a.takeoff_timeout,
                           log_dir=a.log_dir, signing_key=key)

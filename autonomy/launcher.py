@@ -79,6 +79,8 @@ class LaunchConfig:
     rerun: bool = True
     shield: bool = True
     """The agents' collision shield (autonomy.safety); off flies the policy alone."""
+    log_observations: bool = False
+    """Agents log each step's policy observation vector too (debugging a policy in flight)."""
     extra_shim: tuple[str, ...] = ()
     signing_key_file: str = ""
     """A signing key file to use instead of a fresh one (a ground station that holds it can take over)."""
@@ -362,6 +364,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                 cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
             if not cfg.shield:
                 cmd += ["--no-shield"]
+            if cfg.log_observations:
+                cmd += ["--log-obs"]
             else:  # the arena is the geofence: leaving it counts as a collision
                 # one token with '=': the value starts with '-', which argparse would take for an option
                 cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
@@ -549,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
     p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
     p.add_argument("--no-shield", action="store_true", help="agents fly the policy without the collision shield")
+    p.add_argument("--log-obs", action="store_true", help="agents also log each step's policy observation vector")
     p.add_argument("--signing-key", default="", metavar="FILE",
                    help="sign every link with this key (64 hex digits or 32 bytes) instead of a fresh one per run, "
                         "so that a ground station holding it can take over")
@@ -566,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
                            snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
-                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield,
+                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield, log_observations=a.log_obs,
                            signing_key_file=a.signing_key, signing=not a.no_signing)
         if cfg.signing_key_file:
             load_key(cfg.signing_key_file)
