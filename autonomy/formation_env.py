@@ -175,6 +175,10 @@ class EnvConfig:
     """The policy's target block points along the planned route round the obstacles the UAV
     knows (autonomy.route); False: straight at the mission target (the session 2 design)."""
     route: RouteConfig = field(default_factory=RouteConfig)
+    route_reference: str = "own"
+    """Where each UAV's route is followed from: 'own' (its own position: UAVs either side of
+    a watershed go different ways) or 'centroid' (the swarm's path, from the centroid of
+    the UAVs it sees, each UAV taking its own lookahead point on it: one route per swarm)."""
     geodesic_reward: bool = True
     """Navigation progress is measured along the shortest path round the TRUE obstacles
     (a reward-side, centralised signal), not in a straight line: flying into a dead end
@@ -231,6 +235,8 @@ class EnvConfig:
                 perception_rates(self.perception_scheme, self.channel, self.snr_db)
             except (ValueError, OSError, KeyError) as e:
                 raise EnvConfigError(f"EnvConfig footprint source: {e}") from None
+        if self.route_reference not in ("own", "centroid"):
+            raise EnvConfigError(f"EnvConfig.route_reference must be 'own' or 'centroid', got {self.route_reference!r}")
         if self.airframe not in AIRFRAMES:
             raise EnvConfigError(f"EnvConfig.airframe must be one of {sorted(AIRFRAMES)}, got {self.airframe!r}")
         _positive(self, ("sensing_radius_m", "dt_s", "formation_spacing_m", "success_radius_m", "formation_tolerance_m"))
@@ -575,9 +581,13 @@ class FormationEnv:
             cache = self._route_cache.setdefault(source, {})
         else:
             groups, versions, cache = None, None, None
+        ref = None
+        if self.cfg.route_reference == "centroid":  # every UAV sees the whole swarm (its states are broadcast)
+            ref = np.broadcast_to(p.mean(axis=1, keepdims=True), (b, n, 2)).reshape(-1, 2)
         out = route_targets(p.reshape(-1, 2), tgt.reshape(-1, 2), ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
                             val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
-                            cfg=self.cfg.route, groups=groups, stats=self.route_stats, cache=cache, versions=versions)
+                            cfg=self.cfg.route, groups=groups, stats=self.route_stats, cache=cache, versions=versions,
+                            reference_ne=ref)
         return out.reshape(b, n, 2)
 
     def observe(self, source: str | None = None) -> np.ndarray:

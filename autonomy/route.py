@@ -60,6 +60,11 @@ class RouteConfig:
     """Extra cost of a step at the inflated surface (x (1 + weight)), falling linearly to 0 at
     ``clearance_m`` beyond it."""
 
+    swarm_path_cos: float = 0.0
+    """With a reference point (the swarm's centroid), a UAV flies the swarm's path instead of
+    its own where the directions to the two waypoints differ by more than arccos of this
+    (0: 90 degrees; 1.01: always the swarm's)."""
+
     def __post_init__(self) -> None:
         for n in ("resolution_m", "lookahead_m", "margin_m"):
             if not (np.isfinite(getattr(self, n)) and getattr(self, n) > 0):
@@ -239,10 +244,66 @@ def _waypoints(field: GeodesicField, p: np.ndarray, cfg: RouteConfig, centres: n
     return wp, dist
 
 
+def _path_from(field: GeodesicField, ref: np.ndarray, max_cells: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """The shortest path from ``ref`` to the target on ``field``: points ``[L, 2]`` and the
+    path length still to go from each ``[L]`` (empty when ``ref`` cannot reach the target).
+    Past the last cell (a seed that sees the target) it runs straight on to the target."""
+    dist, cell = field.distance_at(ref[None])
+    if not np.isfinite(dist[0]) or cell[0] < 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    n = field.shape[0] * field.shape[1]
+    cells = [int(cell[0])]
+    while len(cells) < max_cells:
+        nxt = int(field.pred[cells[-1]])
+        if nxt < 0 or nxt >= n:
+            break
+        cells.append(nxt)
+    idx = np.array(cells)
+    pts, rem = field.centre(idx).astype(np.float64), field.dist[idx].astype(np.float64)
+    tail = field.target_ne - pts[-1]
+    lt = float(np.linalg.norm(tail))
+    if lt > 1e-6:  # straight on to the target, at the grid's spacing
+        k = np.arange(1, int(np.ceil(lt / field.res)) + 1)
+        f = np.minimum(k * field.res / lt, 1.0)[:, None]
+        pts = np.concatenate((pts, pts[-1] + f * tail))
+        rem = np.concatenate((rem, rem[-1] - f[:, 0] * lt))
+    return pts, np.maximum(rem, 0.0)
+
+
+def _on_path(field: GeodesicField, ref: np.ndarray, p: np.ndarray, cfg: RouteConfig, centres: np.ndarray,
+             radii: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(waypoint [M, 2], remaining length [M], found [M]) for points ``p`` on the path from
+    ``ref``: from the path point nearest each point, the farthest one within ``lookahead_m``
+    along the path that it sees (each step in between seen too); not found where it sees
+    not even the nearest one, or ``ref`` has no path."""
+    m = len(p)
+    pts, rem = _path_from(field, ref)
+    wp, length, found = np.zeros((m, 2)), np.zeros(m), np.zeros(m, bool)
+    if not len(pts):
+        return wp, length, found
+    near = np.argmin(((pts[None] - p[:, None]) ** 2).sum(-1), axis=1)
+    steps = max(int(round(cfg.lookahead_m / cfg.resolution_m)), 1)
+    ok = np.ones(m, bool)
+    for j in range(steps + 1):
+        k = np.minimum(near + j, len(pts) - 1)
+        c = pts[k]
+        seen = ~segment_blocked(p, c, np.broadcast_to(centres, (m,) + centres.shape),
+                                np.broadcast_to(radii, (m, len(radii))), np.ones((m, len(radii)), bool),
+                                cfg.inflate_m) if len(radii) else np.ones(m, bool)
+        ok &= seen
+        wp = np.where(ok[:, None], c, wp)
+        length = np.where(ok, np.linalg.norm(c - p, axis=-1) + rem[k], length)
+        found |= ok
+    at_target = found & (np.linalg.norm(wp - field.target_ne, axis=-1) < 1.5 * field.res)
+    wp[at_target] = field.target_ne
+    return wp, length, found
+
+
 def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray, radii: np.ndarray,
                   valid: np.ndarray, *, arena_north: tuple[float, float], arena_east: tuple[float, float],
                   cfg: RouteConfig, groups: np.ndarray | None = None, stats: dict | None = None,
-                  cache: dict | None = None, versions: np.ndarray | None = None) -> np.ndarray:
+                  cache: dict | None = None, versions: np.ndarray | None = None,
+                  reference_ne: np.ndarray | None = None) -> np.ndarray:
     """Route targets ``[M, 2]`` for the queries ``own_ne [M, 2]``, ``target_ne [M, 2]``.
 
     ``centres [M, K, 2]``/``radii [M, K]``/``valid [M, K]`` are what each query knows.
@@ -251,6 +312,14 @@ def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray
     With ``cache`` (a dict kept by the caller) and ``versions`` (per group id: a number that
     changes whenever that group's map or target does), a group's field is re-used until its
     version changes or a query leaves its window.
+
+    ``reference_ne [M, 2]`` (the same point for every query of a group: the swarm's centroid)
+    makes the route the swarm's: the path is followed from the reference, and each query takes
+    the farthest point it sees on that path within ``lookahead_m`` past the path point nearest
+    it (:func:`_on_path`). Each UAV descending the field from its own position splits a swarm
+    that straddles a watershed: on a wall seen from its middle, with both ends unknown (so
+    equally open), half the swarm went round each end in SITL flights, across each other.
+    A query that sees no point of the swarm's path keeps its own.
     """
     own = np.asarray(own_ne, np.float64).reshape(-1, 2)
     tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
@@ -274,13 +343,25 @@ def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray
             hit = cache.get(g)
             if hit is not None and hit[0] == versions[g] and hit[1].contains(own[q]):
                 field = hit[1]
+        ref = None if reference_ne is None else np.asarray(reference_ne, np.float64).reshape(-1, 2)[r0]
+        if field is not None and ref is not None and not field.contains(ref[None]):
+            field = None
         if field is None:
-            field = geodesic_field(centres[r0][keep], radii[r0][keep], tgt[r0], own[q], arena_north, arena_east, cfg)
+            inc = own[q] if ref is None else np.concatenate((own[q], ref[None]))
+            field = geodesic_field(centres[r0][keep], radii[r0][keep], tgt[r0], inc, arena_north, arena_east, cfg)
             if stats is not None:
                 stats["fields"] = stats.get("fields", 0) + 1
             if cache is not None and versions is not None:
                 cache[g] = (versions[g], field)
         wp, length = _waypoints(field, own[q], cfg, centres[r0][keep], radii[r0][keep])
+        if ref is not None:
+            pw, pl, seen = _on_path(field, ref, own[q], cfg, centres[r0][keep], radii[r0][keep])
+            # the swarm's path only where the UAV's own way parts from it (the other side of a
+            # watershed): where both lead the same way the UAV keeps its own lookahead point
+            a, b = wp - own[q], pw - own[q]
+            cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-9)
+            use = seen & (cos < cfg.swarm_path_cos)
+            wp, length = np.where(use[:, None], pw, wp), np.where(use, pl, length)
         d = wp - own[q]
         nd = np.linalg.norm(d, axis=-1, keepdims=True)
         direction = np.where(nd > 1e-6, d / np.maximum(nd, 1e-9), (tgt[q] - own[q]) / np.maximum(

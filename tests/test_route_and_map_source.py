@@ -235,3 +235,24 @@ def test_map_metric_counts_per_follower_recall_of_what_the_leader_covered(tmp_pa
     assert m["map_recall_mean"] == pytest.approx(0.5) and m["map_recall_min"] == 0.0
     assert m["map_precision_mean"] == 1.0 and m["map_obstacles_covered"] == 2
     assert m["map_error_mean_m"] < 0.06
+
+
+def test_swarm_path_keeps_a_swarm_straddling_a_watershed_together():
+    """A wall seen from its middle with both ends unknown: UAVs either side of the centre line
+    each descend their own way round (the split that crossed UAVs in SITL flights); on the
+    swarm's path, from its centroid, all go round the same end."""
+    wall = np.array([[6.0, e] for e in np.arange(-3.0, 3.01, 1.2)])
+    rad = np.full(len(wall), 0.6)
+    own = np.array([[3.0, -0.9], [3.0, -0.3], [3.0, 0.3], [3.0, 0.9], [2.2, -0.5], [2.2, 0.5]])
+    m = len(own)
+    tgt = np.broadcast_to(np.array([18.0, 0.0]), (m, 2))
+    args = (own, tgt, np.broadcast_to(wall, (m,) + wall.shape), np.broadcast_to(rad, (m, len(rad))), np.ones((m, len(rad)), bool))
+    kw = dict(arena_north=(-4.0, 24.0), arena_east=(-12.0, 12.0), cfg=CFG, groups=np.zeros(m, np.int64))
+    side_own = np.sign(route_targets(*args, **kw)[:, 1] - own[:, 1])
+    assert set(side_own) == {-1.0, 1.0}                 # the split
+    ref = np.broadcast_to(own.mean(0) + np.array([0.0, 0.05]), (m, 2))  # the centroid, a hair east of the line
+    rt = route_targets(*args, **kw, reference_ne=ref)
+    side = np.sign(rt[:, 1] - own[:, 1])
+    assert len(set(side)) == 1                           # one way for the whole swarm
+    # each UAV still flies to a point of its own (the swarm's path seen from where it is)
+    assert len(np.unique(np.round(rt, 3), axis=0)) == m
