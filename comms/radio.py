@@ -424,14 +424,20 @@ def link_budget(*, n_uavs: int = 8, image_rate_hz: float = 2.0, symbol_count: in
                       payload_s + state_s + heartbeat_s, rate_bps / 8.0)
 
 
-STATE_RATES_HZ = (10.0, 5.0, 2.0)
+STATE_RATES_HZ = (10.0, 5.0, 4.0, 3.0, 2.0)
+
+MAX_UTILISATION = 0.7
+"""The share of the air the swarm's traffic may take. A shared radio near saturation queues:
+at 10 Hz states an N = 8 swarm needs 84 % on paper (93 % measured through the shim), and
+states spent 0.3-0.4 s queued behind the leader's payload bursts, too old for the policy to
+see a neighbour brake in front of it (UAV-UAV contacts in SITL); 70 % leaves the queue short."""
 
 
-def state_rate_for(n_uavs: int, *, image_rate_hz: float = 2.0, max_utilisation: float = 0.9,
+def state_rate_for(n_uavs: int, *, image_rate_hz: float = 2.0, max_utilisation: float = MAX_UTILISATION,
                    rates_hz: tuple[float, ...] = STATE_RATES_HZ, **budget) -> float:
     """The highest state rate of ``rates_hz`` whose :func:`link_budget` for this swarm stays
-    within ``max_utilisation`` of the radio (the lowest rate when none does). 10 Hz up to
-    8 UAVs with the defaults, then 5 Hz: at 10 Hz, 12 UAVs need 108 % of a 57.6 kbit/s radio."""
+    within ``max_utilisation`` of the radio (the lowest rate when none does). With the
+    defaults: 10 Hz up to 4 UAVs (61 %), 5 Hz up to 10, 4 Hz for 12, 3 Hz for 16 (69 %)."""
     if n_uavs < 1:
         raise ValueError(f"n_uavs must be >= 1, got {n_uavs}")
     for rate in sorted(rates_hz, reverse=True):

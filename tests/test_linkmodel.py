@@ -112,12 +112,15 @@ def test_default_link_budget_fits_the_telemetry_radio():
 
 
 def test_state_rate_for_keeps_every_swarm_size_inside_the_radio():
+    from comms.radio import MAX_UTILISATION, STATE_RATES_HZ
     rates = {n: state_rate_for(n) for n in range(2, 17)}
-    assert rates[4] == rates[8] == 10.0 and rates[12] == rates[16] == 5.0  # 12 UAVs at 10 Hz need 108 %
+    # 10 Hz states for 8 UAVs need 84 % of the air: it queues (0.3-0.4 s in SITL flights)
+    assert rates[4] == 10.0 and rates[8] == 5.0 and rates[16] == 3.0
     for n, r in rates.items():
-        assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=r)).utilisation <= 0.9
-        if r < 10.0:  # the next rate up would not have fitted
-            assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=2 * r)).utilisation > 0.9
+        assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=r)).utilisation <= MAX_UTILISATION
+        faster = [x for x in STATE_RATES_HZ if x > r]
+        if faster:  # the next rate up would not have fitted
+            assert link_budget(n_uavs=n, config=RadioConfig(state_rate_hz=min(faster))).utilisation > MAX_UTILISATION
     assert state_rate_for(64) == 2.0  # nothing fits: the lowest rate
     assert state_rate_for(8, image_rate_hz=6.0) < 10.0  # more images leave less room for states
     with pytest.raises(ValueError):
