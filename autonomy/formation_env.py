@@ -175,7 +175,7 @@ class EnvConfig:
     """The policy's target block points along the planned route round the obstacles the UAV
     knows (autonomy.route); False: straight at the mission target (the session 2 design)."""
     route: RouteConfig = field(default_factory=RouteConfig)
-    route_reference: str = "own"
+    route_reference: str = "centroid"
     """Where each UAV's route is followed from: 'own' (its own position: UAVs either side of
     a watershed go different ways) or 'centroid' (the swarm's path, from the centroid of
     the UAVs it sees, each UAV taking its own lookahead point on it: one route per swarm)."""

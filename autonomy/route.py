@@ -60,10 +60,10 @@ class RouteConfig:
     """Extra cost of a step at the inflated surface (x (1 + weight)), falling linearly to 0 at
     ``clearance_m`` beyond it."""
 
-    swarm_path_cos: float = 0.0
+    swarm_path_cos: float = -0.5
     """With a reference point (the swarm's centroid), a UAV flies the swarm's path instead of
     its own where the directions to the two waypoints differ by more than arccos of this
-    (0: 90 degrees; 1.01: always the swarm's)."""
+    (-0.5: 120 degrees; 1.01: always the swarm's)."""
 
     def __post_init__(self) -> None:
         for n in ("resolution_m", "lookahead_m", "margin_m"):
