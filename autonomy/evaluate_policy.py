@@ -134,7 +134,9 @@ def measure_gain(informed: FormationPolicy, baseline: FormationPolicy, *, scenar
     """Success of each policy with its own knowledge (manifest) on the same seeded worlds."""
     a = evaluate(informed, scenario=scenario, n_uavs=n_uavs, episodes=episodes, seed=seed)
     b = evaluate(baseline, scenario=scenario, n_uavs=n_uavs, episodes=episodes, seed=seed)
+    env = policy_env_config(informed, scenario=scenario, n_uavs=n_uavs, episodes=1)
     return {"set": {"scenario": scenario, "n_uavs": n_uavs, "episodes": episodes, "seed": seed},
+            "informed_route_reference": env.route_reference if env.planner else None,
             "informed_success": a["success_rate"], "baseline_success": b["success_rate"],
             "informed_collision": a["collision_rate"], "baseline_collision": b["collision_rate"],
             "gain": a["success_rate"] - b["success_rate"]}
