@@ -38,10 +38,10 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from comms.channel import complex_to_real, real_to_complex
-from comms.payload import Footprint, LeaderPose, Payload, Scheme
-from comms.radio import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
-from comms.reassembly import ReceivedPayload
-from comms.signing import LINK_AUTOPILOT, KeyError_, Verifier, load_key, sign_outgoing
+from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
+from comms.radio.client import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
+from comms.radio.reassembly import ReceivedPayload
+from comms.radio.signing import LINK_AUTOPILOT, KeyError_, Verifier, load_key, sign_outgoing
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, read_png_pose
 
 from .observation import build_observation
@@ -88,7 +88,7 @@ class AgentConfig:
     """'semantic' (leader broadcasts its encoded camera), 'digital' (HEVC + 5G LDPC + QAM
     baseline in the same channel uses), or 'none' (DecAF: local sensing only)."""
     digital_scheme: str = "ldpc23_16qam"
-    """Digital baseline configuration (comms.digital.DIGITAL_SCHEMES)."""
+    """Digital baseline configuration (comms.codec.digital.DIGITAL_SCHEMES)."""
     channel_uses: int = 512
     """Complex channel uses per image for the digital baseline: the semantic codec's budget."""
     target_ne_m: tuple[float, float] = (18.0, 0.0)
@@ -101,7 +101,7 @@ class AgentConfig:
     image_rate_hz: float = 2.0
     state_rate_hz: float = 0.0
     """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
-    budget within 90 % of the radio (comms.radio.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
+    budget within 90 % of the radio (comms.radio.client.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
     payload_fallback_s: float = 3.0
     """No payload for this long: fall back to local sensing (DecAF), until payloads return."""
     setpoint: str = "accel"
@@ -587,7 +587,7 @@ class Agent:
     def __init__(self, cfg: AgentConfig, *, hooks: NullHooks | None = None) -> None:
         import torch
         torch.set_num_threads(1)  # per-UAV process on a shared CPU: small tensors are faster on one thread
-        from comms.codec import load_codec
+        from comms.codec.semantic import load_codec
 
         from .detector import load_detector
         from .obstacle_map import ObstacleMap
@@ -613,7 +613,7 @@ class Agent:
         self.codec = load_codec(resolve_model_path(cfg.codec_path)) if cfg.scheme == "semantic" else None
         self.digital = None
         if cfg.scheme == "digital":
-            from comms.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
+            from comms.codec.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
             self.digital = DigitalImageLink(cfg.digital_scheme, cfg.channel_uses)
             self.digital_rng = np.random.default_rng(cfg.sysid)
         self.detector = load_detector(resolve_model_path(cfg.detector_path)) if (self.use_payload or cfg.role == "leader") else None
@@ -1267,7 +1267,7 @@ def main(argv: list[str] | None = None) -> int:
         from viz.rerun_log import RunLogger
         logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"agent{a.uav}", path=a.rrd)
         hooks = RerunAgentHooks(logger, uav=a.uav, altitude_m=a.altitude)
-    from comms.weights import WeightsError
+    from comms.codec.weights import WeightsError
     try:
         agent = Agent(cfg, hooks=hooks)
     except AgentError as e:

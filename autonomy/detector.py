@@ -8,7 +8,7 @@ rather than a box; NMS runs on the circles' bounding squares through ``cv2.dnn.N
 
 Also owns :func:`match_detections` (Hungarian matching of detections to ground-truth
 circles, used by the trainer, the evaluation and the tests alike) and :func:`load_detector`,
-the one loader for ``models/detector.pt`` (verified by ``comms.weights``). Training lives in
+the one loader for ``models/detector.pt`` (verified by ``comms.codec.weights``). Training lives in
 ``autonomy/train_detector.py``.
 """
 
@@ -26,7 +26,7 @@ from scipy.optimize import linear_sum_assignment
 from torch import nn
 
 from comms.dataclass_config import dataclass_from_mapping
-from comms.weights import WeightsError, load_weights
+from comms.codec.weights import WeightsError, load_weights
 
 __all__ = [
     "DETECTOR_KIND",
@@ -311,10 +311,10 @@ def split_ground_truth(circles_px: np.ndarray, size_px: int) -> tuple[np.ndarray
 
 
 def load_detector(path: str | Path = DEFAULT_DETECTOR_PATH, *, expect: Mapping[str, Any] | None = None) -> Detector:
-    """Load the shipped detector (``models/detector.pt``), verified by ``comms.weights``.
+    """Load the shipped detector (``models/detector.pt``), verified by ``comms.codec.weights``.
 
     ``expect`` maps config fields to required values (e.g. ``{"image_size_px": 64}``).
-    Raises :class:`~comms.weights.WeightsError` on a missing, corrupt or mismatched file.
+    Raises :class:`~comms.codec.weights.WeightsError` on a missing, corrupt or mismatched file.
     """
     path = Path(path)
     built: dict[str, DetectorConfig] = {}

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from comms.signing import KeyError_, key_pipe, load_key, new_key
+from comms.radio.signing import KeyError_, key_pipe, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
@@ -332,7 +332,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     killed: list[dict] = []
     t_wall0 = time.monotonic()
     try:
-        shim_cmd = [py, "-m", "comms.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
+        shim_cmd = [py, "-m", "comms.radio.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
                     "--set", f"channel.kind={cfg.channel}", "--set", f"snr.snr_db={cfg.snr_db}",
                     "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim", "--n-uavs", str(cfg.n_uavs)]
         for kv in cfg.extra_shim:

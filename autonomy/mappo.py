@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from comms.weights import save_weights
+from comms.codec.weights import save_weights
 
 from .avoidance_prior import field_per_row, fit_prior
 from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, RewardConfig, WorldPool

@@ -3,7 +3,7 @@
 Owns: :class:`PolicyConfig`; the two-part actor (:class:`Actor`: action = formation part +
 avoidance part, both visible, as in the paper's three-stage training); the centralised
 critic (:class:`Critic`); :class:`FormationPolicy`, which loads a shipped ``.pt`` through
-``comms.weights`` and turns observations into acceleration setpoints for flight.
+``comms.codec.weights`` and turns observations into acceleration setpoints for flight.
 
 The action the environment and the autopilot get is always a horizontal acceleration setpoint
 ``accel_ne_m_s2``. What the actor's network outputs depends on ``PolicyConfig.action``:
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from comms.weights import WeightsError, load_weights
+from comms.codec.weights import WeightsError, load_weights
 from sitl.dynamics import velocity_loop_gain
 
 from .observation import ObservationConfig, ObservationError, ObservationLayout

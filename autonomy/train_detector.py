@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from comms.dataclass_config import dataclass_from_mapping
-from comms.weights import save_weights
+from comms.codec.weights import save_weights
 from sitl.camera import CameraModel, sample_training_views
 
 from .detector import (DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid,
@@ -283,7 +283,7 @@ class CodecChannel:
     """
 
     def __init__(self, codec_path: str | Path):
-        from comms.codec import load_codec  # the codec is optional for the detector
+        from comms.codec.semantic import load_codec  # the codec is optional for the detector
 
         self.path = str(codec_path)
         self.codec = load_codec(codec_path)

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from comms.codec import load_codec
-from comms.weights import manifest_path
+from comms.codec.semantic import load_codec
+from comms.codec.weights import manifest_path
 
 __all__ = ["time_per_image_ms", "main"]
 

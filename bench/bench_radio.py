@@ -25,11 +25,11 @@ sys.path.insert(0, str(REPO))
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from comms.framing import encode_payload_frames, fragment_payload  # noqa: E402
-from comms.payload import Footprint, LeaderPose, Payload  # noqa: E402
-from comms.radio import NeighbourState, RadioConfig, RadioLink, RadioProtocol, UavState, link_budget  # noqa: E402
-from comms.reassembly import Reassembler  # noqa: E402
-from comms.shim import ShimCore, load_config  # noqa: E402
+from comms.radio.framing import encode_payload_frames, fragment_payload  # noqa: E402
+from comms.radio.payload import Footprint, LeaderPose, Payload  # noqa: E402
+from comms.radio.client import NeighbourState, RadioConfig, RadioLink, RadioProtocol, UavState, link_budget  # noqa: E402
+from comms.radio.reassembly import Reassembler  # noqa: E402
+from comms.radio.shim import ShimCore, load_config  # noqa: E402
 
 
 def _payload(image_id: int, n_real: int = 1024, bits: int = 8) -> Payload:
@@ -139,7 +139,7 @@ def _count_frames(d: bytes) -> int:
 
 
 def _start_shim(*sets: str) -> tuple[subprocess.Popen, int]:
-    args = [sys.executable, "-m", "comms.shim", "--port", "0"]
+    args = [sys.executable, "-m", "comms.radio.shim", "--port", "0"]
     for s in sets:
         args += ["--set", s]
     proc = subprocess.Popen(args, cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),

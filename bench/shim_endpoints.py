@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from comms.radio import NeighbourState, RadioLink, RadioProtocol, UavState  # noqa: E402
+from comms.radio.client import NeighbourState, RadioLink, RadioProtocol, UavState  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not (1 <= a.endpoints <= 2000 and a.duration > 0):
         ap.error("need 1 <= --endpoints <= 2000 and --duration > 0")
-    cmd = [sys.executable, "-m", "comms.shim", "--port", "0", "--set", "stats_interval_s=10000"]  # one report, at exit
+    cmd = [sys.executable, "-m", "comms.radio.shim", "--port", "0", "--set", "stats_interval_s=10000"]  # one report, at exit
     if a.max_endpoints:
         cmd += ["--set", f"max_endpoints={a.max_endpoints}"]
     shim = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from autonomy.agent import resolve_model_path  # noqa: E402
 from autonomy.launcher import _Children  # noqa: E402
-from comms.signing import new_key  # noqa: E402
+from comms.radio.signing import new_key  # noqa: E402
 from sitl.world import generate_worlds, scenario_by_name  # noqa: E402
 
 
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     world = generate_worlds(scen, 1, np.random.default_rng(0), n_uavs=a.uavs)
     kids = _Children(out / "logs")
     policy = resolve_model_path("models/policy_decaf.pt" if a.scheme == "none" else "models/policy_semanticbc.pt")
-    first = kids.start("shim", [py, "-m", "comms.shim", "--port", "0", "--n-uavs", str(a.uavs), "--set",
+    first = kids.start("shim", [py, "-m", "comms.radio.shim", "--port", "0", "--n-uavs", str(a.uavs), "--set",
                                 "stats_interval_s=0"], capture_first_line=True, key=key)
     shim_addr = first.strip().rsplit(" ", 1)[-1]
     sim_args = [py, "-m", "sitl", "-n", str(a.uavs), "--scenario", a.scenario, "--flavour", a.flavour, "--clock",

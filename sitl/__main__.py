@@ -7,7 +7,7 @@ import json
 import signal
 import sys
 
-from comms.signing import KeyError_, load_key
+from comms.radio.signing import KeyError_, load_key
 
 from .dynamics import AIRFRAMES
 from .server import CLOCKS, ServerConfig, SimServer

@@ -11,7 +11,7 @@ behaviour so that both can change without touching each other.
   mimics ArduCopter 4.5 (AUTOPILOT_VERSION 4.5.0), whose parameters are ``SYSID_ENFORCE``
   (0/1) and ``SYSID_MYGCS`` (default 255). ArduPilot 4.7 renamed them ``MAV_GCS_SYSID``
   (with ``MAV_GCS_SYSID_HI`` for a range) and bit 0 of ``MAV_OPTIONS``. PX4 has no such
-  option: its protection is signing (``comms.signing``).
+  option: its protection is signing (``comms.radio.signing``).
 - **Non-finite command parameters**: +-inf is never a valid parameter, and NaN only where
   the MAVLink spec gives it a meaning ("use the default", e.g. NAV_TAKEOFF's altitude).
   Commands with a non-finite parameter they read as a number are refused with

@@ -34,8 +34,8 @@ import cv2
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from comms.datagram import new_parser, parse_datagram
-from comms.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_messages
+from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_messages
 
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
@@ -94,7 +94,7 @@ class ServerConfig:
     """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
     signing_key: bytes | None = field(default=None, repr=False)
     """MAVLink 2 signing key (32 bytes): every vehicle signs what it sends and acts only on
-    correctly signed, fresh frames (comms.signing). None: unsigned links, as stock autopilots."""
+    correctly signed, fresh frames (comms.radio.signing). None: unsigned links, as stock autopilots."""
     sysid_enforce: bool = False
     """ArduPilot flavour: SYSID_ENFORCE = 1 at boot (obey only gcs_sysid and the vehicle's own id)."""
     gcs_sysid: int = 255
@@ -210,7 +210,7 @@ class SimServer:
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         self.parser = new_parser()  # reset for every datagram: frames never span two
         self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
-        # frames are signed at the socket, in the order they leave (comms.signing.FrameSigner)
+        # frames are signed at the socket, in the order they leave (comms.radio.signing.FrameSigner)
         self.signers = [FrameSigner(cfg.signing_key, LINK_AUTOPILOT, resequence=True) if cfg.signing_key else None
                         for _ in self.vehicles]
         # per vehicle: frames refused by signing or authorisation, peers refused, ...

@@ -23,10 +23,10 @@ import numpy as np
 from pymavlink.dialects.v10 import common as M1
 from pymavlink.dialects.v20 import common as M
 
-from comms.payload import Footprint, LeaderPose, Payload
-from comms.radio import NeighbourState, RadioConfig, RadioLink, UavState
-from comms.reassembly import ReceivedPayload
-from comms.signing import key_file_for_tests, new_key, sign_outgoing
+from comms.radio.payload import Footprint, LeaderPose, Payload
+from comms.radio.client import NeighbourState, RadioConfig, RadioLink, UavState
+from comms.radio.reassembly import ReceivedPayload
+from comms.radio.signing import key_file_for_tests, new_key, sign_outgoing
 from tests.mav_client import Gcs, start_sitl, stop
 
 EXTREMES = (math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, 1.0, -1.0, 21196.0, 4.0, 6.0, 9.0, 17.0, 65535.0)
@@ -235,7 +235,7 @@ def fuzz_shim(n_datagrams: int, workdir: Path, *, signing: bool = True, per_step
     """A leader broadcasts states (10 Hz) and payloads (2/s) to a follower through a real shim
     while ``n_datagrams`` mutated datagrams arrive from 64 ports; returns what arrived."""
     key = new_key() if signing else None
-    cmd = [sys.executable, "-m", "comms.shim", "--port", "0", "--n-uavs", str(n_uavs), "--set", "stats_interval_s=0",
+    cmd = [sys.executable, "-m", "comms.radio.shim", "--port", "0", "--n-uavs", str(n_uavs), "--set", "stats_interval_s=0",
            "--set", "snr.snr_db=30"]
     if key:
         cmd += ["--signing-key", str(key_file_for_tests(workdir / "fuzz_shim.key", key))]

@@ -65,7 +65,7 @@ class Gcs:
     """Ground station on one vehicle link: heartbeats at 1 Hz, commands with retries."""
 
     def __init__(self, port: int, sysid: int = 255, compid: int = 190, target: int = 1, *, key: bytes | None = None):
-        from comms.signing import LINK_STATION, Verifier, sign_outgoing
+        from comms.radio.signing import LINK_STATION, Verifier, sign_outgoing
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.settimeout(0.05)

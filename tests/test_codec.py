@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from comms.codec import (CodecConfig, Decoder, Encoder, ReceiverConfig, SemanticCodec, SnrRangeWarning,
+from comms.codec.semantic import (CodecConfig, Decoder, Encoder, ReceiverConfig, SemanticCodec, SnrRangeWarning,
                          load_codec)
-from comms.evaluate_codec import psnr_db, semantic_transmit, ssim
-from comms.weights import WeightsError, manifest_path, save_weights
+from comms.codec.evaluate import psnr_db, semantic_transmit, ssim
+from comms.codec.weights import WeightsError, manifest_path, save_weights
 
 
 def _codec(seed=0, **over):
@@ -214,7 +214,7 @@ def test_ssim_matches_an_independent_scipy_oracle():
 
 
 def test_eval_cli_smoke_writes_table_and_plots(tmp_path):
-    from comms.evaluate_codec import main as eval_main
+    from comms.codec.evaluate import main as eval_main
 
     c = _codec(1)
     p = tmp_path / "codec_mse.pt"

@@ -11,7 +11,7 @@ from autonomy.detector import (Detector, DetectorConfig, decode_grid, load_detec
                                nms_circles, split_ground_truth)
 from autonomy.train_detector import (TrainConfig, build_targets, degrade, detection_loss, dihedral,
                                      evaluate_detections, main)
-from comms.weights import WeightsError, manifest_path, save_weights
+from comms.codec.weights import WeightsError, manifest_path, save_weights
 
 CFG = DetectorConfig()
 
@@ -161,7 +161,7 @@ def test_config_file_is_the_shipped_defaults():
 
 def _untrained_codec(tmp_path):
     """A real (untrained) codec file in the shipped format, to exercise the --codec path."""
-    from comms.codec import CodecConfig, SemanticCodec
+    from comms.codec.semantic import CodecConfig, SemanticCodec
 
     torch.manual_seed(0)
     cfg = CodecConfig()

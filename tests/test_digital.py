@@ -4,7 +4,7 @@ failures counted and answered with the fallback image."""
 import numpy as np
 import pytest
 
-from comms.digital import (DIGITAL_SCHEMES, LENGTH_FIELD_BITS, DigitalScheme, HevcIntra, digital_transmit,
+from comms.codec.digital import (DIGITAL_SCHEMES, LENGTH_FIELD_BITS, DigitalScheme, HevcIntra, digital_transmit,
                            link_plan)
 
 

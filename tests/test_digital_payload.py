@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from comms.channel import apply_channel_np
-from comms.digital_payload import DigitalImageLink, estimate_noise_variance
+from comms.codec.digital_payload import DigitalImageLink, estimate_noise_variance
 from sitl.camera import CameraModel, sample_training_views
 
 
@@ -16,7 +16,7 @@ def image():
 
 @pytest.mark.parametrize("bits", [2, 4])
 def test_blind_noise_estimate_tracks_the_snr(bits):
-    from comms.digital_payload import _constellation
+    from comms.codec.digital_payload import _constellation
     rng = np.random.default_rng(1)
     pts = _constellation(bits)
     x = pts[rng.integers(0, len(pts), 4000)]

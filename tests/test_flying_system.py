@@ -90,7 +90,7 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
     takes vehicle 2 over by a mode change and its agent stops commanding."""
     n = 4
     sim, base = start_sitl(n, "--flavour", flavour, "--clock", "realtime")
-    shim = subprocess.Popen([sys.executable, "-m", "comms.shim", "--port", "0"], stdout=subprocess.PIPE, text=True)
+    shim = subprocess.Popen([sys.executable, "-m", "comms.radio.shim", "--port", "0"], stdout=subprocess.PIPE, text=True)
     addr = shim.stdout.readline().strip().rsplit(" ", 1)[-1]
     agents = []
     try:

@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from comms.linkmodel import (BandwidthConfig, LatencyConfig, LatencyModel, LossConfig,
+from comms.radio.linkmodel import (BandwidthConfig, LatencyConfig, LatencyModel, LossConfig,
                              LossModel, SnrConfig, TxQueue, config_from_mapping,
                              path_loss_snr_db)
-from comms.radio import RadioConfig, RadioProtocol, UavState, link_budget, state_rate_for
-from comms.shim import ShimConfig, load_config
+from comms.radio.client import RadioConfig, RadioProtocol, UavState, link_budget, state_rate_for
+from comms.radio.shim import ShimConfig, load_config
 
 
 def _draws(config, n=60000, seed=0):
@@ -112,7 +112,7 @@ def test_default_link_budget_fits_the_telemetry_radio():
 
 
 def test_state_rate_for_keeps_every_swarm_size_inside_the_radio():
-    from comms.radio import MAX_UTILISATION, STATE_RATES_HZ
+    from comms.radio.client import MAX_UTILISATION, STATE_RATES_HZ
     rates = {n: state_rate_for(n) for n in range(2, 17)}
     # 10 Hz states for 8 UAVs need 84 % of the air: it queues (0.3-0.4 s in SITL flights)
     assert rates[4] == 10.0 and rates[8] == 5.0 and rates[16] == 3.0
@@ -140,7 +140,7 @@ def test_budget_defaults_match_the_codec():
     import torch
 
     torch.set_num_threads(1)
-    from comms.codec import CodecConfig
+    from comms.codec.semantic import CodecConfig
 
     c = CodecConfig()
     b = link_budget()

@@ -11,7 +11,7 @@ import torch
 from autonomy.mappo import CheckpointError, ValueNorm, gae, main, policy_loss, value_loss
 from autonomy.observation import ObservationError
 from autonomy.policy import FormationPolicy, SwarmSizeError
-from comms.weights import WeightsError
+from comms.codec.weights import WeightsError
 
 
 def _gae_oracle(r, v, d, nv, gamma, lam):

@@ -9,11 +9,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.framing import (ENCAPSULATED_DATA_BYTES, HANDSHAKE_TYPE_SEMANTIC_PAYLOAD,
+from comms.radio.framing import (ENCAPSULATED_DATA_BYTES, HANDSHAKE_TYPE_SEMANTIC_PAYLOAD,
                            DataFragment, HeaderFragment, build_data_fragment,
                            data_fragment_count, encode_payload_frames, fragment_payload,
                            parse_fragment, symbols_per_fragment)
-from comms.payload import (HEADER_BYTES, Footprint, LeaderPose, Payload, PayloadError,
+from comms.radio.payload import (HEADER_BYTES, Footprint, LeaderPose, Payload, PayloadError,
                            PayloadHeader, Scheme, pack_codes, pack_header, unpack_codes,
                            unpack_header)
 from comms.quantize import dequantize

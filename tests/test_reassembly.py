@@ -4,10 +4,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from comms.framing import (DataFragment, build_data_fragment, fragment_payload,
+from comms.radio.framing import (DataFragment, build_data_fragment, fragment_payload,
                            fragment_symbol_range, parse_fragment)
-from comms.payload import Payload
-from comms.reassembly import ReassemblyConfig, Reassembler, serial_diff
+from comms.radio.payload import Payload
+from comms.radio.reassembly import ReassemblyConfig, Reassembler, serial_diff
 
 from tests.test_payload import make_header, make_payload
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from comms.datagram import new_parser, parse_datagram
-from comms.payload import Footprint, LeaderPose, Payload
-from comms.radio import NeighbourState, RadioConfig, RadioProtocol, UavState
-from comms.reassembly import ReceivedPayload
-from comms.shim import ShimCore, load_config
-from comms.signing import (LINK_STATION, KeyError_, Verifier, key_file_for_tests, load_key, mavlink_timestamp,
+from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.payload import Footprint, LeaderPose, Payload
+from comms.radio.client import NeighbourState, RadioConfig, RadioProtocol, UavState
+from comms.radio.reassembly import ReceivedPayload
+from comms.radio.shim import ShimCore, load_config
+from comms.radio.signing import (LINK_STATION, KeyError_, Verifier, key_file_for_tests, load_key, mavlink_timestamp,
                            new_key, sign_outgoing)
 from tests.mav_client import Gcs, free_port_block, start_sitl, stop
 
@@ -400,7 +400,7 @@ def _run(*cmd, cwd=None):
 @pytest.mark.parametrize("cmd", [
     ("sitl", "--telemetry-hz", "0"), ("sitl", "--telemetry-hz", "-5"), ("sitl", "--telemetry-hz", "nan"),
     ("sitl", "--signing-key", "/nonexistent/key"), ("sitl", "--flavour", "px4", "--sysid-enforce"),
-    ("comms.shim", "--port", "70000"), ("comms.shim", "--signing-key", "/nonexistent/key"),
+    ("comms.radio.shim", "--port", "70000"), ("comms.radio.shim", "--signing-key", "/nonexistent/key"),
     ("autonomy.agent", "--radio", "localhost"), ("autonomy.agent", "--radio", "h:x"),
     ("autonomy.launcher", "-n", "2"), ("autonomy.launcher", "--signing-key", "/nonexistent/key"),
 ])
@@ -415,7 +415,7 @@ def test_bad_cli_input_is_one_line_and_exit_2(cmd):
 def test_shim_on_an_occupied_port_is_one_line_and_exit_2():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
-        r = _run("comms.shim", "--port", str(s.getsockname()[1]))
+        r = _run("comms.radio.shim", "--port", str(s.getsockname()[1]))
     assert r.returncode == 2 and "Traceback" not in r.stderr and "cannot bind" in r.stderr
 
 
@@ -430,7 +430,7 @@ def test_frames_signed_at_the_socket_verify_in_sending_order():
     """The simulator packs a command's output before its ACK but sends the ACK first: frames
     are signed when sent, so the receiver sees rising timestamps (signed at packing, the
     later-sent frame was refused as a replay)."""
-    from comms.signing import FrameSigner
+    from comms.radio.signing import FrameSigner
 
     key = new_key()
     mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -449,7 +449,7 @@ def test_the_launcher_hands_each_child_the_key_through_a_pipe_never_argv_or_log(
 
     key = new_key()
     kids = _Children(tmp_path)
-    child = ("import hashlib, os, sys; from comms.signing import load_key; "
+    child = ("import hashlib, os, sys; from comms.radio.signing import load_key; "
              "print(hashlib.sha256(load_key(sys.argv[-1])).hexdigest(), sys.argv[1:], 'SIGNING' in str(os.environ))")
     kids.start("child", [sys.executable, "-c", child], key=key)
     assert kids.procs["child"].wait(timeout=60) == 0

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.framing import build_data_fragment, encapsulated_frame
-from comms.payload import Footprint, LeaderPose, Payload
-from comms.radio import NeighbourState, RadioLink, RadioProtocol, UavState
-from comms.reassembly import ReceivedPayload
-from comms.shim import ShimCore, load_config
+from comms.radio.framing import build_data_fragment, encapsulated_frame
+from comms.radio.payload import Footprint, LeaderPose, Payload
+from comms.radio.client import NeighbourState, RadioLink, RadioProtocol, UavState
+from comms.radio.reassembly import ReceivedPayload
+from comms.radio.shim import ShimCore, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 FOOTPRINT = Footprint(((10, -5), (10, 5), (0, 5), (0, -5)))
@@ -216,7 +216,7 @@ def test_bad_input_is_counted_and_dropped_while_good_traffic_flows():
 # ---- a real shim process over real UDP ------------------------------------------------------
 
 def start_shim(tmp_path, *sets, stats_interval_s=0.5):
-    args = [sys.executable, "-m", "comms.shim", "--port", "0", "--seed", "5",
+    args = [sys.executable, "-m", "comms.radio.shim", "--port", "0", "--seed", "5",
             "--stats-jsonl", str(tmp_path / "stats.jsonl"),
             "--set", f"stats_interval_s={stats_interval_s}"]
     for s in sets:
@@ -350,7 +350,7 @@ def test_sender_restart_reusing_image_ids_still_gets_through():
 
 
 def test_cli_refuses_a_bad_config_with_the_known_keys():
-    out = subprocess.run([sys.executable, "-m", "comms.shim", "--set", "lossy.kind=none"],
+    out = subprocess.run([sys.executable, "-m", "comms.radio.shim", "--set", "lossy.kind=none"],
                          cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
@@ -380,7 +380,7 @@ def test_agent_side_survives_garbage_and_mutated_datagrams():
 
 
 def test_digital_scheme_crosses_the_same_channel():
-    from comms.payload import Scheme
+    from comms.radio.payload import Scheme
 
     sw = Swarm([1, 2], **NO_AIR, **{"snr.snr_db": 30.0})
     v = unit_power_values(1024, 3)

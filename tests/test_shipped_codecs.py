@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from comms.codec import CODEC_KINDS, load_codec
-from comms.evaluate_codec import EVAL_SEED, evaluate_semantic, render_eval_images
+from comms.codec.semantic import CODEC_KINDS, load_codec
+from comms.codec.evaluate import EVAL_SEED, evaluate_semantic, render_eval_images
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = sorted(MODELS.glob("codec_*.pt"))

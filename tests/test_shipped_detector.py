@@ -9,7 +9,7 @@ import torch
 
 from autonomy.detector import DEFAULT_DETECTOR_PATH, load_detector
 from autonomy.train_detector import evaluate_detections, render_views
-from comms.weights import manifest_path
+from comms.codec.weights import manifest_path
 from sitl.camera import CameraModel
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from comms.codec import CodecConfig, Decoder, load_codec
-from comms.train_codec import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
+from comms.codec.semantic import CodecConfig, Decoder, load_codec
+from comms.codec.train import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
                                main, ppo_loss, psnr_reward_db)
 
 

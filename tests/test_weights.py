@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from comms.weights import WeightsError, load_weights, manifest_path, read_manifest, save_weights
+from comms.codec.weights import WeightsError, load_weights, manifest_path, read_manifest, save_weights
 
 EXTRA = {"seed": 3, "command": "codec-train --config x.toml", "data_recipe": "random"}
 

@@ -1,7 +1,7 @@
 """The digital baseline as the flying stack carries it: one image <-> QAM symbols of one payload.
 
 The leader HEVC-codes its frame at the best quality that fits the link plan of
-``comms.digital`` (the same channel uses as the semantic codec), prefixes a 16-bit length
+``comms.codec.digital`` (the same channel uses as the semantic codec), prefixes a 16-bit length
 and a CRC-16 of the bitstream, LDPC-encodes and QAM-maps it; the symbols travel in a
 ``Scheme.DIGITAL`` payload and the shim's channel acts on them like on semantic symbols.
 A follower equalised by the shim estimates its noise variance blindly (decision-directed,

@@ -4,7 +4,7 @@ Owns the ``comms-shim`` process. Every agent sends its MAVLink frames to the shi
 UDP port; the shim forwards each frame to every *other* agent it has heard from, through
 one shared model of the air:
 
-1. **Transmit queue** (:class:`comms.linkmodel.TxQueue`): a bit-rate cap with a FIFO and
+1. **Transmit queue** (:class:`comms.radio.linkmodel.TxQueue`): a bit-rate cap with a FIFO and
    tail drop, one for the whole air (``medium = "shared"``, a broadcast occupies the air
    once) or one per sender.
 2. **Per link** (sender -> receiver): packet loss, then latency and jitter.
@@ -24,7 +24,7 @@ fragments) is counted per sender and dropped; the shim never stops for it.
 Trust (the shim believes nobody it does not have to):
 
 - With a signing key (``--signing-key``) only correctly signed, fresh frames count at all
-  (``comms.signing``); payload symbols it re-frames are signed again with link id
+  (``comms.radio.signing``); payload symbols it re-frames are signed again with link id
   ``LINK_SHIM``, so each receiver sees two monotonic streams per sender.
 - Parsing is per datagram; an address registers only with a valid frame, keeps the first
   system id it used (a frame under another id is refused, as is a second live address
@@ -62,15 +62,15 @@ from typing import Any, Callable, Mapping
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.datagram import new_parser, parse_datagram
-from comms.signing import LINK_SHIM, KeyError_, Verifier, load_key, sign_outgoing, verified_messages
+from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.signing import LINK_SHIM, KeyError_, Verifier, load_key, sign_outgoing, verified_messages
 
-from comms.framing import (DataFragment, HeaderFragment, build_data_fragment,
+from comms.radio.framing import (DataFragment, HeaderFragment, build_data_fragment,
                            encapsulated_frame, fragment_symbol_range, parse_fragment)
-from comms.linkmodel import (BandwidthConfig, ChannelConfig, LatencyConfig, LatencyModel,
+from comms.radio.linkmodel import (BandwidthConfig, ChannelConfig, LatencyConfig, LatencyModel,
                              LossConfig, LossModel, SnrConfig, TxQueue, config_from_mapping,
                              config_to_mapping)
-from comms.payload import PayloadError, PayloadHeader, pack_codes, unpack_codes
+from comms.radio.payload import PayloadError, PayloadHeader, pack_codes, unpack_codes
 
 __all__ = ["DEFAULT_PORT", "ShimConfig", "ShimCore", "load_config", "serve", "main"]
 
@@ -88,7 +88,7 @@ Addr = tuple[str, int]
 @dataclass(frozen=True)
 class ShimConfig:
     """One shim run. Sub-tables ``[channel]``, ``[snr]``, ``[loss]``, ``[latency]``,
-    ``[bandwidth]`` in the config file; see :mod:`comms.linkmodel` for their keys."""
+    ``[bandwidth]`` in the config file; see :mod:`comms.radio.linkmodel` for their keys."""
 
     seed: int = 0
     image_hold_s: float = 0.25

@@ -20,8 +20,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .channel import apply_channel_np, complex_to_real, real_to_complex
-from .codec import CodecConfig, SemanticCodec, SnrRangeWarning, load_codec
+from ..channel import apply_channel_np, complex_to_real, real_to_complex
+from .semantic import CodecConfig, SemanticCodec, SnrRangeWarning, load_codec
 
 __all__ = [
     "EVAL_SEED",

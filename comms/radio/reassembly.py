@@ -1,6 +1,6 @@
 """Reassembly of payload fragments into images with erasures, tolerant of a lossy radio.
 
-Owns the receiver side of :mod:`comms.framing`: fragments arrive lost, duplicated,
+Owns the receiver side of :mod:`comms.radio.framing`: fragments arrive lost, duplicated,
 reordered, interleaved across images and senders, late (stale) or corrupt. Each image is
 delivered at most once, as a :class:`ReceivedPayload` holding the codes it got, a mask of
 the symbols that arrived, and dequantised values with erased symbols set to 0 (the
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from comms.framing import (DataFragment, HeaderFragment, fragment_symbol_range, parse_fragment)
-from comms.payload import PayloadError, PayloadHeader, unpack_codes
+from comms.radio.framing import (DataFragment, HeaderFragment, fragment_symbol_range, parse_fragment)
+from comms.radio.payload import PayloadError, PayloadHeader, unpack_codes
 
 __all__ = [
     "ReassemblyConfig",

@@ -48,9 +48,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from .channel import apply_channel_torch, normalize_power_torch
-from .codec import CodecConfig, Decoder, Encoder, SemanticCodec
-from .evaluate_codec import EVAL_SEED, evaluate_semantic, render_eval_images
+from ..channel import apply_channel_torch, normalize_power_torch
+from .semantic import CodecConfig, Decoder, Encoder, SemanticCodec
+from .evaluate import EVAL_SEED, evaluate_semantic, render_eval_images
 from .weights import save_weights
 
 __all__ = [
@@ -353,7 +353,7 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
 
     init_note = "random init"
     if tc.init_from:
-        from .codec import load_codec
+        from .semantic import load_codec
 
         start = load_codec(tc.init_from)
         if start.config != cc:

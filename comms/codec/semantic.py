@@ -4,7 +4,7 @@ Owns the shape of the leader's shared encoder and the followers' decoders (one p
 channel condition), the mapping images <-> power-normalised real channel symbols, the
 transport quantisation of those symbols, and :func:`load_codec`, the one loader that tests,
 SITL and companion mode use for ``models/codec_*.pt``. Training lives in
-``comms/train_codec.py``; channels in ``comms/channel.py``.
+``comms/codec/train.py``; channels in ``comms/channel.py``.
 
 Layout of one image's symbols: ``k`` complex channel uses as ``2k`` real values
 ``[re0, im0, re1, im1, ...]`` (the convention of ``comms.channel``), unit mean power per
@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .dataclass_config import dataclass_from_mapping
-from .channel import CHANNEL_KINDS, normalize_power_torch
-from .quantize import dequantize, quantize
+from ..dataclass_config import dataclass_from_mapping
+from ..channel import CHANNEL_KINDS, normalize_power_torch
+from ..quantize import dequantize, quantize
 from .weights import WeightsError, load_weights, read_manifest
 
 __all__ = [
@@ -369,12 +369,12 @@ class SemanticCodec:
 
 def load_codec(path: str | Path, *, kind: str | None = None,
                expect: Mapping[str, Any] | None = None) -> SemanticCodec:
-    """Load a shipped codec (``models/codec_ppo.pt`` ...), verified by ``comms.weights``.
+    """Load a shipped codec (``models/codec_ppo.pt`` ...), verified by ``comms.codec.weights``.
 
     ``kind`` is ``'codec_ppo'`` or ``'codec_mse'``; ``None`` accepts either (read from the
     manifest). ``expect`` maps codec-config field names (including derived ones such as
     ``n_real`` or ``payload_bytes``) to required values, e.g. ``{"bits_per_value": 8}``.
-    Raises :class:`~comms.weights.WeightsError` on any mismatch or corruption.
+    Raises :class:`~comms.codec.weights.WeightsError` on any mismatch or corruption.
     """
     path = Path(path)
     if kind is None:

@@ -17,7 +17,7 @@ sender is the frame's system id, which every MAVLink parser reports. ``time_boot
 the simulation time in milliseconds (it wraps after 49 days).
 
 What a receiver believes (``RadioProtocol.receive``): each datagram is parsed on its own;
-with a signing key only correctly signed, fresh frames count (``comms.signing``); payload
+with a signing key only correctly signed, fresh frames count (``comms.radio.signing``); payload
 fragments only from the leader's system id, states only from UAVs 1..``n_uavs`` and only
 with finite, bounded fields. Everything else is counted in :class:`RadioStats` and dropped,
 never raised.
@@ -34,11 +34,11 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.datagram import new_parser, parse_datagram
-from comms.framing import encode_payload_frames
-from comms.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
-from comms.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
-from comms.signing import LINK_RADIO, Verifier, sign_outgoing, verified_messages
+from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.framing import encode_payload_frames
+from comms.radio.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
+from comms.radio.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
+from comms.radio.signing import LINK_RADIO, Verifier, sign_outgoing, verified_messages
 
 __all__ = [
     "COMPANION_COMPID",

@@ -4,7 +4,7 @@ Owns the wire format of one image's worth of channel symbols (semantic or digita
 the :class:`PayloadHeader` (image id, capture time, leader pose, camera footprint, scheme,
 symbol count, bits per symbol, scale), its fixed 76-byte little-endian layout with a CRC-32,
 and the bit packing of ``bits``-bit codes. Fragmentation into MAVLink messages lives in
-:mod:`comms.framing`; the byte table is in ``comms/RADIO.md``.
+:mod:`comms.radio.framing`; the byte table is in ``comms/RADIO.md``.
 
 Everything here is pure (bytes and arrays in, bytes and arrays out). Malformed input raises
 :class:`PayloadError` with a ``reason`` short enough to be a counter name.
@@ -130,7 +130,7 @@ class PayloadHeader:
     n_fragments: int = field(default=-1)
 
     def __post_init__(self) -> None:
-        from comms.framing import data_fragment_count  # framing owns the fragment size
+        from comms.radio.framing import data_fragment_count  # framing owns the fragment size
 
         _check_range("image_id", self.image_id, 0, 0xFFFF)
         _check_range("capture_time_us", self.capture_time_us, 0, 2**64 - 1)

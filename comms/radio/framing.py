@@ -1,6 +1,6 @@
 """Fragmentation of a payload into MAVLink ENCAPSULATED_DATA, and the fragment wire format.
 
-Owns how one :class:`comms.payload.Payload` becomes MAVLink 2 frames: one
+Owns how one :class:`comms.radio.payload.Payload` becomes MAVLink 2 frames: one
 DATA_TRANSMISSION_HANDSHAKE announcing the image, then ENCAPSULATED_DATA messages whose
 253-byte ``data`` each hold one *fragment*. Both messages have no target fields, so any
 MAVLink router forwards them to every link. Built on pymavlink's transport-free dialect
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.payload import (HEADER_BYTES, Payload, PayloadError, PayloadHeader, pack_codes,
+from comms.radio.payload import (HEADER_BYTES, Payload, PayloadError, PayloadHeader, pack_codes,
                            pack_header, unpack_header)
 
 __all__ = [

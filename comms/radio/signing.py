@@ -264,7 +264,7 @@ def verified_messages(parser, verifier: Verifier, datagram: bytes) -> tuple[list
     dropped). So a flood of forgeries costs a hash each, not a full parse. Returns
     (messages, bad pieces, ended in a truncated frame); refusals are counted in
     ``verifier.refused`` (unsigned, bad_signature, replayed, stale)."""
-    from comms.datagram import parse_datagram
+    from comms.radio.datagram import parse_datagram
 
     out: list = []
     bad, i, n = 0, 0, len(datagram)

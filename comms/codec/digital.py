@@ -37,7 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .channel import apply_channel_np, noise_variance
+from ..channel import apply_channel_np, noise_variance
 
 __all__ = [
     "DigitalScheme",
