@@ -214,7 +214,7 @@ def test_ssim_matches_an_independent_scipy_oracle():
 
 
 def test_eval_cli_smoke_writes_table_and_plots(tmp_path):
-    from comms.codec.evaluate import main as eval_main
+    from sitl.codec_views import eval_main
 
     c = _codec(1)
     p = tmp_path / "codec_mse.pt"

@@ -8,6 +8,7 @@ import pytest
 
 from comms.codec.semantic import CODEC_KINDS, load_codec
 from comms.codec.evaluate import EVAL_SEED, evaluate_semantic, render_eval_images
+from sitl.codec_views import render_views
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = sorted(MODELS.glob("codec_*.pt"))
@@ -25,7 +26,7 @@ def test_shipped_codec_holds_its_quality_floor(path):
     assert man["kind"] in CODEC_KINDS and man["size_bytes"] < 1_500_000
     train = man["config"]["train"]
     floors = man["metrics"]["quality_floor_psnr_db"]
-    images = render_eval_images(codec.config, train["eval_images"], scenario_names=train["scenario_names"])
+    images = render_eval_images(codec.config, train["eval_images"], views=render_views, scenario_names=train["scenario_names"])
     rows = evaluate_semantic(codec, images, snrs_db=train["eval_snrs_db"], seed=EVAL_SEED)
     got = {f"{r['receiver']}@{r['snr_db']:g}": r["psnr_db"] for r in rows}
     assert set(got) == set(floors)

@@ -11,7 +11,8 @@ import torch
 
 from comms.codec.semantic import CodecConfig, Decoder, load_codec
 from comms.codec.train import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
-                               main, ppo_loss, psnr_reward_db)
+                               ppo_loss, psnr_reward_db)
+from sitl.codec_views import train_main as main
 
 
 def _oracle(new_lp, old_lp, adv, v, ret, ent, clip, vf, ec):

@@ -4,6 +4,9 @@ Owns the image-quality metrics (PSNR, SSIM), the fixed seeded evaluation set, th
 path as it flies (encode -> quantise to ``bits_per_value`` -> dequantise -> channel ->
 decode) and the ``codec-eval`` CLI that sweeps AWGN and Rayleigh, SNR -5..20 dB, for every
 (bandwidth ratio, scheme) pair and writes ``results.json``, ``results.csv`` and PNG plots.
+
+The views are handed in (``views``, a :data:`ViewSource`): comms imports no simulator. The
+``codec-eval`` console script is ``sitl.codec_views.eval_main``, which hands in the sitl camera's.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -25,6 +28,7 @@ from .semantic import CodecConfig, SemanticCodec, SnrRangeWarning, load_codec
 
 __all__ = [
     "EVAL_SEED",
+    "ViewSource",
     "psnr_db",
     "ssim",
     "render_eval_images",
@@ -40,6 +44,11 @@ __all__ = [
 EVAL_SEED = 20251010
 """Seed of the fixed evaluation views and of the evaluation channel noise (never trained on:
 training chunks are seeded ``[train_seed, 0|1, round]``)."""
+
+ViewSource = Callable[..., np.ndarray]
+"""``views(n, rng, *, width_px, height_px, scenario_names) -> uint8 [n, height_px, width_px, 3]``:
+``n`` leader views drawn from ``rng`` (a ``np.random.Generator``), the caller's renderer
+(``sitl.codec_views.render_views`` for the CLIs and the shipped codecs)."""
 
 
 def psnr_db(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
@@ -80,13 +89,11 @@ def ssim(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
     return s.mean(dim=(1, 2, 3)).double().numpy()
 
 
-def render_eval_images(cfg: CodecConfig, n: int, *, seed: int = EVAL_SEED,
+def render_eval_images(cfg: CodecConfig, n: int, *, views: ViewSource, seed: int = EVAL_SEED,
                        scenario_names: Sequence[str] = ("sparse", "dense", "corridor", "empty")) -> np.ndarray:
-    """The fixed evaluation views: ``n`` sitl camera renders from ``default_rng(seed)``."""
-    from sitl.camera import CameraModel, sample_training_views
-
-    cam = CameraModel(width_px=cfg.image_width_px, height_px=cfg.image_height_px)
-    return sample_training_views(cam, n, np.random.default_rng(seed), scenario_names=tuple(scenario_names))[0]
+    """The fixed evaluation views: ``n`` renders by ``views`` from ``default_rng(seed)``."""
+    return views(n, np.random.default_rng(seed), width_px=cfg.image_width_px, height_px=cfg.image_height_px,
+                 scenario_names=tuple(scenario_names))
 
 
 def semantic_transmit(codec: SemanticCodec, images: np.ndarray, *, channel: str, snr_db: float,
@@ -129,13 +136,13 @@ def evaluate_semantic(codec: SemanticCodec, images: np.ndarray, *, snrs_db: Sequ
     return rows
 
 
-def fallback_image(cfg: CodecConfig, n: int = 256, seed: int = EVAL_SEED + 1) -> np.ndarray:
+def fallback_image(cfg: CodecConfig, n: int = 256, seed: int = EVAL_SEED + 1, *, views: ViewSource) -> np.ndarray:
     """What a digital receiver shows when it has nothing: the mean view (per pixel) of
     ``n`` renders disjoint from the evaluation set, the best guess without information."""
-    return np.rint(render_eval_images(cfg, n, seed=seed).mean(axis=0)).astype(np.uint8)
+    return np.rint(render_eval_images(cfg, n, views=views, seed=seed).mean(axis=0)).astype(np.uint8)
 
 
-def sweep(codecs: dict[str, SemanticCodec], *, n_images: int, snrs_db: Sequence[float],
+def sweep(codecs: dict[str, SemanticCodec], *, views: ViewSource, n_images: int, snrs_db: Sequence[float],
           channels: Sequence[str] = ("awgn", "rayleigh"), digital: bool = True,
           schemes: Sequence[str] | None = None, digital_uses: Sequence[int] | None = None,
           progress: bool = True) -> list[dict]:
@@ -165,7 +172,7 @@ def sweep(codecs: dict[str, SemanticCodec], *, n_images: int, snrs_db: Sequence[
         cfg = codecs[what].config if kind == "sem" else ratios[what[0]]
         key = (cfg.image_height_px, cfg.image_width_px)
         if key not in images_by_cfg:
-            images_by_cfg[key] = render_eval_images(cfg, n_images)
+            images_by_cfg[key] = render_eval_images(cfg, n_images, views=views)
         images = images_by_cfg[key]
         for snr in snrs_db:
             rng = np.random.default_rng([EVAL_SEED, CHANNEL_SEED[ch], int(round(snr * 100)) + 10_000])
@@ -183,7 +190,7 @@ def sweep(codecs: dict[str, SemanticCodec], *, n_images: int, snrs_db: Sequence[
 
                 uses, s = what
                 if key not in fallback_by_cfg:
-                    fallback_by_cfg[key] = fallback_image(cfg)
+                    fallback_by_cfg[key] = fallback_image(cfg, views=views)
                 hevc = hevc or HevcIntra(*key)
                 res = digital_transmit(images, scheme=s, channel_uses=uses, channel=ch, snr_db=float(snr), rng=rng,
                                        fallback=fallback_by_cfg[key], hevc=hevc, source_cache=hevc_cache)
@@ -251,7 +258,7 @@ def plot(rows: list[dict], img_dir: Path, prefix: str = "codec") -> list[Path]:
     return paths
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, views: ViewSource) -> int:
     p = argparse.ArgumentParser(prog="codec-eval", description="Sweep semantic codecs and the digital baseline "
                                 "over AWGN and Rayleigh; write results.json/.csv and PNG plots.")
     p.add_argument("--codecs", nargs="*", default=["models/codec_ppo.pt", "models/codec_mse.pt",
@@ -283,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         codecs[Path(path).stem] = c
     snrs = [float(s) for s in np.round(np.arange(args.snr_min, args.snr_max + 1e-9, args.snr_step), 3)]
     t0 = time.time()
-    rows = sweep(codecs, n_images=args.images, snrs_db=snrs, channels=args.channels, digital=not args.no_digital,
+    rows = sweep(codecs, views=views, n_images=args.images, snrs_db=snrs, channels=args.channels, digital=not args.no_digital,
                  schemes=args.schemes, digital_uses=args.digital_uses, progress=not args.no_progress)
     for m in args.merge:
         rows += json.loads(Path(m).read_text())
@@ -292,7 +299,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"codec-eval: {len(rows)} rows in {time.time() - t0:.0f} s -> {args.out}/results.json, results.csv; "
           f"plots: {', '.join(str(p) for p in paths)}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -20,10 +20,11 @@ MSE (``algo = "mse"``, the paper's "w/t MSE"): the same networks trained end to 
 the differentiable channel (``comms.channel.apply_channel_torch``) with MSE summed over the
 receivers.
 
-Data: leader views rendered on the fly by ``sitl.camera.sample_training_views`` from random
-seeded scenarios into a ring buffer (``pool_size`` images, ``pool_refresh`` new ones per round,
-each chunk seeded by ``(seed, round)``, so a resumed run rebuilds the exact buffer).
-Nothing is downloaded.
+Data: leader views rendered on the fly by the ``views`` the caller hands in (the CLI's:
+``sitl.camera.sample_training_views`` from random seeded scenarios, through
+``sitl.codec_views.render_views``; comms imports no simulator) into a ring buffer
+(``pool_size`` images, ``pool_refresh`` new ones per round, each chunk seeded by
+``(seed, round)``, so a resumed run rebuilds the exact buffer). Nothing is downloaded.
 
 Run: ``codec-train --config comms/configs/codec_ppo.json`` (the shipped PPO codec) or
 ``codec-train --config comms/configs/codec_mse.json``; ``--resume`` continues from the run
@@ -50,7 +51,7 @@ from tqdm import tqdm
 
 from ..channel import apply_channel_torch, normalize_power_torch
 from .semantic import CodecConfig, Decoder, Encoder, SemanticCodec
-from .evaluate import EVAL_SEED, evaluate_semantic, render_eval_images
+from .evaluate import EVAL_SEED, ViewSource, evaluate_semantic, render_eval_images
 from .weights import save_weights
 
 __all__ = [
@@ -190,18 +191,16 @@ def load_run_config(data: Mapping[str, Any] | str | Path) -> RunConfig:
 class ImagePool:
     """``pool_size`` uint8 views; round ``r`` overwrites ``pool_refresh`` slots cyclically."""
 
-    def __init__(self, cfg: TrainConfig, codec_cfg: CodecConfig):
-        from sitl.camera import CameraModel  # sitl is a sibling; imported only for training data
-
+    def __init__(self, cfg: TrainConfig, codec_cfg: CodecConfig, views: ViewSource):
         self.cfg = cfg
-        self.cam = CameraModel(width_px=codec_cfg.image_width_px, height_px=codec_cfg.image_height_px)
+        self.views = views
+        self.width_px, self.height_px = codec_cfg.image_width_px, codec_cfg.image_height_px
         self.images = np.empty((cfg.pool_size, codec_cfg.image_height_px, codec_cfg.image_width_px, 3), np.uint8)
 
     def _render(self, n: int, *key: int) -> np.ndarray:
-        from sitl.camera import sample_training_views
-
         rng = np.random.default_rng([self.cfg.seed, *key])
-        return sample_training_views(self.cam, n, rng, scenario_names=self.cfg.scenario_names)[0]
+        return self.views(n, rng, width_px=self.width_px, height_px=self.height_px,
+                          scenario_names=self.cfg.scenario_names)
 
     def refresh(self, round_idx: int) -> None:
         n = self.cfg.pool_refresh
@@ -329,8 +328,10 @@ def _resumable(config: dict) -> dict:
     return {"codec": config["codec"], "train": t}
 
 
-def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: bool = True) -> dict:
-    """Train one codec as ``run`` says; write ``run.train.out`` + manifest; return the manifest."""
+def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: str = "",
+          progress: bool = True) -> dict:
+    """Train one codec as ``run`` says on the views ``views`` renders; write ``run.train.out`` +
+    manifest; return the manifest."""
     torch.set_num_threads(1)  # the machine is shared; per-image figures are single-thread
     tc, cc = run.train, run.codec
     run_dir = Path(tc.run_dir)
@@ -375,9 +376,9 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
             o.load_state_dict(ck["optims"][k])
         gen.set_state(ck["gen"])
         start_round, history = int(ck["round"]), json.loads(ck["history"])
-    pool = ImagePool(tc, cc)
+    pool = ImagePool(tc, cc, views)
     pool.rebuild(start_round)
-    eval_images = render_eval_images(cc, tc.eval_images, scenario_names=tc.scenario_names)
+    eval_images = render_eval_images(cc, tc.eval_images, views=views, scenario_names=tc.scenario_names)
 
     def evaluate(step: int) -> dict:
         codec = SemanticCodec(cc, enc, list(decs))
@@ -484,7 +485,8 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
     extra = {
         "seed": tc.seed,
         "command": command or f"codec-train --config <run config> (algo={tc.algo})",
-        "data_recipe": (f"sitl.camera.sample_training_views(CameraModel({cc.image_width_px}x{cc.image_height_px}), "
+        "data_recipe": (f"{getattr(views, '__module__', '?')}.{getattr(views, '__qualname__', repr(views))}("
+                        f"width_px={cc.image_width_px}, height_px={cc.image_height_px}, "
                         f"scenario_names={list(tc.scenario_names)}), ring buffer of {tc.pool_size} views, "
                         f"{tc.pool_refresh} fresh per round, chunk r seeded np.random.default_rng([seed, 1, r]), "
                         f"initial fill default_rng([seed, 0]); nothing downloaded; {init_note}"),
@@ -500,7 +502,7 @@ def train(run: RunConfig, *, resume: bool = False, command: str = "", progress: 
                         metrics=metrics, extra_manifest=extra, storage_dtype=tc.storage_dtype)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, views: ViewSource) -> int:
     p = argparse.ArgumentParser(prog="codec-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="run config JSON (comms/configs/codec_ppo.json, codec_mse.json)")
     p.add_argument("--resume", action="store_true", help="continue from <run_dir>/checkpoint.pt")
@@ -521,11 +523,7 @@ def main(argv: list[str] | None = None) -> int:
     # the same seeded schedule, so the command recorded is the from-scratch one
     command = "codec-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
                                         if a != "--resume")
-    man = train(run, resume=args.resume, command=command, progress=not args.no_progress)
+    man = train(run, views=views, resume=args.resume, command=command, progress=not args.no_progress)
     print(json.dumps({"out": run.train.out, "sha256": man["sha256"], "size_bytes": man["size_bytes"],
                       "quality_floor_psnr_db": man["metrics"]["quality_floor_psnr_db"]}, indent=2))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
