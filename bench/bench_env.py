@@ -19,7 +19,7 @@ import numpy as np
 
 
 def bench_formation(batch: int, n_uavs: int, steps: int, *, critic_state: bool) -> float:
-    from autonomy.formation_env import EnvConfig, FormationEnv
+    from autonomy.policy.formation_env import EnvConfig, FormationEnv
 
     with tempfile.TemporaryDirectory() as d:
         sc = os.path.join(d, "bench8.toml")

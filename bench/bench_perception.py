@@ -12,9 +12,9 @@ import time
 import numpy as np
 import torch
 
-from autonomy.detector import DEFAULT_DETECTOR_PATH, load_detector
-from autonomy.localise import localise, measurement_cov
-from autonomy.obstacle_map import ObstacleMap
+from autonomy.perception.detector import DEFAULT_DETECTOR_PATH, load_detector
+from autonomy.perception.localise import localise, measurement_cov
+from autonomy.perception.obstacle_map import ObstacleMap
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, render_camera, sample_training_views
 from sitl.world import SCENARIOS, generate_worlds
 

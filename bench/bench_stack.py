@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from autonomy.launcher import LaunchConfig, launch  # noqa: E402
+from autonomy.flight.launcher import LaunchConfig, launch  # noqa: E402
 from tests.mav_client import free_port_block  # noqa: E402
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autonomy.evaluate_policy import wilson_interval as wilson
+from autonomy.policy.evaluate import wilson_interval as wilson
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     for k, (scheme, scene, shield, flavour, seed) in enumerate(cells):
         name = f"{scheme}_{scene}_shield{shield}_{flavour}_s{seed}"
-        cmd = [sys.executable, "-m", "autonomy.launcher", "-n", str(a.n), "--scenario", scene, "--seed", str(seed),
+        cmd = [sys.executable, "-m", "autonomy.flight.launcher", "-n", str(a.n), "--scenario", scene, "--seed", str(seed),
                "--scheme", scheme, "--flavour", flavour, "--timeout", str(a.timeout), "--no-rerun",
                "--out", str(out / name)] + (["--no-shield"] if shield == "off" else [])
         r = subprocess.run(cmd, capture_output=True, text=True)

@@ -25,8 +25,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from autonomy.agent import resolve_model_path  # noqa: E402
-from autonomy.launcher import _Children  # noqa: E402
+from autonomy.flight.agent import resolve_model_path  # noqa: E402
+from autonomy.flight.launcher import _Children  # noqa: E402
 from comms.radio.signing import new_key  # noqa: E402
 from sitl.world import generate_worlds, scenario_by_name  # noqa: E402
 
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     time.sleep(0.3)
     for i in range(a.uavs):
         kids.start(f"agent{i}", [
-            py, "-m", "autonomy.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+            py, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
             "--n-uavs", str(a.uavs), "--autopilot", f"udpout:127.0.0.1:{a.base_port + i}", "--radio", shim_addr,
             "--scheme", a.scheme, "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
             "--policy", policy, "--log-dir", str(out / "agents"),

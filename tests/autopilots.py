@@ -153,7 +153,7 @@ def start_agent(ap: Autopilot, log_dir: Path, *, target: tuple[float, float], ta
     log_dir.mkdir(parents=True, exist_ok=True)
     out = log_dir / f"{tag}.out"
     role = "leader" if ap.uav == 0 else "follower"
-    cmd = [sys.executable, "-m", "autonomy.agent", "--role", role, "--uav", str(ap.uav), "--n-uavs", str(max(4, ap.uav + 1)),
+    cmd = [sys.executable, "-m", "autonomy.flight.agent", "--role", role, "--uav", str(ap.uav), "--n-uavs", str(max(4, ap.uav + 1)),
            "--assemble-timeout", "0", "--scheme", "none", "--autopilot", ap.companion,
            "--target", "%g,%g" % target, "--log-dir", str(log_dir / tag), *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out, "w"), stderr=subprocess.STDOUT)

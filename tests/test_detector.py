@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from autonomy.detector import (Detector, DetectorConfig, decode_grid, load_detector, match_detections,
+from autonomy.perception.detector import (Detector, DetectorConfig, decode_grid, load_detector, match_detections,
                                nms_circles, split_ground_truth)
-from autonomy.train_detector import (TrainConfig, build_targets, degrade, detection_loss, dihedral,
+from autonomy.perception.train import (TrainConfig, build_targets, degrade, detection_loss, dihedral,
                                      evaluate_detections, main)
 from comms.codec.weights import WeightsError, manifest_path, save_weights
 
@@ -153,7 +153,7 @@ def test_trainer_cli_smoke(tmp_path):
 def test_config_file_is_the_shipped_defaults():
     from pathlib import Path
 
-    from autonomy.train_detector import load_config
+    from autonomy.perception.train import load_config
 
     d, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector.toml")
     assert d == DetectorConfig() and t == TrainConfig()
@@ -173,7 +173,7 @@ def _untrained_codec(tmp_path):
 
 
 def test_codec_channel_reconstructs_seeded(tmp_path):
-    from autonomy.train_detector import CodecChannel
+    from autonomy.perception.train import CodecChannel
 
     ch = CodecChannel(_untrained_codec(tmp_path))
     imgs = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
@@ -200,7 +200,7 @@ def test_trainer_cli_smoke_through_codec(tmp_path):
 def test_codec_config_file_loads():
     from pathlib import Path
 
-    from autonomy.train_detector import load_config
+    from autonomy.perception.train import load_config
 
     _, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector_codec.toml")
     assert t.codec_paths and t.init_from and t.epochs < TrainConfig().epochs
@@ -229,7 +229,7 @@ def test_pixel_error_std_interpolates_codec_metrics():
 
 
 def test_edge_views_are_seeded_and_labelled():
-    from autonomy.train_detector import render_edge_views
+    from autonomy.perception.train import render_edge_views
     from sitl.camera import CameraModel
 
     a, ca, ma = render_edge_views(CameraModel(), 6, 11, None)

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 def _launch(tmp_path, name, *args, timeout_s=420):
     out = tmp_path / name
     base = free_port_block(8)
-    r = subprocess.run([sys.executable, "-m", "autonomy.launcher", "--out", str(out), "--base-port", str(base), *args],
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--out", str(out), "--base-port", str(base), *args],
                        capture_output=True, text=True, timeout=timeout_s)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
     return r, summary, out
@@ -96,7 +96,7 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
     try:
         for i in range(n):
             agents.append(subprocess.Popen(
-                [sys.executable, "-m", "autonomy.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+                [sys.executable, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
                  "--n-uavs", str(n), "--autopilot", f"udpout:127.0.0.1:{base + i}", "--radio", addr,
                  "--target", "18,0", "--log-dir", str(tmp_path)],
                 stdout=open(tmp_path / f"agent{i}.out", "w"), stderr=subprocess.STDOUT))
@@ -134,27 +134,27 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
 
 def test_agent_reports_missing_autopilot_and_bad_model(tmp_path):
     port = free_port_block(1)
-    r = subprocess.run([sys.executable, "-m", "autonomy.agent", "--autopilot", f"udpout:127.0.0.1:{port}",
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.agent", "--autopilot", f"udpout:127.0.0.1:{port}",
                         "--heartbeat-timeout", "2", "--scheme", "none", "--role", "follower", "--uav", "1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no heartbeat" in (r.stdout + r.stderr)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a model")
-    r = subprocess.run([sys.executable, "-m", "autonomy.agent", "--policy", str(bad)], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.agent", "--policy", str(bad)], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and "cannot load a model" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "autonomy.agent", "--autopilot", "nonsense://x"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.agent", "--autopilot", "nonsense://x"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "error" in r.stderr
 
 
 def test_launcher_refuses_bad_input_and_leaves_nothing_behind(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "autonomy.launcher", "-n", "40"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "-n", "40"], capture_output=True, text=True)
     assert r.returncode == 2 and "n_uavs" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "autonomy.launcher", "--policy", str(tmp_path / "missing.pt")],
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--policy", str(tmp_path / "missing.pt")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "missing" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "autonomy.launcher", "--kill", "agent9@3"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--kill", "agent9@3"], capture_output=True,
                        text=True)
     assert r.returncode == 2 and "fault" in r.stderr
 
@@ -171,7 +171,7 @@ def test_launcher_ctrl_c_stops_every_child(tmp_path):
     import signal
     out = tmp_path / "ctrlc"
     base = free_port_block(4)
-    p = subprocess.Popen([sys.executable, "-m", "autonomy.launcher", "-n", "4", "--out", str(out), "--base-port",
+    p = subprocess.Popen([sys.executable, "-m", "autonomy.flight.launcher", "-n", "4", "--out", str(out), "--base-port",
                           str(base), "--no-rerun"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and not list((out / "agents").glob("agent_*.jsonl")):

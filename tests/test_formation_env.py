@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, anchored_template_distance,
+from autonomy.policy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, anchored_template_distance,
                                     formation_error, proximity_penalty, template_ne_m, template_radius_m)
 from sitl.world import SCENARIOS
 
@@ -155,14 +155,14 @@ def test_every_scenario_runs(scenario):
 def test_pettingzoo_parallel_api():
     from pettingzoo.test import parallel_api_test
 
-    from autonomy.pettingzoo_env import parallel_env
+    from autonomy.policy.pettingzoo_env import parallel_env
     parallel_api_test(parallel_env(EnvConfig(n_uavs=4, scenario="sparse", max_steps=30), seed=3), num_cycles=100)
 
 
 def test_assigned_template_distance_is_the_optimal_assignment():
     import itertools
 
-    from autonomy.formation_env import assigned_template_distance
+    from autonomy.policy.formation_env import assigned_template_distance
     rng = np.random.default_rng(5)
     p = rng.normal(size=(3, 5, 2)) + [2.0, 1.0]
     tgt = np.array([[2.0, 1.0]] * 3)

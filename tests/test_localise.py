@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from autonomy.localise import localise, measurement_cov, points_in_footprint, points_in_view
+from autonomy.perception.localise import localise, measurement_cov, points_in_footprint, points_in_view
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, project_obstacles
 
 CAM = CameraModel()

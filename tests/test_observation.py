@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from autonomy.observation import ObservationConfig, ObservationError, build_observation
+from autonomy.policy.observation import ObservationConfig, ObservationError, build_observation
 
 CFG = ObservationConfig()
 LAY = CFG.layout

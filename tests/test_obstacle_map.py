@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import block_diag
 
-from autonomy.obstacle_map import (Lifecycle, ObstacleMap, ObstacleMapConfig, associate, lifecycle_dead,
+from autonomy.perception.obstacle_map import (Lifecycle, ObstacleMap, ObstacleMapConfig, associate, lifecycle_dead,
                                    mahalanobis_sq, motion_model, step_lifecycle)
 
 NO_NOISE = dict(position_random_walk_m2_s=0.0, radius_random_walk_m2_s=0.0)

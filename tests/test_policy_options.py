@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from autonomy.avoidance_prior import PriorConfig, field_per_row, fit_prior
-from autonomy.formation_env import EnvConfig, FormationEnv, RewardConfig
-from autonomy.mappo import Args, collect_prior_observations, main
-from autonomy.observation import ObservationConfig, build_observation
-from autonomy.policy import Actor, FormationPolicy, PolicyConfig
+from autonomy.policy.avoidance_prior import PriorConfig, field_per_row, fit_prior
+from autonomy.policy.formation_env import EnvConfig, FormationEnv, RewardConfig
+from autonomy.policy.mappo import Args, collect_prior_observations, main
+from autonomy.policy.observation import ObservationConfig, build_observation
+from autonomy.policy.model import Actor, FormationPolicy, PolicyConfig
 from sitl.dynamics import AIRFRAMES
 
 VEL = PolicyConfig(action="velocity", avoidance_gain=2.0, avoidance_arch="per_obstacle", formation_bounded=True)
@@ -161,7 +161,7 @@ def test_prior_needs_the_per_row_architecture():
 
 
 def test_training_keeps_a_scenarios_own_larger_target_jitter():
-    from autonomy.mappo import env_config
+    from autonomy.policy.mappo import env_config
 
     a = Args()
     assert env_config(a, "configs/empty_wide.toml", 4, 1, train=True).scenario_config.target_jitter_m == 6.0

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.formation_env import EnvConfig, FormationEnv
-from autonomy.map_source import perception_rates
-from autonomy.route import RouteConfig, geodesic_field, route_targets, segment_blocked
+from autonomy.policy.formation_env import EnvConfig, FormationEnv
+from autonomy.policy.map_source import perception_rates
+from autonomy.policy.route import RouteConfig, geodesic_field, route_targets, segment_blocked
 from sitl.world import SCENARIOS, generate_worlds
 
 CFG = RouteConfig()
@@ -217,7 +217,7 @@ def test_time_limit_scales_with_the_route_the_scene_forces():
 def test_map_metric_counts_per_follower_recall_of_what_the_leader_covered(tmp_path):
     import json
 
-    from autonomy.launcher import _map_error, covered_obstacles
+    from autonomy.flight.launcher import _map_error, covered_obstacles
 
     obstacles = np.array([[5.0, 0.0], [5.0, 3.0], [20.0, 9.0]])
     leader = np.array([[0.0, 0.0], [2.0, 0.0]])  # 10 m footprint: covers the first two only

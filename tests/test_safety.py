@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from autonomy.safety import ShieldConfig, shield_acceleration
+from autonomy.flight.safety import ShieldConfig, shield_acceleration
 from sitl.dynamics import MODE_ACCEL, Airframe, hold_command, initial_state, step
 
 

@@ -401,8 +401,8 @@ def _run(*cmd, cwd=None):
     ("sitl", "--telemetry-hz", "0"), ("sitl", "--telemetry-hz", "-5"), ("sitl", "--telemetry-hz", "nan"),
     ("sitl", "--signing-key", "/nonexistent/key"), ("sitl", "--flavour", "px4", "--sysid-enforce"),
     ("comms.radio.shim", "--port", "70000"), ("comms.radio.shim", "--signing-key", "/nonexistent/key"),
-    ("autonomy.agent", "--radio", "localhost"), ("autonomy.agent", "--radio", "h:x"),
-    ("autonomy.launcher", "-n", "2"), ("autonomy.launcher", "--signing-key", "/nonexistent/key"),
+    ("autonomy.flight.agent", "--radio", "localhost"), ("autonomy.flight.agent", "--radio", "h:x"),
+    ("autonomy.flight.launcher", "-n", "2"), ("autonomy.flight.launcher", "--signing-key", "/nonexistent/key"),
 ])
 def test_bad_cli_input_is_one_line_and_exit_2(cmd):
     r = _run(*cmd)
@@ -421,7 +421,7 @@ def test_shim_on_an_occupied_port_is_one_line_and_exit_2():
 
 def test_agent_checks_the_swarm_size_against_the_policy_and_finds_models_from_any_directory(tmp_path):
     port = free_port_block(1)
-    r = _run("autonomy.agent", "--n-uavs", "2", "--uav", "1", "--autopilot", f"udpout:127.0.0.1:{port}",
+    r = _run("autonomy.flight.agent", "--n-uavs", "2", "--uav", "1", "--autopilot", f"udpout:127.0.0.1:{port}",
              "--heartbeat-timeout", "1", cwd=tmp_path)
     assert r.returncode == 2 and "4..16" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
@@ -445,7 +445,7 @@ def test_frames_signed_at_the_socket_verify_in_sending_order():
 def test_the_launcher_hands_each_child_the_key_through_a_pipe_never_argv_or_log(tmp_path):
     import hashlib
 
-    from autonomy.launcher import _Children
+    from autonomy.flight.launcher import _Children
 
     key = new_key()
     kids = _Children(tmp_path)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from autonomy.detector import DEFAULT_DETECTOR_PATH, load_detector
-from autonomy.train_detector import evaluate_detections, render_views
+from autonomy.perception.detector import DEFAULT_DETECTOR_PATH, load_detector
+from autonomy.perception.train import evaluate_detections, render_views
 from comms.codec.weights import manifest_path
 from sitl.camera import CameraModel
 
@@ -39,7 +39,7 @@ def test_shipped_detector_meets_its_floor():
 
 
 def test_shipped_detector_meets_its_floor_through_the_codecs_it_was_tuned_on():
-    from autonomy.train_detector import CodecChannel
+    from autonomy.perception.train import CodecChannel
 
     torch.set_num_threads(1)
     det = load_detector(DEFAULT_DETECTOR_PATH)
@@ -67,7 +67,7 @@ def test_perception_error_table_refers_to_shipped_detector():
 
 
 def test_perception_eval_cli_smoke(tmp_path):
-    from autonomy.evaluate_perception import main
+    from autonomy.perception.evaluate import main
 
     out = tmp_path / "pe.json"
     assert main(["--views", "12", "--map-flights", "1", "--img-dir", str(tmp_path / "img"), "--out-json", str(out)]) == 0

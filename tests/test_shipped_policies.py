@@ -8,8 +8,8 @@ import pytest
 
 import json
 
-from autonomy.evaluate_policy import GAIN_SET, QUALITY_SET, measure_gain, quality_check
-from autonomy.policy import FormationPolicy
+from autonomy.policy.evaluate import GAIN_SET, QUALITY_SET, measure_gain, quality_check
+from autonomy.policy.model import FormationPolicy
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = {"policy_semanticbc.pt": "footprint", "policy_decaf.pt": "local"}

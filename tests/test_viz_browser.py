@@ -41,7 +41,7 @@ def _browser_or_skip():
 def short_run(tmp_path_factory):
     _browser_or_skip()
     out = tmp_path_factory.mktemp("browser") / "run"
-    r = subprocess.run([sys.executable, "-m", "autonomy.launcher", "--out", str(out), "--base-port",
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--out", str(out), "--base-port",
                         str(free_port_block(8)), "--timeout", "3"], capture_output=True, text=True, timeout=240)
     assert (out / "summary.json").exists(), r.stdout[-2000:] + r.stderr[-2000:]
     r = subprocess.run([sys.executable, "-m", "viz.review", str(out)], capture_output=True, text=True, timeout=240)

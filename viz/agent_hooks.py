@@ -1,4 +1,4 @@
-"""Rerun logging for one agent process (the hooks ``autonomy.agent.Agent`` calls)."""
+"""Rerun logging for one agent process (the hooks ``autonomy.flight.agent.Agent`` calls)."""
 
 from __future__ import annotations
 

@@ -216,7 +216,7 @@ class RunLogger:
 
     def mission(self, mission) -> None:
         """The mission's numbers and its moments (airborne, contacts, success) from a
-        ``autonomy.launcher.Mission`` fed up to now; call it after :meth:`time`."""
+        ``autonomy.flight.launcher.Mission`` fed up to now; call it after :meth:`time`."""
         seen = self._mission_seen
         if mission.started_s is not None and not seen["started"]:
             seen["started"] = True

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         # the wall scene, a seeded set of its own
         import torch
 
-        from autonomy.evaluate_policy import GAIN_SET, record_gain
+        from autonomy.policy.evaluate import GAIN_SET, record_gain
         torch.set_num_threads(1)
         gain = record_gain(a.models, "python autonomy/configs/pick_route.py")
         print(f"wall gain (seeded set {GAIN_SET}): {gain['informed_success']:.3f} vs {gain['baseline_success']:.3f}")

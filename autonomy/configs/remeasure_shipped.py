@@ -12,8 +12,8 @@ from pathlib import Path
 
 import torch
 
-from autonomy.evaluate_policy import quality_record, record_gain
-from autonomy.policy import FormationPolicy
+from autonomy.policy.evaluate import quality_record, record_gain
+from autonomy.policy.model import FormationPolicy
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
 

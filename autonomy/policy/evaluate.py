@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .formation_env import EnvConfig, FormationEnv
-from .policy import FormationPolicy
+from .model import FormationPolicy
 
 __all__ = ["evaluate", "quality_check", "QUALITY_SET", "wilson_interval", "main"]
 

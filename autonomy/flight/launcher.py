@@ -43,7 +43,7 @@ from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
 from .agent import resolve_model_path
-from .formation_env import EnvConfig, formation_error, template_ne_m
+from ..policy.formation_env import EnvConfig, formation_error, template_ne_m
 
 ESTIMATOR_DELAY_S = 1.0
 """Simulated s until sitl's vehicles have a position (their realistic 40/5 s would only lengthen runs)."""
@@ -78,7 +78,7 @@ class LaunchConfig:
     out_dir: str = ""
     rerun: bool = True
     shield: bool = True
-    """The agents' collision shield (autonomy.safety); off flies the policy alone."""
+    """The agents' collision shield (autonomy.flight.safety); off flies the policy alone."""
     log_observations: bool = False
     """Agents log each step's policy observation vector too (debugging a policy in flight)."""
     extra_shim: tuple[str, ...] = ()
@@ -126,7 +126,7 @@ def policy_n_range(policy_path: str) -> tuple[int, int]:
     """The swarm sizes a policy was trained for, from its manifest (no torch needed); the
     shipped policies' 4..16 when the manifest cannot be read (the agent checks again)."""
     from .agent import resolve_model_path
-    from .policy import PolicyConfig
+    from ..policy.model import PolicyConfig
 
     pt = Path(resolve_model_path(policy_path))
     try:
@@ -353,7 +353,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)
         for i in range(cfg.n_uavs):
-            cmd = [py, "-m", "autonomy.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+            cmd = [py, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
                    "--n-uavs", str(cfg.n_uavs), "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}",
                    "--radio", shim_addr, "--scheme", cfg.scheme, "--digital-scheme", cfg.digital_scheme,
                    "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),

@@ -32,7 +32,7 @@ from sitl.world import SCENARIOS, generate_worlds
 from .detector import DEFAULT_DETECTOR_PATH, Detector, load_detector, match_detections, split_ground_truth
 from .localise import localise, measurement_cov, points_in_footprint
 from .obstacle_map import ObstacleMap, ObstacleMapConfig
-from .train_detector import CodecChannel, degrade, render_edge_views
+from .train import CodecChannel, degrade, render_edge_views
 
 __all__ = [
     "Condition",
@@ -73,7 +73,7 @@ def _repo_relative(path) -> str:
     """A path as the repository names it (no machine paths in shipped files)."""
     from pathlib import Path
     p = Path(path)
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     try:
         return str(p.resolve().relative_to(root))
     except ValueError:

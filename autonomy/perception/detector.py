@@ -9,7 +9,7 @@ rather than a box; NMS runs on the circles' bounding squares through ``cv2.dnn.N
 Also owns :func:`match_detections` (Hungarian matching of detections to ground-truth
 circles, used by the trainer, the evaluation and the tests alike) and :func:`load_detector`,
 the one loader for ``models/detector.pt`` (verified by ``comms.codec.weights``). Training lives in
-``autonomy/train_detector.py``.
+``autonomy/perception/train.py``.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 DETECTOR_KIND = "detector"
-DEFAULT_DETECTOR_PATH = Path(__file__).resolve().parents[1] / "models" / "detector.pt"
+DEFAULT_DETECTOR_PATH = Path(__file__).resolve().parents[2] / "models" / "detector.pt"
 # Centre offsets are sigmoid * (1 + 2 * slack) - slack, so a target at a cell edge is reachable
 # without saturating the sigmoid (YOLOv5's trick, smaller).
 _OFFSET_SLACK = 0.1

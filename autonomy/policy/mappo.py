@@ -3,7 +3,7 @@
 Owns: the training arguments (:class:`Args`), the pure pieces that drift (:func:`gae`,
 :func:`policy_loss`, :func:`value_loss`, :class:`ValueNorm`), checkpoints, and the training
 loop. Parameter-shared actor, centralised critic on an agent-specific global state, GAE,
-clipped PPO, value normalisation, orthogonal init (in ``autonomy.policy``).
+clipped PPO, value normalisation, orthogonal init (in ``autonomy.policy.model``).
 
 Stages (``--stages abc`` runs them in order, each from the previous one's end):
 
@@ -36,7 +36,7 @@ from comms.codec.weights import save_weights
 
 from .avoidance_prior import field_per_row, fit_prior
 from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, RewardConfig, WorldPool
-from .policy import POLICY_KIND, Actor, Critic, PolicyConfig
+from .model import POLICY_KIND, Actor, Critic, PolicyConfig
 
 __all__ = ["Args", "CheckpointError", "gae", "policy_loss", "value_loss", "ValueNorm", "train", "main",
            "evaluate_actor"]
@@ -56,7 +56,7 @@ class Args:
     snr_db: float = 10.0
     """'footprint' source: the broadcast channel and SNR of training."""
     planner: bool = True
-    """The target block points along the planned route round what the UAV knows (autonomy.route)."""
+    """The target block points along the planned route round what the UAV knows (autonomy.policy.route)."""
     init_weights: str = ""
     """A policy .pt (e.g. a shipped one) to start the actor from; the critic starts fresh and
     trains alone for critic_warmup_iters first."""
@@ -168,7 +168,7 @@ class Args:
     only makes things worse (off in the shipped recipe)."""
     avoidance_prior_steps: int = 0
     """Stage (b) starts the avoidance part from a regression onto an analytic field
-    (autonomy.avoidance_prior) for this many Adam steps (needs --avoidance-arch per_obstacle);
+    (autonomy.policy.avoidance_prior) for this many Adam steps (needs --avoidance-arch per_obstacle);
     0 starts it at zero, MAPPO alone (the shipped recipe)."""
     final_eval_episodes: int = 64
     """Episodes per scenario (N = 8) of the evaluation recorded in the weights manifest."""
@@ -367,7 +367,7 @@ def load_checkpoint(path: str) -> dict:
     need = {"stage", "iteration", "actor", "critic", "opt_actor", "opt_critic", "value_norm", "np_rng", "torch_rng"}
     if not isinstance(ck, dict) or not need <= set(ck):
         raise CheckpointError(f"checkpoint {path} lacks {sorted(need - set(ck) if isinstance(ck, dict) else need)}; "
-                              "it was not written by autonomy.mappo")
+                              "it was not written by autonomy.policy.mappo")
     return ck
 
 
@@ -476,7 +476,7 @@ def train(args: Args, command: str = "") -> dict:
             raise CheckpointError(f"checkpoint networks do not fit this PolicyConfig ({e})") from None
         vnorm.load_state_dict(src["value_norm"])
     elif args.init_weights:
-        from .policy import FormationPolicy
+        from .model import FormationPolicy
         shipped = FormationPolicy.load(args.init_weights)
         if shipped.cfg.to_dict() != pcfg.to_dict():
             raise CheckpointError(f"{args.init_weights}: its PolicyConfig differs from this run's "
@@ -620,8 +620,8 @@ def train(args: Args, command: str = "") -> dict:
               "avoidance_prior": prior_fit}
     (run_dir / "history.json").write_text(json.dumps(history, indent=1))
     if args.out:
-        from .evaluate_policy import evaluate, quality_record
-        from .policy import FormationPolicy
+        from .evaluate import evaluate, quality_record
+        from .model import FormationPolicy
         config = {"policy": pcfg.to_dict(), "obstacle_source": args.obstacle_source,
                   "env": env_config(args, "sparse", 8, 1, train=False).to_dict()}
         pol = FormationPolicy(pcfg, actor, {"config": config})  # the flight path, before saving

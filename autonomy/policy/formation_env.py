@@ -9,7 +9,7 @@ the episode end rules, and the critic's agent-specific global state.
 Physics is ``sitl.dynamics.step`` in ``MODE_ACCEL`` at the scenario's flight altitude and
 ``sitl.dynamics.detect_collisions``; worlds come from ``sitl.world.generate_worlds`` and the
 start cluster from ``sitl.world.start_positions``: the same code the MAVLink simulator runs.
-The observation is :func:`autonomy.observation.build_observation`, the same function the
+The observation is :func:`autonomy.policy.observation.build_observation`, the same function the
 flying agent calls. The policy acts at ``dt_s`` = 0.1 s (10 Hz).
 
 Arrays are batch first: ``[B, N, ...]``. The action is a horizontal acceleration setpoint
@@ -161,7 +161,7 @@ class EnvConfig:
     obstacle_source: str = "global"
     """'footprint' (SemanticBC-DecAF as it flies: the leader's camera footprint history through
     the measured perception of ``perception_scheme`` at ``channel``/``snr_db`` and the EKF map,
-    autonomy.map_source), 'global' (ablation: every obstacle of the world, truth + the
+    autonomy.policy.map_source), 'global' (ablation: every obstacle of the world, truth + the
     placeholder ``perception`` error), 'local' (DecAF: sensing radius), 'none'."""
     sensing_radius_m: float = 1.5
     """Local sensing range (obstacle surface distance) of the 'local' source."""
@@ -173,7 +173,7 @@ class EnvConfig:
     """'footprint' source: the broadcast SNR."""
     planner: bool = True
     """The policy's target block points along the planned route round the obstacles the UAV
-    knows (autonomy.route); False: straight at the mission target (the session 2 design)."""
+    knows (autonomy.policy.route); False: straight at the mission target (the session 2 design)."""
     route: RouteConfig = field(default_factory=RouteConfig)
     route_reference: str = "own"
     """Where each UAV's route is followed from: 'own' (its own position: UAVs either side of
@@ -269,7 +269,7 @@ def _resolve_scenario(name: str) -> str:
     """A scenario name, a file path, or a file under autonomy/ (e.g. 'configs/empty_near.toml')."""
     if name in SCENARIOS or Path(name).exists():
         return name
-    here = Path(__file__).parent / name
+    here = Path(__file__).parent.parent / name
     return str(here) if here.exists() else name
 
 
@@ -560,7 +560,7 @@ class FormationEnv:
 
     def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray) -> np.ndarray:
         """The target block's point for every UAV ``[B, N, 2]``: the mission target, or with
-        the planner the route target round what the UAV knows (autonomy.route)."""
+        the planner the route target round what the UAV knows (autonomy.policy.route)."""
         b, n = self.b, self.n
         tgt = np.broadcast_to(self.target_ne_m[:, None], (b, n, 2))
         if not self.cfg.planner or ctr.shape[-2] == 0:

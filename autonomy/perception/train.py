@@ -52,7 +52,7 @@ __all__ = [
     "main",
 ]
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "configs" / "detector.toml"
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "detector.toml"
 
 
 # --------------------------------------------------------------------------------------
@@ -572,10 +572,10 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "train": {"views": tcfg.train_views, "seed": tcfg.train_seed},
         "arena_edge_views": (None if not tcfg.edge_views else {
             "views": tcfg.edge_views, "seed": tcfg.edge_seed,
-            "renderer": "autonomy.train_detector.render_edge_views (leader anywhere over the arena +- 3 m)"}),
+            "renderer": "autonomy.perception.train.render_edge_views (leader anywhere over the arena +- 3 m)"}),
         "validation": {"views": tcfg.val_views, "seed": tcfg.val_seed},
         "augmentation": "random dihedral (8 flips/rotations) per image",
-        "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.train_detector.degrade "
+        "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.perception.train.degrade "
                         "(Gaussian blur, 2x/4x down-up sampling, desaturation, colour gain/offset, "
                         "contrast loss, Gaussian noise, JPEG q8-60, each at random)"),
         "codecs": [{"path": c.path, "kind": c.manifest.get("kind"), "sha256": c.manifest.get("sha256")} for c in codecs],

@@ -12,7 +12,7 @@ the knowledge a follower has in flight, not the world's truth.
   footprint. A whole image is lost with the scheme's image-loss probability (the digital
   baseline below its cliff; 0 for the semantic codecs, which always decode something).
 - The detections reach the followers ``latency_s`` later and go through the flying agent's
-  own :class:`autonomy.obstacle_map.ObstacleMap` (Kalman tracks, gating, M-of-N birth, aging
+  own :class:`autonomy.perception.obstacle_map.ObstacleMap` (Kalman tracks, gating, M-of-N birth, aging
   by in-view misses, lost frames predicted): the same code, one map per world, since every
   follower decodes the same broadcast.
 
@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .obstacle_map import ObstacleMap, ObstacleMapConfig
+from ..perception.obstacle_map import ObstacleMap, ObstacleMapConfig
 
 __all__ = ["SCHEMES", "CHANNELS", "PerceptionRates", "perception_rates", "FootprintMaps", "MODELS_DIR"]
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SCHEMES = ("codec_ppo", "codec_mse", "digital", "clean")
 CHANNELS = ("awgn", "rayleigh")
 
@@ -207,7 +207,7 @@ def build_digital_link_table(results_csv: str | Path, *, scheme: str = "ldpc23_1
 
     out: dict = {"what": "image loss of the digital baseline (HEVC + 5G LDPC + QAM) per channel and SNR",
                  "source": "docs/eval/results.csv (codec-eval): n_fallback / n_images",
-                 "command": f"python -m autonomy.map_source --digital-from docs/eval/results.csv --scheme {scheme} "
+                 "command": f"python -m autonomy.policy.map_source --digital-from docs/eval/results.csv --scheme {scheme} "
                             f"--channel-uses {channel_uses}",
                  "scheme": scheme, "channel_uses": channel_uses, "image_loss": {}}
     with open(results_csv, newline="") as f:
@@ -225,7 +225,7 @@ def build_digital_link_table(results_csv: str | Path, *, scheme: str = "ldpc23_1
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m autonomy.map_source",
+    p = argparse.ArgumentParser(prog="python -m autonomy.policy.map_source",
                                 description="Write models/digital_link.json from codec-eval's results.csv.")
     p.add_argument("--digital-from", required=True, help="codec-eval results.csv")
     p.add_argument("--scheme", default="ldpc23_16qam", help="digital scheme (the launcher's default)")

@@ -1,10 +1,10 @@
-"""A PettingZoo ParallelEnv over ONE world of :class:`autonomy.formation_env.FormationEnv`.
+"""A PettingZoo ParallelEnv over ONE world of :class:`autonomy.policy.formation_env.FormationEnv`.
 
 For tools that speak PettingZoo (``parallel_api_test``, other MARL libraries). The batched
 env stays the training path; this wrapper runs it with ``batch_size = 1`` and maps agents
 ``uav_0 .. uav_{N-1}`` to the UAV axis. Actions are in the policy's units (``[-1, 1]`` per
 axis, times the airframe's acceleration limit); observations are those of
-:func:`autonomy.observation.build_observation`, all in ``[-1, 1]``.
+:func:`autonomy.policy.observation.build_observation`, all in ``[-1, 1]``.
 """
 
 from __future__ import annotations

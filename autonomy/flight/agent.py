@@ -44,7 +44,7 @@ from comms.radio.reassembly import ReceivedPayload
 from comms.radio.signing import LINK_AUTOPILOT, KeyError_, Verifier, load_key, sign_outgoing
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne, read_png_pose
 
-from .observation import build_observation
+from ..policy.observation import build_observation
 from .safety import ShieldConfig, shield_acceleration
 from .sensing import discs_from_ranges, ranges_from_obstacle_distance
 
@@ -110,7 +110,7 @@ class AgentConfig:
     geofence_ne_m: tuple[float, float, float, float] | None = None
     """(north_min, north_max, east_min, east_max) the shield keeps the vehicle inside; None: no fence."""
     shield: bool = True
-    """Collision shield between the policy and the autopilot (autonomy.safety); off = the policy alone."""
+    """Collision shield between the policy and the autopilot (autonomy.flight.safety); off = the policy alone."""
     min_obstacle_radius_m: float = 0.3
     """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
     UAV shadows are 0.18 m)."""
@@ -265,7 +265,7 @@ def make_camera(spec: str):
 
 # ---- what the agent believes ------------------------------------------------------------------
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 MAX_POSITION_M = 1.0e4
 MAX_SPEED_M_S = 100.0
 
@@ -589,9 +589,9 @@ class Agent:
         torch.set_num_threads(1)  # per-UAV process on a shared CPU: small tensors are faster on one thread
         from comms.codec.semantic import load_codec
 
-        from .detector import load_detector
-        from .obstacle_map import ObstacleMap
-        from .policy import FormationPolicy
+        from ..perception.detector import load_detector
+        from ..perception.obstacle_map import ObstacleMap
+        from ..policy.model import FormationPolicy
 
         self.cfg = cfg
         self.hooks = hooks or NullHooks()
@@ -601,10 +601,10 @@ class Agent:
             raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
                              f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
         self.obs_cfg = self.policy.cfg.observation
-        from .route import RouteConfig
+        from ..policy.route import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})
         # the planner as the policy was trained with it (its manifest's env); one design for both
-        from .formation_env import EnvConfig
+        from ..policy.formation_env import EnvConfig
         self.planner = bool(env.get("planner", True))
         self.route_cfg = RouteConfig(**env.get("route", {}))
         self.route_reference = env.get("route_reference", EnvConfig.route_reference)
@@ -654,7 +654,7 @@ class Agent:
         print(f"agent[{self.cfg.uav_index}] t={t_s:6.2f}s {level}: {text}", flush=True)
 
     def _measurement_cov(self, pose: CameraPose) -> np.ndarray:
-        from .localise import measurement_cov
+        from ..perception.localise import measurement_cov
         c, r = self.detector.pixel_error_std
         return measurement_cov(self.cam_model, pose, centre_std_px=c, radius_std_px=r)
 
@@ -663,7 +663,7 @@ class Agent:
         return np.array(own + [nb.pos for nb in self.neighbours.values()]).reshape(-1, 2)
 
     def _perceive(self, image: np.ndarray, pose: CameraPose, t_s: float, captured_s: float) -> np.ndarray:
-        from .localise import localise
+        from ..perception.localise import localise
         dets = self.detector.detect(image)
         ne, rad, score = localise(dets, self.cam_model, pose)
         # the camera also sees the swarm below it; a reconstruction blurs those small dark
@@ -833,13 +833,13 @@ class Agent:
     def route_target(self, pos: np.ndarray, ob_ne: np.ndarray, ob_r: np.ndarray,
                      nb_pos: np.ndarray | None = None) -> np.ndarray:
         """The point the policy's target block takes: the mission target, or with the planner
-        the route target round the obstacles this UAV knows (autonomy.route, as in training):
+        the route target round the obstacles this UAV knows (autonomy.policy.route, as in training):
         with ``route_reference`` 'centroid' on the swarm's path, from the centroid of this UAV
         and the neighbours ``nb_pos`` it hears."""
         target = np.asarray(self.cfg.target_ne_m, np.float64)
         if not self.planner or len(ob_r) == 0:
             return target
-        from .route import route_targets
+        from ..policy.route import route_targets
         g = self.cfg.geofence_ne_m or (-1e3, 1e3, -1e3, 1e3)
         ref = None
         if self.route_reference == "centroid":

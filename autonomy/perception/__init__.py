@@ -1,0 +1,14 @@
+"""autonomy.perception: what a UAV makes of the leader's (decoded) camera image.
+The obstacle detector and its training, localisation to the ground, the EKF obstacle map, their evaluation.
+
+Names are loaded on first use (PEP 562), so ``import autonomy.perception`` does not pull in torch.
+"""
+
+from comms.lazy import lazy_exports
+
+_EXPORTS = {
+    "autonomy.perception.detector": ["Detector", "DetectorConfig", "load_detector"],
+    "autonomy.perception.localise": ["localise", "measurement_cov", "points_in_footprint"],
+    "autonomy.perception.obstacle_map": ["ObstacleMap", "ObstacleMapConfig", "Track"],
+}
+__all__, __getattr__, __dir__ = lazy_exports("autonomy.perception", _EXPORTS)
