@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from autonomy.flight.agent import Agent, AgentConfig, AutopilotLink, FolderCamera
+from autonomy.flight import Agent, AgentConfig, AutopilotLink, FolderCamera
 from tests import autopilots as aps
 from tests.mav_client import free_port_block, start_sitl, stop
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from autonomy.flight.agent import AgentConfig, MavlinkCamera
+from autonomy.flight import AgentConfig, MavlinkCamera
 from autonomy.flight.launcher import LaunchConfig, Mission
 from autonomy.flight.sensing import discs_from_ranges, ranges_from_obstacle_distance
 from sitl.camera import CameraModel, CameraPose, png_with_pose, render_camera
@@ -126,7 +126,7 @@ def test_configs_refuse_bad_values():
 def test_neighbour_states_are_reckoned_from_when_they_were_sampled():
     """States queue on a busy shared radio (0.3-0.4 s in N = 8 flights); reckoning only from
     the receive time left every neighbour 0.35 m behind where it was."""
-    from autonomy.flight.agent import _Neighbour, _SenderClock
+    from autonomy.flight.neighbours import _Neighbour, _SenderClock
     clock = _SenderClock()
     offset = 1000.0  # the sender's autopilot booted 1000 s after ours: clocks are not shared
     rng = np.random.default_rng(0)

@@ -9,7 +9,10 @@ from comms.lazy import lazy_exports
 _EXPORTS = {
     "autonomy.flight.sensing": ["discs_from_ranges", "ranges_from_obstacle_distance"],
     "autonomy.flight.safety": ["ShieldConfig", "shield_acceleration"],
-    "autonomy.flight.agent": ["Agent", "AgentConfig", "AgentError", "AutopilotLink"],
+    "autonomy.flight.config": ["AgentConfig", "AgentError", "NullHooks", "resolve_model_path"],
+    "autonomy.flight.camera": ["Frame", "MavlinkCamera", "FolderCamera", "VideoCamera", "make_camera"],
+    "autonomy.flight.autopilot": ["AutopilotLink"],
+    "autonomy.flight.agent": ["Agent", "AgentStats"],
     "autonomy.flight.launcher": ["LaunchConfig", "Mission", "launch"],
 }
 __all__, __getattr__, __dir__ = lazy_exports("autonomy.flight", _EXPORTS)

@@ -42,7 +42,7 @@ from comms.radio.signing import KeyError_, key_pipe, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
-from .agent import resolve_model_path
+from .config import resolve_model_path
 from ..policy.formation_env import EnvConfig, formation_error, template_ne_m
 
 ESTIMATOR_DELAY_S = 1.0
@@ -125,7 +125,7 @@ class LaunchConfig:
 def policy_n_range(policy_path: str) -> tuple[int, int]:
     """The swarm sizes a policy was trained for, from its manifest (no torch needed); the
     shipped policies' 4..16 when the manifest cannot be read (the agent checks again)."""
-    from .agent import resolve_model_path
+    from .config import resolve_model_path
     from ..policy.model import PolicyConfig
 
     pt = Path(resolve_model_path(policy_path))

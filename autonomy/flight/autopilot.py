@@ -1,0 +1,244 @@
+"""The companion computer's MAVLink link to its flight controller (the simulator, ArduPilot or PX4).
+
+Streams what the agent needs and keeps asking for what does not arrive, checks that the fields
+it flies on are finite and bounded (anything else is dropped and counted), tracks the vehicle's
+state, and sends commands and setpoints, signed when a key is given.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as M
+
+from comms.radio.signing import LINK_AUTOPILOT, Verifier, sign_outgoing
+
+from .config import AgentError
+
+__all__ = ["AutopilotLink", "autopilot_message_ok", "WANTED_STREAMS", "MAX_POSITION_M", "MAX_SPEED_M_S"]
+
+MAX_POSITION_M = 1.0e4
+MAX_SPEED_M_S = 100.0
+
+
+def _finite(*xs, bound: float) -> bool:
+    return all(math.isfinite(x) and abs(x) <= bound for x in xs)
+
+
+def autopilot_message_ok(msg) -> bool:
+    """Whether a message from the autopilot has usable fields: the ones the agent flies on
+    must be finite and bounded; anything else is dropped and counted, never raised."""
+    t = msg.get_type()
+    if t == "LOCAL_POSITION_NED":
+        return _finite(msg.x, msg.y, msg.z, bound=MAX_POSITION_M) and _finite(msg.vx, msg.vy, msg.vz,
+                                                                            bound=MAX_SPEED_M_S)
+    if t == "ATTITUDE":
+        return _finite(msg.yaw, msg.roll, msg.pitch, bound=100.0)
+    if t == "OBSTACLE_DISTANCE":
+        return _finite(msg.increment_f, msg.angle_offset, bound=360.0)
+    return True
+
+
+# What the agent needs from a stock autopilot, and at what rate (Hz). ArduPilot streams none
+# of it on a port whose stream rates are 0, so it is asked for before anything waits for it.
+WANTED_STREAMS = {
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+# REQUEST_DATA_STREAM fallback (autopilots without SET_MESSAGE_INTERVAL): stream id, Hz
+_LEGACY_STREAM = {
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (M.MAV_DATA_STREAM_POSITION, 10),
+    M.MAVLINK_MSG_ID_ATTITUDE: (M.MAV_DATA_STREAM_EXTRA1, 10),
+    M.MAVLINK_MSG_ID_SYS_STATUS: (M.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (M.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+    M.MAVLINK_MSG_ID_HOME_POSITION: (M.MAV_DATA_STREAM_EXTRA3, 2),
+}
+REQUEST_EVERY_S = 2.0
+"""Re-request a wanted message not heard for this long (autopilot busy, rebooted, or a lost request)."""
+
+
+class AutopilotLink:
+    """The companion computer's MAVLink connection to its flight controller."""
+
+    def __init__(self, conn: str, *, sysid: int, baud: int = 57600, signing_key: bytes | None = None) -> None:
+        if signing_key and mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+            # mavutil starts in MAVLink 1 (which cannot be signed) and swaps its parser for a new,
+            # unsigned one when the first MAVLink 2 frame arrives: pick MAVLink 2 from the start
+            import os
+            os.environ["MAVLINK20"] = "1"
+            mavutil.set_dialect(mavutil.current_dialect)
+        try:
+            self.m = mavutil.mavlink_connection(conn, baud=baud, source_system=sysid,
+                                                source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER, autoreconnect=False)
+        except Exception as e:  # pymavlink raises OSError, SerialException, ValueError...
+            raise AgentError(f"cannot open autopilot connection {conn!r}: {e}") from None
+        # signed both ways: we sign what we send; only frames the autopilot signed correctly count
+        self.verifier = Verifier(signing_key) if signing_key else None
+        if signing_key:
+            sign_outgoing(self.m.mav, signing_key, LINK_AUTOPILOT)
+        self.refused: dict[str, int] = {}
+        self.target = sysid
+        self.flavour: str | None = None
+        self.armed = False
+        self.custom_mode: int | None = None
+        self.landed_state: int | None = None
+        self.prearm_ok = False
+        self.gps_ok = False
+        self.pos = None
+        self.vel = None
+        self.yaw = 0.0
+        self.t_boot_s = 0.0
+        self.acks: dict[int, int] = {}
+        self.proximity: Any = None
+        self.texts: list[str] = []
+        self.next_hb = 0.0
+        self.streams_on = False
+        self.heard_s: dict[int, float] = {}     # message id -> wall time last heard
+        self.asked: dict[int, int] = {}          # message id -> how many times requested
+        self.next_ask_s = 0.0
+        self.home_seen = False
+        self.home_z: float | None = None
+
+    def request_streams(self) -> None:
+        """Ask for every wanted message now and keep asking (from :meth:`recv`) for any that
+        does not arrive: SET_MESSAGE_INTERVAL, then also REQUEST_DATA_STREAM from the second
+        round on. Fire-and-forget: an autopilot that refuses still gets the legacy request."""
+        self.streams_on = True
+        self.next_ask_s = 0.0
+        self._ask()
+
+    def missing_streams(self, max_age_s: float = 3.0) -> list[int]:
+        now = time.monotonic()
+        return [i for i in WANTED_STREAMS if now - self.heard_s.get(i, -1e9) > max_age_s]
+
+    def _ask(self) -> None:
+        now = time.monotonic()
+        if not self.streams_on or now < self.next_ask_s:
+            return
+        self.next_ask_s = now + REQUEST_EVERY_S
+        legacy = set()
+        for msg_id in self.missing_streams(REQUEST_EVERY_S + 1.0):
+            self.m.mav.command_long_send(self.target, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                         1e6 / WANTED_STREAMS[msg_id], 0, 0, 0, 0, 0)
+            if self.asked.get(msg_id, 0) >= 1:
+                legacy.add(_LEGACY_STREAM[msg_id])
+            self.asked[msg_id] = self.asked.get(msg_id, 0) + 1
+        for stream_id, hz in sorted(legacy):
+            self.m.mav.request_data_stream_send(self.target, 1, stream_id, hz, 1)
+
+    def heartbeat(self) -> None:
+        self.m.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+
+    def recv(self, timeout_s: float) -> list:
+        """Messages from the autopilot (its component 1) within ``timeout_s``; keeps state."""
+        now = time.monotonic()
+        if now >= self.next_hb:
+            self.next_hb = now + 1.0
+            self.heartbeat()
+        self._ask()
+        out = []
+        end = now + timeout_s
+        while True:
+            msg = self.m.recv_match(blocking=True, timeout=max(end - time.monotonic(), 0.0))
+            if msg is None:
+                break
+            if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
+                continue
+            reason = self.verifier.check(msg) if self.verifier is not None else None
+            if reason is None and not autopilot_message_ok(msg):
+                reason = "bad_field"
+            if reason is not None:
+                self.refused[reason] = self.refused.get(reason, 0) + 1
+                continue
+            self._track(msg)
+            out.append(msg)
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                # a control step is due, on the newest state: what queued up behind this one
+                # (the agent fell behind: a loaded CPU, an autopilot faster than real time) is
+                # read now, or every later step would act on stale positions (seen diverge in
+                # altitude against ArduCopter SITL at --speedup 5 on a loaded machine)
+                while (more := self.m.recv_match(blocking=False)) is not None:
+                    if more.get_type() != "BAD_DATA" and more.get_srcSystem() == self.target:
+                        self._track(more)
+                        out.append(more)
+                break
+            if time.monotonic() >= end:
+                break
+        return out
+
+    def _track(self, msg) -> None:
+        t = msg.get_type()
+        self.heard_s[msg.get_msgId()] = time.monotonic()
+        if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            self.flavour = {M.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot", M.MAV_AUTOPILOT_PX4: "px4"}.get(msg.autopilot)
+            self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.custom_mode = msg.custom_mode
+        elif t == "LOCAL_POSITION_NED":
+            self.pos = np.array([msg.x, msg.y, msg.z])
+            self.vel = np.array([msg.vx, msg.vy, msg.vz])
+            self.t_boot_s = msg.time_boot_ms / 1000.0
+        elif t == "ATTITUDE":
+            self.yaw = msg.yaw
+        elif t == "SYS_STATUS":
+            h = msg.onboard_control_sensors_health
+            self.prearm_ok = bool(h & M.MAV_SYS_STATUS_PREARM_CHECK)
+            self.gps_ok = bool(h & msg.onboard_control_sensors_present & M.MAV_SYS_STATUS_SENSOR_GPS)
+        elif t == "EXTENDED_SYS_STATE":
+            self.landed_state = msg.landed_state
+        elif t == "HOME_POSITION":
+            self.home_seen = True
+            self.home_z = float(msg.z)
+        elif t == "COMMAND_ACK":
+            self.acks[msg.command] = msg.result
+        elif t == "OBSTACLE_DISTANCE":
+            self.proximity = msg
+        elif t == "STATUSTEXT":
+            self.texts.append(msg.text)
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 0.5, retries: int = 3) -> int:
+        p = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(retries + 1):
+            self.acks.pop(cmd, None)
+            self.m.mav.command_long_send(self.target, 1, cmd, confirmation, *p)
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                self.recv(0.05)
+                if cmd in self.acks:
+                    return self.acks[cmd]
+        raise AgentError(f"autopilot did not acknowledge command {cmd} after {retries + 1} tries")
+
+    def set_interval(self, msg_id: int, hz: float) -> None:
+        try:
+            self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, timeout_s=0.3, retries=1)
+        except AgentError:
+            pass  # an autopilot that ignores it keeps its default rates; we adapt to them
+
+    def setpoint(self, mask: int, *, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0)) -> None:
+        self.m.mav.set_position_target_local_ned_send(int(self.t_boot_s * 1000) & 0xFFFFFFFF, self.target, 1,
+                                                      M.MAV_FRAME_LOCAL_NED, mask, *map(float, pos), *map(float, vel),
+                                                      *map(float, acc), 0.0, 0.0)
+
+    @property
+    def airborne(self) -> bool:
+        """Armed and in the air: EXTENDED_SYS_STATE's landed state, else 1 m above the origin."""
+        if not self.armed:
+            return False
+        if self.landed_state not in (None, M.MAV_LANDED_STATE_UNDEFINED):
+            return self.landed_state in (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF,
+                                         M.MAV_LANDED_STATE_LANDING)
+        return self.pos is not None and self.pos[2] < -1.0
+
+    def in_offboard_mode(self) -> bool:
+        if self.flavour == "ardupilot":
+            return self.custom_mode == 4
+        return self.custom_mode is not None and (self.custom_mode >> 16) & 0xFF == 6
+
+    def close(self) -> None:
+        self.m.close()

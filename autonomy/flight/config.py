@@ -1,0 +1,152 @@
+"""The agent's configuration, its error type, the logging hooks it calls, and where models live.
+
+Shared by every part of ``autonomy.flight``'s agent: the setpoint type masks and altitude loop
+gains, the roles, schemes and setpoint kinds, :class:`AgentConfig` (what ``swarm-agent``'s
+flags fill in) and :class:`AgentError` (a condition the agent cannot fly with).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from sitl.camera import CameraPose
+
+if TYPE_CHECKING:
+    from .agent import Agent
+
+__all__ = ["AgentConfig", "AgentError", "NullHooks", "resolve_model_path", "ROLES", "SCHEMES", "SETPOINTS"]
+
+ACCEL_ONLY = 0x0C3F
+ACCEL_XY_POS_Z = 0x0D3B
+VEL_XY_POS_Z = 0x0DE3
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+"""North/east acceleration + altitude as a position: PX4 takes each axis on its own (ArduPilot
+would read a used z as a position setpoint in all three axes, so it gets ACCEL_ONLY)."""
+POLICY_DT_S = 0.1
+ALT_KP, ALT_KD, ALT_ACCEL_MAX = 1.0, 1.6, 1.5
+"""Altitude loop of the acceleration setpoints: az = KP * z error - KD * vz (m/s^2), clipped."""
+ALT_KV = 1.0
+"""Altitude loop of the velocity setpoints: vz = KV * z error (1/s), clipped to 0.5 m/s."""
+VEL_ONLY = 0x0DC7
+POS_ONLY = 0x0DF8
+ROLES = ("leader", "follower")
+SCHEMES = ("semantic", "digital", "none")
+SETPOINTS = ("accel", "velocity")
+
+
+class AgentError(RuntimeError):
+    """A condition the agent cannot fly with; the message says what to check."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    role: str = "follower"
+    uav_index: int = 1
+    """0 is the leader; the MAVLink system id is uav_index + 1."""
+    n_uavs: int = 4
+    autopilot: str = "udpout:127.0.0.1:15760"
+    """pymavlink connection string (udpout:, udpin:, tcp:, or a serial device)."""
+    baud: int = 57600
+    radio_host: str = "127.0.0.1"
+    radio_port: int = 14600
+    scheme: str = "semantic"
+    """'semantic' (leader broadcasts its encoded camera), 'digital' (HEVC + 5G LDPC + QAM
+    baseline in the same channel uses), or 'none' (DecAF: local sensing only)."""
+    digital_scheme: str = "ldpc23_16qam"
+    """Digital baseline configuration (comms.codec.digital.DIGITAL_SCHEMES)."""
+    channel_uses: int = 512
+    """Complex channel uses per image for the digital baseline: the semantic codec's budget."""
+    target_ne_m: tuple[float, float] = (18.0, 0.0)
+    altitude_m: float = 5.0
+    policy_path: str = "models/policy_semanticbc.pt"
+    codec_path: str = "models/codec_ppo.pt"
+    detector_path: str = "models/detector.pt"
+    receiver: str = "awgn"
+    """Which decoder of the codec this follower uses (its channel kind)."""
+    image_rate_hz: float = 2.0
+    state_rate_hz: float = 0.0
+    """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
+    budget within 90 % of the radio (comms.radio.client.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
+    payload_fallback_s: float = 3.0
+    """No payload for this long: fall back to local sensing (DecAF), until payloads return."""
+    setpoint: str = "accel"
+    """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
+    sensing_radius_m: float = 1.5
+    geofence_ne_m: tuple[float, float, float, float] | None = None
+    """(north_min, north_max, east_min, east_max) the shield keeps the vehicle inside; None: no fence."""
+    shield: bool = True
+    """Collision shield between the policy and the autopilot (autonomy.flight.safety); off = the policy alone."""
+    min_obstacle_radius_m: float = 0.3
+    """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
+    UAV shadows are 0.18 m)."""
+    uav_exclusion_m: float = 0.4
+    """Detections this close to a known UAV position (own, or a neighbour's broadcast) are that UAV."""
+    assemble_timeout_s: float = 60.0
+    """After take-off, hold position until every other UAV broadcasts that it is at altitude,
+    or this many seconds have passed (then fly with whoever is up)."""
+    heartbeat_timeout_s: float = 15.0
+    """Wall s to wait for the autopilot's first heartbeat."""
+    ready_timeout_s: float = 180.0
+    """Wall s to wait for the estimator (LOCAL_POSITION_NED) and the pre-arm checks after the
+    heartbeat: ArduCopter's EKF uses GPS ~40 s after boot in SITL, longer on hardware."""
+    takeoff_timeout_s: float = 60.0
+    camera: str = "mavlink"
+    """'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
+    log_dir: str = ""
+    log_observation: bool = False
+    """Also log each step's policy observation vector (for debugging a policy in flight)."""
+    signing_key: bytes | None = field(default=None, repr=False)
+    """MAVLink 2 signing key for both links (autopilot and radio); None: unsigned links."""
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {self.role!r}")
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if self.setpoint not in SETPOINTS:
+            raise ValueError(f"setpoint must be one of {SETPOINTS}, got {self.setpoint!r}")
+        if not 0 <= self.uav_index < self.n_uavs <= 250:
+            raise ValueError(f"need 0 <= uav_index < n_uavs <= 250, got {self.uav_index}, {self.n_uavs}")
+        if not (self.heartbeat_timeout_s > 0 and self.ready_timeout_s > 0 and self.takeoff_timeout_s > 0):
+            raise ValueError("heartbeat, ready and take-off timeouts must be > 0 s")
+        if not (self.state_rate_hz >= 0 and self.image_rate_hz > 0):
+            raise ValueError(f"need state_rate_hz >= 0 (0: automatic) and image_rate_hz > 0, got "
+                             f"{self.state_rate_hz}, {self.image_rate_hz}")
+        g = self.geofence_ne_m
+        if g is not None and (len(g) != 4 or not (g[0] < g[1] and g[2] < g[3])):
+            raise ValueError(f"geofence must be n_min,n_max,e_min,e_max with min < max, got {g}")
+        if (self.role == "leader") != (self.uav_index == 0):
+            raise ValueError("the leader is uav_index 0 and every follower has uav_index >= 1")
+
+    @property
+    def sysid(self) -> int:
+        return self.uav_index + 1
+
+
+class NullHooks:
+    """Logging hooks the agent calls; the entry point passes a Rerun-backed implementation."""
+
+    def step(self, agent: "Agent", t_s: float, record: dict) -> None: ...
+    def camera(self, agent: "Agent", t_s: float, image: np.ndarray, pose: CameraPose | None = None) -> None: ...
+    def decoded(self, agent: "Agent", t_s: float, image: np.ndarray, dets: np.ndarray) -> None: ...
+    def obstacle_map(self, agent: "Agent", t_s: float, tracks: list) -> None: ...
+    def event(self, agent: "Agent", t_s: float, text: str, level: str = "INFO") -> None: ...
+    def close(self) -> None: ...
+
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def resolve_model_path(path: str) -> str:
+    """A model path as given if it exists (absolute, or relative to the working directory),
+    else relative to the installed project (where ``models/`` ships), so the defaults work
+    from any directory."""
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return str(p)
+    q = REPO_ROOT / p
+    return str(q) if q.exists() else str(p)
