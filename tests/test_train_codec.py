@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from comms.codec import CodecConfig, Decoder, load_codec
-from comms.train_codec import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
-                               main, ppo_loss, psnr_reward_db)
+from comms.codec.semantic import CodecConfig, Decoder, load_codec
+from comms.codec.train import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
+                               ppo_loss, psnr_reward_db)
+from sitl.codec_views import train_main as main
 
 
 def _oracle(new_lp, old_lp, adv, v, ret, ent, clip, vf, ec):

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from comms.dataclass_config import dataclass_from_mapping
-from comms.weights import save_weights
+from comms.codec.weights import save_weights
 from sitl.camera import CameraModel, sample_training_views
 
 from .detector import (DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid,
@@ -52,7 +52,7 @@ __all__ = [
     "main",
 ]
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "configs" / "detector.toml"
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "detector.toml"
 
 
 # --------------------------------------------------------------------------------------
@@ -283,7 +283,7 @@ class CodecChannel:
     """
 
     def __init__(self, codec_path: str | Path):
-        from comms.codec import load_codec  # the codec is optional for the detector
+        from comms.codec.semantic import load_codec  # the codec is optional for the detector
 
         self.path = str(codec_path)
         self.codec = load_codec(codec_path)
@@ -572,10 +572,10 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "train": {"views": tcfg.train_views, "seed": tcfg.train_seed},
         "arena_edge_views": (None if not tcfg.edge_views else {
             "views": tcfg.edge_views, "seed": tcfg.edge_seed,
-            "renderer": "autonomy.train_detector.render_edge_views (leader anywhere over the arena +- 3 m)"}),
+            "renderer": "autonomy.perception.train.render_edge_views (leader anywhere over the arena +- 3 m)"}),
         "validation": {"views": tcfg.val_views, "seed": tcfg.val_seed},
         "augmentation": "random dihedral (8 flips/rotations) per image",
-        "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.train_detector.degrade "
+        "degradation": (f"{tcfg.clean_fraction:.0%} clean; the rest autonomy.perception.train.degrade "
                         "(Gaussian blur, 2x/4x down-up sampling, desaturation, colour gain/offset, "
                         "contrast loss, Gaussian noise, JPEG q8-60, each at random)"),
         "codecs": [{"path": c.path, "kind": c.manifest.get("kind"), "sha256": c.manifest.get("sha256")} for c in codecs],

@@ -1,0 +1,508 @@
+"""The autonomy process of one UAV: autopilot link, swarm radio, perception, policy.
+
+One process per UAV (``swarm-agent``), role ``leader`` or ``follower``. It does not know
+whether its autopilot is the simulator or a real ArduPilot/PX4: it speaks MAVLink over
+``udpout:``/``udpin:``/``tcp:`` or a serial device, reads the flavour from the heartbeat,
+and uses each flavour's conventions (GUIDED and take-off with param7 on ArduPilot;
+MIS_TAKEOFF_ALT, a setpoint stream and then OFFBOARD on PX4).
+
+Per control step (one LOCAL_POSITION_NED, 10 Hz; in lockstep SITL the setpoint it sends is
+also its answer to the step):
+
+- leader: newest camera frame -> semantic encoder -> quantised payload -> swarm radio;
+  its own detections on the raw frame feed its own obstacle map;
+- follower: reassembled payload -> decoder (erasures as zeros) -> detector -> localise
+  with the pose in the payload header -> EKF obstacle map; lost images only predict;
+- all: the neighbours' state broadcasts, the obstacle list (the map while payloads keep
+  coming, else local sensing from OBSTACLE_DISTANCE: the DecAF behaviour, logged),
+  ``build_observation`` (the same function the policy was trained with), the policy's
+  acceleration, sent as an acceleration (or integrated velocity) setpoint.
+
+The pilot can always take over: once the vehicle leaves GUIDED/OFFBOARD the agent stops
+commanding and exits. Logging is injected (``hooks``); this module never calls Rerun.
+
+This module holds the agent's state, perception, the main loop and the ``swarm-agent`` CLI; its
+parts live beside it: ``config`` (AgentConfig, AgentError, hooks), ``camera`` (frame sources),
+``autopilot`` (the MAVLink link), ``neighbours`` (what the swarm says), ``control`` (one control
+step) and ``mission`` (take-off, take-over, landing).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from comms.channel import complex_to_real, real_to_complex
+from comms.radio.client import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
+from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
+from comms.radio.reassembly import ReceivedPayload
+from comms.radio.signing import KeyError_, load_key
+from sitl.camera import CameraModel, CameraPose, footprint_corners_ne
+
+from .autopilot import AutopilotLink
+from .camera import FolderCamera, MavlinkCamera, VideoCamera, make_camera
+from .config import POS_ONLY, ROLES, SCHEMES, SETPOINTS, AgentConfig, AgentError, NullHooks, resolve_model_path
+from .control import ControlStep
+from .mission import MissionPhases
+from .neighbours import _Neighbour, _SenderClock, payload_header_ok
+from .safety import ShieldConfig
+
+__all__ = ["Agent", "AgentStats", "build_parser", "main",
+           # the agent's parts, importable from here too
+           "AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "FolderCamera", "VideoCamera", "NullHooks"]
+
+
+@dataclass
+class AgentStats:
+    steps: int = 0
+    payloads_sent: int = 0
+    payloads_received: int = 0
+    payloads_incomplete: int = 0
+    payloads_undecodable: int = 0
+    """Digital baseline: a block or the bitstream failed (the receiver has no image)."""
+    symbols_erased: int = 0
+    frames_captured: int = 0
+    detections_rejected: int = 0
+    shield_steps: int = 0
+    """Control steps in which the collision shield changed the policy's acceleration."""
+    fallback_steps: int = 0
+    fallback_events: int = 0
+    capture_to_map_ms: list = field(default_factory=list)
+    step_ms: list = field(default_factory=list)
+    """Wall time from a control step's telemetry to its setpoint (perception included)."""
+    deadline_misses: int = 0
+    """Steps whose processing took longer than the 100 ms policy period."""
+    payloads_rejected: int = 0
+    """Payloads not from the leader or with a non-finite / out-of-range pose or footprint."""
+    state_rate_hz: float = 0.0
+    """The state broadcast rate this agent used (AgentConfig.state_rate_hz or the automatic one)."""
+
+
+class Agent(ControlStep, MissionPhases):
+    def __init__(self, cfg: AgentConfig, *, hooks: NullHooks | None = None) -> None:
+        import torch
+        torch.set_num_threads(1)  # per-UAV process on a shared CPU: small tensors are faster on one thread
+        from comms.codec.semantic import load_codec
+
+        from ..perception.detector import load_detector
+        from ..perception.obstacle_map import ObstacleMap
+        from ..policy.model import FormationPolicy
+
+        self.cfg = cfg
+        self.hooks = hooks or NullHooks()
+        self.policy = FormationPolicy.load(resolve_model_path(cfg.policy_path))
+        lo, hi = self.policy.cfg.n_uavs_min, self.policy.cfg.n_uavs_max
+        if not lo <= cfg.n_uavs <= hi:
+            raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
+                             f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
+        self.obs_cfg = self.policy.cfg.observation
+        from ..policy.route import RouteConfig
+        env = self.policy.manifest.get("config", {}).get("env", {})
+        # the planner as the policy was trained with it (its manifest's env); one design for both
+        from ..policy.formation_env import EnvConfig
+        self.planner = bool(env.get("planner", True))
+        self.route_cfg = RouteConfig(**env.get("route", {}))
+        self.route_reference = env.get("route_reference", EnvConfig.route_reference)
+        self._route_cache: dict = {}
+        self.use_payload = cfg.scheme in ("semantic", "digital")
+        self.codec = load_codec(resolve_model_path(cfg.codec_path)) if cfg.scheme == "semantic" else None
+        self.digital = None
+        if cfg.scheme == "digital":
+            from comms.codec.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
+            self.digital = DigitalImageLink(cfg.digital_scheme, cfg.channel_uses)
+            self.digital_rng = np.random.default_rng(cfg.sysid)
+        self.detector = load_detector(resolve_model_path(cfg.detector_path)) if (self.use_payload or cfg.role == "leader") else None
+        if self.codec is not None:
+            self.receiver = self.codec.config.receiver_index(cfg.receiver)
+        self.map = ObstacleMap()
+        self.shield = ShieldConfig(enabled=cfg.shield)
+        self.cam_model = CameraModel()
+        self.neighbours: dict[int, _Neighbour] = {}
+        self._sender_clocks: dict[int, _SenderClock] = {}
+        self.own_ne: np.ndarray | None = None
+        self.stats = AgentStats()
+        self.last_payload_s: float | None = None
+        self.in_fallback = True
+        self.image_id = 0
+        self.next_image_s = 0.0
+        self.vel_cmd = np.zeros(2)
+        self.stop_requested = False
+        self.ground_z = 0.0
+        """Local z of the ground (the take-off point; on a take-over, home's z when known)."""
+        self.in_control = False
+        """True once this agent armed the vehicle or took it over: it must not leave it flying."""
+        self.radio: RadioLink | None = None
+        self.log_file = None
+        if cfg.log_dir:
+            Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
+            self.log_file = open(Path(cfg.log_dir) / f"agent_{cfg.uav_index}.jsonl", "w")
+
+    # -- small pieces ----------------------------------------------------------------------
+
+    def _log(self, record: dict) -> None:
+        if self.log_file:
+            self.log_file.write(json.dumps(record) + "\n")
+
+    def _event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        self._log({"t_s": round(t_s, 3), "event": text, "level": level})
+        self.hooks.event(self, t_s, text, level)
+        print(f"agent[{self.cfg.uav_index}] t={t_s:6.2f}s {level}: {text}", flush=True)
+
+    def _measurement_cov(self, pose: CameraPose) -> np.ndarray:
+        from ..perception.localise import measurement_cov
+        c, r = self.detector.pixel_error_std
+        return measurement_cov(self.cam_model, pose, centre_std_px=c, radius_std_px=r)
+
+    def _uav_positions(self) -> np.ndarray:
+        own = [] if self.own_ne is None else [self.own_ne]
+        return np.array(own + [nb.pos for nb in self.neighbours.values()]).reshape(-1, 2)
+
+    def _perceive(self, image: np.ndarray, pose: CameraPose, t_s: float, captured_s: float) -> np.ndarray:
+        from ..perception.localise import localise
+        dets = self.detector.detect(image)
+        ne, rad, score = localise(dets, self.cam_model, pose)
+        # the camera also sees the swarm below it; a reconstruction blurs those small dark
+        # shapes into blobs. Drop detections smaller than any obstacle the detector was
+        # trained on, and those sitting on a UAV whose position we know.
+        keep = rad >= self.cfg.min_obstacle_radius_m
+        uavs = self._uav_positions()
+        if len(uavs) and len(ne):
+            keep &= np.linalg.norm(ne[:, None] - uavs[None], axis=-1).min(1) > self.cfg.uav_exclusion_m
+        self.stats.detections_rejected += int((~keep).sum())
+        obs = (ne[keep], rad[keep], score[keep])
+        dets = dets[keep]
+        self.map.predict(t_s)
+        self.map.update(obs, t_s, self._measurement_cov(pose), footprint_ne_m=footprint_corners_ne(self.cam_model, pose))
+        self.stats.capture_to_map_ms.append(1000.0 * (time.monotonic() - captured_s))
+        return dets
+
+    # -- leader ----------------------------------------------------------------------------
+
+    def leader_step(self, ap: AutopilotLink, radio: RadioLink, camera, t_s: float) -> None:
+        frame = camera.take()
+        if frame is None:
+            return
+        captured = time.monotonic()
+        self.stats.frames_captured += 1
+        pose = frame.pose or CameraPose(float(ap.pos[0]), float(ap.pos[1]), float(ap.pos[2]), float(ap.yaw))
+        self.hooks.camera(self, t_s, frame.image_rgb, pose)
+        if pose.down_m > -0.5:
+            return
+        dets = self._perceive(frame.image_rgb, pose, t_s, captured)
+        self.hooks.decoded(self, t_s, frame.image_rgb, dets)
+        if not self.use_payload or t_s + 1e-9 < self.next_image_s:
+            return
+        self.next_image_s = t_s + 1.0 / self.cfg.image_rate_hz
+        if self.digital is not None:
+            enc = self.digital.encode(frame.image_rgb, self.digital_rng)
+            if enc is None:
+                self._event(t_s, "frame does not fit the digital budget even at the lowest quality", "WARN")
+                return
+            symbols, scheme, bits, scale = complex_to_real(enc[0][None])[0], Scheme.DIGITAL, 8, 2.0
+        else:
+            symbols = self.codec.encode(frame.image_rgb[None])[0]
+            scheme, bits, scale = Scheme.SEMANTIC, self.codec.config.bits_per_value, self.codec.config.quant_scale
+        corners = footprint_corners_ne(self.cam_model, pose)
+        payload = Payload.from_values(
+            symbols, image_id=self.image_id & 0xFFFF, capture_time_us=int((frame.t_s or t_s) * 1e6),
+            pose=LeaderPose(pose.north_m, pose.east_m, pose.down_m, pose.yaw_rad),
+            footprint=Footprint(tuple(map(tuple, corners))), bits_per_symbol=bits, scale=scale, scheme=scheme)
+        self.image_id += 1
+        radio.send_payload(payload)
+        self.stats.payloads_sent += 1
+
+    # -- follower --------------------------------------------------------------------------
+
+    def follower_payload(self, rp: ReceivedPayload, t_s: float) -> None:
+        want = Scheme.DIGITAL if self.digital is not None else Scheme.SEMANTIC
+        if not self.use_payload or rp.header.scheme != want:
+            return
+        if rp.source_sysid != 1 or not payload_header_ok(rp.header):
+            self.stats.payloads_rejected += 1  # only the leader's, with a usable pose
+            return
+        captured = time.monotonic()
+        self.stats.payloads_received += 1
+        if not rp.complete:
+            self.stats.payloads_incomplete += 1
+        erased = ~np.asarray(rp.received_mask, bool)
+        self.stats.symbols_erased += int(erased.sum())
+        values = np.asarray(rp.values, np.float32)
+        if self.digital is not None:
+            # lost fragments are zeros: soft demapping gives them ~zero LLRs, i.e. erasures
+            image = self.digital.decode(real_to_complex(np.where(erased, 0.0, values)[None])[0])
+            if image is None:
+                self.stats.payloads_undecodable += 1
+                return  # no image this frame: the map only predicts
+        else:
+            n = self.codec.config.n_real
+            if len(values) != n:
+                self._event(t_s, f"payload with {len(values)} symbols, codec expects {n}: dropped", "WARN")
+                return
+            image = self.codec.decode(values[None], receiver=self.receiver, erasure_mask=erased[None, :n])[0]
+        h = rp.header
+        pose = CameraPose(h.pose.north_m, h.pose.east_m, h.pose.down_m, h.pose.yaw_rad)
+        dets = self._perceive(image, pose, self._map_time(h.capture_time_us * 1e-6, t_s), captured)
+        self.hooks.decoded(self, t_s, image, dets)
+        self.last_payload_s = t_s
+
+    def _map_time(self, capture_s: float, t_s: float) -> float:
+        """The time a payload's obstacles are put in the map at: the capture time in its header
+        where it reads on our clock (SITL, or clocks synchronised by GPS: it lies within the
+        fallback window before now), else the receive time; never before the map's own time."""
+        t = capture_s if t_s - self.cfg.payload_fallback_s <= capture_s <= t_s else t_s
+        mt = self.map.time_s
+        return t if mt is None else max(t, mt)
+
+    # -- the mission (its phases: MissionPhases; each control step: ControlStep) ------------
+
+    def run(self) -> int:
+        cfg = self.cfg
+        signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
+        signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
+        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.signing_key)
+        rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
+        # the radio's timers (state rate, heartbeats, reassembly time-outs) run on the autopilot's
+        # clock: in SITL faster than real time (lockstep) a wall-clock state timer sent 2-3x the
+        # states per simulated second, over the shim's radio cap (which runs on simulated time),
+        # and 15 % of control steps lost a neighbour for a second; on a real autopilot the two
+        # clocks run at the same rate
+        radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid,
+                                       config=RadioConfig(state_rate_hz=rate, n_uavs=cfg.n_uavs, leader_sysid=1),
+                                       clock=lambda: ap.t_boot_s, signing_key=cfg.signing_key)
+        self.stats.state_rate_hz = rate
+        camera = make_camera(cfg.camera) if cfg.role == "leader" else None
+        code = 0
+        try:
+            ap.heartbeat()
+            ap.request_streams()  # before waiting for any of it: a stock ArduPilot streams nothing unasked
+            self._wait_heartbeat(ap)
+            self._event(ap.t_boot_s, f"autopilot {ap.flavour} system {ap.target} found")
+            self._wait_ready(ap)
+            if ap.armed:
+                self._take_over(ap)
+            else:
+                self._take_off(ap)
+            self._event(ap.t_boot_s, "at altitude, waiting for the swarm to assemble")
+            hold = ap.pos.copy()
+            assemble_until = ap.t_boot_s + cfg.assemble_timeout_s
+            assembled = False
+            engaged = False
+            while not self.stop_requested:
+                msgs = ap.recv(0.5)
+                for m in msgs:
+                    if camera is not None:
+                        camera.feed(m)
+                t = ap.t_boot_s
+                own = UavState(t, tuple(map(float, ap.pos)), tuple(map(float, ap.vel)))
+                self.own_ne = ap.pos[:2].copy()
+                for ev in radio.poll(own_state=own):
+                    if isinstance(ev, NeighbourState):
+                        if ev.sysid != cfg.sysid and 1 <= ev.sysid <= cfg.n_uavs:  # known UAVs only
+                            clock = self._sender_clocks.setdefault(ev.sysid, _SenderClock())
+                            self.neighbours[ev.sysid] = _Neighbour(np.array(ev.state.pos_ned_m[:2]),
+                                                                   np.array(ev.state.vel_ned_m_s[:2]), t,
+                                                                   float(ev.state.pos_ned_m[2]),
+                                                                   clock.sent_at(ev.state.time_s, t))
+                    elif isinstance(ev, ReceivedPayload) and cfg.role == "follower":
+                        self.follower_payload(ev, t)
+                if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
+                    continue
+                if not assembled:
+                    # every UAV takes off on its own clock: the policy starts once all are up
+                    up = sum(abs(nb.down_m + cfg.altitude_m) < 0.5 and t - nb.t_s <= 1.0
+                             for nb in self.neighbours.values())
+                    if up >= cfg.n_uavs - 1 or t >= assemble_until:
+                        assembled = True
+                        self._event(t, f"swarm assembled ({up + 1} of {cfg.n_uavs} at altitude): "
+                                       "flying the formation policy", "INFO" if up >= cfg.n_uavs - 1 else "WARN")
+                    else:
+                        ap.setpoint(POS_ONLY, pos=hold)
+                        continue
+                if engaged and not ap.in_offboard_mode():
+                    self._event(t, f"mode changed by someone else (custom_mode {ap.custom_mode}): pilot has control, "
+                                   "agent stops commanding", "WARN")
+                    break
+                engaged = engaged or ap.in_offboard_mode()
+                t_step = time.monotonic()
+                if cfg.role == "leader":
+                    self.leader_step(ap, radio, camera, t)
+                record = self.control(ap, t)
+                step_ms = 1000.0 * (time.monotonic() - t_step)
+                self.stats.step_ms.append(step_ms)
+                self.stats.deadline_misses += step_ms > 100.0
+                record["step_ms"] = round(step_ms, 2)
+                self._log(record)
+                self.hooks.step(self, t, record)
+                if self.stats.steps % 10 == 0:
+                    self.hooks.obstacle_map(self, t, self.map.tracks())
+                    self._log({"t_s": round(t, 3), "map": [{"id": tr.id, "ne_m": np.round(tr.ne_m, 3).tolist(),
+                                                           "radius_m": round(float(tr.radius_m), 3)}
+                                                          for tr in self.map.tracks()]})
+        except AgentError as e:
+            self._event(ap.t_boot_s, str(e), "ERROR")
+            code = 2
+        except KeyboardInterrupt:
+            pass
+        except Exception:
+            if self.in_control:  # a bug must not leave the vehicle flying either
+                self._land(ap)
+            raise
+        try:
+            # every phase after arming (or a take-over): a stop or an error lands the vehicle;
+            # a pilot's take-over (the loop's break) leaves it to the pilot
+            if self.in_control and (self.stop_requested or code != 0):
+                self._land(ap)
+        finally:
+            summary = asdict(self.stats)
+            lat = summary.pop("capture_to_map_ms")
+            summary["capture_to_map_ms_median"] = float(np.median(lat)) if lat else None
+            steps = summary.pop("step_ms")
+            summary["step_ms_median"] = float(np.median(steps)) if steps else None
+            summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
+            summary.update(_memory_mb())
+            summary["radio"] = asdict(radio.stats)
+            summary["autopilot_refused"] = dict(ap.refused)
+            # MAVLink sequence gaps on the autopilot link (pymavlink counts them per source)
+            summary["autopilot_link"] = {"frames_sent": ap.m.mav.total_packets_sent, "frames_received": ap.m.mav_count,
+                                         "seq_lost": ap.m.mav_loss}
+            self._log({"summary": summary})
+            if self.log_file:
+                self.log_file.close()
+            radio.close()
+            ap.close()
+            self.hooks.close()
+        return code
+
+
+def _memory_mb() -> dict:
+    """Peak RSS, and the current unique (private) and proportional set sizes: RSS counts the
+    torch/cv2 shared libraries in full in every agent, USS only what this agent adds."""
+    import resource
+    out = {"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    try:
+        fields = {}
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines()[1:]:
+            key, val = line.split(":", 1)
+            fields[key.strip()] = int(val.split()[0])
+        out["uss_mb"] = (fields.get("Private_Clean", 0) + fields.get("Private_Dirty", 0)) / 1024.0
+        out["pss_mb"] = fields.get("Pss", 0) / 1024.0
+    except (OSError, ValueError):
+        pass  # not Linux: RSS only
+    return out
+
+
+# ---- entry point --------------------------------------------------------------------------------
+
+def build_parser():
+    import argparse
+    d = AgentConfig()
+    p = argparse.ArgumentParser(
+        prog="swarm-agent", description="The autonomy process of one UAV (leader or follower). Talks MAVLink to its "
+        "autopilot (the simulator, or a real ArduPilot/PX4 in companion-computer mode) and to the swarm radio.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--role", choices=ROLES, default=d.role)
+    p.add_argument("--uav", type=int, default=d.uav_index, help="UAV index (0 = leader); system id = index + 1")
+    p.add_argument("--n-uavs", type=int, default=d.n_uavs, help="swarm size")
+    p.add_argument("--autopilot", default=d.autopilot,
+                   help="pymavlink connection: udpout:HOST:PORT (SITL), udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0")
+    p.add_argument("--baud", type=int, default=d.baud, help="serial baud rate")
+    p.add_argument("--radio", default=f"{d.radio_host}:{d.radio_port}", help="swarm radio shim HOST:PORT")
+    p.add_argument("--scheme", choices=SCHEMES, default=d.scheme,
+                   help="semantic broadcast, digital (HEVC + LDPC + QAM baseline), or none (DecAF)")
+    p.add_argument("--digital-scheme", default=d.digital_scheme, help="digital baseline: LDPC rate and QAM order")
+    p.add_argument("--channel-uses", type=int, default=d.channel_uses, help="digital baseline: channel uses per image")
+    p.add_argument("--target", default="%g,%g" % d.target_ne_m, help="target north,east in metres (local NED)")
+    p.add_argument("--altitude", type=float, default=d.altitude_m, help="flight altitude, m")
+    p.add_argument("--policy", default=d.policy_path)
+    p.add_argument("--codec", default=d.codec_path)
+    p.add_argument("--detector", default=d.detector_path)
+    p.add_argument("--receiver", default=d.receiver, help="codec decoder to use (its channel kind)")
+    p.add_argument("--image-rate", type=float, default=d.image_rate_hz, help="leader: payloads per second")
+    p.add_argument("--state-rate", type=float, default=d.state_rate_hz,
+                   help="state broadcasts per second (0: the highest of 10/5/2 Hz the radio budget allows for the swarm)")
+    p.add_argument("--fallback", type=float, default=d.payload_fallback_s, help="s without payload before local sensing")
+    p.add_argument("--setpoint", choices=SETPOINTS, default=d.setpoint)
+    p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
+    p.add_argument("--geofence", default="", help="n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside")
+    p.add_argument("--camera", default=d.camera, help="leader: mavlink, a folder of images, or a cv2 device/file")
+    p.add_argument("--heartbeat-timeout", type=float, default=d.heartbeat_timeout_s,
+                   help="wall s to wait for the autopilot's first heartbeat")
+    p.add_argument("--ready-timeout", type=float, default=d.ready_timeout_s,
+                   help="wall s to wait for the position estimate and the pre-arm checks after it")
+    p.add_argument("--assemble-timeout", type=float, default=d.assemble_timeout_s,
+                   help="s at altitude to wait for the rest of the swarm before flying with whoever is up")
+    p.add_argument("--takeoff-timeout", type=float, default=d.takeoff_timeout_s, help="wall s to reach altitude")
+    p.add_argument("--log-dir", default="", help="write agent_<uav>.jsonl here")
+    p.add_argument("--log-obs", action="store_true", help="also log each step's policy observation vector")
+    p.add_argument("--rrd", default="", help="write this process's Rerun recording here")
+    p.add_argument("--recording-id", default="", help="Rerun recording id shared by the run's processes")
+    p.add_argument("--signing-key", default="", metavar="FILE",
+                   help="MAVLink 2 signing key for the autopilot and radio links (64 hex digits or 32 bytes; "
+                        "/dev/fd/N for an inherited pipe)")
+    return p
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--radio wants HOST:PORT with a port in 1..65535, got {text!r}")
+    return host, int(port)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+    a = build_parser().parse_args(argv)
+    try:
+        host, port = _host_port(a.radio)
+        try:
+            tn, te = (float(x) for x in a.target.split(","))
+        except ValueError:
+            raise ValueError(f"--target wants NORTH,EAST in metres, got {a.target!r}") from None
+        if not (math.isfinite(tn) and math.isfinite(te)):
+            raise ValueError(f"--target must be finite, got {a.target!r}")
+        key = load_key(a.signing_key) if a.signing_key else None
+        cfg = AgentConfig(role=a.role, uav_index=a.uav, n_uavs=a.n_uavs, autopilot=a.autopilot, baud=a.baud,
+                          radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
+                          channel_uses=a.channel_uses, target_ne_m=(tn, te),
+                          altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
+                          receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
+                          payload_fallback_s=a.fallback,
+                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, log_observation=a.log_obs,
+                          geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
+                          ready_timeout_s=a.ready_timeout, assemble_timeout_s=a.assemble_timeout, takeoff_timeout_s=a.takeoff_timeout,
+                          log_dir=a.log_dir, signing_key=key)
+    except (KeyError_, ValueError) as e:
+        print(f"swarm-agent: error: {e}", file=sys.stderr)
+        return 2
+    hooks = None
+    if a.rrd:
+        import uuid
+
+        from viz.agent_hooks import RerunAgentHooks  # entry point: the only place that wires Rerun in
+        from viz.rerun_log import RunLogger
+        logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"agent{a.uav}", path=a.rrd)
+        hooks = RerunAgentHooks(logger, uav=a.uav, altitude_m=a.altitude)
+    from comms.codec.weights import WeightsError
+    try:
+        agent = Agent(cfg, hooks=hooks)
+    except AgentError as e:
+        print(f"swarm-agent: error: {e}", file=sys.stderr)
+        return 2
+    except (WeightsError, FileNotFoundError, ValueError) as e:
+        print(f"swarm-agent: error: cannot load a model: {e}", file=sys.stderr)
+        return 2
+    try:
+        return agent.run()
+    except AgentError as e:
+        print(f"swarm-agent: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
