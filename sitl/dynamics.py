@@ -34,6 +34,7 @@ import numpy as np
 from .world import World
 
 __all__ = [
+    "DEFAULT_AIRFRAME",
     "Airframe",
     "AIRFRAMES",
     "VehicleState",
@@ -97,6 +98,10 @@ AIRFRAMES: dict[str, Airframe] = {
     "quad_racer": Airframe(name="quad_racer", mass_kg=0.6, max_speed_m_s=3.0, max_accel_m_s2=6.0, tau_s=0.12,
                            drag_per_s=0.35, body_radius_m=0.08),
 }
+
+DEFAULT_AIRFRAME: Airframe = AIRFRAMES["quad_1kg"]
+"""The airframe the simulator, the training env and the flying agent share by default; the
+policy's action layer, the shield and the observation read its constants from here."""
 
 
 @dataclass

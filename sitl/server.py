@@ -39,7 +39,7 @@ from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_
 
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
-from .dynamics import AIRFRAMES, Command, WindConfig, detect_collisions, initial_state, step
+from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
 from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
@@ -82,7 +82,7 @@ class ServerConfig:
     camera_hz: float = 2.0
     camera_vehicle: int = 0
     """Index of the vehicle whose link receives camera frames (the leader); -1 for none."""
-    airframe: str = "quad_1kg"
+    airframe: str = DEFAULT_AIRFRAME.name
     setpoint_timeout_s: float = 1.0
     link_timeout_s: float = 5.0
     wind_gust_std_m_s: float = 0.0

@@ -172,3 +172,23 @@ def test_training_keeps_a_scenarios_own_larger_target_jitter():
     env.reset()
     bearing = np.degrees(np.arctan2(env.target_ne_m[:, 1], env.target_ne_m[:, 0]))
     assert bearing.min() < -60 and bearing.max() > 60
+
+
+def test_action_layer_shield_and_observation_read_the_airframe_not_a_copy():
+    """The airframe's constants live in sitl.dynamics only: the policy's action layer, the
+    shield and the observation default to them, and every shipped policy was trained on them
+    (a change to the airframe must show up here, not silently de-sync the action model)."""
+    from autonomy.flight.safety import ShieldConfig
+    from autonomy.policy.model import FormationPolicy, PolicyConfig
+    from autonomy.policy.observation import ObservationConfig
+    from sitl.dynamics import AIRFRAMES, DEFAULT_AIRFRAME
+
+    af = DEFAULT_AIRFRAME
+    pc, sc, oc = PolicyConfig(), ShieldConfig(), ObservationConfig()
+    assert (pc.max_accel_m_s2, pc.tau_s, pc.drag_per_s) == (af.max_accel_m_s2, af.tau_s, af.drag_per_s)
+    assert sc.max_accel_m_s2 == af.max_accel_m_s2 and oc.max_speed_m_s == af.max_speed_m_s
+    for name in ("policy_semanticbc", "policy_decaf"):
+        pol = FormationPolicy.load(f"models/{name}.pt")
+        env_af = AIRFRAMES[pol.manifest.get("config", {}).get("env", {}).get("airframe", af.name)]
+        assert (pol.cfg.max_accel_m_s2, pol.cfg.tau_s, pol.cfg.drag_per_s, pol.cfg.observation.max_speed_m_s) == \
+            (env_af.max_accel_m_s2, env_af.tau_s, env_af.drag_per_s, env_af.max_speed_m_s), name

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sitl.dynamics import DEFAULT_AIRFRAME
+
 __all__ = ["ShieldConfig", "shield_acceleration"]
 
 
@@ -30,7 +32,8 @@ class ShieldConfig:
     neighbour_margin_m: float = 0.1
     """Extra gap kept from neighbours: their positions come over the radio at 10 Hz with
     latency, so they are up to ~0.1 s (0.1-0.2 m at closing speed) old."""
-    max_accel_m_s2: float = 2.0
+    max_accel_m_s2: float = DEFAULT_AIRFRAME.max_accel_m_s2
+    """The airframe's horizontal acceleration limit (sitl.dynamics, not a copy)."""
     push_gain_m_s2: float = 2.0
     """Push away at the safety distance; zero at the warning distance."""
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from sitl.dynamics import AIRFRAMES, MODE_ACCEL, Command, detect_collisions, initial_state, step
+from sitl.dynamics import AIRFRAMES, DEFAULT_AIRFRAME, MODE_ACCEL, Command, detect_collisions, initial_state, step
 from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
 
 from .map_source import FootprintMaps, perception_rates
@@ -189,7 +189,7 @@ class EnvConfig:
     perception: PerceptionErrorModel = field(default_factory=PerceptionErrorModel)
     reward: RewardConfig = field(default_factory=RewardConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    airframe: str = "quad_1kg"
+    airframe: str = DEFAULT_AIRFRAME.name
     """Name in sitl.dynamics.AIRFRAMES."""
     dt_s: float = 0.1
     """Policy step (10 Hz, the MAVLink agents' rate)."""

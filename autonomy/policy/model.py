@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from comms.codec.weights import WeightsError, load_weights
-from sitl.dynamics import velocity_loop_gain
+from sitl.dynamics import DEFAULT_AIRFRAME, velocity_loop_gain
 
 from .observation import ObservationConfig, ObservationError, ObservationLayout
 
@@ -76,15 +76,16 @@ class PolicyConfig:
     """Critic widths (64: the update dominates the CPU budget)."""
     state_extra_dim: int = 8
     """Critic input = observation + this many swarm-level features."""
-    max_accel_m_s2: float = 2.0
-    """The airframe's horizontal acceleration limit (the action scale of 'accel')."""
+    max_accel_m_s2: float = DEFAULT_AIRFRAME.max_accel_m_s2
+    """The airframe's horizontal acceleration limit (the action scale of 'accel'); defaults
+    here and below are read from ``sitl.dynamics.DEFAULT_AIRFRAME``, never copied."""
     action: str = "accel"
     """What the network outputs: 'accel' (units of max_accel_m_s2) or 'velocity' (a desired
     velocity in units of the observation's max_speed_m_s, turned into acceleration by
     Actor.to_accel). 'accel' for files made before 'velocity' existed."""
-    tau_s: float = 0.25
+    tau_s: float = DEFAULT_AIRFRAME.tau_s
     """'velocity': time constant of the velocity loop Actor.to_accel imitates (sitl's quad_1kg)."""
-    drag_per_s: float = 0.25
+    drag_per_s: float = DEFAULT_AIRFRAME.drag_per_s
     """'velocity': linear drag fed forward (sitl's quad_1kg)."""
     dt_s: float = 0.1
     """'velocity': the policy step the loop gain is exact for (10 Hz)."""

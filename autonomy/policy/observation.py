@@ -28,6 +28,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from sitl.dynamics import DEFAULT_AIRFRAME
+
 __all__ = [
     "ObservationConfig",
     "ObservationError",
@@ -50,7 +52,7 @@ class ObservationConfig:
     """Neighbour rows M in the vector (nearest first); more neighbours in range are dropped."""
     max_obstacles: int = 6
     """Obstacle rows K in the vector (nearest surface first)."""
-    max_speed_m_s: float = 1.0
+    max_speed_m_s: float = DEFAULT_AIRFRAME.max_speed_m_s
     """Velocity scale: the airframe's horizontal speed limit (paper: [-1, 1] m/s)."""
     target_distance_clip_m: float = 6.0
     """Target distance saturates here: far away only the direction matters."""
