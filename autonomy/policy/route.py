@@ -262,7 +262,8 @@ def _path_from(field: GeodesicField, ref: np.ndarray, max_cells: int = 2000) -> 
     pts, rem = field.centre(idx).astype(np.float64), field.dist[idx].astype(np.float64)
     tail = field.target_ne - pts[-1]
     lt = float(np.linalg.norm(tail))
-    if lt > 1e-6:  # straight on to the target, at the grid's spacing
+    ended = len(cells) < max_cells
+    if ended and lt > 1e-6:  # straight on to the target, at the grid's spacing
         k = np.arange(1, int(np.ceil(lt / field.res)) + 1)
         f = np.minimum(k * field.res / lt, 1.0)[:, None]
         pts = np.concatenate((pts, pts[-1] + f * tail))
@@ -277,7 +278,10 @@ def _on_path(field: GeodesicField, ref: np.ndarray, p: np.ndarray, cfg: RouteCon
     along the path that it sees (each step in between seen too); not found where it sees
     not even the nearest one, or ``ref`` has no path."""
     m = len(p)
-    pts, rem = _path_from(field, ref)
+    # only the part of the path the UAVs can use: out to the farthest UAV plus the lookahead
+    # (a path of 0.5 m cells wiggles: 1.5 x, and a few cells spare)
+    reach = float(np.linalg.norm(p - ref, axis=-1).max()) + cfg.lookahead_m
+    pts, rem = _path_from(field, ref, max_cells=int(1.5 * reach / cfg.resolution_m) + 4)
     wp, length, found = np.zeros((m, 2)), np.zeros(m), np.zeros(m, bool)
     if not len(pts):
         return wp, length, found
