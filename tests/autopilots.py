@@ -84,7 +84,8 @@ class Autopilot:
                 self.gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
             try:
                 m = self.gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
-            except OSError:
+            except OSError:  # e.g. refused once the autopilot is gone: never spin (it starved later tests)
+                self._stop.wait(0.1)
                 continue
             if m is not None and m.get_srcSystem() == self.sysid and m.get_srcComponent() == 1:
                 self.seen.append((time.monotonic(), m.custom_mode, bool(m.base_mode & 128)))
