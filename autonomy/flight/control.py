@@ -45,14 +45,22 @@ class ControlStep:
         return ne, rad, "local"
 
     def _local_discs(self, ap: AutopilotLink) -> tuple[np.ndarray, np.ndarray]:
+        """The proximity sensor's discs; one fit per reading and position (a control step asks
+        for them for the observation and again for the shield)."""
         prox = ap.proximity
         if prox is None:
             return np.zeros((0, 2)), np.zeros(0)
+        key = ap.pos[:2].tobytes()
+        memo = getattr(self, "_local_memo", None)  # (reading, position, discs): the reading held, so `is` is exact
+        if memo is not None and memo[0] is prox and memo[1] == key:
+            return memo[2]
         bearing, rng = ranges_from_obstacle_distance(prox.distances, increment_deg=prox.increment_f or prox.increment,
                                                      angle_offset_deg=prox.angle_offset,
                                                      max_distance_cm=prox.max_distance)
-        return discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m,
-                                 max_range_m=prox.max_distance / 100.0)
+        discs = discs_from_ranges(ap.pos[:2], bearing, rng, sensing_radius_m=self.cfg.sensing_radius_m,
+                                  max_range_m=prox.max_distance / 100.0)
+        self._local_memo = (prox, key, discs)
+        return discs
 
     def _act(self, obs: np.ndarray):
         """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
