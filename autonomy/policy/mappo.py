@@ -159,6 +159,10 @@ class Args:
     recipe) or 'per_obstacle' (one network per obstacle row and one per neighbour row, summed)."""
     formation_bounded: bool = False
     """PolicyConfig.formation_bounded: the formation part's norm squashed below the limit."""
+    frame: str = "ned"
+    """PolicyConfig.frame: 'ned' (the networks see north/east) or 'route' (every vector
+    turned into the target direction's frame: rotation-equivariant by construction). A
+    --init-weights file of the other frame is accepted: its networks start the new one."""
     eval_n_uavs: str = "8"
     """Swarm sizes of the periodic evaluation that picks each stage's kept iterate, e.g.
     '4,8,16' (N = 8 alone, the shipped recipe, kept a 'velocity' stage (a) iterate that
@@ -449,7 +453,8 @@ def train(args: Args, command: str = "") -> dict:
     torch.manual_seed(args.seed)  # orthogonal init draws from the default generator
     pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max, avoidance_gated=args.avoidance_gated,
                         action=args.action, avoidance_gain=args.avoidance_gain,
-                        avoidance_arch=args.avoidance_arch, formation_bounded=args.formation_bounded)
+                        avoidance_arch=args.avoidance_arch, formation_bounded=args.formation_bounded,
+                        frame=args.frame)
     actor, critic, vnorm = Actor(pcfg), Critic(pcfg), ValueNorm()
     run_dir = Path(args.run_dir)
     stage_seconds: dict[str, float] = {}
@@ -478,7 +483,7 @@ def train(args: Args, command: str = "") -> dict:
     elif args.init_weights:
         from .model import FormationPolicy
         shipped = FormationPolicy.load(args.init_weights)
-        if shipped.cfg.to_dict() != pcfg.to_dict():
+        if {**shipped.cfg.to_dict(), "frame": pcfg.frame} != pcfg.to_dict():
             raise CheckpointError(f"{args.init_weights}: its PolicyConfig differs from this run's "
                                   "(pass the same --action/--avoidance-* flags)")
         actor.load_state_dict(shipped.actor.state_dict())

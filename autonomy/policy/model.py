@@ -51,6 +51,7 @@ __all__ = [
 POLICY_KIND = "formation_policy"
 ACTIONS = ("accel", "velocity")
 AVOIDANCE_ARCHS = ("mlp", "per_obstacle")
+FRAMES = ("ned", "route")
 
 
 class SwarmSizeError(ValueError):
@@ -110,6 +111,14 @@ class PolicyConfig:
     override it. Without it, stage (a) learnt formation outputs of ~1.75x the limit that the
     clip throws away, so the avoidance part could barely turn the command. False for files
     made before it existed."""
+    frame: str = "ned"
+    """The frame the networks see vectors in. 'ned': north/east as built (files made before
+    'route' existed: every training mission flew north, and those networks learnt a northward
+    bias: told to fly east with no neighbour in view they flew 30 degrees off, and a UAV left
+    inside a cul-de-sac, told to fly back south, circled). 'route': every vector of the
+    observation is turned into the frame whose first axis is the target block's direction
+    (the route), and the outputs are turned back, so the policy is rotation-equivariant by
+    construction: a mission's heading, and a route that doubles back, look alike to it."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -130,6 +139,8 @@ class PolicyConfig:
             raise ValueError("PolicyConfig.max_accel_m_s2 must be > 0")
         if self.avoidance_arch not in AVOIDANCE_ARCHS:
             raise ValueError(f"PolicyConfig.avoidance_arch must be one of {AVOIDANCE_ARCHS}, got {self.avoidance_arch!r}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"PolicyConfig.frame must be one of {FRAMES}, got {self.frame!r}")
         if self.action not in ACTIONS:
             raise ValueError(f"PolicyConfig.action must be one of {ACTIONS}, got {self.action!r}")
         if not (self.tau_s > 0 and self.dt_s > 0 and self.drag_per_s >= 0):
@@ -211,6 +222,40 @@ class Actor(nn.Module):
         gated = cfg.avoidance_gated and not self.per_obstacle
         self.obstacle_valid_idx = [lay.obstacles_start + k * lay.obstacle_row + lay.obstacle_row - 1
                                    for k in range(lay.max_obstacles)] if gated else []
+        # 'route' frame: the (north, east) index pairs of every vector in the observation (own
+        # velocity, target direction; each neighbour's relative position and velocity; each
+        # obstacle's direction). Scalars (distances, radii, flags, swarm size) do not turn.
+        self.route_frame = cfg.frame == "route"
+        pairs = [0, 2]
+        pairs += [lay.neighbours_start + k * lay.neighbour_row + j for k in range(lay.max_neighbours) for j in (0, 2)]
+        pairs += [lay.obstacles_start + k * lay.obstacle_row for k in range(lay.max_obstacles)]
+        self.register_buffer("_pair_n", torch.tensor(pairs, dtype=torch.long), persistent=False)
+        self.register_buffer("_pair_e", torch.tensor(pairs, dtype=torch.long) + 1, persistent=False)
+
+    def _frame(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the observation in the route frame, the frame's (cos, sin) [..., 2]) for 'route';
+        (obs, None) for 'ned'. The frame's first axis is the target block's direction; an
+        exactly zero one (never built by build_observation) keeps north."""
+        if not self.route_frame:
+            return obs, None
+        d = obs[..., 2:4]
+        n = d.norm(dim=-1, keepdim=True)
+        north = torch.tensor([1.0, 0.0], dtype=obs.dtype)
+        cs = torch.where(n > 1e-6, d / n.clamp(min=1e-6), north)
+        c, s = cs[..., 0:1], cs[..., 1:2]
+        xn, xe = obs[..., self._pair_n], obs[..., self._pair_e]
+        out = obs.clone()
+        out[..., self._pair_n] = c * xn + s * xe
+        out[..., self._pair_e] = c * xe - s * xn
+        return out, cs
+
+    @staticmethod
+    def _unframe(u: torch.Tensor, cs: torch.Tensor | None) -> torch.Tensor:
+        """A route-frame vector ``u [..., 2]`` back in north/east."""
+        if cs is None:
+            return u
+        c, s = cs[..., 0:1], cs[..., 1:2]
+        return torch.cat((c * u[..., 0:1] - s * u[..., 1:2], s * u[..., 0:1] + c * u[..., 1:2]), -1)
 
     def _avoidance(self, obs: torch.Tensor) -> torch.Tensor:
         if not self.per_obstacle:
@@ -231,14 +276,16 @@ class Actor(nn.Module):
         return list(self.avoidance.parameters()) + (list(self.avoidance_nb.parameters()) if self.avoidance_nb else [])
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        a = self.avoidance_gain * self._avoidance(obs)
+        """(formation part, avoidance part) of the mean action, both north/east."""
+        x, cs = self._frame(obs)
+        a = self.avoidance_gain * self._avoidance(x)
         if self.obstacle_valid_idx:
             a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
-        f = self.formation(obs[..., : self.formation_dim])
+        f = self.formation(x[..., : self.formation_dim])
         if self.formation_bounded:
             n = f.norm(dim=-1, keepdim=True).clamp(min=1e-6)
             f = f * (torch.tanh(n) / n)
-        return f, a
+        return self._unframe(f, cs), self._unframe(a, cs)
 
     def mean(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.Tensor:
         f, a = self.parts(obs)

@@ -1,0 +1,101 @@
+"""The policy's route frame (PolicyConfig.frame = 'route'): a swarm told to fly a route in any
+direction sees the same inputs as one told to fly it north, so the action turns with the world.
+
+The observation is built by the one build_observation (as in training and flight) from a world
+and from the same world turned about the UAV; the actions must be the same turned vector."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from autonomy.policy.model import Actor, FormationPolicy, PolicyConfig
+from autonomy.policy.observation import build_observation
+
+torch.set_num_threads(1)
+
+
+def _turn(v: np.ndarray, ang: float) -> np.ndarray:
+    c, s = np.cos(ang), np.sin(ang)
+    return np.stack((c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]), -1)
+
+
+def _world(rng: np.random.Generator, ang: float, cfg: PolicyConfig) -> np.ndarray:
+    """One UAV at the origin among neighbours and obstacles, everything turned by ``ang``."""
+    nb = rng.uniform(-2.5, 2.5, (5, 2))
+    nv = rng.uniform(-1, 1, (5, 2))
+    ob = rng.uniform(-3, 3, (8, 2))
+    ob = ob[np.linalg.norm(ob, axis=1) > 1.0]
+    rad = rng.uniform(0.3, 0.6, len(ob))
+    tgt, vel = rng.uniform(-10, 10, 2), rng.uniform(-0.8, 0.8, 2)
+    return build_observation(np.zeros(2), _turn(vel, ang), _turn(nb, ang), _turn(nv, ang), np.ones(5, bool),
+                             _turn(tgt, ang), _turn(ob, ang), rad, np.ones(len(ob), bool), 8, cfg.observation)
+
+
+def _policy(frame: str, seed: int = 0) -> FormationPolicy:
+    cfg = PolicyConfig(action="velocity", avoidance_arch="per_obstacle", formation_bounded=True, avoidance_gain=2.0,
+                       frame=frame)
+    torch.manual_seed(seed)
+    actor = Actor(cfg)
+    with torch.no_grad():  # heads start near zero (gain 0.01): make the outputs large enough to compare
+        for net in (actor.formation, actor.avoidance, actor.avoidance_nb):
+            net[-1].weight.mul_(60.0)
+    return FormationPolicy(cfg, actor)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_route_frame_policy_turns_its_action_with_the_world(seed):
+    pol = _policy("route", seed)
+    rng_state = np.random.default_rng(seed).bit_generator.state
+    worst = 0.0
+    for ang in np.linspace(0.3, 2 * np.pi - 0.3, 7):
+        base_rng, turned_rng = np.random.default_rng(), np.random.default_rng()
+        base_rng.bit_generator.state = rng_state
+        turned_rng.bit_generator.state = rng_state
+        o0, o1 = _world(base_rng, 0.0, pol.cfg), _world(turned_rng, ang, pol.cfg)
+        f0, a0 = pol.act_parts(o0[None])
+        f1, a1 = pol.act_parts(o1[None])
+        assert np.linalg.norm(f0) > 0.05 and np.linalg.norm(a0) > 1e-3  # both parts act in this world
+        np.testing.assert_allclose(f1, _turn(f0, ang), atol=2e-5)
+        np.testing.assert_allclose(a1, _turn(a0, ang), atol=2e-5)
+        np.testing.assert_allclose(pol.act(o1[None]), _turn(pol.act(o0[None]), ang), atol=2e-5)
+        worst = max(worst, float(np.abs(pol.act(o1[None]) - pol.act(o0[None])).max()))
+    assert worst > 0.05  # the action really turned: the test would catch a frame that does nothing
+
+
+def test_ned_frame_policy_is_not_equivariant():
+    """The control: the same networks in the north/east frame do not turn their action with
+    the world (which is why the shipped networks learnt a heading bias)."""
+    pol = _policy("ned", 1)
+    rng_state = np.random.default_rng(1).bit_generator.state
+    r0, r1 = np.random.default_rng(), np.random.default_rng()
+    r0.bit_generator.state = rng_state
+    r1.bit_generator.state = rng_state
+    o0, o1 = _world(r0, 0.0, pol.cfg), _world(r1, 1.7, pol.cfg)
+    f0, _ = pol.act_parts(o0[None])
+    f1, _ = pol.act_parts(o1[None])
+    assert np.abs(f1 - _turn(f0, 1.7)).max() > 1e-3
+
+
+def test_route_frame_sees_the_target_straight_ahead():
+    """In the route frame the networks' target direction is always the first axis."""
+    pol = _policy("route")
+    obs = _world(np.random.default_rng(3), 0.9, pol.cfg)
+    x, cs = pol.actor._frame(torch.from_numpy(obs[None]))
+    np.testing.assert_allclose(x[0, 2:4].numpy(), [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(cs[0].numpy(), obs[2:4], atol=1e-6)
+    # distances, radii, flags and the swarm size are not touched
+    lay = pol.cfg.layout
+    scalars = [4, 5] + [lay.neighbours_start + k * lay.neighbour_row + 4 for k in range(lay.max_neighbours)] + \
+              [lay.obstacles_start + k * lay.obstacle_row + j for k in range(lay.max_obstacles) for j in (2, 3, 4)]
+    np.testing.assert_array_equal(x[0, scalars].numpy(), obs[scalars])
+
+
+def test_policy_files_without_a_frame_keep_north_east():
+    """Files made before the field existed load as 'ned' (their networks were trained so)."""
+    d = dataclasses.asdict(PolicyConfig())
+    d.pop("frame")
+    assert PolicyConfig.from_dict(d).frame == "ned"
+    with pytest.raises(ValueError, match="frame"):
+        PolicyConfig(frame="body")
