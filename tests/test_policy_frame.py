@@ -21,14 +21,17 @@ def _turn(v: np.ndarray, ang: float) -> np.ndarray:
     return np.stack((c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]), -1)
 
 
-def _world(rng: np.random.Generator, ang: float, cfg: PolicyConfig) -> np.ndarray:
-    """One UAV at the origin among neighbours and obstacles, everything turned by ``ang``."""
+def _world(rng: np.random.Generator, ang: float, cfg: PolicyConfig, target_m: tuple = (5.0, 12.0)) -> np.ndarray:
+    """One UAV at the origin among neighbours and obstacles, everything turned by ``ang``; the
+    target ``target_m`` away (beyond route_frame_far_m: on the way, not arriving)."""
     nb = rng.uniform(-2.5, 2.5, (5, 2))
     nv = rng.uniform(-1, 1, (5, 2))
     ob = rng.uniform(-3, 3, (8, 2))
     ob = ob[np.linalg.norm(ob, axis=1) > 1.0]
     rad = rng.uniform(0.3, 0.6, len(ob))
-    tgt, vel = rng.uniform(-10, 10, 2), rng.uniform(-0.8, 0.8, 2)
+    bearing = rng.uniform(-np.pi, np.pi)
+    tgt = rng.uniform(*target_m) * np.array([np.cos(bearing), np.sin(bearing)])
+    vel = rng.uniform(-0.8, 0.8, 2)
     return build_observation(np.zeros(2), _turn(vel, ang), _turn(nb, ang), _turn(nv, ang), np.ones(5, bool),
                              _turn(tgt, ang), _turn(ob, ang), rad, np.ones(len(ob), bool), 8, cfg.observation)
 
@@ -82,6 +85,7 @@ def test_route_frame_sees_the_target_straight_ahead():
     """In the route frame the networks' target direction is always the first axis."""
     pol = _policy("route")
     obs = _world(np.random.default_rng(3), 0.9, pol.cfg)
+    assert obs[4] * pol.cfg.observation.target_distance_clip_m > pol.cfg.route_frame_far_m
     x, cs = pol.actor._frame(torch.from_numpy(obs[None]))
     np.testing.assert_allclose(x[0, 2:4].numpy(), [1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(cs[0].numpy(), obs[2:4], atol=1e-6)
@@ -92,6 +96,25 @@ def test_route_frame_sees_the_target_straight_ahead():
     np.testing.assert_array_equal(x[0, scalars].numpy(), obs[scalars])
 
 
+def test_route_frame_turns_back_to_north_at_the_target():
+    """Within route_frame_near_m of the target the swarm arranges itself into the north-up
+    template: there the route-frame policy is exactly the same networks in north/east, and in
+    the blend band it is neither (continuously between)."""
+    route, ned = _policy("route", 2), _policy("ned", 2)
+    near, far = route.cfg.route_frame_near_m, route.cfg.route_frame_far_m
+    for ang in (0.4, 2.0, -2.9):
+        obs = _world(np.random.default_rng(5), ang, route.cfg, target_m=(0.2, near - 0.1))
+        np.testing.assert_allclose(route.act(obs[None]), ned.act(obs[None]), atol=1e-6)
+        mid = _world(np.random.default_rng(5), ang, route.cfg, target_m=(near + 0.5, far - 0.5))
+        assert np.abs(route.act(mid[None]) - ned.act(mid[None])).max() > 1e-4
+    # continuous across the band: small steps in target distance make small steps in action
+    acts = []
+    for d in np.linspace(near - 0.3, far + 0.3, 60):
+        obs = _world(np.random.default_rng(7), 2.5, route.cfg, target_m=(d, d))
+        acts.append(route.act(obs[None])[0])
+    assert np.abs(np.diff(np.array(acts), axis=0)).max() < 0.1
+
+
 def test_policy_files_without_a_frame_keep_north_east():
     """Files made before the field existed load as 'ned' (their networks were trained so)."""
     d = dataclasses.asdict(PolicyConfig())
@@ -99,3 +122,5 @@ def test_policy_files_without_a_frame_keep_north_east():
     assert PolicyConfig.from_dict(d).frame == "ned"
     with pytest.raises(ValueError, match="frame"):
         PolicyConfig(frame="body")
+    with pytest.raises(ValueError, match="route_frame_near_m"):
+        PolicyConfig(frame="route", route_frame_near_m=4.0, route_frame_far_m=3.0)

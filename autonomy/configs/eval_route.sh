@@ -1,22 +1,30 @@
 #!/usr/bin/env bash
 # Issue 11's evaluation of the shipped pair (docs/policy.md), on policy-eval's test seeds only.
-# Three jobs side by side: N = 8 (EPISODES per row), N = 16 (EPISODES16 per row), and the SNR sweep
-# of SemanticBC-DecAF (PPO codec, MSE codec, digital baseline; AWGN and Rayleigh) beside DecAF on the
-# wall scene, with the planner ablation. The counts are what this shared 2-core machine allowed in
-# session 3 (the issue asks for 200 per row: EPISODES=200 EPISODES16=200 for the full figure).
+# Jobs side by side: N = 8 (EPISODES per row), N = 16 (EPISODES16 per row), N = 4 and 12
+# (EPISODES_4_12 per row), and with SWEEP=1 the SNR sweep of SemanticBC-DecAF (PPO codec, MSE
+# codec, digital baseline; AWGN and Rayleigh) beside DecAF on the wall scene, with the planner
+# ablation. The counts are what this shared 2-core machine allowed in session 5 (see
+# docs/policy.md); the issue asks for 200 per row everywhere.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-EPISODES=${EPISODES:-100}
-EPISODES16=${EPISODES16:-50}
+EPISODES=${EPISODES:-200}
+EPISODES16=${EPISODES16:-200}
+EPISODES_4_12=${EPISODES_4_12:-100}
+SWEEP=${SWEEP:-0}
 SWEEP_EPISODES=${SWEEP_EPISODES:-40}
 PAIR="models/policy_semanticbc.pt models/policy_decaf.pt"
 SCENES="wall cul_de_sac lane dense sparse"
-mkdir -p docs/eval_policy/n8 docs/eval_policy/n16 docs/eval_policy/sweep
+mkdir -p docs/eval_policy/n8 docs/eval_policy/n16 docs/eval_policy/n4_12
 .venv/bin/policy-eval $PAIR --episodes "$EPISODES" --n-uavs 8 --scenes $SCENES --out docs/eval_policy/n8 \
     > docs/eval_policy/n8/log.txt 2>&1 &
 .venv/bin/policy-eval $PAIR --episodes "$EPISODES16" --n-uavs 16 --scenes $SCENES --out docs/eval_policy/n16 \
     > docs/eval_policy/n16/log.txt 2>&1 &
-.venv/bin/policy-eval $PAIR --episodes "$SWEEP_EPISODES" --n-uavs 8 --scenes wall --sweep \
-    --sweep-episodes "$SWEEP_EPISODES" --planner-ablation --out docs/eval_policy/sweep \
-    > docs/eval_policy/sweep/log.txt 2>&1 &
+.venv/bin/policy-eval $PAIR --episodes "$EPISODES_4_12" --n-uavs 4 12 --scenes $SCENES --out docs/eval_policy/n4_12 \
+    > docs/eval_policy/n4_12/log.txt 2>&1 &
+if [ "$SWEEP" = 1 ]; then
+    mkdir -p docs/eval_policy/sweep
+    .venv/bin/policy-eval $PAIR --episodes "$SWEEP_EPISODES" --n-uavs 8 --scenes wall --sweep \
+        --sweep-episodes "$SWEEP_EPISODES" --planner-ablation --out docs/eval_policy/sweep \
+        > docs/eval_policy/sweep/log.txt 2>&1 &
+fi
 wait

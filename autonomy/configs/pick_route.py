@@ -1,12 +1,12 @@
-"""Pick the shipped run of each policy among the training seeds of train_route.sh, on validation only.
+"""Pick the shipped run of each policy among the training seeds of train_route.sh or train_frame.sh, on validation only.
 
 Each run keeps its best periodic evaluation (validation worlds, seed 10000: wall, cul_de_sac and
-dense at N = 8, 16 episodes each; score = success - collisions averaged over the scenes). This
+dense at N = 8 (train_route.sh) or N = 8 and 16 (train_frame.sh), 16 episodes each; score = success - collisions averaged over the scenes). This
 script reads every run's log, prints the spread over seeds (per scene, at each run's kept
 iterate) and copies the run with the best kept score to models/ (ties: the lower seed). The
 test set (policy-eval's seeds) is never looked at here.
 
-    .venv/bin/python autonomy/configs/pick_route.py [--runs runs/route] [--dry-run]
+    .venv/bin/python autonomy/configs/pick_route.py [--runs runs/frame] [--dry-run]
 """
 
 from __future__ import annotations
@@ -28,13 +28,14 @@ def read_run(log: Path) -> dict | None:
     if not keep:
         return None
     it, score = int(keep[-1][0]), float(keep[-1][1])
-    scenes = {m[1]: {"success": float(m[3]), "collision": float(m[4])} for m in EVAL.findall(text) if int(m[0]) == it}
+    scenes = {f"{m[1]} N={m[2]}": {"success": float(m[3]), "collision": float(m[4])}
+              for m in EVAL.findall(text) if int(m[0]) == it}
     return {"log": str(log), "kept_iteration": it, "score": score, "scenes": scenes}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--runs", default="runs/route")
+    p.add_argument("--runs", default="runs/frame")
     p.add_argument("--models", default="models")
     p.add_argument("--dry-run", action="store_true")
     a = p.parse_args(argv)
@@ -60,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copy(src / "policy.pt", Path(a.models) / f"{dest}.pt")
             man = json.loads((src / "policy.manifest.json").read_text())
             man["selection"] = {"rule": "best kept validation score among training seeds (autonomy/configs/pick_route.py)",
-                                "validation": "seed 10000 worlds: wall, cul_de_sac, dense at N = 8, 16 episodes each",
+                                "validation": "seed 10000 worlds, 16 episodes each: " + ", ".join(sorted(runs[best]["scenes"])),
+                                "runs": a.runs,
                                 "seeds": {str(k): {kk: v[kk] for kk in ("kept_iteration", "score", "scenes")}
                                           for k, v in runs.items()},
                                 "picked_seed": best}

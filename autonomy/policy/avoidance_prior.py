@@ -91,6 +91,11 @@ def fit_prior(actor, observations: torch.Tensor, obs_cfg: ObservationConfig, *, 
         raise ValueError("the avoidance prior needs PolicyConfig.avoidance_arch = 'per_obstacle'")
     gen = torch.Generator().manual_seed(seed)
     lay = obs_cfg.layout
+    # the networks see the observation in the actor's frame ('route': turned to the target
+    # direction); the field is built from vectors of the observation alone, so the field of the
+    # turned observation is the turned field
+    with torch.no_grad():
+        observations = actor._frame(observations)[0]
     f_obs, f_nb = field_per_row(observations, obs_cfg)
     sets = []
     for net, start, count, width, target, dist, cut in (

@@ -114,11 +114,19 @@ class PolicyConfig:
     frame: str = "ned"
     """The frame the networks see vectors in. 'ned': north/east as built (files made before
     'route' existed: every training mission flew north, and those networks learnt a northward
-    bias: told to fly east with no neighbour in view they flew 30 degrees off, and a UAV left
-    inside a cul-de-sac, told to fly back south, circled). 'route': every vector of the
-    observation is turned into the frame whose first axis is the target block's direction
-    (the route), and the outputs are turned back, so the policy is rotation-equivariant by
-    construction: a mission's heading, and a route that doubles back, look alike to it."""
+    bias: told to fly east with nothing in view they settled 56-63 degrees off it, and a UAV left
+    inside a cul-de-sac, told to fly back out, circled). 'route': every vector of the
+    observation is turned into a frame whose first axis is the target block's direction (the
+    route) and the outputs are turned back, so on the way the policy is rotation-equivariant by
+    construction: a mission's heading, and a route that doubles back, look alike to it. Near
+    the target the frame turns back to north (see route_frame_near_m), because there the swarm
+    arranges itself into the formation template, which keeps a fixed north/east orientation."""
+    route_frame_near_m: float = 2.0
+    route_frame_far_m: float = 4.0
+    """'route': beyond far_m of (route) target distance the frame is the route's; within near_m
+    it is north/east; in between its first axis is the normalised blend of the two directions.
+    A frame that followed the target direction all the way in spun as UAVs passed round the
+    target point and broke the formation (wall N = 16: 96 -> 71 % success, zero-shot)."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -141,6 +149,9 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.avoidance_arch must be one of {AVOIDANCE_ARCHS}, got {self.avoidance_arch!r}")
         if self.frame not in FRAMES:
             raise ValueError(f"PolicyConfig.frame must be one of {FRAMES}, got {self.frame!r}")
+        if not (0 <= self.route_frame_near_m < self.route_frame_far_m <= self.observation.target_distance_clip_m):
+            raise ValueError("PolicyConfig: need 0 <= route_frame_near_m < route_frame_far_m <= the observation's "
+                             f"target_distance_clip_m, got {self.route_frame_near_m}, {self.route_frame_far_m}")
         if self.action not in ACTIONS:
             raise ValueError(f"PolicyConfig.action must be one of {ACTIONS}, got {self.action!r}")
         if not (self.tau_s > 0 and self.dt_s > 0 and self.drag_per_s >= 0):
@@ -226,6 +237,8 @@ class Actor(nn.Module):
         # velocity, target direction; each neighbour's relative position and velocity; each
         # obstacle's direction). Scalars (distances, radii, flags, swarm size) do not turn.
         self.route_frame = cfg.frame == "route"
+        self.frame_near, self.frame_far = float(cfg.route_frame_near_m), float(cfg.route_frame_far_m)
+        self.target_clip_m = float(cfg.observation.target_distance_clip_m)
         pairs = [0, 2]
         pairs += [lay.neighbours_start + k * lay.neighbour_row + j for k in range(lay.max_neighbours) for j in (0, 2)]
         pairs += [lay.obstacles_start + k * lay.obstacle_row for k in range(lay.max_obstacles)]
@@ -234,14 +247,18 @@ class Actor(nn.Module):
 
     def _frame(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(the observation in the route frame, the frame's (cos, sin) [..., 2]) for 'route';
-        (obs, None) for 'ned'. The frame's first axis is the target block's direction; an
-        exactly zero one (never built by build_observation) keeps north."""
+        (obs, None) for 'ned'. The frame's first axis is the target block's direction far from
+        the target, north near it, their normalised blend in between (PolicyConfig.route_frame_*);
+        where that blend vanishes (exactly opposite halves) it keeps north."""
         if not self.route_frame:
             return obs, None
         d = obs[..., 2:4]
         n = d.norm(dim=-1, keepdim=True)
         north = torch.tensor([1.0, 0.0], dtype=obs.dtype)
-        cs = torch.where(n > 1e-6, d / n.clamp(min=1e-6), north)
+        w = ((obs[..., 4:5] * self.target_clip_m - self.frame_near) / (self.frame_far - self.frame_near)).clamp(0.0, 1.0)
+        v = w * d / n.clamp(min=1e-6) + (1.0 - w) * north
+        nv = v.norm(dim=-1, keepdim=True)
+        cs = torch.where(nv > 1e-6, v / nv.clamp(min=1e-6), north)
         c, s = cs[..., 0:1], cs[..., 1:2]
         xn, xe = obs[..., self._pair_n], obs[..., self._pair_e]
         out = obs.clone()
