@@ -137,7 +137,7 @@ def test_trainer_runs_with_every_new_option(tmp_path):
             "--eval-every", "2", "--eval-episodes", "2", "--checkpoint-every", "2", "--n-uavs-min", "4",
             "--n-uavs-max", "8", "--epochs", "1", "--minibatches", "2", "--final-eval-episodes", "2", "--no-progress",
             "--action", "velocity", "--avoidance-gain", "2", "--avoidance-arch", "per_obstacle", "--formation-bounded",
-            "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0", "--groups-per-iter", "2",
+            "--frame", "route", "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0", "--groups-per-iter", "2",
             "--run-dir", str(tmp_path / "run"), "--out", str(out)]
     assert main(argv) == 0
     man = json.loads(out.with_name("v.manifest.json").read_text())
@@ -150,6 +150,7 @@ def test_trainer_runs_with_every_new_option(tmp_path):
         if k.startswith("avoidance"):
             torch.testing.assert_close(v, b_end[k])
     assert pol.cfg.action == "velocity" and pol.cfg.avoidance_arch == "per_obstacle" and pol.part_units == "m/s"
+    assert pol.cfg.frame == "route"
     obs = np.zeros((2, pol.cfg.layout.obs_dim), np.float32)
     obs[:, 5] = 5 / 16
     assert pol.act(obs).shape == (2, 2)
