@@ -67,3 +67,26 @@ def test_shipped_pair_reproduces_its_recorded_gain_on_the_wall_scene():
     assert abs(got["informed_success"] - rec["informed_success"]) <= slack, (got, rec)
     assert abs(got["baseline_success"] - rec["baseline_success"]) <= slack, (got, rec)
     assert got["gain"] >= 0.10, got
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_policy_flies_at_a_target_in_any_direction(name):
+    """A UAV alone (no neighbour, no obstacle in view), told to fly to a far target, settles on
+    the target's bearing whatever it is, from a start flying the opposite way. Every training
+    mission flies north: the session 3 networks ('ned' frame) settled 26-63 degrees off a target
+    to the east, south-east or west, and a UAV told to fly back out of a cul-de-sac circled."""
+    pol = FormationPolicy.load(MODELS / name)
+    assert pol.cfg.frame == "route"
+    dim, dt, drag = pol.cfg.layout.obs_dim, pol.cfg.dt_s, pol.cfg.drag_per_s
+    vmax = pol.cfg.observation.max_speed_m_s
+    for n in (4, 8, 16):
+        for bearing in np.radians(np.arange(0, 360, 45)):
+            t = np.array([np.cos(bearing), np.sin(bearing)])
+            obs = np.zeros((1, dim), np.float32)
+            obs[0, 2:4], obs[0, 4], obs[0, 5] = t, 1.0, n / pol.cfg.observation.n_uavs_scale
+            v = -0.8 * t
+            for _ in range(300):  # 30 s; the airframe's first-order velocity response with drag
+                obs[0, 0:2] = v / vmax
+                v = v + (pol.act(obs)[0] - drag * v) * dt
+            err = np.degrees(np.arccos(np.clip(v @ t / np.linalg.norm(v), -1, 1)))
+            assert err < 10 and np.linalg.norm(v) > 0.8 * vmax, (n, np.degrees(bearing), err, v)
