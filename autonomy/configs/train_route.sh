@@ -9,7 +9,7 @@
 # Three training seeds each, 20 iterations (the budget this 2-core machine allowed beside other
 # work; see docs/policy.md); the kept iterate of each run is its best periodic evaluation on the
 # validation worlds (seed 10000: wall, cul_de_sac, dense at N = 8), never on policy-eval's test seeds.
-# Then autonomy/configs/pick_route.py picks one run per policy on a second validation set and
+# Then autonomy/configs/pick_route.py --runs runs/route picks one run per policy by that kept validation score and
 # copies it to models/.  SEEDS and ITERS may be overridden from the environment.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -20,6 +20,7 @@ COMMON="--stages c --gamma 0.97 $POLICY --critic-warmup-iters 5 --eval-n-uavs 8 
   --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 10 --iters-c $ITERS --lr-c 3e-4 \
   --c-avoidance-lr-scale 0.1 --groups-per-iter 2 --num-envs 16 --world-pool 256 --final-eval-episodes 8 \
   --scenarios-bc sparse,dense,wall,cul_de_sac,lane,configs/empty_wide.toml --no-progress"
+mkdir -p runs/route
 FIRST=${SEEDS%% *}
 for seed in $SEEDS; do
     # the common starting point is evaluated once (in the first seed's run), not once per seed
