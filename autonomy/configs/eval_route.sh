@@ -28,3 +28,16 @@ if [ "$SWEEP" = 1 ]; then
         > docs/eval_policy/sweep/log.txt 2>&1 &
 fi
 wait
+# one table and one set of plots over N = 4, 8, 12, 16 (success, collisions, time vs N per scene)
+.venv/bin/python - <<'PY'
+import json
+from pathlib import Path
+from autonomy.policy.evaluate import _plots, _table
+rows = [r for d in ("n4_12", "n8", "n16") for r in json.loads(Path(f"docs/eval_policy/{d}/policy_eval.json").read_text())]
+rows.sort(key=lambda r: (r["policy"], r["scenario"], r["n_uavs"]))
+out = Path("docs/eval_policy/all")
+out.mkdir(parents=True, exist_ok=True)
+(out / "policy_eval.json").write_text(json.dumps(rows, indent=1))
+(out / "policy_eval.md").write_text(_table(rows))
+_plots(rows, out / "img")
+PY
