@@ -51,42 +51,39 @@ ViewSource = Callable[..., np.ndarray]
 (``sitl.codec_views.render_views`` for the CLIs and the shipped codecs)."""
 
 
-def psnr_db(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
-    """Per-image PSNR (dB) of uint8 (or [0,1] float) images [B,H,W,3]; peak 255 (or 1)."""
+_PSNR_CAP_MSE = 1e-12
+"""Identical images: PSNR is capped at ``peak**2 / 1e-12`` (about 168 dB at peak 255) rather than inf."""
+
+
+def _as_images(ref: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     ref, test = np.asarray(ref), np.asarray(test)
-    peak = 255.0 if ref.dtype == np.uint8 else 1.0
-    mse = np.mean((ref.astype(np.float64) - test.astype(np.float64)) ** 2, axis=(1, 2, 3))
-    return 10.0 * np.log10(peak ** 2 / np.maximum(mse, 1e-12))
+    return ref, test, 255.0 if ref.dtype == np.uint8 else 1.0
 
 
-def _gauss_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    t = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
-    g = torch.exp(-t * t / (2 * sigma * sigma))
-    return g / g.sum()
+def psnr_db(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
+    """Per-image PSNR (dB) of uint8 (or [0,1] float) images [B,H,W,3]; peak 255 (or 1).
+    scikit-image's ``peak_signal_noise_ratio`` per image, capped for identical images."""
+    from skimage.metrics import peak_signal_noise_ratio
+
+    ref, test, peak = _as_images(ref, test)
+    with np.errstate(divide="ignore"):
+        out = np.array([peak_signal_noise_ratio(r.astype(np.float64), t.astype(np.float64), data_range=peak)
+                        for r, t in zip(ref, test)], dtype=np.float64)
+    return np.minimum(out, 10.0 * np.log10(peak ** 2 / _PSNR_CAP_MSE))
 
 
 def ssim(ref: np.ndarray, test: np.ndarray) -> np.ndarray:
     """Per-image SSIM (Wang et al. 2004): 11x11 Gaussian window, sigma 1.5, K1 0.01, K2 0.03,
-    computed per RGB channel over the 'valid' region and averaged. uint8 or [0,1] float."""
-    ref, test = np.asarray(ref), np.asarray(test)
-    peak = 255.0 if ref.dtype == np.uint8 else 1.0
-    # float32: float64 grouped convolutions have no fast CPU path (10x slower); the error
-    # stays below 1e-5 in SSIM
-    x = torch.from_numpy((ref.astype(np.float32) / peak).transpose(0, 3, 1, 2).copy())
-    y = torch.from_numpy((test.astype(np.float32) / peak).transpose(0, 3, 1, 2).copy())
-    c = x.shape[1]
-    g = _gauss_window().float()
-    wx = g.view(1, 1, 1, -1).repeat(c, 1, 1, 1)
-    wy = g.view(1, 1, -1, 1).repeat(c, 1, 1, 1)
+    population covariances, per RGB channel over the 'valid' region (skimage crops the
+    window's half-width) and averaged. scikit-image's ``structural_similarity`` per image.
+    uint8 or [0,1] float."""
+    from skimage.metrics import structural_similarity
 
-    def blur(a):  # separable Gaussian, valid region
-        return torch.nn.functional.conv2d(torch.nn.functional.conv2d(a, wx, groups=c), wy, groups=c)
-
-    mx, my = blur(x), blur(y)
-    sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-    return s.mean(dim=(1, 2, 3)).double().numpy()
+    ref, test, peak = _as_images(ref, test)
+    return np.array([structural_similarity(r.astype(np.float64), t.astype(np.float64), data_range=peak,
+                                           channel_axis=-1, gaussian_weights=True, sigma=1.5,
+                                           use_sample_covariance=False, K1=0.01, K2=0.03)
+                     for r, t in zip(ref, test)], dtype=np.float64)
 
 
 def render_eval_images(cfg: CodecConfig, n: int, *, views: ViewSource, seed: int = EVAL_SEED,
