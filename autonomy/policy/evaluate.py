@@ -33,13 +33,14 @@ QUALITY_SET = {"scenario": "sparse", "n_uavs": 8, "episodes": 40, "seed": 2024}
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of ``successes`` in ``n`` at ``z`` standard errors (1.96: 95 %),
+    scipy's ``binomtest(...).proportion_ci(method="wilson")``; (0, 1) when ``n`` is 0."""
     if n == 0:
         return 0.0, 1.0
-    p = successes / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return float(max(0.0, c - h)), float(min(1.0, c + h))
+    from scipy.stats import binomtest, norm
+
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=2 * norm.cdf(z) - 1, method="wilson")
+    return float(max(0.0, ci.low)), float(min(1.0, ci.high))
 
 
 def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,
