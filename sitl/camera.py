@@ -18,13 +18,14 @@ that detection on the images is not a matter of thresholding one colour.
 
 from __future__ import annotations
 
+import io
 import json
-import struct
-import zlib
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from PIL import Image
+from PIL.PngImagePlugin import PngInfo
 
 from .world import SCENARIOS, ScenarioConfig, World, generate_worlds
 
@@ -250,28 +251,30 @@ def png_with_pose(image_rgb: np.ndarray, pose: CameraPose, t_sim_s: float) -> by
 
     Standard decoders ignore the chunk; our agent reads the capture pose from it, so the
     pose belongs to the exact moment of capture rather than to the nearest telemetry.
+    Pillow writes it (``PngInfo``), before the image data as the earlier hand-built writer did.
     """
-    ok, buf = cv2.imencode(".png", image_rgb[:, :, ::-1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    data = bytes(buf)
-    text = b"sitl-pose\x00" + json.dumps({"t_s": round(t_sim_s, 4), "north_m": pose.north_m, "east_m": pose.east_m,
-                                          "down_m": pose.down_m, "yaw_rad": pose.yaw_rad}).encode()
-    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
-    return data[:33] + chunk + data[33:]  # after the 8-byte signature and the 25-byte IHDR chunk
+    text = json.dumps({"t_s": round(t_sim_s, 4), "north_m": pose.north_m, "east_m": pose.east_m,
+                       "down_m": pose.down_m, "yaw_rad": pose.yaw_rad})
+    info = PngInfo()
+    info.add_text("sitl-pose", text)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image_rgb, dtype=np.uint8)).save(buf, format="PNG", pnginfo=info)
+    return buf.getvalue()
 
 
 def read_png_pose(png: bytes) -> dict | None:
-    """The ``sitl-pose`` text of a PNG, or None."""
-    i = 8
-    while i + 8 <= len(png):
-        (n,) = struct.unpack(">I", png[i:i + 4])
-        kind = png[i + 4:i + 8]
-        if kind == b"tEXt" and png[i + 8:i + 8 + n].startswith(b"sitl-pose\x00"):
-            try:
-                return json.loads(png[i + 18:i + 8 + n])
-            except ValueError:
-                return None
+    """The ``sitl-pose`` text of a PNG (a ``tEXt`` chunk before the image data), or None."""
+    try:
+        with Image.open(io.BytesIO(png), formats=("PNG",)) as im:
+            text = im.info.get("sitl-pose")  # the chunks before IDAT, parsed without decoding pixels
+    except (OSError, SyntaxError, ValueError):  # not a PNG, or a broken chunk (Pillow checks CRCs)
+        return None
+    if not isinstance(text, str):
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
         if kind == b"IDAT":
             return None
         i += 12 + n
