@@ -382,18 +382,20 @@ class Agent(ControlStep, MissionPhases):
 
 def _memory_mb() -> dict:
     """Peak RSS, and the current unique (private) and proportional set sizes: RSS counts the
-    torch/cv2 shared libraries in full in every agent, USS only what this agent adds."""
+    torch/cv2 shared libraries in full in every agent, USS only what this agent adds. USS/PSS
+    from psutil (``/proc/self/smaps_rollup`` on Linux); peak RSS from getrusage (psutil has none)."""
     import resource
+
+    import psutil
+
     out = {"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     try:
-        fields = {}
-        for line in Path("/proc/self/smaps_rollup").read_text().splitlines()[1:]:
-            key, val = line.split(":", 1)
-            fields[key.strip()] = int(val.split()[0])
-        out["uss_mb"] = (fields.get("Private_Clean", 0) + fields.get("Private_Dirty", 0)) / 1024.0
-        out["pss_mb"] = fields.get("Pss", 0) / 1024.0
-    except (OSError, ValueError):
-        pass  # not Linux: RSS only
+        full = psutil.Process().memory_full_info()
+    except (psutil.Error, OSError):
+        return out  # no access to the process's maps: RSS only
+    out["uss_mb"] = full.uss / 2 ** 20
+    if hasattr(full, "pss"):  # Linux only
+        out["pss_mb"] = full.pss / 2 ** 20
     return out
 
 
