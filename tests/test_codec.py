@@ -121,13 +121,34 @@ def test_transport_quantisation_round_trip():
     assert np.max(np.abs(back - s)[inside]) <= step / 2 + 1e-6
 
 
+@pytest.fixture(scope="module")
+def shipped_ppo_and_views():
+    """The shipped codec_ppo, 8 of its evaluation views, and the mean image's PSNR on each."""
+    from pathlib import Path
+
+    from comms.codec.evaluate import fallback_image, render_eval_images
+    from sitl.codec_views import render_views
+
+    torch.set_num_threads(1)
+    codec = load_codec(Path(__file__).resolve().parents[1] / "models" / "codec_ppo.pt")
+    images = render_eval_images(codec.config, 8, views=render_views,
+                                scenario_names=codec.manifest["config"]["train"]["scenario_names"])
+    mean = np.broadcast_to(fallback_image(codec.config, views=render_views), images.shape)
+    return codec, images, psnr_db(images, mean)
+
+
 @pytest.mark.parametrize("channel", ["awgn", "rayleigh"])
-def test_flying_path_over_each_channel(channel):
-    c = _codec()
-    img = _images(2)
+def test_flying_path_over_each_channel(channel, shipped_ppo_and_views):
+    # the path as it flies (encode, 8-bit transport, channel, the channel's decoder) with the
+    # shipped codec: it must beat the mean image (no information) by a margin at 10 dB.
+    # Measured on these 8 views: mean image 24.63 dB; codec_ppo 30.57 (AWGN), 30.34 (Rayleigh),
+    # at least 5.1 dB better than the mean image on every view
+    c, img, mean_psnr = shipped_ppo_and_views
     out = semantic_transmit(c, img, channel=channel, snr_db=10.0, rng=np.random.default_rng(0))
     assert out.shape == img.shape and out.dtype == np.uint8
-    assert np.all(np.isfinite(psnr_db(img, out))) and np.all(ssim(img, out) <= 1)
+    gain = psnr_db(img, out) - mean_psnr
+    assert np.mean(gain) > 4.0 and np.all(gain > 3.0), np.round(gain, 2)  # every view, not just on average
+    assert 0.65 < np.mean(ssim(img, out)) <= 1.0  # measured 0.71 (AWGN) / 0.70 (Rayleigh); mean image 0.50
 
 
 def _save(codec, path, kind="codec_ppo", config=None):
