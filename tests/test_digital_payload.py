@@ -32,8 +32,15 @@ def test_round_trip_above_and_failure_below_the_cliff(image):
     assert x.shape == (link.plan.channel_uses_used,) and quality > 0
     ok = link.decode(apply_channel_np(x, kind="awgn", snr_db=20.0, rng=np.random.default_rng(3))[0])
     assert ok is not None and ok.shape == image.shape
-    psnr = 10 * np.log10(255 ** 2 / np.mean((ok.astype(float) - image) ** 2))
-    assert psnr > 18  # an HEVC picture of a few hundred bytes, not noise
+    # an HEVC picture of a few hundred bytes, clearly better than the mean image (no information).
+    # Measured: HEVC 31.37 dB, the mean image 24.79 dB on this view
+    from comms.codec.evaluate import fallback_image, psnr_db
+    from comms.codec.semantic import CodecConfig
+    from sitl.codec_views import render_views
+
+    psnr = psnr_db(image[None], ok[None])[0]
+    mean_psnr = psnr_db(image[None], fallback_image(CodecConfig(), views=render_views)[None])[0]
+    assert 24.0 < mean_psnr < 26.0 and psnr > mean_psnr + 4.0, (psnr, mean_psnr)
     bad = [link.decode(apply_channel_np(x, kind="awgn", snr_db=0.0, rng=np.random.default_rng(s))[0])
            for s in range(3)]
     assert bad == [None, None, None]  # below the cliff: CRC catches it, no garbage image
