@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from autonomy.perception.detector import DEFAULT_DETECTOR_PATH, load_detector
@@ -23,8 +24,31 @@ def test_shipped_detector_budgets_and_manifest():
     for key in ("seed", "command", "data_recipe", "sha256", "train_config"):
         assert key in man
     assert man["command"].startswith("detector-train")
+
+
+def test_the_map_noise_the_detector_reports_matches_a_measurement():
+    """``pixel_error_std`` (the obstacle map's measurement noise: codec reconstructions at
+    10 dB, the worse channel and codec) is what the detector does on a fresh seeded set,
+    neither optimistic nor a loose upper bound. Measured on the floor set (200 views, seed
+    777): centre std 0.458 / 0.543 px (codec_ppo AWGN / Rayleigh), 0.464 / 0.518 (codec_mse);
+    radius 0.272 / 0.286, 0.297 / 0.323; reported (0.535, 0.329)."""
+    from autonomy.perception.train import CodecChannel
+
+    torch.set_num_threads(1)
+    det = load_detector(DEFAULT_DETECTOR_PATH)
+    floor = det.manifest["metrics"]["quality_floor"]
+    images, circles, _ = render_views(CameraModel(), floor["views"], floor["seed"], None)
+    worst_c = worst_r = 0.0
+    for entry in floor["codecs"]:
+        codec = CodecChannel(ROOT / entry["path"])
+        for channel in ("awgn", "rayleigh"):
+            rec = codec.reconstruct(images, channel=channel, snr_db=np.full(len(images), 10.0),
+                                    generator=torch.Generator().manual_seed(entry["generator_seed"]))
+            m = evaluate_detections(det.detect_batch(rec), circles, det.config.image_size_px)
+            worst_c, worst_r = max(worst_c, m["centre_error_std_px"]), max(worst_r, m["radius_error_std_px"])
     c, r = det.pixel_error_std
-    assert 0 < c < 2 and 0 < r < 2
+    assert 0.8 * worst_c <= c <= 1.25 * worst_c, (c, worst_c)
+    assert 0.8 * worst_r <= r <= 1.25 * worst_r, (r, worst_r)
 
 
 def test_shipped_detector_meets_its_floor():
@@ -61,9 +85,40 @@ def test_perception_error_table_refers_to_shipped_detector():
     data = json.loads(path.read_text())
     assert data["detector"]["sha256"] == json.loads(manifest_path(DEFAULT_DETECTOR_PATH).read_text())["sha256"]
     clean = next(r for r in data["raw"] if r["condition"]["name"] == "clean")
-    for key in ("position_error_std_m", "miss_rate", "false_positive_rate"):
-        assert 0.0 <= clean[key] < 1.0
-    assert np.isclose(clean["miss_rate"], 1 - clean["recall"])
+    # the table's clean row holds on a re-measurement: the first 200 of its seeded views
+    # (perception-eval's default seed 3003). Measured: precision 1.000, recall 0.990,
+    # position error mean 0.027 m (table: 1.000, 1.000, 0.021 m on 600 views)
+    floor = load_detector(DEFAULT_DETECTOR_PATH).manifest["metrics"]["quality_floor"]
+    m = _clean_raw_metrics(200)
+    assert m["precision"] >= floor["precision"] and m["recall"] >= floor["recall"], m
+    assert m["precision"] >= clean["precision"] - 0.02 and m["recall"] >= clean["recall"] - 0.02, (m, clean)
+    assert m["position_error_mean_m"] <= 0.05, m  # a third of a pixel at 5 m
+
+
+def _clean_raw_metrics(views: int, seed: int = 3003) -> dict:
+    from autonomy.perception.evaluate import raw_metrics
+    from sitl.camera import sample_training_views
+
+    torch.set_num_threads(1)
+    cam = CameraModel()
+    images, meta = sample_training_views(cam, views, np.random.default_rng(seed))
+    return raw_metrics(load_detector(DEFAULT_DETECTOR_PATH), cam, images, meta)
+
+
+@pytest.mark.xfail(strict=True, reason="stale figures: measured clean errors are ~1.45x the recorded ones "
+                   "(centre std 0.163 px vs the manifest's 0.111; position std 0.025 m vs the table's 0.0175); "
+                   "re-measure (detector manifest, perception-eval) and drop this mark")
+def test_recorded_clean_errors_match_a_remeasurement():
+    det = load_detector(DEFAULT_DETECTOR_PATH)
+    floor = det.manifest["metrics"]["quality_floor"]
+    images, circles, _ = render_views(CameraModel(), floor["views"], floor["seed"], None)
+    m = evaluate_detections(det.detect_batch(images), circles, det.config.image_size_px)
+    c, _ = det.pixel_error_std_for(None)
+    assert 0.8 * m["centre_error_std_px"] <= c <= 1.25 * m["centre_error_std_px"], (c, m)
+    clean = next(r for r in json.loads((ROOT / "models" / "perception_error.json").read_text())["raw"]
+                 if r["condition"]["name"] == "clean")
+    got = _clean_raw_metrics(200)["position_error_std_m"]
+    assert 0.8 * got <= clean["position_error_std_m"] <= 1.25 * got, (clean["position_error_std_m"], got)
 
 
 def test_perception_eval_cli_smoke(tmp_path):
