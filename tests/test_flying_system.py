@@ -48,18 +48,24 @@ def test_launcher_n4_sparse_lockstep_flies_the_mission_safely(tmp_path):
     assert names == ["agent0.rrd", "agent1.rrd", "agent2.rrd", "agent3.rrd", "launcher.rrd"]
 
 
-def test_low_snr_semantic_and_decaf_are_both_safe_and_differ(tmp_path):
+def test_low_snr_semantic_maps_the_obstacles_decaf_maps_none_both_reach_the_target_safely(tmp_path):
+    # What this shows, measured (4 flights, seed 5): at 0 dB Rayleigh the semantic followers
+    # still map the obstacles the leader's camera covered (recall 1.00 / 0.83 worst follower,
+    # 6 obstacles; mean error 0.073 / 0.056 m); DecAF's followers have no map; both reach the
+    # target with no contact (t_sim 39-46 s of 60). The semantic swarm was also faster to the
+    # target (20.3 / 19.4 s vs 24.8 / 22.6 s) with a smaller mean formation error (0.52 / 0.48
+    # vs 0.60 / 0.62 m), but two runs each do not make that a robust test, so it is not asserted.
     _, sem, _ = _launch(tmp_path, "sem", "-n", "4", "--scenario", "sparse", "--seed", "5", "--timeout", "60",
                         "--scheme", "semantic", "--channel", "rayleigh", "--snr-db", "0", "--no-rerun")
     _, dec, _ = _launch(tmp_path, "decaf", "-n", "4", "--scenario", "sparse", "--seed", "5", "--timeout", "60",
                         "--scheme", "none", "--no-rerun")
-    for s in (sem, dec):  # both safe: no contact of any kind, whatever the channel did to the maps
-        assert s is not None and s["crashed"] is None and s["result"] in ("success", "timeout")
+    for s in (sem, dec):  # both reach the target (no timeout) with no contact of any kind
+        assert s is not None and s["crashed"] is None and s["result"] == "success", s
         assert s["collisions"] == 0 and s["min_separation_m"] >= 0.2, s
-    # the difference shows: the semantic swarm used the leader's broadcast and built maps, DecAF did not
-    assert sem["payloads_received"] > 0 and sem["map_tracks_mean"] is not None
-    assert dec["payloads_sent"] == 0 and dec["payloads_received"] == 0
-    assert sem["radio_bytes_sent"] > dec["radio_bytes_sent"]
+    # the semantic maps are right despite the channel: most covered obstacles, each within 0.3 m
+    assert sem["map_obstacles_covered"] >= 3 and sem["payloads_received"] > 0, sem
+    assert sem["map_recall_mean"] >= 0.75 and sem["map_error_mean_m"] < 0.3, sem
+    assert dec["payloads_sent"] == 0 and dec["map_tracks_mean"] == 0 and dec["map_recall_mean"] is None, dec
 
 
 def test_follower_killed_enters_failsafe_and_the_rest_continue(tmp_path):
