@@ -4,7 +4,6 @@ Each test keeps a copy of the replaced implementation as the reference: PSNR/SSI
 (scikit-image), the Wilson interval (scipy), the PNG ``sitl-pose`` chunk (Pillow), the
 agent's USS/PSS (psutil)."""
 
-import io
 import json
 import struct
 import zlib
