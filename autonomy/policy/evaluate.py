@@ -273,8 +273,10 @@ def _snr_plot(rows: list[dict], path: Path) -> None:
                              and r["perception_scheme"] == scheme), key=lambda r: r["snr_db"])
                 if rs:
                     ax.errorbar([r["snr_db"] for r in rs], [r["success_rate"] for r in rs],
-                                yerr=np.array([[r["success_rate"] - r["success_ci95"][0], r["success_ci95"][1] - r["success_rate"]]
-                                               for r in rs]).T, fmt=style, capsize=3, label=f"SemanticBC-DecAF, {scheme}")
+                                # clipped at 0: at 100 % the interval's upper end can round below the rate
+                                yerr=np.maximum(np.array([[r["success_rate"] - r["success_ci95"][0],
+                                                           r["success_ci95"][1] - r["success_rate"]] for r in rs]).T, 0.0),
+                                fmt=style, capsize=3, label=f"SemanticBC-DecAF, {scheme}")
             for r in rows:
                 if r["obstacle_source"] == "local" and r["scenario"] == sc and r["n_uavs"] == n:
                     ax.axhspan(r["success_ci95"][0], r["success_ci95"][1], color="0.85")
