@@ -42,6 +42,7 @@ from comms.radio.signing import KeyError_, key_pipe, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name, start_positions
 
+from ..perception.matching import match_to_truth
 from .config import resolve_model_path
 from ..policy.formation_env import EnvConfig, formation_error, template_ne_m
 
@@ -262,10 +263,11 @@ def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray, covered: np.nd
     """Per follower (the leader's own map is left out): its final map against the truth.
 
     error: mean distance from each track to the nearest true obstacle; precision: tracks
-    within ``match_m`` of a true obstacle; recall: covered obstacles (``covered``, the
-    leader's footprint history) with a track within ``match_m``. A follower that never
-    decoded a payload has no map: recall 0. Summaries are over followers; ``map_recall_min``
-    is the worst follower's."""
+    matched one to one (autonomy.perception.matching, gate ``match_m``) to a true obstacle;
+    recall: covered obstacles (``covered``, the leader's footprint history) so matched to a
+    track (two tracks on one obstacle count once). A follower that never decoded a payload
+    has no map: recall 0. Summaries are over followers; ``map_recall_min`` is the worst
+    follower's."""
     errs, counts, recalls, precisions = [], [], [], []
     n_cov = int(covered.sum()) if covered is not None else 0
     for f in agent_files:
@@ -282,11 +284,9 @@ def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray, covered: np.nd
         if len(ne):
             d = np.linalg.norm(ne[:, None] - obstacles_ne[None], axis=-1)
             errs.extend(d.min(1).tolist())
-            precisions.append(float((d.min(1) <= match_m).mean()))
+            precisions.append(len(match_to_truth(ne, obstacles_ne, match_m)) / len(ne))
         if n_cov:
-            hit = (np.linalg.norm(obstacles_ne[covered][:, None] - ne[None], axis=-1) <= match_m).any(1) if len(ne) \
-                else np.zeros(n_cov, bool)
-            recalls.append(float(hit.mean()))
+            recalls.append(len(match_to_truth(ne, obstacles_ne[covered], match_m)) / n_cov)
     return {"map_error_mean_m": float(np.mean(errs)) if errs else None,
             "map_error_p95_m": float(np.percentile(errs, 95)) if errs else None,
             "map_tracks_mean": float(np.mean(counts)) if counts else None,

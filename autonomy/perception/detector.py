@@ -22,11 +22,12 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 from torch import nn
 
 from comms.dataclass_config import dataclass_from_mapping
 from comms.codec.weights import WeightsError, load_weights
+
+from .matching import match_to_truth
 
 __all__ = [
     "DETECTOR_KIND",
@@ -285,14 +286,7 @@ def match_detections(det_uvr: np.ndarray, gt_uvr: np.ndarray, ignore_uvr: np.nda
     det = np.asarray(det_uvr, np.float64).reshape(-1, np.shape(det_uvr)[-1] if np.size(det_uvr) else 4)
     gt = np.asarray(gt_uvr, np.float64).reshape(-1, 3)
     m, g = len(det), len(gt)
-    pairs = np.zeros((0, 2), np.int64)
-    if m and g:
-        d = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
-        feasible = d < gt[None, :, 2]
-        big = 1e6
-        rows, cols = linear_sum_assignment(np.where(feasible, d, big))
-        ok = feasible[rows, cols]
-        pairs = np.stack((rows[ok], cols[ok]), axis=1).astype(np.int64)
+    pairs = match_to_truth(det, gt, gt[:, 2])
     unmatched_det = np.setdiff1d(np.arange(m), pairs[:, 0])
     if ignore_uvr is not None and len(unmatched_det):
         ign = np.asarray(ignore_uvr, np.float64).reshape(-1, 3)

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 
 from sitl.camera import (CameraModel, CameraPose, footprint_corners_ne, project_obstacles, render_camera,
                          sample_training_views)
@@ -31,6 +30,7 @@ from sitl.world import SCENARIOS, generate_worlds
 
 from .detector import DEFAULT_DETECTOR_PATH, Detector, load_detector, match_detections, split_ground_truth
 from .localise import localise, measurement_cov, points_in_footprint
+from .matching import match_to_truth
 from .obstacle_map import ObstacleMap, ObstacleMapConfig
 from .train import CodecChannel, degrade, render_edge_views
 
@@ -119,17 +119,6 @@ def raw_metrics(detector: Detector, cam: CameraModel, images: np.ndarray, meta: 
     }
 
 
-def _match_tracks(track_ne: np.ndarray, true_ne: np.ndarray, true_r: np.ndarray) -> np.ndarray:
-    """Pairs (track, truth) with the track centre inside the true disc, min total distance."""
-    if not len(track_ne) or not len(true_ne):
-        return np.zeros((0, 2), np.int64)
-    d = np.hypot(track_ne[:, None, 0] - true_ne[None, :, 0], track_ne[:, None, 1] - true_ne[None, :, 1])
-    ok = d < true_r[None, :]
-    rows, cols = linear_sum_assignment(np.where(ok, d, 1e6))
-    keep = ok[rows, cols]
-    return np.stack((rows[keep], cols[keep]), axis=1)
-
-
 def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, cond: Condition,
                codecs: dict[str, CodecChannel], *, frame_rate_hz: float = 2.0, speed_m_s: float = 1.0,
                loss_prob: float = 0.2, map_config: ObstacleMapConfig | None = None,
@@ -176,7 +165,7 @@ def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, c
                 raw_err = list(np.hypot(*(ne[res.pairs[:, 0]] - gt_ne[res.pairs[:, 1]]).T))
         tracks = cmap.tracks()
         tne = np.array([tr.ne_m for tr in tracks]).reshape(-1, 2)
-        pairs = _match_tracks(tne, obs[seen], rad[seen])
+        pairs = match_to_truth(tne, obs[seen], rad[seen])  # the track's centre inside the true disc
         err = np.hypot(*(tne[pairs[:, 0]] - obs[seen][pairs[:, 1]]).T) if len(pairs) else np.zeros(0)
         rows.append({"t_s": t, "lost": bool(lost), "n_tracks": len(tracks), "n_seen": int(seen.sum()),
                      "n_matched": int(len(pairs)), "map_errors_m": err.tolist(), "raw_errors_m": raw_err})
