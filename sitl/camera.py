@@ -275,7 +275,3 @@ def read_png_pose(png: bytes) -> dict | None:
         return json.loads(text)
     except ValueError:
         return None
-        if kind == b"IDAT":
-            return None
-        i += 12 + n
-    return None
