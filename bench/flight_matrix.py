@@ -6,6 +6,7 @@ Markdown table per (scheme, scene, shield, flavour) and writes every summary to 
 
     .venv/bin/python bench/flight_matrix.py --scenes dense wall --seeds 0 1 2 --n 8
     .venv/bin/python bench/flight_matrix.py --quick        # one tiny cell: it runs and prints
+    .venv/bin/python bench/flight_matrix.py --combine runs/a/matrix.json runs/b/matrix.json
 """
 
 from __future__ import annotations
@@ -23,6 +24,22 @@ import numpy as np
 from autonomy.policy.evaluate import wilson_interval as wilson
 
 
+def table(rows: list[dict]) -> str:
+    """One Markdown row per (scheme, scene, shield, flavour): flights, successes with their
+    Wilson interval, missions that reached the target with a contact, flights with any contact."""
+    lines = ["| scheme | scene | shield | flavour | flights | success (95 % CI) | reached with contacts | "
+             "contact flights | mean time of successes (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted({(r["scheme"], r["scene"], r["shield"], r["flavour"]) for r in rows}):
+        rs = [r for r in rows if (r["scheme"], r["scene"], r["shield"], r["flavour"]) == key]
+        k = sum(r["success"] for r in rs)
+        lo, hi = wilson(k, len(rs))
+        times = [r["time_s"] for r in rs if r["success"] and r["time_s"] is not None]
+        lines.append(f"| {' | '.join(key)} | {len(rs)} | {k}/{len(rs)} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
+                     f"{sum(r['reached'] and not r['success'] for r in rs)} | {sum((r['contacts'] or 0) > 0 for r in rs)} | "
+                     f"{np.mean(times) if times else float('nan'):.1f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--n", type=int, default=8)
@@ -34,7 +51,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=90.0, help="simulated seconds per mission")
     p.add_argument("--out", default="runs/flight_matrix")
     p.add_argument("--quick", action="store_true", help="one N = 4 sparse flight, 30 s")
+    p.add_argument("--combine", nargs="+", metavar="MATRIX_JSON",
+                   help="fly nothing: print one table over these earlier runs' matrix.json files")
     a = p.parse_args(argv)
+    if a.combine:
+        rows = []
+        for f in a.combine:
+            try:
+                rows += json.loads(Path(f).read_text())
+            except (OSError, ValueError) as e:
+                p.error(f"{f}: {e}")
+        print(table(rows))
+        return 0
     if a.quick:
         a.n, a.scenes, a.schemes, a.seeds, a.flavours, a.shield, a.timeout = 4, ["sparse"], ["semantic"], [0], ["ardupilot"], ["on"], 30.0
     out = Path(a.out)
@@ -59,16 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{k + 1}/{len(cells)} {time.monotonic() - t0:5.0f} s] {name}: {row['result']} exit {row['exit']} "
               f"contacts {row['contacts']} time {row['time_s']} recall {row['map_recall_min']}", flush=True)
     (out / "matrix.json").write_text(json.dumps(rows, indent=1))
-    print("\n| scheme | scene | shield | flavour | flights | success (95 % CI) | reached with contacts | "
-          "contact flights | mean time (s) |\n|---|---|---|---|---|---|---|---|---|")
-    for key in sorted({(r["scheme"], r["scene"], r["shield"], r["flavour"]) for r in rows}):
-        rs = [r for r in rows if (r["scheme"], r["scene"], r["shield"], r["flavour"]) == key]
-        k = sum(r["success"] for r in rs)
-        lo, hi = wilson(k, len(rs))
-        times = [r["time_s"] for r in rs if r["success"] and r["time_s"] is not None]
-        print(f"| {' | '.join(key)} | {len(rs)} | {k}/{len(rs)} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
-              f"{sum(r['reached'] and not r['success'] for r in rs)} | {sum((r['contacts'] or 0) > 0 for r in rs)} | "
-              f"{np.mean(times) if times else float('nan'):.1f} |")
+    print("\n" + table(rows))
     return 0
 
 
