@@ -231,6 +231,13 @@ def ppo_loss(new_logprob: torch.Tensor, old_logprob: torch.Tensor, advantages: t
 
     Returns the scalar loss and detached stats (policy loss, value loss, entropy, clip
     fraction, approximate KL).
+
+    Why not MAPPO's core (autonomy.policy.mappo: gae, policy_loss, value_loss, ValueNorm): the
+    codec's episode is one step (encode one image, get its PSNR), so its return is the reward
+    itself: no GAE, no bootstrapped or normalised value targets, and a plain squared-error
+    baseline V(image) instead of MAPPO's clipped Huber loss on normalised returns. What the two
+    share is the clipped surrogate's three lines; sharing them would make comms import autonomy
+    (the package rule is the other way) or add a package for them.
     """
     log_ratio = new_logprob - old_logprob
     ratio = log_ratio.exp()
