@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
                                 "seeds": {str(k): {kk: v[kk] for kk in ("kept_iteration", "score", "scenes")}
                                           for k, v in runs.items()},
                                 "picked_seed": best}
+            man["recipe"] = ("bash autonomy/configs/train_all.sh (from nothing: train_shipped.sh, train_route.sh + "
+                             "pick_route.py --runs runs/route, train_frame.sh + pick_route.py --runs runs/frame); "
+                             f"this file: the pick over {a.runs}")
             (Path(a.models) / f"{dest}.manifest.json").write_text(json.dumps(man, indent=1) + "\n")
     if not a.dry_run:
         (Path(a.runs) / "selection.json").write_text(json.dumps(report, indent=1))
