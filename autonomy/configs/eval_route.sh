@@ -26,6 +26,10 @@ if [ "$SWEEP" = 1 ]; then
     .venv/bin/policy-eval $PAIR --episodes "$SWEEP_EPISODES" --n-uavs 8 --scenes wall --sweep \
         --sweep-episodes "$SWEEP_EPISODES" --planner-ablation --out docs/eval_policy/sweep \
         > docs/eval_policy/sweep/log.txt 2>&1 &
+    # the same sweep on the dense scene, where the map's recall shows (the wall saturates at 100 %)
+    mkdir -p docs/eval_policy/sweep_dense
+    .venv/bin/policy-eval $PAIR --episodes "$SWEEP_EPISODES" --n-uavs 8 --scenes dense --sweep --sweep-scenes dense \
+        --sweep-episodes "$SWEEP_EPISODES" --out docs/eval_policy/sweep_dense > docs/eval_policy/sweep_dense/log.txt 2>&1 &
 fi
 wait
 # one table and one set of plots over N = 4, 8, 12, 16 (success, collisions, time vs N per scene)
