@@ -50,13 +50,9 @@ def _policy(frame: str, seed: int = 0) -> FormationPolicy:
 @pytest.mark.parametrize("seed", range(4))
 def test_route_frame_policy_turns_its_action_with_the_world(seed):
     pol = _policy("route", seed)
-    rng_state = np.random.default_rng(seed).bit_generator.state
     worst = 0.0
-    for ang in np.linspace(0.3, 2 * np.pi - 0.3, 7):
-        base_rng, turned_rng = np.random.default_rng(), np.random.default_rng()
-        base_rng.bit_generator.state = rng_state
-        turned_rng.bit_generator.state = rng_state
-        o0, o1 = _world(base_rng, 0.0, pol.cfg), _world(turned_rng, ang, pol.cfg)
+    for ang in np.linspace(0.3, 2 * np.pi - 0.3, 7):  # the same seeded world, unturned and turned
+        o0, o1 = _world(np.random.default_rng(seed), 0.0, pol.cfg), _world(np.random.default_rng(seed), ang, pol.cfg)
         f0, a0 = pol.act_parts(o0[None])
         f1, a1 = pol.act_parts(o1[None])
         assert np.linalg.norm(f0) > 0.05 and np.linalg.norm(a0) > 1e-3  # both parts act in this world
@@ -71,11 +67,7 @@ def test_ned_frame_policy_is_not_equivariant():
     """The control: the same networks in the north/east frame do not turn their action with
     the world (which is why the shipped networks learnt a heading bias)."""
     pol = _policy("ned", 1)
-    rng_state = np.random.default_rng(1).bit_generator.state
-    r0, r1 = np.random.default_rng(), np.random.default_rng()
-    r0.bit_generator.state = rng_state
-    r1.bit_generator.state = rng_state
-    o0, o1 = _world(r0, 0.0, pol.cfg), _world(r1, 1.7, pol.cfg)
+    o0, o1 = _world(np.random.default_rng(1), 0.0, pol.cfg), _world(np.random.default_rng(1), 1.7, pol.cfg)
     f0, _ = pol.act_parts(o0[None])
     f1, _ = pol.act_parts(o1[None])
     assert np.abs(f1 - _turn(f0, 1.7)).max() > 1e-3
@@ -86,7 +78,7 @@ def test_route_frame_sees_the_target_straight_ahead():
     pol = _policy("route")
     obs = _world(np.random.default_rng(3), 0.9, pol.cfg)
     assert obs[4] * pol.cfg.observation.target_distance_clip_m > pol.cfg.route_frame_far_m
-    x, cs = pol.actor._frame(torch.from_numpy(obs[None]))
+    x, cs = pol.actor.to_frame(torch.from_numpy(obs[None]))
     np.testing.assert_allclose(x[0, 2:4].numpy(), [1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(cs[0].numpy(), obs[2:4], atol=1e-6)
     # distances, radii, flags and the swarm size are not touched

@@ -95,7 +95,7 @@ def fit_prior(actor, observations: torch.Tensor, obs_cfg: ObservationConfig, *, 
     # direction); the field is built from vectors of the observation alone, so the field of the
     # turned observation is the turned field
     with torch.no_grad():
-        observations = actor._frame(observations)[0]
+        observations = actor.to_frame(observations)[0]
     f_obs, f_nb = field_per_row(observations, obs_cfg)
     sets = []
     for net, start, count, width, target, dist, cut in (

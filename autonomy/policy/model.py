@@ -244,8 +244,9 @@ class Actor(nn.Module):
         pairs += [lay.obstacles_start + k * lay.obstacle_row for k in range(lay.max_obstacles)]
         self.register_buffer("_pair_n", torch.tensor(pairs, dtype=torch.long), persistent=False)
         self.register_buffer("_pair_e", torch.tensor(pairs, dtype=torch.long) + 1, persistent=False)
+        self.register_buffer("_north", torch.tensor([1.0, 0.0]), persistent=False)
 
-    def _frame(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def to_frame(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(the observation in the route frame, the frame's (cos, sin) [..., 2]) for 'route';
         (obs, None) for 'ned'. The frame's first axis is the target block's direction far from
         the target, north near it, their normalised blend in between (PolicyConfig.route_frame_*);
@@ -254,7 +255,7 @@ class Actor(nn.Module):
             return obs, None
         d = obs[..., 2:4]
         n = d.norm(dim=-1, keepdim=True)
-        north = torch.tensor([1.0, 0.0], dtype=obs.dtype)
+        north = self._north.to(obs.dtype)
         w = ((obs[..., 4:5] * self.target_clip_m - self.frame_near) / (self.frame_far - self.frame_near)).clamp(0.0, 1.0)
         v = w * d / n.clamp(min=1e-6) + (1.0 - w) * north
         nv = v.norm(dim=-1, keepdim=True)
@@ -267,7 +268,7 @@ class Actor(nn.Module):
         return out, cs
 
     @staticmethod
-    def _unframe(u: torch.Tensor, cs: torch.Tensor | None) -> torch.Tensor:
+    def from_frame(u: torch.Tensor, cs: torch.Tensor | None) -> torch.Tensor:
         """A route-frame vector ``u [..., 2]`` back in north/east."""
         if cs is None:
             return u
@@ -294,7 +295,7 @@ class Actor(nn.Module):
 
     def parts(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(formation part, avoidance part) of the mean action, both north/east."""
-        x, cs = self._frame(obs)
+        x, cs = self.to_frame(obs)
         a = self.avoidance_gain * self._avoidance(x)
         if self.obstacle_valid_idx:
             a = a * obs[..., self.obstacle_valid_idx].amax(-1, keepdim=True)
@@ -302,7 +303,7 @@ class Actor(nn.Module):
         if self.formation_bounded:
             n = f.norm(dim=-1, keepdim=True).clamp(min=1e-6)
             f = f * (torch.tanh(n) / n)
-        return self._unframe(f, cs), self._unframe(a, cs)
+        return self.from_frame(f, cs), self.from_frame(a, cs)
 
     def mean(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.Tensor:
         f, a = self.parts(obs)
