@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,9 +49,10 @@ from sitl.camera import CameraModel, CameraPose, footprint_corners_ne
 
 from .autopilot import AutopilotLink
 from .camera import FolderCamera, MavlinkCamera, VideoCamera, make_camera
-from .config import POS_ONLY, ROLES, SCHEMES, SETPOINTS, AgentConfig, AgentError, NullHooks, resolve_model_path
+from .config import POLICY_DT_S, POS_ONLY, ROLES, SCHEMES, SETPOINTS, AgentConfig, AgentError, NullHooks, resolve_model_path
 from .control import ControlStep
 from .mission import MissionPhases
+from .models import Models
 from .neighbours import _Neighbour, _SenderClock, payload_header_ok
 from .safety import ShieldConfig
 
@@ -82,21 +85,26 @@ class AgentStats:
     """Payloads not from the leader or with a non-finite / out-of-range pose or footprint."""
     state_rate_hz: float = 0.0
     """The state broadcast rate this agent used (AgentConfig.state_rate_hz or the automatic one)."""
+    telemetry_merged: int = 0
+    """Positions that queued behind another while the agent was busy: their control steps never ran."""
+    control_first_s: float | None = None
+    control_last_s: float | None = None
+    """Autopilot time of the first and last policy step (the span the control steps were due in)."""
 
 
 class Agent(ControlStep, MissionPhases):
-    def __init__(self, cfg: AgentConfig, *, hooks: NullHooks | None = None) -> None:
+    def __init__(self, cfg: AgentConfig, *, hooks: NullHooks | None = None, models: Models | None = None) -> None:
+        """``models``: the process's loaded models, shared with the other agents of an agent
+        host (:mod:`autonomy.flight.host`); by default this agent loads its own."""
         import torch
         torch.set_num_threads(1)  # per-UAV process on a shared CPU: small tensors are faster on one thread
-        from comms.codec.semantic import load_codec
 
-        from ..perception.detector import load_detector
         from ..perception.obstacle_map import ObstacleMap
-        from ..policy.model import FormationPolicy
 
         self.cfg = cfg
         self.hooks = hooks or NullHooks()
-        self.policy = FormationPolicy.load(resolve_model_path(cfg.policy_path))
+        self.models = models or Models()
+        self.policy = self.models.policy(cfg.policy_path)
         lo, hi = self.policy.cfg.n_uavs_min, self.policy.cfg.n_uavs_max
         if not lo <= cfg.n_uavs <= hi:
             raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
@@ -111,13 +119,13 @@ class Agent(ControlStep, MissionPhases):
         self.route_reference = env.get("route_reference", EnvConfig.route_reference)
         self._route_cache: dict = {}
         self.use_payload = cfg.scheme in ("semantic", "digital")
-        self.codec = load_codec(resolve_model_path(cfg.codec_path)) if cfg.scheme == "semantic" else None
+        self.codec = self.models.codec(cfg.codec_path) if cfg.scheme == "semantic" else None
         self.digital = None
         if cfg.scheme == "digital":
             from comms.codec.digital_payload import DigitalImageLink  # Sionna + pillow-heif: only for this baseline
             self.digital = DigitalImageLink(cfg.digital_scheme, cfg.channel_uses)
             self.digital_rng = np.random.default_rng(cfg.sysid)
-        self.detector = load_detector(resolve_model_path(cfg.detector_path)) if (self.use_payload or cfg.role == "leader") else None
+        self.detector = self.models.detector(cfg.detector_path) if (self.use_payload or cfg.role == "leader") else None
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
         self.map = ObstacleMap()
@@ -165,7 +173,7 @@ class Agent(ControlStep, MissionPhases):
 
     def _perceive(self, image: np.ndarray, pose: CameraPose, t_s: float, captured_s: float) -> np.ndarray:
         from ..perception.localise import localise
-        dets = self.detector.detect(image)
+        dets = self.models.detect(self.detector, image)
         ne, rad, score = localise(dets, self.cam_model, pose)
         # the camera also sees the swarm below it; a reconstruction blurs those small dark
         # shapes into blobs. Drop detections smaller than any obstacle the detector was
@@ -244,7 +252,7 @@ class Agent(ControlStep, MissionPhases):
             if len(values) != n:
                 self._event(t_s, f"payload with {len(values)} symbols, codec expects {n}: dropped", "WARN")
                 return
-            image = self.codec.decode(values[None], receiver=self.receiver, erasure_mask=erased[None, :n])[0]
+            image = self.models.decode(self.codec, values, self.receiver, erased[:n])
         h = rp.header
         pose = CameraPose(h.pose.north_m, h.pose.east_m, h.pose.down_m, h.pose.yaw_rad)
         dets = self._perceive(image, pose, self._map_time(h.capture_time_us * 1e-6, t_s), captured)
@@ -263,8 +271,10 @@ class Agent(ControlStep, MissionPhases):
 
     def run(self) -> int:
         cfg = self.cfg
-        signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
-        signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
+        if threading.current_thread() is threading.main_thread():
+            # in an agent host the agent runs in a thread: the host's handlers stop every agent
+            signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
+            signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
         ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.signing_key)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
         # the radio's timers (state rate, heartbeats, reassembly time-outs) run on the autopilot's
@@ -311,7 +321,8 @@ class Agent(ControlStep, MissionPhases):
                                                                    clock.sent_at(ev.state.time_s, t))
                     elif isinstance(ev, ReceivedPayload) and cfg.role == "follower":
                         self.follower_payload(ev, t)
-                if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
+                n_pos = sum(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+                if not n_pos:
                     continue
                 if not assembled:
                     # every UAV takes off on its own clock: the policy starts once all are up
@@ -335,7 +346,11 @@ class Agent(ControlStep, MissionPhases):
                 record = self.control(ap, t)
                 step_ms = 1000.0 * (time.monotonic() - t_step)
                 self.stats.step_ms.append(step_ms)
-                self.stats.deadline_misses += step_ms > 100.0
+                self.stats.deadline_misses += step_ms > 1000.0 * POLICY_DT_S
+                self.stats.telemetry_merged += n_pos - 1
+                if self.stats.control_first_s is None:
+                    self.stats.control_first_s = t
+                self.stats.control_last_s = t
                 record["step_ms"] = round(step_ms, 2)
                 self._log(record)
                 self.hooks.step(self, t, record)
@@ -365,6 +380,7 @@ class Agent(ControlStep, MissionPhases):
             steps = summary.pop("step_ms")
             summary["step_ms_median"] = float(np.median(steps)) if steps else None
             summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
+            summary.update(missed_steps(self.stats, steps))
             summary.update(_memory_mb())
             summary["radio"] = asdict(radio.stats)
             summary["autopilot_refused"] = dict(ap.refused)
@@ -380,6 +396,21 @@ class Agent(ControlStep, MissionPhases):
         return code
 
 
+def missed_steps(stats: AgentStats, step_ms: list[float], dt_s: float = POLICY_DT_S) -> dict:
+    """The control steps that did not happen on time, over those that were due.
+
+    Due: one per telemetry period over the span the policy flew (first to last step, on the
+    autopilot's clock). On time: a step that ran and finished within its period. Everything
+    else is missed: late (ran, but over the period), merged (its position queued behind a
+    newer one and was never acted on) or skipped (no position reached the agent at all)."""
+    if stats.control_first_s is None:
+        return {"expected_steps": 0, "missed_steps": 0, "missed_step_fraction": None}
+    due = int(round((stats.control_last_s - stats.control_first_s) / dt_s)) + 1
+    on_time = sum(ms <= 1000.0 * dt_s for ms in step_ms)
+    missed = max(0, due - on_time)
+    return {"expected_steps": due, "missed_steps": missed, "missed_step_fraction": round(missed / due, 4)}
+
+
 def _memory_mb() -> dict:
     """Peak RSS, and the current unique (private) and proportional set sizes: RSS counts the
     torch/cv2 shared libraries in full in every agent, USS only what this agent adds. USS/PSS
@@ -388,7 +419,8 @@ def _memory_mb() -> dict:
 
     import psutil
 
-    out = {"max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    # the process's figures: an agent host's agents all report the same ones (the launcher counts each pid once)
+    out = {"pid": os.getpid(), "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     try:
         full = psutil.Process().memory_full_info()
     except (psutil.Error, OSError):
@@ -457,28 +489,44 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def config_from_args(a, *, uav: int | None = None, role: str | None = None, autopilot: str | None = None,
+                     key: bytes | None = None) -> AgentConfig:
+    """An :class:`AgentConfig` from ``build_parser()``'s arguments (``uav``/``role``/``autopilot``
+    override theirs: an agent host makes one per UAV; ``key``, the signing key it read once:
+    ``/dev/fd/N`` is a pipe that reads only once). Raises ValueError / KeyError_ on bad input."""
+    host, port = _host_port(a.radio)
+    try:
+        tn, te = (float(x) for x in a.target.split(","))
+    except ValueError:
+        raise ValueError(f"--target wants NORTH,EAST in metres, got {a.target!r}") from None
+    if not (math.isfinite(tn) and math.isfinite(te)):
+        raise ValueError(f"--target must be finite, got {a.target!r}")
+    if key is None:
+        key = load_key(a.signing_key) if a.signing_key else None
+    return AgentConfig(role=role or a.role, uav_index=a.uav if uav is None else uav, n_uavs=a.n_uavs,
+                       autopilot=autopilot or a.autopilot, baud=a.baud,
+                       radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
+                       channel_uses=a.channel_uses, target_ne_m=(tn, te),
+                       altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
+                       receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
+                       payload_fallback_s=a.fallback,
+                       setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, log_observation=a.log_obs,
+                       geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None,
+                       heartbeat_timeout_s=a.heartbeat_timeout, ready_timeout_s=a.ready_timeout,
+                       assemble_timeout_s=a.assemble_timeout, takeoff_timeout_s=a.takeoff_timeout,
+                       log_dir=a.log_dir, signing_key=key)
+
+
+def rerun_hooks(logger, uav: int, altitude_m: float):
+    from viz.agent_hooks import RerunAgentHooks  # entry points: the only places that wire Rerun in
+    return RerunAgentHooks(logger, uav=uav, altitude_m=altitude_m)
+
+
 def main(argv: list[str] | None = None) -> int:
     import sys
     a = build_parser().parse_args(argv)
     try:
-        host, port = _host_port(a.radio)
-        try:
-            tn, te = (float(x) for x in a.target.split(","))
-        except ValueError:
-            raise ValueError(f"--target wants NORTH,EAST in metres, got {a.target!r}") from None
-        if not (math.isfinite(tn) and math.isfinite(te)):
-            raise ValueError(f"--target must be finite, got {a.target!r}")
-        key = load_key(a.signing_key) if a.signing_key else None
-        cfg = AgentConfig(role=a.role, uav_index=a.uav, n_uavs=a.n_uavs, autopilot=a.autopilot, baud=a.baud,
-                          radio_host=host, radio_port=int(port), scheme=a.scheme, digital_scheme=a.digital_scheme,
-                          channel_uses=a.channel_uses, target_ne_m=(tn, te),
-                          altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
-                          receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
-                          payload_fallback_s=a.fallback,
-                          setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, log_observation=a.log_obs,
-                          geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None, heartbeat_timeout_s=a.heartbeat_timeout,
-                          ready_timeout_s=a.ready_timeout, assemble_timeout_s=a.assemble_timeout, takeoff_timeout_s=a.takeoff_timeout,
-                          log_dir=a.log_dir, signing_key=key)
+        cfg = config_from_args(a)
     except (KeyError_, ValueError) as e:
         print(f"swarm-agent: error: {e}", file=sys.stderr)
         return 2
@@ -486,10 +534,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.rrd:
         import uuid
 
-        from viz.agent_hooks import RerunAgentHooks  # entry point: the only place that wires Rerun in
         from viz.rerun_log import RunLogger
         logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"agent{a.uav}", path=a.rrd)
-        hooks = RerunAgentHooks(logger, uav=a.uav, altitude_m=a.altitude)
+        hooks = rerun_hooks(logger, a.uav, a.altitude)
     from comms.codec.weights import WeightsError
     try:
         agent = Agent(cfg, hooks=hooks)

@@ -65,21 +65,16 @@ class ControlStep:
     def _act(self, obs: np.ndarray):
         """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
         'velocity' policy) the desired velocity it stands for."""
-        import torch
-        actor = self.policy.actor
-        with torch.no_grad():
-            o = self.policy.check(obs[None])
-            f, a = actor.parts(o)
-            u = f + a
-            accel = actor.to_accel(u, o).numpy().astype(np.float64)[0]
+        # through the process's models: in an agent host one pass serves all its UAVs' steps
+        f, a, accel = self.models.act_parts(self.policy, obs)
         cfg = self.policy.cfg
         scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
         v_des = None
         if cfg.action == "velocity":
-            v_des = u.numpy().astype(np.float64)[0] * cfg.observation.max_speed_m_s
+            v_des = (f + a) * cfg.observation.max_speed_m_s
             n = np.linalg.norm(v_des)
             v_des *= min(1.0, cfg.observation.max_speed_m_s / max(n, 1e-9))
-        return f.numpy().astype(np.float64) * scale, a.numpy().astype(np.float64) * scale, accel, v_des
+        return f[None] * scale, a[None] * scale, accel, v_des
 
     def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, shielded: bool) -> np.ndarray:
         """The velocity setpoint: the policy's own desired velocity (a 'velocity' policy), or the

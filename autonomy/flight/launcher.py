@@ -89,7 +89,11 @@ class LaunchConfig:
     """Sign every link (off only to measure what signing costs)."""
     faults: tuple[str, ...] = ()
     """Fault injection, ``"agent2@15"``: kill that child at 15 simulated seconds after take-off
-    (robustness experiments; a killed child is not reported as a crash)."""
+    (robustness experiments; a killed child is not reported as a crash). With several UAVs per
+    process, ``agentN`` kills the process that flies UAV N, and with it the others it flies."""
+    agents_per_process: int = 0
+    """UAVs per agent process (an agent host, ``autonomy.flight.host``, when > 1); 0: chosen by
+    N and the core count (:func:`default_agents_per_process`)."""
 
     def __post_init__(self) -> None:
         if self.scheme not in ("semantic", "digital", "none"):
@@ -100,6 +104,8 @@ class LaunchConfig:
         if not lo <= self.n_uavs <= hi:
             raise ValueError(f"n_uavs must be in {lo}..{hi} (the range the policy {self.policy} was trained for), "
                              f"got {self.n_uavs}")
+        if self.agents_per_process < 0:
+            raise ValueError(f"agents_per_process must be >= 0 (0: automatic), got {self.agents_per_process}")
         for f in self.faults:
             name, _, at = f.partition("@")
             valid = name in ("sitl", "shim") or (name.startswith("agent") and name[5:].isdigit()
@@ -113,6 +119,12 @@ class LaunchConfig:
                                  "shim or sitl")
 
     @property
+    def uav_groups(self) -> list[list[int]]:
+        """The UAV indices of each agent process, in order (UAV 0, the leader, in the first)."""
+        k = self.agents_per_process or default_agents_per_process(self.n_uavs)
+        return [list(range(i, min(i + k, self.n_uavs))) for i in range(0, self.n_uavs, k)]
+
+    @property
     def fault_plan(self) -> list[tuple[str, float]]:
         return [(f.partition("@")[0], float(f.partition("@")[2])) for f in self.faults]
 
@@ -121,6 +133,17 @@ class LaunchConfig:
         if self.policy_path:
             return self.policy_path
         return "models/policy_decaf.pt" if self.scheme == "none" else "models/policy_semanticbc.pt"
+
+
+def default_agents_per_process(n_uavs: int, cores: int | None = None) -> int:
+    """UAVs per agent process: one each up to 8 UAVs (the layout of a real swarm, one
+    companion computer per UAV), else as many as keep the processes at max(8, 4 x cores):
+    enough processes to use every core (each host's agents share one interpreter lock), few
+    enough that the ~300 MB of torch and weights each one loads is not paid N times."""
+    cores = cores or os.cpu_count() or 1
+    if n_uavs <= 8:
+        return 1
+    return -(-n_uavs // max(8, 4 * cores))
 
 
 def policy_n_range(policy_path: str) -> tuple[int, int]:
@@ -330,6 +353,10 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     truth = run / "truth.jsonl"
     reason, crashed = "timeout", None
     killed: list[dict] = []
+    groups = cfg.uav_groups
+    proc_of: dict[int, str] = {}
+    """UAV index -> the name of the process that flies it."""
+    uavs_of: dict[str, list[int]] = {}
     t_wall0 = time.monotonic()
     try:
         shim_cmd = [py, "-m", "comms.radio.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
@@ -352,16 +379,28 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         if not sim_first or not sim_first.startswith("sitl:"):
             raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)
-        for i in range(cfg.n_uavs):
-            cmd = [py, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
-                   "--n-uavs", str(cfg.n_uavs), "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}",
-                   "--radio", shim_addr, "--scheme", cfg.scheme, "--digital-scheme", cfg.digital_scheme,
-                   "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
-                   "--policy", resolve_model_path(cfg.policy), "--codec", resolve_model_path(cfg.codec_path),
-                   "--detector", resolve_model_path(cfg.detector_path),
-                   "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
+        for uavs in groups:
+            if len(uavs) == 1:
+                i = uavs[0]
+                name = f"agent{i}"
+                cmd = [py, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+                       "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
+                if cfg.rerun:
+                    cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd")]
+            else:
+                name = f"host{uavs[0]}"
+                cmd = [py, "-m", "autonomy.flight.host", "--uavs", ",".join(map(str, uavs)),
+                       "--autopilot", "udpout:127.0.0.1:{port}", "--port-base", str(cfg.base_port)]
+                if cfg.rerun:
+                    cmd += ["--rrd", str(run / "rrd" / f"{name}.rrd")]
+            cmd += ["--n-uavs", str(cfg.n_uavs),
+                    "--radio", shim_addr, "--scheme", cfg.scheme, "--digital-scheme", cfg.digital_scheme,
+                    "--target", "%g,%g" % tuple(world.target_ne_m[0]), "--altitude", str(scen.altitude_m),
+                    "--policy", resolve_model_path(cfg.policy), "--codec", resolve_model_path(cfg.codec_path),
+                    "--detector", resolve_model_path(cfg.detector_path),
+                    "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
             if cfg.rerun:
-                cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd"), "--recording-id", rec_id]
+                cmd += ["--recording-id", rec_id]
             if not cfg.shield:
                 cmd += ["--no-shield"]
             if cfg.log_observations:
@@ -369,7 +408,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             else:  # the arena is the geofence: leaving it counts as a collision
                 # one token with '=': the value starts with '-', which argparse would take for an option
                 cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
-            kids.start(f"agent{i}", cmd, key=key)
+            kids.start(name, cmd, key=key)
+            proc_of.update({u: name for u in uavs})
+        uavs_of = {name: sorted(u for u, p in proc_of.items() if p == name) for name in set(proc_of.values())}
         # follow the mission
         pos_in_file = 0
         last_print = 0.0
@@ -378,7 +419,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             dead = [(n, c) for n, c in kids.dead() if n not in {k["process"] for k in killed}]
             if dead:
                 name, code = dead[0]
-                reason, crashed = "child died", {"process": name, "exit_code": code, "log_tail": kids.tail(name)}
+                reason, crashed = "child died", {"process": name, "exit_code": code, "log_tail": kids.tail(name),
+                                                 "uavs": uavs_of.get(name, [])}
                 break
             if time.monotonic() - t_wall0 > cfg.wall_timeout_s:
                 reason = "wall timeout"
@@ -403,11 +445,16 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             t_sim = mission.last_row["t_s"] if mission.last_row else 0.0
             for name, at in list(pending_faults):
                 if mission.started_s is not None and t_sim - mission.started_s >= at:
-                    kids.procs[name].kill()
-                    kids.procs[name].wait()
-                    killed.append({"process": name, "t_s": round(t_sim, 2)})
                     pending_faults.remove((name, at))
-                    print(f"swarm-launch: fault injected: killed {name} at t_sim {t_sim:.1f} s", flush=True)
+                    # agentN: the process that flies UAV N (with several per process, all of them)
+                    proc = proc_of[int(name[5:])] if name.startswith("agent") else name
+                    if proc in {k["process"] for k in killed}:
+                        continue
+                    kids.procs[proc].kill()
+                    kids.procs[proc].wait()
+                    killed.append({"process": proc, "t_s": round(t_sim, 2), "uavs": uavs_of.get(proc, [])})
+                    lost = f" (UAVs {', '.join(map(str, uavs_of[proc]))})" if proc in uavs_of else ""
+                    print(f"swarm-launch: fault injected: killed {proc}{lost} at t_sim {t_sim:.1f} s", flush=True)
             if mission.success_s is not None:
                 # a mission with any contact is not a success: it reached the target with contacts
                 reason = "reached with contacts" if mission.collisions else "success"
@@ -431,7 +478,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     except KeyboardInterrupt:
         reason = "interrupted"
     finally:
-        agents = [n for n in kids.procs if n.startswith("agent")]
+        agents = [n for n in kids.procs if n.startswith(("agent", "host"))]
         kids.stop(agents)
         kids.stop([n for n in kids.procs if n not in agents])
         if logger is not None:
@@ -482,6 +529,10 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "agent_max_rss_mb": max([s.get("max_rss_mb", 0) for s in agent_summaries.values()], default=None),
         "agent_max_uss_mb": max([s.get("uss_mb", 0) for s in agent_summaries.values()], default=None),
         "agent_max_pss_mb": max([s.get("pss_mb", 0) for s in agent_summaries.values()], default=None),
+        **_realtime_figures(agent_summaries, cfg.n_uavs),
+        "agents_per_process": max(len(g) for g in groups), "agent_processes": len(groups),
+        "lost_uavs": sorted({u for k in killed for u in k.get("uavs", [])}
+                            | set(crashed.get("uavs", []) if crashed else [])),
         "shim": shim_last.get("totals", shim_last) if shim_last else None,
         "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames")},
         "crashed": crashed,
@@ -518,9 +569,28 @@ def format_summary(s: dict) -> str:
         f"agents           step {f(s['step_ms_median'], ' ms')} median, capture->map "
         f"{f(s['capture_to_map_ms_median'], ' ms')}, max RSS {f(s['agent_max_rss_mb'], ' MB', 0)} "
         f"(unique {f(s.get('agent_max_uss_mb'), ' MB', 0)})",
+        f"real time        missed control steps {f(s.get('missed_step_fraction'), '', 3)} worst UAV "
+        f"(mean {f(s.get('missed_step_fraction_mean'), '', 3)}), {s.get('agent_processes', '-')} agent processes x "
+        f"{s.get('agents_per_process', '-')} UAVs, {f(s.get('rss_mb_per_uav'), ' MB', 0)} unique memory per UAV"
+        + (f", lost UAVs {s['lost_uavs']}" if s.get("lost_uavs") else ""),
         f"run folder       {s['run_dir']}",
     ]
     return "\n".join(lines)
+
+
+def _realtime_figures(agent_summaries: dict, n_uavs: int) -> dict:
+    """The worst UAV's missed control steps (late, merged or skipped over those due), and the
+    agent processes' unique memory over N (an agent host's UAVs report one process: counted once)."""
+    fr = [s.get("missed_step_fraction") for s in agent_summaries.values()]
+    fr = [x for x in fr if x is not None]
+    uss = {s.get("pid", name): s.get("uss_mb") for name, s in agent_summaries.items()}
+    uss = [x for x in uss.values() if x is not None]
+    return {"missed_step_fraction": max(fr) if fr else None,
+            "missed_step_fraction_mean": round(float(np.mean(fr)), 4) if fr else None,
+            "missed_steps": sum(s.get("missed_steps", 0) for s in agent_summaries.values()),
+            "expected_steps": sum(s.get("expected_steps", 0) for s in agent_summaries.values()),
+            "rss_mb_per_uav": round(sum(uss) / n_uavs, 1) if uss and n_uavs else None,
+            "agent_memory_mb_total": round(sum(uss), 1) if uss else None}
 
 
 def _median(xs):
@@ -559,7 +629,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "so that a ground station holding it can take over")
     p.add_argument("--no-signing", action="store_true", help="unsigned links (only to measure what signing costs)")
     p.add_argument("--kill", action="append", default=[], metavar="NAME@SECONDS",
-                   help="fault injection: kill agent<i>, shim or sitl this many simulated s after take-off")
+                   help="fault injection: kill agent<i> (the process flying UAV i), shim or sitl this many "
+                        "simulated s after take-off")
+    p.add_argument("--agents-per-process", type=int, default=d.agents_per_process, metavar="K",
+                   help="UAVs flown by one agent process (an agent host when K > 1); 0: 1 up to N = 8, "
+                        "else enough to keep max(8, 4 x cores) processes")
     return p
 
 
@@ -572,7 +646,8 @@ def main(argv: list[str] | None = None) -> int:
                            end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
                            detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
                            extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield, log_observations=a.log_obs,
-                           signing_key_file=a.signing_key, signing=not a.no_signing)
+                           signing_key_file=a.signing_key, signing=not a.no_signing,
+                           agents_per_process=a.agents_per_process)
         if cfg.signing_key_file:
             load_key(cfg.signing_key_file)
         scenario_by_name(cfg.scenario)
