@@ -420,7 +420,8 @@ def _memory_mb() -> dict:
     import psutil
 
     # the process's figures: an agent host's agents all report the same ones (the launcher counts each pid once)
-    out = {"pid": os.getpid(), "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    out = {"pid": os.getpid(), "max_rss_mb": ru.ru_maxrss / 1024.0, "cpu_s": round(ru.ru_utime + ru.ru_stime, 2)}
     try:
         full = psutil.Process().memory_full_info()
     except (psutil.Error, OSError):

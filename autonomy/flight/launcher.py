@@ -585,12 +585,15 @@ def _realtime_figures(agent_summaries: dict, n_uavs: int) -> dict:
     fr = [x for x in fr if x is not None]
     uss = {s.get("pid", name): s.get("uss_mb") for name, s in agent_summaries.items()}
     uss = [x for x in uss.values() if x is not None]
+    cpu = {s.get("pid", name): s.get("cpu_s") for name, s in agent_summaries.items()}
+    cpu = [x for x in cpu.values() if x is not None]
     return {"missed_step_fraction": max(fr) if fr else None,
             "missed_step_fraction_mean": round(float(np.mean(fr)), 4) if fr else None,
             "missed_steps": sum(s.get("missed_steps", 0) for s in agent_summaries.values()),
             "expected_steps": sum(s.get("expected_steps", 0) for s in agent_summaries.values()),
             "rss_mb_per_uav": round(sum(uss) / n_uavs, 1) if uss and n_uavs else None,
-            "agent_memory_mb_total": round(sum(uss), 1) if uss else None}
+            "agent_memory_mb_total": round(sum(uss), 1) if uss else None,
+            "agent_cpu_s_total": round(sum(cpu), 1) if cpu else None}
 
 
 def _median(xs):
