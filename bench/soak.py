@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from autonomy.flight.config import resolve_model_path  # noqa: E402
-from autonomy.flight.launcher import _Children  # noqa: E402
+from autonomy.flight.children import Children as _Children  # noqa: E402
 from comms.radio.signing import new_key  # noqa: E402
 from sitl.world import generate_worlds, scenario_by_name  # noqa: E402
 

@@ -150,7 +150,7 @@ def write_report(out: Path, profile: str, tables: list[Table], results: list[dic
         seconds = sum(r.get("seconds", 0) for r in res)
         prov = [f"- cells: {len(res)} over {', '.join(t.grid_axes) or 'no grid'}; fixed: "
                 + ", ".join(f"{k}={_fmt(v)}" for k, v in fixed.items()),
-                f"- models: " + "; ".join(f"`{m}` sha256 `{s[:16]}`" for m, s in models),
+                "- models: " + "; ".join(f"`{m}` sha256 `{s[:16]}`" for m, s in models),
                 f"- revision `{rev}`; compute {seconds:.0f} s; cache keys "
                 + ", ".join(f"`{r['key'][:8]}`" for r in res[:6]) + (" ..." if len(res) > 6 else ""),
                 f"- rebuild: `{cmd}`"]

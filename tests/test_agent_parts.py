@@ -5,7 +5,8 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from autonomy.flight import AgentConfig, MavlinkCamera
-from autonomy.flight.launcher import LaunchConfig, Mission
+from autonomy.flight.launcher import LaunchConfig
+from autonomy.flight.run_summary import Mission
 from autonomy.flight.sensing import discs_from_ranges, ranges_from_obstacle_distance
 from sitl.camera import CameraModel, CameraPose, png_with_pose, render_camera
 from sitl.server import PROXIMITY_SECTOR_DEG, PROXIMITY_SECTORS, SimServer, proximity_ranges

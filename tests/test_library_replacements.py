@@ -4,6 +4,7 @@ Each test keeps a copy of the replaced implementation as the reference: PSNR/SSI
 (scikit-image), the Wilson interval (scipy), the PNG ``sitl-pose`` chunk (Pillow), the
 agent's USS/PSS (psutil)."""
 
+import os
 import json
 import struct
 import zlib
@@ -168,7 +169,8 @@ def test_agent_memory_matches_smaps_rollup():
     uss0, pss0 = old()
     m = _memory_mb()
     uss1, pss1 = old()
-    assert set(m) == {"max_rss_mb", "uss_mb", "pss_mb"} and m["max_rss_mb"] >= m["uss_mb"] > 0
+    assert set(m) == {"pid", "cpu_s", "max_rss_mb", "uss_mb", "pss_mb"} and m["max_rss_mb"] >= m["uss_mb"] > 0
+    assert m["pid"] == os.getpid() and m["cpu_s"] > 0
     # the process may grow by a page or so between the reads (the lists of the old reader)
     assert min(uss0, uss1) - 1.0 <= m["uss_mb"] <= max(uss0, uss1) + 1.0, (uss0, m, uss1)
     assert min(pss0, pss1) - 1.0 <= m["pss_mb"] <= max(pss0, pss1) + 1.0, (pss0, m, pss1)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from autonomy.flight.launcher import _map_error
+from autonomy.flight.run_summary import map_error as _map_error
 from autonomy.perception.matching import match_to_truth
 
 

@@ -217,7 +217,7 @@ def test_time_limit_scales_with_the_route_the_scene_forces():
 def test_map_metric_counts_per_follower_recall_of_what_the_leader_covered(tmp_path):
     import json
 
-    from autonomy.flight.launcher import _map_error, covered_obstacles
+    from autonomy.flight.run_summary import covered_obstacles, map_error as _map_error
 
     obstacles = np.array([[5.0, 0.0], [5.0, 3.0], [20.0, 9.0]])
     leader = np.array([[0.0, 0.0], [2.0, 0.0]])  # 10 m footprint: covers the first two only

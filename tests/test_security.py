@@ -445,7 +445,7 @@ def test_frames_signed_at_the_socket_verify_in_sending_order():
 def test_the_launcher_hands_each_child_the_key_through_a_pipe_never_argv_or_log(tmp_path):
     import hashlib
 
-    from autonomy.flight.launcher import _Children
+    from autonomy.flight.children import Children as _Children
 
     key = new_key()
     kids = _Children(tmp_path)

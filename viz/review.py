@@ -60,7 +60,7 @@ def merge_and_verify(run: Path) -> dict:
 
 def _truth_series(run: Path, cfg: dict):
     from autonomy.policy.formation_env import EnvConfig
-    from autonomy.flight.launcher import Mission
+    from autonomy.flight.run_summary import Mission
     from sitl.world import generate_worlds, scenario_by_name
 
     scen = scenario_by_name(cfg["scenario"])
@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (run / "summary.json").exists() or not (run / "config.json").exists():
             print(f"swarm-review: error: {run} is not a run folder (no summary.json/config.json)", file=sys.stderr)
             return 2
-    from autonomy.flight.launcher import format_summary
+    from autonomy.flight.run_summary import format_summary
     verified = True
     for run in runs:
         r = review(run, plots=not a.no_plots)

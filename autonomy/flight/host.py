@@ -26,7 +26,8 @@ import sys
 import threading
 import traceback
 
-from .agent import Agent, AgentError, build_parser as agent_parser, config_from_args, rerun_hooks
+from .agent import Agent, AgentError
+from .cli import build_parser as agent_parser, config_from_args, rerun_hooks
 from .models import Models
 
 __all__ = ["AgentHost", "build_parser", "main", "parse_uavs"]

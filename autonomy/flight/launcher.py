@@ -29,28 +29,28 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from comms.radio.signing import KeyError_, key_pipe, load_key, new_key
+from comms.radio.signing import KeyError_, load_key, new_key
 from sitl.camera import CameraModel
-from sitl.world import generate_worlds, scenario_by_name, start_positions
+from sitl.world import generate_worlds, scenario_by_name
 
-from ..perception.matching import match_to_truth
+from .children import Children
 from .config import resolve_model_path
-from ..policy.formation_env import EnvConfig, formation_error, template_ne_m
+from .run_summary import Mission, agent_figures, covered_obstacles, format_summary, map_error, read_agent_summaries
+from ..policy.formation_env import EnvConfig, template_ne_m
 
 ESTIMATOR_DELAY_S = 1.0
 """Simulated s until sitl's vehicles have a position (their realistic 40/5 s would only lengthen runs)."""
 
 
-__all__ = ["LaunchConfig", "Mission", "format_summary", "launch", "main"]
+__all__ = ["LaunchConfig", "launch", "main"]
 
 
 @dataclass(frozen=True)
@@ -161,164 +161,6 @@ def policy_n_range(policy_path: str) -> tuple[int, int]:
         return PolicyConfig.n_uavs_min, PolicyConfig.n_uavs_max
 
 
-@dataclass
-class Mission:
-    """Follows the ground truth; decides success. Pure: feed it truth rows."""
-
-    target_ne_m: np.ndarray
-    spacing_m: float
-    success_radius_m: float
-    tolerance_m: float
-    n_uavs: int
-    altitude_m: float
-    """The mission clock starts once every UAV is within 0.5 m of this flight altitude."""
-    started_s: float | None = None
-    success_s: float | None = None
-    collisions: list = field(default_factory=list)
-    min_separation_m: float = float("inf")
-    formation_error_m: list = field(default_factory=list)
-    centroid_distance_m: list = field(default_factory=list)
-    times_s: list = field(default_factory=list)
-    last_row: dict | None = None
-    leader_ne_m: list = field(default_factory=list)
-    """The leader's (UAV 0) airborne positions: its camera footprint history for the map metric."""
-
-    def feed(self, row: dict) -> None:
-        if self.success_s is not None:
-            return  # the mission ended at its success: rows read in the same chunk come after its end
-        self.last_row = row
-        pos = np.asarray(row["pos_ned_m"])[:, :2]
-        airborne = np.asarray(row["pos_ned_m"])[:, 2] < -(self.altitude_m - 0.5)
-        for i in row.get("contacts", []):
-            self.collisions.append({"t_s": row["t_s"], "uav": i})
-        if not airborne.all():
-            return
-        if self.started_s is None:
-            self.started_s = row["t_s"]
-        self.leader_ne_m.append(pos[0].copy())
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
-        self.min_separation_m = min(self.min_separation_m, float(d.min()))
-        h, _ = formation_error(pos, self.spacing_m)
-        c = float(np.linalg.norm(pos.mean(0) - self.target_ne_m))
-        self.times_s.append(row["t_s"])
-        self.formation_error_m.append(float(h))
-        self.centroid_distance_m.append(c)
-        if self.success_s is None and c <= self.success_radius_m and h <= self.tolerance_m:
-            self.success_s = row["t_s"]
-
-
-class _Children:
-    def __init__(self, log_dir: Path) -> None:
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, Path] = {}
-        self.log_dir = log_dir
-
-    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False, key: bytes | None = None) -> str | None:
-        """Start a child; with ``key`` it gets ``--signing-key /dev/fd/N``, N an inherited pipe
-        holding the key (module docstring)."""
-        path = self.log_dir / f"{name}.log"
-        self.logs[name] = path
-        fds: tuple[int, ...] = ()
-        if key is not None:
-            fd = key_pipe(key)
-            fds = (fd,)
-            cmd = [*cmd, "--signing-key", f"/dev/fd/{fd}"]
-        try:
-            return self._start(name, cmd, path, capture_first_line, fds)
-        finally:
-            for fd in fds:
-                os.close(fd)  # the child holds its own copy
-
-    def _start(self, name: str, cmd: list[str], path: Path, capture_first_line: bool, fds: tuple[int, ...]) -> str | None:
-        if capture_first_line:
-            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                 pass_fds=fds)
-            first = p.stdout.readline()
-            # keep draining into the log file in the background
-            log = open(path, "w")
-            log.write(first)
-            import threading
-            threading.Thread(target=lambda: [log.write(line) or log.flush() for line in p.stdout], daemon=True).start()
-            self.procs[name] = p
-            return first
-        self.procs[name] = subprocess.Popen(cmd, stdout=open(path, "w"), stderr=subprocess.STDOUT, pass_fds=fds)
-        return None
-
-    def dead(self) -> list[tuple[str, int]]:
-        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
-
-    def tail(self, name: str, lines: int = 8) -> str:
-        try:
-            return "".join(self.logs[name].read_text().splitlines(keepends=True)[-lines:])
-        except OSError:
-            return ""
-
-    def stop(self, names: list[str] | None = None, grace_s: float = 5.0) -> None:
-        names = list(self.procs) if names is None else names
-        for n in names:
-            p = self.procs[n]
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
-        for n in names:
-            p = self.procs[n]
-            try:
-                p.wait(timeout=max(0.05, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
-def covered_obstacles(leader_ne_m: np.ndarray, obstacles_ne: np.ndarray, half_width_m: float,
-                      margin_m: float = 0.6) -> np.ndarray:
-    """bool [K]: obstacles whose centre came at least ``margin_m`` inside the leader's square
-    camera footprint (half width ``half_width_m``, north-up) at some airborne position: the
-    ones a follower's map can know (the obstacle map counts a miss from the same margin in)."""
-    lead = np.asarray(leader_ne_m, np.float64).reshape(-1, 2)
-    if len(lead) == 0 or len(obstacles_ne) == 0:
-        return np.zeros(len(obstacles_ne), bool)
-    d = np.abs(obstacles_ne[None, :, :] - lead[:, None, :]).max(-1)  # Chebyshev distance [T, K]
-    return (d <= half_width_m - margin_m).any(0)
-
-
-def _map_error(agent_files: list[Path], obstacles_ne: np.ndarray, covered: np.ndarray | None = None,
-               match_m: float = 0.5) -> dict:
-    """Per follower (the leader's own map is left out): its final map against the truth.
-
-    error: mean distance from each track to the nearest true obstacle; precision: tracks
-    matched one to one (autonomy.perception.matching, gate ``match_m``) to a true obstacle;
-    recall: covered obstacles (``covered``, the leader's footprint history) so matched to a
-    track (two tracks on one obstacle count once). A follower that never decoded a payload
-    has no map: recall 0. Summaries are over followers; ``map_recall_min`` is the worst
-    follower's."""
-    errs, counts, recalls, precisions = [], [], [], []
-    n_cov = int(covered.sum()) if covered is not None else 0
-    for f in agent_files:
-        if f.stem == "agent_0":
-            continue  # the leader perceives its own camera: not what the broadcast delivered
-        last = None
-        for line in f.read_text().splitlines():
-            if line.startswith('{"t_s"') and '"map": [' in line:
-                last = json.loads(line).get("map", last)
-        ne = np.array([t["ne_m"] for t in (last or [])]).reshape(-1, 2)
-        counts.append(len(ne))
-        if len(obstacles_ne) == 0:
-            continue
-        if len(ne):
-            d = np.linalg.norm(ne[:, None] - obstacles_ne[None], axis=-1)
-            errs.extend(d.min(1).tolist())
-            precisions.append(len(match_to_truth(ne, obstacles_ne, match_m)) / len(ne))
-        if n_cov:
-            recalls.append(len(match_to_truth(ne, obstacles_ne[covered], match_m)) / n_cov)
-    return {"map_error_mean_m": float(np.mean(errs)) if errs else None,
-            "map_error_p95_m": float(np.percentile(errs, 95)) if errs else None,
-            "map_tracks_mean": float(np.mean(counts)) if counts else None,
-            "map_recall_mean": float(np.mean(recalls)) if recalls else None,
-            "map_recall_min": float(np.min(recalls)) if recalls else None,
-            "map_precision_mean": float(np.mean(precisions)) if precisions else None,
-            "map_obstacles_covered": n_cov}
-
-
 def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     py = sys.executable
     run = Path(cfg.out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_{cfg.scenario}_n{cfg.n_uavs}_{cfg.scheme}")
@@ -349,7 +191,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         logger.time(0.0)
         logger.text("run/events", f"run started: N={cfg.n_uavs} {cfg.scenario} seed {cfg.seed}, scheme {cfg.scheme}; "
                                   "the swarm takes off, the mission clock starts once every UAV is at altitude")
-    kids = _Children(run / "logs")
+    kids = Children(run / "logs")
     truth = run / "truth.jsonl"
     reason, crashed = "timeout", None
     killed: list[dict] = []
@@ -487,12 +329,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     wall = time.monotonic() - t_wall0
     sim_summary = json.loads((run / "sitl_summary.json").read_text()) if (run / "sitl_summary.json").exists() else {}
     agent_files = sorted((run / "agents").glob("agent_*.jsonl"))
-    agent_summaries = {}
-    for f in agent_files:
-        for line in reversed(f.read_text().splitlines()):
-            if line.startswith('{"summary"'):
-                agent_summaries[f.stem] = json.loads(line)["summary"]
-                break
+    agent_summaries = read_agent_summaries(agent_files)
     shim_last = {}
     if (run / "shim_stats.jsonl").exists():
         lines = (run / "shim_stats.jsonl").read_text().splitlines()
@@ -509,27 +346,12 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "closest_to_target_m": round(min(mission.centroid_distance_m), 3) if mission.centroid_distance_m else None,
         "formation_error_final_m": round(mission.formation_error_m[-1], 3) if mission.formation_error_m else None,
         "formation_error_mean_m": round(float(np.mean(mission.formation_error_m)), 3) if mission.formation_error_m else None,
-        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _map_error(
+        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in map_error(
             agent_files, obs, covered_obstacles(np.array(mission.leader_ne_m), obs,
                                                 world.config.altitude_m * float(np.tan(0.5 * CameraModel().hfov_rad)))
             if cfg.scheme != "none" else None).items()},
         "reached_target": mission.success_s is not None,
-        "payloads_sent": sum(s.get("payloads_sent", 0) for s in agent_summaries.values()),
-        "payloads_received": sum(s.get("payloads_received", 0) for s in agent_summaries.values()),
-        "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
-        "payloads_undecodable": sum(s.get("payloads_undecodable", 0) for s in agent_summaries.values()),
-        "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
-        "shield_steps": sum(s.get("shield_steps", 0) for s in agent_summaries.values()),
-        "state_rate_hz": max([s.get("state_rate_hz", 0) for s in agent_summaries.values()], default=None),
-        "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),
-        "capture_to_map_ms_median": _median([s.get("capture_to_map_ms_median") for s in agent_summaries.values()]),
-        "agent_steps": sum(s.get("steps", 0) for s in agent_summaries.values()),
-        "deadline_misses": sum(s.get("deadline_misses", 0) for s in agent_summaries.values()),
-        "step_ms_median": _median([s.get("step_ms_median") for s in agent_summaries.values()]),
-        "agent_max_rss_mb": max([s.get("max_rss_mb", 0) for s in agent_summaries.values()], default=None),
-        "agent_max_uss_mb": max([s.get("uss_mb", 0) for s in agent_summaries.values()], default=None),
-        "agent_max_pss_mb": max([s.get("pss_mb", 0) for s in agent_summaries.values()], default=None),
-        **_realtime_figures(agent_summaries, cfg.n_uavs),
+        **agent_figures(agent_summaries, cfg.n_uavs),
         "agents_per_process": max(len(g) for g in groups), "agent_processes": len(groups),
         "lost_uavs": sorted({u for k in killed for u in k.get("uavs", [])}
                             | set(crashed.get("uavs", []) if crashed else [])),
@@ -545,60 +367,6 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     }
     (run / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def format_summary(s: dict) -> str:
-    """The run summary as a few human lines (the full record is summary.json)."""
-    def f(v, unit="", nd=2):
-        return "-" if v is None else (f"{v:.{nd}f}{unit}" if isinstance(v, float) else f"{v}{unit}")
-    lines = [
-        f"result           {s['result']}" + (f" in {f(s['time_to_target_s'], ' s')}" if s.get("time_to_target_s") else ""),
-        f"swarm            N={s['n_uavs']} {s['scenario']} seed {s['seed']}, scheme {s['scheme']}, "
-        f"{s['channel']} {s['snr_db']:g} dB",
-        f"time             {f(s['t_sim_s'], ' s')} simulated in {f(s['wall_s'], ' s')} wall "
-        f"({f(s['sim_s_per_wall_s'], 'x')})",
-        f"safety           collisions {s['collisions']}, min separation {f(s['min_separation_m'], ' m')}, "
-        f"shield active {s.get('shield_steps', 0)} steps",
-        f"formation        final error {f(s['formation_error_final_m'], ' m')} (mean {f(s['formation_error_mean_m'], ' m')}), "
-        f"closest to target {f(s.get('closest_to_target_m'), ' m')}",
-        f"perception       map error {f(s['map_error_mean_m'], ' m', 3)} mean, {f(s['map_tracks_mean'])} tracks per "
-        f"follower, recall {f(s.get('map_recall_mean'))} (worst follower {f(s.get('map_recall_min'))}) of "
-        f"{s.get('map_obstacles_covered', 0)} obstacles the leader's camera covered",
-        f"comms            payloads {s['payloads_sent']} sent / {s['payloads_received']} received "
-        f"({s['payloads_incomplete']} incomplete), {s['fallback_events']} fallbacks, radio {s['radio_bytes_sent']} B",
-        f"agents           step {f(s['step_ms_median'], ' ms')} median, capture->map "
-        f"{f(s['capture_to_map_ms_median'], ' ms')}, max RSS {f(s['agent_max_rss_mb'], ' MB', 0)} "
-        f"(unique {f(s.get('agent_max_uss_mb'), ' MB', 0)})",
-        f"real time        missed control steps {f(s.get('missed_step_fraction'), '', 3)} worst UAV "
-        f"(mean {f(s.get('missed_step_fraction_mean'), '', 3)}), {s.get('agent_processes', '-')} agent processes x "
-        f"{s.get('agents_per_process', '-')} UAVs, {f(s.get('rss_mb_per_uav'), ' MB', 0)} unique memory per UAV"
-        + (f", lost UAVs {s['lost_uavs']}" if s.get("lost_uavs") else ""),
-        f"run folder       {s['run_dir']}",
-    ]
-    return "\n".join(lines)
-
-
-def _realtime_figures(agent_summaries: dict, n_uavs: int) -> dict:
-    """The worst UAV's missed control steps (late, merged or skipped over those due), and the
-    agent processes' unique memory over N (an agent host's UAVs report one process: counted once)."""
-    fr = [s.get("missed_step_fraction") for s in agent_summaries.values()]
-    fr = [x for x in fr if x is not None]
-    uss = {s.get("pid", name): s.get("uss_mb") for name, s in agent_summaries.items()}
-    uss = [x for x in uss.values() if x is not None]
-    cpu = {s.get("pid", name): s.get("cpu_s") for name, s in agent_summaries.items()}
-    cpu = [x for x in cpu.values() if x is not None]
-    return {"missed_step_fraction": max(fr) if fr else None,
-            "missed_step_fraction_mean": round(float(np.mean(fr)), 4) if fr else None,
-            "missed_steps": sum(s.get("missed_steps", 0) for s in agent_summaries.values()),
-            "expected_steps": sum(s.get("expected_steps", 0) for s in agent_summaries.values()),
-            "rss_mb_per_uav": round(sum(uss) / n_uavs, 1) if uss and n_uavs else None,
-            "agent_memory_mb_total": round(sum(uss), 1) if uss else None,
-            "agent_cpu_s_total": round(sum(cpu), 1) if cpu else None}
-
-
-def _median(xs):
-    xs = [x for x in xs if x is not None]
-    return round(float(np.median(xs)), 2) if xs else None
 
 
 def build_parser() -> argparse.ArgumentParser:
