@@ -31,7 +31,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-__all__ = ["RouteConfig", "route_targets", "segment_blocked", "geodesic_field", "GeodesicField"]
+__all__ = ["RouteConfig", "route_targets", "route_targets_batched", "segment_blocked", "geodesic_field", "GeodesicField",
+           "FieldBank"]
 
 _SQRT2 = float(np.sqrt(2.0))
 _NBR = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
@@ -371,4 +372,261 @@ def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray
         direction = np.where(nd > 1e-6, d / np.maximum(nd, 1e-9), (tgt[q] - own[q]) / np.maximum(
             np.linalg.norm(tgt[q] - own[q], axis=-1, keepdims=True), 1e-9))
         out[q] = own[q] + direction * length[:, None]
+    return out
+
+
+# ---- the same planner over many maps at once --------------------------------------------------
+
+class FieldBank:
+    """Many :class:`GeodesicField` windows in padded arrays, one row per map (a world's shared
+    broadcast, or one query): the batched planner reads every row's field in one numpy pass
+    where :func:`route_targets` walks the maps one by one. A row also remembers the version
+    its field was built for (the cache of :func:`route_targets`). Row contents are exactly
+    the fields :func:`geodesic_field` returns; padding past a row's ``H x W`` cells is never
+    read (every index is checked against the row's own shape first)."""
+
+    _NONE = np.iinfo(np.int64).min
+
+    def __init__(self, rows: int, res: float, cells: int = 0):
+        self.res = float(res)
+        self.origin = np.zeros((rows, 2))
+        self.shape = np.zeros((rows, 2), np.int64)
+        self.target = np.zeros((rows, 2))
+        self.version = np.full(rows, self._NONE, np.int64)
+        self.filled = np.zeros(rows, bool)
+        self.dist = np.full((rows, max(int(cells), 1)), np.inf)
+        self.pred = np.full((rows, max(int(cells), 1)), -9999, np.int32)
+
+    @property
+    def rows(self) -> int:
+        return len(self.filled)
+
+    def put(self, row: int, field: GeodesicField, version: int | None = None) -> None:
+        if abs(field.res - self.res) > 1e-12:
+            raise ValueError(f"FieldBank: field resolution {field.res} differs from the bank's {self.res}")
+        n = field.shape[0] * field.shape[1]
+        if n > self.dist.shape[1]:  # grow the padding (rare: a larger window than any before)
+            cap = max(n, int(self.dist.shape[1] * 1.5))
+            dist = np.full((self.rows, cap), np.inf)
+            pred = np.full((self.rows, cap), -9999, np.int32)
+            dist[:, :self.dist.shape[1]], pred[:, :self.pred.shape[1]] = self.dist, self.pred
+            self.dist, self.pred = dist, pred
+        self.origin[row], self.shape[row], self.target[row] = field.origin_ne, field.shape, field.target_ne
+        self.dist[row, :n], self.pred[row, :n] = field.dist, field.pred
+        self.version[row] = self._NONE if version is None else version
+        self.filled[row] = True
+
+    def field(self, row: int) -> GeodesicField:
+        """Row ``row`` as a :class:`GeodesicField` (a copy)."""
+        h, w = (int(x) for x in self.shape[row])
+        return GeodesicField(origin_ne=self.origin[row].copy(), res=self.res, shape=(h, w),
+                             dist=self.dist[row, :h * w].copy(), pred=self.pred[row, :h * w].astype(np.int64),
+                             target_ne=self.target[row].copy())
+
+    def contains(self, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """:meth:`GeodesicField.contains` per row for point sets given by their bounds
+        ``lo``/``hi`` ``[R, 2]`` (elementwise min / max of the set)."""
+        o = self.origin[rows]
+        top = o + self.res * (self.shape[rows] - 2)
+        return (lo >= o + self.res).all(-1) & (hi <= top).all(-1)
+
+    def centre(self, rows: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        w = self.shape[rows, 1]
+        return self.origin[rows] + self.res * np.stack((idx // w, idx % w), -1)
+
+    def distance_at(self, rows: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`GeodesicField.distance_at` for points ``p [M, 2]``, each on row ``rows [M]``."""
+        o = self.origin[rows]
+        h, w = self.shape[rows, 0][:, None], self.shape[rows, 1][:, None]
+        ij = np.rint((p - o) / self.res).astype(np.int64)[:, None, :] + _BOX5[None]   # [M, 25, 2]
+        ok = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
+        idx = np.where(ok, ij[..., 0] * w + ij[..., 1], 0)
+        c = o[:, None, :] + self.res * ij
+        hop = np.sqrt(((p[:, None, :] - c) ** 2).sum(-1))
+        v = np.where(ok, self.dist[rows[:, None], idx], np.inf) + hop
+        k = np.argmin(v, axis=1)
+        m = np.arange(len(p))
+        best = v[m, k]
+        cell = np.where(np.isfinite(best), idx[m, k], -1)
+        return best, cell
+
+
+def _waypoints_rows(bank: FieldBank, rows: np.ndarray, p: np.ndarray, cfg: RouteConfig, centres: np.ndarray,
+                    radii: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_waypoints` for every query at once (query i on bank row ``rows[i]``, knowing the
+    discs ``centres [M, K, 2]`` where ``valid``)."""
+    dist, cell = bank.distance_at(rows, p)
+    n = bank.shape[rows, 0] * bank.shape[rows, 1]
+    tgt = bank.target[rows]
+    cur = cell.copy()
+    wp = bank.centre(rows, np.maximum(cur, 0))
+    done = np.zeros(len(p), bool)
+    ok = np.ones(len(p), bool)
+    for j in range(max(int(round(cfg.lookahead_m / cfg.resolution_m)), 1)):
+        nxt = np.where((cur >= 0) & (cur < n), bank.pred[rows, np.clip(cur, 0, n - 1)], -9999)
+        moved = (nxt >= 0) & (nxt < n) & ~done
+        done |= nxt == n
+        cur = np.where(moved, nxt, cur)
+        c = bank.centre(rows, np.maximum(cur, 0))
+        seen = ~segment_blocked(p, c, centres, radii, valid, cfg.inflate_m)
+        take = moved & (seen | (j == 0)) & ok
+        ok &= seen | (j == 0)
+        wp = np.where(take[:, None], c, wp)
+    at_target = done & ok & (np.linalg.norm(wp - tgt, axis=-1) < 1.5 * bank.res)
+    wp[at_target] = tgt[at_target]
+    unreachable = ~np.isfinite(dist) | (cell < 0)
+    wp[unreachable] = tgt[unreachable]
+    dist = np.where(unreachable, np.linalg.norm(p - tgt, axis=-1), dist)
+    return wp, dist
+
+
+def _on_path_rows(bank: FieldBank, grows: np.ndarray, ref: np.ndarray, qg: np.ndarray, p: np.ndarray,
+                  cfg: RouteConfig, centres: np.ndarray, radii: np.ndarray,
+                  valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_on_path` for every group at once: group g on bank row ``grows[g]`` follows its
+    path from ``ref[g]``; query i (point ``p[i]``, discs ``centres[i]``) belongs to group ``qg[i]``."""
+    m, g = len(p), len(grows)
+    res = bank.res
+    # _path_from for every group: walk pred up to each group's own cap
+    reach = np.full(g, -np.inf)
+    np.maximum.at(reach, qg, np.linalg.norm(p - ref[qg], axis=-1))
+    reach = reach + cfg.lookahead_m
+    max_cells = (1.5 * reach / cfg.resolution_m).astype(np.int64) + 4
+    d0, c0 = bank.distance_at(grows, ref)
+    has = np.isfinite(d0) & (c0 >= 0)
+    n = bank.shape[grows, 0] * bank.shape[grows, 1]
+    cap = int(max_cells[has].max()) if has.any() else 1
+    cells = np.zeros((g, cap), np.int64)
+    cells[:, 0] = np.maximum(c0, 0)
+    length = has.astype(np.int64)
+    live = has & (length < max_cells)
+    for t in range(1, cap):
+        if not live.any():
+            break
+        nxt = bank.pred[grows, cells[:, t - 1]].astype(np.int64)
+        live &= (nxt >= 0) & (nxt < n)
+        cells[:, t] = np.where(live, nxt, 0)
+        length += live
+        live &= length < max_cells
+    ended = length < max_cells
+    cols = np.arange(cap)
+    in_path = cols[None] < length[:, None]
+    pts = bank.centre(np.repeat(grows, cap), cells.reshape(-1)).reshape(g, cap, 2)
+    rem = np.where(in_path, bank.dist[grows[:, None], np.where(in_path, cells, 0)], 0.0)
+    # past the last cell, straight on to the target at the grid's spacing
+    last = np.maximum(length - 1, 0)
+    gi = np.arange(g)
+    p_last, r_last = pts[gi, last], rem[gi, last]
+    tail = bank.target[grows] - p_last
+    lt = np.linalg.norm(tail, axis=-1)
+    ext = np.where(has & ended & (lt > 1e-6), np.ceil(lt / res), 0).astype(np.int64)
+    ecap = int(ext.max()) if g else 0
+    if ecap:
+        k = np.arange(1, ecap + 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.minimum(k[None] * res / lt[:, None], 1.0)                           # [G, E]
+        e_pts = p_last[:, None] + f[..., None] * tail[:, None]
+        e_rem = r_last[:, None] - f * lt[:, None]
+        pts = np.concatenate((pts, e_pts), axis=1)
+        rem = np.concatenate((rem, e_rem), axis=1)
+        # shift each group's extension right behind its own last cell
+        total = length + ext
+        src = np.arange(cap + ecap)[None] - length[:, None] + cap              # column in the concatenation
+        col = np.where(np.arange(cap + ecap)[None] < length[:, None], np.arange(cap + ecap)[None], src)
+        col = np.clip(col, 0, cap + ecap - 1)
+        pts = np.take_along_axis(pts, col[..., None], axis=1)
+        rem = np.take_along_axis(rem, col, axis=1)
+    else:
+        total = length
+    rem = np.maximum(rem, 0.0)
+    width = pts.shape[1]
+    valid_pt = np.arange(width)[None] < total[:, None]
+    # the path point nearest each query, then the farthest it sees within the lookahead
+    d2 = ((pts[qg] - p[:, None]) ** 2).sum(-1)
+    near = np.argmin(np.where(valid_pt[qg], d2, np.inf), axis=1)
+    qtot = total[qg]
+    steps = max(int(round(cfg.lookahead_m / cfg.resolution_m)), 1)
+    ok = has[qg].copy()
+    wp, out_len, found = np.zeros((m, 2)), np.zeros(m), np.zeros(m, bool)
+    for j in range(steps + 1):
+        k = np.clip(np.minimum(near + j, qtot - 1), 0, width - 1)
+        c = pts[qg, k]
+        seen = ~segment_blocked(p, c, centres, radii, valid, cfg.inflate_m)
+        ok &= seen
+        wp = np.where(ok[:, None], c, wp)
+        out_len = np.where(ok, np.linalg.norm(c - p, axis=-1) + rem[qg, k], out_len)
+        found |= ok
+    tq = bank.target[grows][qg]
+    at_target = found & (np.linalg.norm(wp - tq, axis=-1) < 1.5 * res)
+    wp[at_target] = tq[at_target]
+    return wp, out_len, found
+
+
+def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                          valid: np.ndarray, *, arena_north: tuple[float, float], arena_east: tuple[float, float],
+                          cfg: RouteConfig, bank: FieldBank, groups: np.ndarray | None = None,
+                          versions: np.ndarray | None = None, stats: dict | None = None,
+                          reference_ne: np.ndarray | None = None) -> np.ndarray:
+    """:func:`route_targets`, the same results, with every group's waypoint search in one
+    numpy pass (the batched training environment's call). ``bank`` (a :class:`FieldBank` with
+    a row per group id, kept by the caller) is the cache: a group's field is re-used while its
+    ``versions`` entry is unchanged and its queries (and reference) stay inside the window;
+    ``versions`` None: every field is built afresh. ``groups`` None: each query its own group.
+    Only fields that must be (re)built are made one by one (:func:`geodesic_field`)."""
+    own = np.asarray(own_ne, np.float64).reshape(-1, 2)
+    tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
+    m = len(own)
+    out = tgt.copy()
+    if m == 0 or centres.shape[-2] == 0:
+        return out
+    blocked = segment_blocked(own, tgt, centres, radii, valid, cfg.inflate_m)
+    if stats is not None:
+        stats["queries"] = stats.get("queries", 0) + m
+        stats["blocked"] = stats.get("blocked", 0) + int(blocked.sum())
+    if not blocked.any():
+        return out
+    gid = np.arange(m) if groups is None else np.asarray(groups).reshape(-1)
+    qb = np.flatnonzero(blocked)
+    order = np.argsort(gid[qb], kind="stable")
+    q = qb[order]                                  # blocked queries, grouped, in query order within a group
+    gq = gid[q]
+    ug, first, inv = np.unique(gq, return_index=True, return_inverse=True)
+    r0 = q[first]                                  # each group's first blocked query: its map and target
+    ref = None if reference_ne is None else np.asarray(reference_ne, np.float64).reshape(-1, 2)[r0]
+    # cache: the group's field is good while its version holds and the window holds its queries
+    lo = np.minimum.reduceat(own[q], first, axis=0)
+    hi = np.maximum.reduceat(own[q], first, axis=0)
+    if versions is not None:
+        vg = np.asarray(versions)[ug]
+        good = bank.filled[ug] & (bank.version[ug] == vg)
+        good &= bank.contains(ug, lo, hi)
+        if ref is not None:
+            good &= bank.contains(ug, ref, ref)
+    else:
+        good = np.zeros(len(ug), bool)
+    for i in np.flatnonzero(~good):
+        g, a = ug[i], r0[i]
+        keep = valid[a]
+        qs = q[first[i]:(first[i + 1] if i + 1 < len(first) else len(q))]
+        inc = own[qs] if ref is None else np.concatenate((own[qs], ref[i][None]))
+        field = geodesic_field(centres[a][keep], radii[a][keep], tgt[a], inc, arena_north, arena_east, cfg)
+        if stats is not None:
+            stats["fields"] = stats.get("fields", 0) + 1
+        bank.put(int(g), field, None if versions is None else int(vg[i]))
+    rows = gq                                      # bank row of each query
+    cq, rq, vq = centres[r0[inv]], radii[r0[inv]], valid[r0[inv]]
+    pq = own[q]
+    wp, length = _waypoints_rows(bank, rows, pq, cfg, cq, rq, vq)
+    if ref is not None:
+        pw, pl, seen = _on_path_rows(bank, ug, ref, inv, pq, cfg, cq, rq, vq)
+        a, b = wp - pq, pw - pq
+        cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-9)
+        use = seen & (cos < cfg.swarm_path_cos)
+        wp, length = np.where(use[:, None], pw, wp), np.where(use, pl, length)
+    d = wp - pq
+    nd = np.linalg.norm(d, axis=-1, keepdims=True)
+    tg = tgt[q]
+    direction = np.where(nd > 1e-6, d / np.maximum(nd, 1e-9), (tg - pq) / np.maximum(
+        np.linalg.norm(tg - pq, axis=-1, keepdims=True), 1e-9))
+    out[q] = pq + direction * length[:, None]
     return out
