@@ -29,7 +29,7 @@ from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenar
 
 from .map_source import FootprintMaps, perception_rates
 from .observation import ObservationConfig, build_observation
-from .route import RouteConfig, geodesic_field, route_targets
+from .route import FieldBank, RouteConfig, geodesic_field, route_targets_batched
 
 __all__ = [
     "OBSTACLE_SOURCES",
@@ -378,9 +378,31 @@ class WorldPool:
         self.target_ne_m, self.obstacle_ne_m = w.target_ne_m, w.obstacle_ne_m
         self.obstacle_radius_m, self.obstacle_valid = w.obstacle_radius_m, w.obstacle_valid
 
+        self._true_banks: dict = {}
+
+    def draw_index(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.integers(0, len(self.target_ne_m), count)
+
     def draw(self, count: int, rng: np.random.Generator):
-        i = rng.integers(0, len(self.target_ne_m), count)
+        i = self.draw_index(count, rng)
         return self.target_ne_m[i], self.obstacle_ne_m[i], self.obstacle_radius_m[i], self.obstacle_valid[i]
+
+    def true_fields(self, idx: np.ndarray, scenario: ScenarioConfig, route: RouteConfig) -> tuple[FieldBank, np.ndarray]:
+        """The reward's shortest-path fields of pool worlds ``idx`` (whole arena, no clearance
+        cost: they depend on the world alone), built once per pool world and route config.
+        Returns the bank and each world's row in it (-1: no obstacle, no field)."""
+        key = (route, tuple(scenario.arena_north_m), tuple(scenario.arena_east_m))
+        if key not in self._true_banks:
+            self._true_banks[key] = (FieldBank(len(self.target_ne_m), route.resolution_m), np.zeros(len(self.target_ne_m), bool))
+        bank, built = self._true_banks[key]
+        for i in np.unique(idx[~built[idx]]):
+            v = self.obstacle_valid[i]
+            if v.any():
+                bank.put(int(i), geodesic_field(self.obstacle_ne_m[i][v], self.obstacle_radius_m[i][v], self.target_ne_m[i],
+                                                np.zeros((0, 2)), scenario.arena_north_m, scenario.arena_east_m, route,
+                                                window=False))
+            built[i] = True
+        return bank, np.where(bank.filled[idx], idx, -1)
 
 
 @dataclass
@@ -427,8 +449,10 @@ class FormationEnv:
         self.finished = np.zeros(b, bool)
         self._accel_cmd = np.zeros((b, n, 3))
         self.max_steps_w = np.full(b, cfg.max_steps, np.int64)
-        self._true_fields: list = [None] * b
-        self._route_cache: dict = {}
+        # the reward's true shortest-path field of each world: a row of _true_bank (-1: none)
+        self._true_bank = FieldBank(0 if pool is not None else b, cfg.route.resolution_m)
+        self._true_row = np.full(b, -1, np.int64)
+        self._route_banks: dict = {}
         self._episode = np.zeros(b, np.int64)
         self.route_stats: dict = {}
         self.maps = None
@@ -441,15 +465,18 @@ class FormationEnv:
 
     # -- worlds and resets -----------------------------------------------------------------
     def _draw_worlds(self, count: int):
+        """The worlds' arrays and, from a pool, their pool indices (None for fresh draws)."""
         if self.pool is not None:
-            return self.pool.draw(count, self.rng)
+            i = self.pool.draw_index(count, self.rng)
+            p = self.pool
+            return (p.target_ne_m[i], p.obstacle_ne_m[i], p.obstacle_radius_m[i], p.obstacle_valid[i]), i
         w = generate_worlds(self.scenario, count, self.rng, n_uavs=self.n)
-        return w.target_ne_m, w.obstacle_ne_m, w.obstacle_radius_m, w.obstacle_valid
+        return (w.target_ne_m, w.obstacle_ne_m, w.obstacle_radius_m, w.obstacle_valid), None
 
     def _reset_idx(self, idx: np.ndarray) -> None:
         if idx.size == 0:
             return
-        t, o, r, v = self._draw_worlds(idx.size)
+        (t, o, r, v), pool_idx = self._draw_worlds(idx.size)
         self.target_ne_m[idx], self.obstacle_ne_m[idx], self.obstacle_radius_m[idx], self.obstacle_valid[idx] = t, o, r, v
         j = self.cfg.start_jitter_m
         ne = self._home[None] + (self.rng.uniform(-j, j, (idx.size, self.n, 2)) if j > 0 else 0.0)
@@ -467,19 +494,29 @@ class FormationEnv:
         cfg = self.cfg
         if cfg.geodesic_reward or cfg.route_time_scale:
             sc = self.scenario
-            for w in idx:
-                c, r = self.obstacle_ne_m[w][self.obstacle_valid[w]], self.obstacle_radius_m[w][self.obstacle_valid[w]]
-                # path length, no clearance cost: the reward pays metres of progress
-                self._true_fields[w] = (geodesic_field(c, r, self.target_ne_m[w], self.state.pos_ned_m[w, :, :2],
-                                                       sc.arena_north_m, sc.arena_east_m,
-                                                       replace(cfg.route, clearance_weight=0.0), window=False)
-                                        if len(c) else None)
-                if cfg.route_time_scale:
-                    start = self.state.pos_ned_m[w, :, :2].mean(0)
-                    straight = float(np.linalg.norm(self.target_ne_m[w] - start))
-                    geo = straight if self._true_fields[w] is None else float(self._true_fields[w].distance_at(start[None])[0][0])
-                    scale = max(1.0, geo / max(straight, 1e-6)) if np.isfinite(geo) else 1.0
-                    self.max_steps_w[w] = int(np.ceil(cfg.max_steps * scale))
+            # path length, no clearance cost: the reward pays metres of progress. The field
+            # (whole arena) depends on the world alone: a pool world's is built once
+            route = replace(cfg.route, clearance_weight=0.0)
+            if self.pool is not None:
+                self._true_bank, self._true_row[idx] = self.pool.true_fields(pool_idx, sc, route)
+            else:
+                for w in idx:
+                    val = self.obstacle_valid[w]
+                    if val.any():
+                        self._true_bank.put(int(w), geodesic_field(self.obstacle_ne_m[w][val], self.obstacle_radius_m[w][val],
+                                                                   self.target_ne_m[w], np.zeros((0, 2)), sc.arena_north_m,
+                                                                   sc.arena_east_m, route, window=False))
+                    self._true_row[w] = w if val.any() else -1
+            if cfg.route_time_scale:
+                start = self.state.pos_ned_m[idx, :, :2].mean(1)
+                straight = np.linalg.norm(self.target_ne_m[idx] - start, axis=-1)
+                geo = straight.copy()
+                rows = self._true_row[idx]
+                has = rows >= 0
+                if has.any():
+                    geo[has] = self._true_bank.distance_at(rows[has], start[has])[0]
+                scale = np.where(np.isfinite(geo), np.maximum(1.0, geo / np.maximum(straight, 1e-6)), 1.0)
+                self.max_steps_w[idx] = np.ceil(cfg.max_steps * scale).astype(np.int64)
         pos = self.state.pos_ned_m[idx, :, :2]
         self._phi[idx] = self._disc_distance(pos, self.target_ne_m[idx], idx)
 
@@ -489,13 +526,13 @@ class FormationEnv:
         along the shortest path round the true obstacles with ``geodesic_reward``."""
         d = np.linalg.norm(target_ne[:, None, :] - pos_ne, axis=-1)
         if self.cfg.geodesic_reward:
-            worlds = np.arange(self.b) if idx is None else np.asarray(idx)
-            for row, w in enumerate(worlds):
-                f = self._true_fields[w]
-                if f is not None:
-                    g, _ = f.distance_at(pos_ne[row])
-                    # inside an inflated disc or cut off: fall back to the straight distance
-                    d[row] = np.where(np.isfinite(g), np.maximum(g, d[row]), d[row])
+            rows = self._true_row if idx is None else self._true_row[np.asarray(idx)]
+            has = rows >= 0
+            if has.any():
+                g, _ = self._true_bank.distance_at(np.repeat(rows[has], self.n), pos_ne[has].reshape(-1, 2))
+                g = g.reshape(-1, self.n)
+                # inside an inflated disc or cut off: fall back to the straight distance
+                d[has] = np.where(np.isfinite(g), np.maximum(g, d[has]), d[has])
         return np.maximum(d - self.arrive_r, 0.0)
 
     def _assigned_distance(self, p: np.ndarray) -> np.ndarray:
@@ -572,22 +609,24 @@ class FormationEnv:
             ctr, rad, val = self.visible_obstacles("truth")
         if source == "footprint":  # the route is planned on the broadcast map (one field per world)
             ctr, rad, val = self.visible_obstacles("footprint_map")
-        if shared:
+        if shared:  # one field per world, kept while the map (version) holds
             groups = np.repeat(np.arange(b), n)
             if source == "footprint":
                 versions = self.maps.version * 1000003 + self._episode
             else:
                 versions = self._episode.copy()
-            cache = self._route_cache.setdefault(source, {})
-        else:
-            groups, versions, cache = None, None, None
+        else:  # each UAV its own map: a field per query, never kept
+            groups, versions = None, None
+        bank = self._route_banks.get(source)
+        if bank is None:
+            bank = self._route_banks[source] = FieldBank(b if shared else b * n, self.cfg.route.resolution_m)
         ref = None
         if self.cfg.route_reference == "centroid":  # every UAV sees the whole swarm (its states are broadcast)
             ref = np.broadcast_to(p.mean(axis=1, keepdims=True), (b, n, 2)).reshape(-1, 2)
-        out = route_targets(p.reshape(-1, 2), tgt.reshape(-1, 2), ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
-                            val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
-                            cfg=self.cfg.route, groups=groups, stats=self.route_stats, cache=cache, versions=versions,
-                            reference_ne=ref)
+        out = route_targets_batched(p.reshape(-1, 2), tgt.reshape(-1, 2), ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
+                                    val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
+                                    cfg=self.cfg.route, bank=bank, groups=groups, stats=self.route_stats,
+                                    versions=versions, reference_ne=ref)
         return out.reshape(b, n, 2)
 
     def observe(self, source: str | None = None) -> np.ndarray:

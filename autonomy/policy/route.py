@@ -79,12 +79,18 @@ def segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: 
                     inflate_m: float) -> np.ndarray:
     """Whether the segment ``p0 -> p1`` ``[..., 2]`` passes within ``radius + inflate_m`` of a
     valid disc ``centres [..., K, 2]``; ``[...]`` bool."""
-    d = p1 - p0
-    L2 = np.maximum((d * d).sum(-1), 1e-12)[..., None]
-    rel = centres - p0[..., None, :]
-    t = np.clip((rel * d[..., None, :]).sum(-1) / L2, 0.0, 1.0)
-    closest = p0[..., None, :] + t[..., None] * d[..., None, :]
-    gap2 = ((centres - closest) ** 2).sum(-1)
+    # north and east apart: the same arithmetic as on [..., 2] rows (a sum of two is one add),
+    # without the strided trailing axis
+    p0, p1, centres = np.asarray(p0), np.asarray(p1), np.asarray(centres)
+    d0, d1 = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
+    L2 = np.maximum(d0 * d0 + d1 * d1, 1e-12)[..., None]
+    a0, a1 = p0[..., 0, None], p0[..., 1, None]
+    c0, c1 = centres[..., 0], centres[..., 1]
+    d0, d1 = d0[..., None], d1[..., None]
+    t = np.clip(((c0 - a0) * d0 + (c1 - a1) * d1) / L2, 0.0, 1.0)
+    g0 = c0 - (a0 + t * d0)
+    g1 = c1 - (a1 + t * d1)
+    gap2 = g0 * g0 + g1 * g1
     rr = radii + inflate_m
     return (valid & (gap2 < rr * rr)).any(-1)
 
@@ -436,14 +442,19 @@ class FieldBank:
 
     def distance_at(self, rows: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`GeodesicField.distance_at` for points ``p [M, 2]``, each on row ``rows [M]``."""
-        o = self.origin[rows]
+        # north and east apart (the same arithmetic as GeodesicField.distance_at)
+        res = self.res
+        o0, o1 = self.origin[rows, 0][:, None], self.origin[rows, 1][:, None]
         h, w = self.shape[rows, 0][:, None], self.shape[rows, 1][:, None]
-        ij = np.rint((p - o) / self.res).astype(np.int64)[:, None, :] + _BOX5[None]   # [M, 25, 2]
-        ok = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
-        idx = np.where(ok, ij[..., 0] * w + ij[..., 1], 0)
-        c = o[:, None, :] + self.res * ij
-        hop = np.sqrt(((p[:, None, :] - c) ** 2).sum(-1))
-        v = np.where(ok, self.dist[rows[:, None], idx], np.inf) + hop
+        p0, p1 = p[:, 0, None], p[:, 1, None]
+        i = np.rint((p0 - o0) / res).astype(np.int64) + _BOX5[None, :, 0]   # [M, 25]
+        j = np.rint((p1 - o1) / res).astype(np.int64) + _BOX5[None, :, 1]
+        ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        idx = np.where(ok, i * w + j, 0)
+        e0, e1 = p0 - (o0 + res * i), p1 - (o1 + res * j)
+        hop = np.sqrt(e0 * e0 + e1 * e1)
+        flat = self.dist.reshape(-1)
+        v = np.where(ok, flat[rows[:, None] * self.dist.shape[1] + idx], np.inf) + hop
         k = np.argmin(v, axis=1)
         m = np.arange(len(p))
         best = v[m, k]
