@@ -155,38 +155,49 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
         lo, hi = a_lo, a_hi
     shape = (max(int(np.floor((hi[0] - lo[0]) / res)) + 1, 2), max(int(np.floor((hi[1] - lo[1]) / res)) + 1, 2))
     h, w = shape
-    ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    cells = lo + res * np.stack((ii, jj), -1).reshape(-1, 2)          # [HW, 2]
-    free = np.ones(h * w, bool)
-    cost = np.ones(h * w)
+    n = h * w
+    cn = lo[0] + res * np.arange(h, dtype=np.float64)      # cell centres: north of each row,
+    ce = lo[1] + res * np.arange(w, dtype=np.float64)      # east of each column
+    free2 = np.ones((h, w), bool)
+    cost2 = np.ones((h, w))
     if len(centres):
-        d2 = ((cells[:, None, :] - centres[None]) ** 2).sum(-1)
-        free = ~(d2 < (radii + infl)[None] ** 2).any(-1)
+        dn = cn[:, None, None] - centres[None, None, :, 0]
+        de = ce[None, :, None] - centres[None, None, :, 1]
+        d2 = dn * dn + de * de                                # [H, W, K]
+        rr = radii + infl
+        free2 = ~(d2 < rr ** 2).any(-1)
         if cfg.clearance_m > 0 and cfg.clearance_weight > 0:
-            gap = (np.sqrt(d2) - (radii + infl)[None]).min(-1)  # beyond the inflated surface
-            cost += cfg.clearance_weight * np.clip(1.0 - gap / cfg.clearance_m, 0.0, 1.0)
-    # 8-connected edges between free cells; a diagonal needs both side cells free (no corner cutting)
-    src, dst, wt = [], [], []
-    idx = np.arange(h * w).reshape(h, w)
-    f2 = free.reshape(h, w)
-    for (di, dj), wgt in zip(_NBR, _NBR_W):
-        i0, i1 = max(0, -di), h - max(0, di)
-        j0, j1 = max(0, -dj), w - max(0, dj)
-        a = idx[i0:i1, j0:j1]
-        b = idx[i0 + di:i1 + di, j0 + dj:j1 + dj]
-        ok = f2[i0:i1, j0:j1] & f2[i0 + di:i1 + di, j0 + dj:j1 + dj]
+            gap = (np.sqrt(d2) - rr).min(-1)  # beyond the inflated surface
+            cost2 = cost2 + cfg.clearance_weight * np.clip(1.0 - gap / cfg.clearance_m, 0.0, 1.0)
+    free, cost = free2.reshape(-1), cost2.reshape(-1)
+    # 8-connected edges between free cells; a diagonal needs both side cells free (no corner
+    # cutting). Built straight into CSR: a cell's neighbours in _NBR order are in ascending
+    # index order, so the rows come out sorted, as scipy would sort them
+    fp = np.zeros((h + 2, w + 2), bool)
+    fp[1:-1, 1:-1] = free2
+    cp = np.ones((h + 2, w + 2))
+    cp[1:-1, 1:-1] = cost2
+    ok = np.empty((h, w, 8), bool)
+    wt8 = np.empty((h, w, 8))
+    for k, ((di, dj), wgt) in enumerate(zip(_NBR, _NBR_W)):
+        o = free2 & fp[1 + di:h + 1 + di, 1 + dj:w + 1 + dj]
         if di and dj:
-            ok &= f2[i0 + di:i1 + di, j0:j1] & f2[i0:i1, j0 + dj:j1 + dj]
-        src.append(a[ok])
-        dst.append(b[ok])
-        wt.append(wgt * res * 0.5 * (cost[a[ok]] + cost[b[ok]]))
+            o &= fp[1 + di:h + 1 + di, 1:w + 1] & fp[1:h + 1, 1 + dj:w + 1 + dj]
+        ok[..., k] = o
+        wt8[..., k] = wgt * res * 0.5 * (cost2 + cp[1 + di:h + 1 + di, 1 + dj:w + 1 + dj])
+    offs = _NBR[:, 0] * w + _NBR[:, 1]
+    okf = ok.reshape(n, 8)
+    src_dst = (np.arange(n)[:, None] + offs[None]).reshape(-1)[okf.reshape(-1)]
+    grid_wt = wt8.reshape(n, 8)[okf]
+    counts = okf.sum(1)
     # the seed node S = h*w: edges S -> seed cells. The target cell (cost: the hop to it) and,
     # when the window does not reach the arena edge, border cells that see the target straight
     seeds, seed_cost = [], []
     tij = np.rint((target_ne - lo) / res).astype(int)
     if 0 <= tij[0] < h and 0 <= tij[1] < w and free[tij[0] * w + tij[1]]:
-        seeds.append(np.array([tij[0] * w + tij[1]]))
-        seed_cost.append(np.array([np.linalg.norm(cells[tij[0] * w + tij[1]] - target_ne)]))
+        t_cell = tij[0] * w + tij[1]
+        seeds.append(np.array([t_cell]))
+        seed_cost.append(np.array([np.linalg.norm(np.array([cn[tij[0]], ce[tij[1]]]) - target_ne)]))
     border = np.zeros((h, w), bool)
     if lo[0] > a_lo[0] + 1e-9:
         border[0] = True
@@ -198,22 +209,26 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
         border[:, -1] = True
     bcells = np.flatnonzero(border.ravel() & free)
     if len(bcells):
-        bp = cells[bcells]
+        bp = np.stack((cn[bcells // w], ce[bcells % w]), -1)
         if len(centres):
             blocked = segment_blocked(bp, np.broadcast_to(target_ne, bp.shape), np.broadcast_to(centres, (len(bp),) + centres.shape),
                                       np.broadcast_to(radii, (len(bp), len(radii))), np.ones((len(bp), len(radii)), bool), infl)
             bcells, bp = bcells[~blocked], bp[~blocked]
         seeds.append(bcells)
         seed_cost.append(np.linalg.norm(bp - target_ne, axis=-1))
-    n = h * w
-    if seeds:
-        s = np.concatenate(seeds)
-        src.append(np.full(len(s), n))
-        dst.append(s)
-        wt.append(np.concatenate(seed_cost) + 1e-9)  # csgraph drops explicit zeros
+    if seeds:  # S's row: sorted cells, a cell seeded twice gets the sum (as scipy sums duplicates)
+        s_all = np.concatenate(seeds)
+        s_cells, s_inv = np.unique(s_all, return_inverse=True)
+        s_wt = np.bincount(s_inv, weights=np.concatenate(seed_cost) + 1e-9)  # csgraph drops explicit zeros
+    else:
+        s_cells, s_wt = np.zeros(0, np.int64), np.zeros(0)
+    indptr = np.zeros(n + 2, np.int64)
+    np.cumsum(counts, out=indptr[1:n + 1])
+    indptr[n + 1] = indptr[n] + len(s_cells)
     # grid edges go both ways, so distances from S along S -> seed -> ... are distances to the
     # target, and pred[i] (i's predecessor on the path from S) is i's next cell towards it
-    g = csr_matrix((np.concatenate(wt), (np.concatenate(src), np.concatenate(dst))), shape=(n + 1, n + 1))
+    g = csr_matrix((np.concatenate((grid_wt, s_wt)), np.concatenate((src_dst, s_cells)).astype(np.int32),
+                    indptr.astype(np.int32)), shape=(n + 1, n + 1))
     dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
     return GeodesicField(origin_ne=lo, res=res, shape=shape, dist=dist[:n], pred=pred[:n],
                          target_ne=target_ne)
