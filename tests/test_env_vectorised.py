@@ -318,25 +318,28 @@ def test_route_targets_batched_is_route_targets(scene, reference, grouped):
     b, n = 6, 5
     w = generate_worlds(sc, b, rng, n_uavs=n)
     p = np.stack([np.array([0.0, 0.0]) + rng.uniform(-1.5, 1.5, (n, 2)) for _ in range(b)])
-    cfg = RouteConfig()
+    cfg = RouteConfig(margin_m=0.5)  # tight windows: the swarm leaves them
     cache, bank = {}, FieldBank(b if grouped else b * n, cfg.resolution_m)
     s1, s2 = {}, {}
-    for t in range(12):
-        p = p + rng.uniform(-0.3, 0.7, p.shape) * np.array([1.0, 0.6])
+    drift = rng.uniform(-1.0, 1.0, (b, 1, 2)) * np.array([0.3, 0.9]) + np.array([1.3, 0.0])
+    for t in range(16):  # the swarms wander out of their windows (a rebuild within a version)
+        p = p + drift + rng.uniform(-0.2, 0.2, p.shape)
         ctr = np.broadcast_to(w.obstacle_ne_m[:, None], (b, n) + w.obstacle_ne_m.shape[1:]).reshape(b * n, -1, 2)
         rad = np.broadcast_to(w.obstacle_radius_m[:, None], (b, n, w.obstacle_radius_m.shape[1])).reshape(b * n, -1)
         val = np.broadcast_to(w.obstacle_valid[:, None], (b, n, w.obstacle_valid.shape[1])).reshape(b * n, -1)
         tgt = np.broadcast_to(w.target_ne_m[:, None], (b, n, 2)).reshape(-1, 2)
         ref = np.broadcast_to(p.mean(1, keepdims=True), p.shape).reshape(-1, 2) if reference else None
         groups = np.repeat(np.arange(b), n) if grouped else None
-        versions = np.full(b, t // 5) if grouped else None  # a new map every 5 steps
+        versions = np.full(b, t // 8) if grouped else None  # a new map every 8 steps
         kw = dict(arena_north=sc.arena_north_m, arena_east=sc.arena_east_m, cfg=cfg, groups=groups,
                   versions=versions, reference_ne=ref)
         with _frozen_route():
             a = route_targets(p.reshape(-1, 2), tgt, ctr, rad, val, cache=cache if grouped else None, stats=s1, **kw)
         c = route_targets_batched(p.reshape(-1, 2), tgt, ctr, rad, val, bank=bank, stats=s2, **kw)
         np.testing.assert_allclose(c, a, rtol=0, atol=1e-9)
-    assert s1 == s2 and s1["blocked"] > 0 and s1["fields"] > 0
+    assert s1 == s2 and s1["blocked"] > 0
+    if scene == "sparse":  # more builds than map versions: some came from a swarm leaving its window
+        assert s1["fields"] > 2 * b
 
 
 # ---- the env, step by step ------------------------------------------------------------------
