@@ -12,7 +12,7 @@ from comms.radio.signing import KeyError_, load_key
 
 from .config import ROLES, SCHEMES, SETPOINTS, AgentConfig, AgentError
 
-__all__ = ["build_parser", "config_from_args", "main", "rerun_hooks"]
+__all__ = ["build_parser", "config_from_args", "construct", "main", "rerun_hooks"]
 
 
 def build_parser():
@@ -104,6 +104,21 @@ def rerun_hooks(logger, uav: int, altitude_m: float):
     return RerunAgentHooks(logger, uav=uav, altitude_m=altitude_m)
 
 
+def construct(prog: str, make):
+    """``make()`` (an agent or a host, which load the models), or None once the reason it
+    cannot fly is printed: a bad configuration, or a model file that is missing or fails its check."""
+    import sys
+
+    from comms.codec.weights import WeightsError
+    try:
+        return make()
+    except AgentError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+    except (WeightsError, FileNotFoundError, ValueError) as e:
+        print(f"{prog}: error: cannot load a model: {e}", file=sys.stderr)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     import sys
     a = build_parser().parse_args(argv)
@@ -119,16 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         from viz.rerun_log import RunLogger
         logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"agent{a.uav}", path=a.rrd)
         hooks = rerun_hooks(logger, a.uav, a.altitude)
-    from comms.codec.weights import WeightsError
-
     from .agent import Agent
-    try:
-        agent = Agent(cfg, hooks=hooks)
-    except AgentError as e:
-        print(f"swarm-agent: error: {e}", file=sys.stderr)
-        return 2
-    except (WeightsError, FileNotFoundError, ValueError) as e:
-        print(f"swarm-agent: error: cannot load a model: {e}", file=sys.stderr)
+    agent = construct("swarm-agent", lambda: Agent(cfg, hooks=hooks))
+    if agent is None:
         return 2
     try:
         return agent.run()

@@ -27,7 +27,7 @@ import threading
 import traceback
 
 from .agent import Agent, AgentError
-from .cli import build_parser as agent_parser, config_from_args, rerun_hooks
+from .cli import build_parser as agent_parser, config_from_args, construct, rerun_hooks
 from .models import Models
 
 __all__ = ["AgentHost", "build_parser", "main", "parse_uavs"]
@@ -148,7 +148,6 @@ def _autopilots(template: str, uavs: list[int], port_base: int) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from comms.codec.weights import WeightsError
     from comms.radio.signing import KeyError_, load_key
 
     a = build_parser().parse_args(argv)
@@ -170,13 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         path = a.rrd or str(Path(a.rrd_dir) / f"host{uavs[0]}.rrd")
         logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"host{uavs[0]}", path=path)
         hooks = [_SharedLoggerHooks(rerun_hooks(logger, u, a.altitude)) for u in uavs]
-    try:
-        host = AgentHost(cfgs, hooks=hooks)
-    except AgentError as e:
-        print(f"swarm-host: error: {e}", file=sys.stderr)
-        return 2
-    except (WeightsError, FileNotFoundError, ValueError) as e:
-        print(f"swarm-host: error: cannot load a model: {e}", file=sys.stderr)
+    host = construct("swarm-host", lambda: AgentHost(cfgs, hooks=hooks))
+    if host is None:
         return 2
     signal.signal(signal.SIGTERM, lambda *_: host.stop())
     signal.signal(signal.SIGINT, lambda *_: host.stop())

@@ -169,7 +169,7 @@ def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray
         if cfg.clearance_m > 0 and cfg.clearance_weight > 0:
             gap = (np.sqrt(d2) - rr).min(-1)  # beyond the inflated surface
             cost2 = cost2 + cfg.clearance_weight * np.clip(1.0 - gap / cfg.clearance_m, 0.0, 1.0)
-    free, cost = free2.reshape(-1), cost2.reshape(-1)
+    free = free2.reshape(-1)
     # 8-connected edges between free cells; a diagonal needs both side cells free (no corner
     # cutting). Built straight into CSR: a cell's neighbours in _NBR order are in ascending
     # index order, so the rows come out sorted, as scipy would sort them
@@ -325,6 +325,21 @@ def _on_path(field: GeodesicField, ref: np.ndarray, p: np.ndarray, cfg: RouteCon
     return wp, length, found
 
 
+def _blocked_queries(own_ne, target_ne, centres, radii, valid, cfg, stats):
+    """The queries as [M, 2] arrays, the default answer (each query's own target) and which
+    queries' straight line is blocked; ``blocked`` None when none is (or nothing to plan on)."""
+    own = np.asarray(own_ne, np.float64).reshape(-1, 2)
+    tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
+    out = tgt.copy()
+    if len(own) == 0 or centres.shape[-2] == 0:
+        return own, tgt, out, None
+    blocked = segment_blocked(own, tgt, centres, radii, valid, cfg.inflate_m)
+    if stats is not None:
+        stats["queries"] = stats.get("queries", 0) + len(own)
+        stats["blocked"] = stats.get("blocked", 0) + int(blocked.sum())
+    return own, tgt, out, (blocked if blocked.any() else None)
+
+
 def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray, radii: np.ndarray,
                   valid: np.ndarray, *, arena_north: tuple[float, float], arena_east: tuple[float, float],
                   cfg: RouteConfig, groups: np.ndarray | None = None, stats: dict | None = None,
@@ -347,18 +362,10 @@ def route_targets(own_ne: np.ndarray, target_ne: np.ndarray, centres: np.ndarray
     equally open), half the swarm went round each end in SITL flights, across each other.
     A query that sees no point of the swarm's path keeps its own.
     """
-    own = np.asarray(own_ne, np.float64).reshape(-1, 2)
-    tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
+    own, tgt, out, blocked = _blocked_queries(own_ne, target_ne, centres, radii, valid, cfg, stats)
+    if blocked is None:
+        return out
     m = len(own)
-    out = tgt.copy()
-    if m == 0 or centres.shape[-2] == 0:
-        return out
-    blocked = segment_blocked(own, tgt, centres, radii, valid, cfg.inflate_m)
-    if stats is not None:
-        stats["queries"] = stats.get("queries", 0) + m
-        stats["blocked"] = stats.get("blocked", 0) + int(blocked.sum())
-    if not blocked.any():
-        return out
     gid = np.arange(m) if groups is None else np.asarray(groups).reshape(-1)
     for g in np.unique(gid[blocked]):
         q = np.flatnonzero((gid == g) & blocked)
@@ -599,18 +606,10 @@ def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np
     ``versions`` entry is unchanged and its queries (and reference) stay inside the window;
     ``versions`` None: every field is built afresh. ``groups`` None: each query its own group.
     Only fields that must be (re)built are made one by one (:func:`geodesic_field`)."""
-    own = np.asarray(own_ne, np.float64).reshape(-1, 2)
-    tgt = np.asarray(target_ne, np.float64).reshape(-1, 2)
+    own, tgt, out, blocked = _blocked_queries(own_ne, target_ne, centres, radii, valid, cfg, stats)
+    if blocked is None:
+        return out
     m = len(own)
-    out = tgt.copy()
-    if m == 0 or centres.shape[-2] == 0:
-        return out
-    blocked = segment_blocked(own, tgt, centres, radii, valid, cfg.inflate_m)
-    if stats is not None:
-        stats["queries"] = stats.get("queries", 0) + m
-        stats["blocked"] = stats.get("blocked", 0) + int(blocked.sum())
-    if not blocked.any():
-        return out
     gid = np.arange(m) if groups is None else np.asarray(groups).reshape(-1)
     qb = np.flatnonzero(blocked)
     order = np.argsort(gid[qb], kind="stable")
