@@ -161,3 +161,59 @@ def test_a_control_step_acts_on_the_newest_queued_position():
     finally:
         tx.close()
         ap.close()
+
+
+# ---- PX4's EVENT messages (id 410: not in pymavlink 2.4.50's dialects) -------------------------
+
+# one EVENT as PX4 SIH sent it (system 6): "Armed by {1}", sequence 5, info
+_PX4_EVENT = bytes.fromhex("fd0e0000bd06019a0100f3ca9001b41500000500000066047f4c")
+
+
+def _event_frame(mav_seq: int, event_id: int, seq: int, levels: int, args: bytes, sysid: int = 1,
+                 time_ms: int = 1234) -> bytes:
+    """An EVENT frame built by the MAVLink rules (trailing zeros of the payload trimmed)."""
+    import struct
+
+    from pymavlink.generator.mavcrc import x25crc
+
+    from autonomy.flight.autopilot import EVENT_CRC_EXTRA
+    payload = (struct.pack("<IIHBBB", event_id, time_ms, seq, 0, 0, levels) + args.ljust(40, b"\0")).rstrip(b"\0")
+    head = bytes([0xFD, len(payload), 0, 0, mav_seq, sysid, 1]) + (410).to_bytes(3, "little")
+    crc = x25crc(head[1:] + payload)
+    crc.accumulate([EVENT_CRC_EXTRA])
+    return head + payload + crc.crc.to_bytes(2, "little")
+
+
+def test_a_px4_event_frame_is_read():
+    from autonomy.flight.autopilot import parse_event_frame
+    ev = parse_event_frame(_PX4_EVENT)
+    assert (ev.sysid, ev.compid, ev.id, ev.time_boot_ms, ev.sequence, ev.level) == (6, 1, 0x0190CAF3, 5556, 5, 6)
+    assert ev.arguments[:1] == b"\x04" and len(ev.arguments) == 40
+    assert "0x0190caf3" in ev.describe() and "info" in ev.describe()
+    assert parse_event_frame(_PX4_EVENT[:-1] + bytes([_PX4_EVENT[-1] ^ 1])) is None  # checksum
+    assert _event_frame(0xBD, 0x0190CAF3, 5, 0x66, b"\x04", sysid=6, time_ms=5556) == _PX4_EVENT
+
+
+def test_an_event_refusal_reaches_the_agents_log():
+    """PX4 gives some refusals only as EVENTs: pymavlink hands them over as UNKNOWN_410 with an
+    empty header (they were dropped as from another system); now each is kept, and one of level
+    warning or worse is reported like a STATUSTEXT warning."""
+    import socket
+    import time
+    port = free_port_block(1)
+    ap = AutopilotLink(f"udpin:127.0.0.1:{port}", sysid=1)
+    notes = []
+    ap.on_notice = lambda text, level: notes.append((text, level))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.sendto(_event_frame(0, 0x012F1DC7, 7, 0x33, b"\x00\x40"), ("127.0.0.1", port))  # error level
+        tx.sendto(_event_frame(1, 0x01414569, 8, 0x66, b""), ("127.0.0.1", port))          # info: kept, not reported
+        tx.sendto(_event_frame(2, 0x012F1DC7, 9, 0x33, b"", sysid=2), ("127.0.0.1", port))  # another system
+        time.sleep(0.2)
+        ap.recv(0.5)
+        assert [e.sequence for e in ap.events] == [7, 8]
+        assert len(notes) == 1 and "0x012f1dc7" in notes[0][0] and notes[0][1] == "WARN"
+        assert ap.texts[-1].startswith("EVENT id 0x01414569")
+    finally:
+        tx.close()
+        ap.close()

@@ -8,8 +8,9 @@ state, and sends commands and setpoints, signed when a key is given.
 from __future__ import annotations
 
 import math
+import struct
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from pymavlink import mavutil
@@ -19,7 +20,8 @@ from comms.radio.signing import LINK_AUTOPILOT, Verifier, sign_outgoing
 
 from .config import AgentError
 
-__all__ = ["AutopilotLink", "autopilot_message_ok", "WANTED_STREAMS", "MAX_POSITION_M", "MAX_SPEED_M_S"]
+__all__ = ["AutopilotLink", "AutopilotEvent", "autopilot_message_ok", "parse_event_frame", "WANTED_STREAMS",
+           "MAX_POSITION_M", "MAX_SPEED_M_S"]
 
 MAX_POSITION_M = 1.0e4
 MAX_SPEED_M_S = 100.0
@@ -63,6 +65,66 @@ _LEGACY_STREAM = {
 REQUEST_EVERY_S = 2.0
 """Re-request a wanted message not heard for this long (autopilot busy, rebooted, or a lost request)."""
 
+# MAVLink EVENT (id 410, the events interface PX4 reports many refusals with, e.g. arming checks
+# and mode changes, some of them never as STATUSTEXT). pymavlink 2.4.50 has it in no dialect:
+# its parser hands the frame over as MAVLink_unknown ("UNKNOWN_410") whose header fields are
+# left at 0, so it used to be dropped as "not from our autopilot". The frame is read here.
+# Payload in wire order: id u32, event_time_boot_ms u32, sequence u16, destination_component
+# u8, destination_system u8, log_levels u8, arguments u8[40]; MAVLink 2 trims trailing zeros.
+EVENT_MSG_ID = 410
+EVENT_CRC_EXTRA = 160  # from the message definition (checked in tests against a PX4 frame)
+_EVENT_LEN = 53
+_EVENT = struct.Struct("<IIHBBB")
+EVENT_LEVELS = ("emergency", "alert", "critical", "error", "warning", "notice", "info", "debug", "protocol", "disabled")
+
+
+class AutopilotEvent:
+    """One EVENT frame from the autopilot. Its text needs the autopilot's event metadata
+    (PX4: component metadata, ``all_events.json``), which the agent does not have: the
+    numeric id, level and arguments are what it can report."""
+
+    __slots__ = ("sysid", "compid", "id", "time_boot_ms", "sequence", "log_levels", "arguments")
+
+    def __init__(self, sysid, compid, id_, time_boot_ms, sequence, log_levels, arguments) -> None:
+        self.sysid, self.compid, self.id, self.time_boot_ms = sysid, compid, id_, time_boot_ms
+        self.sequence, self.log_levels, self.arguments = sequence, log_levels, arguments
+
+    @property
+    def level(self) -> int:
+        """The external log level (0 emergency .. 7 debug, 8 protocol)."""
+        return self.log_levels & 0x0F
+
+    def describe(self) -> str:
+        level = EVENT_LEVELS[self.level] if self.level < len(EVENT_LEVELS) else str(self.level)
+        args = self.arguments.rstrip(b"\0").hex()
+        return (f"EVENT id 0x{self.id:08x} ({level}, seq {self.sequence}"
+                + (f", arguments {args}" if args else "") + ")")
+
+
+def _x25(data: bytes, crc: int = 0xFFFF) -> int:
+    for b in data:
+        t = b ^ (crc & 0xFF)
+        t = (t ^ (t << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+    return crc
+
+
+def parse_event_frame(frame: bytes) -> AutopilotEvent | None:
+    """An EVENT from a raw MAVLink 2 frame (header, payload, CRC, optional signature), or
+    None if it is not one or its checksum is wrong."""
+    if len(frame) < 12 or frame[0] != 0xFD:
+        return None
+    n, sysid, compid = frame[1], frame[5], frame[6]
+    msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    if msg_id != EVENT_MSG_ID or len(frame) < 12 + n:
+        return None
+    crc = _x25(bytes(frame[1:10 + n]) + bytes([EVENT_CRC_EXTRA]))
+    if crc != (frame[10 + n] | (frame[11 + n] << 8)):
+        return None
+    payload = bytes(frame[10:10 + n]).ljust(_EVENT_LEN, b"\0")[:_EVENT_LEN]
+    id_, t_ms, seq, _dst_comp, _dst_sys, levels = _EVENT.unpack_from(payload)
+    return AutopilotEvent(sysid, compid, id_, t_ms, seq, levels, payload[_EVENT.size:])
+
 
 class AutopilotLink:
     """The companion computer's MAVLink connection to its flight controller."""
@@ -98,6 +160,11 @@ class AutopilotLink:
         self.acks: dict[int, int] = {}
         self.proximity: Any = None
         self.texts: list[str] = []
+        """STATUSTEXTs and EVENTs (described) in arrival order: the autopilot's last word on a refusal."""
+        self.events: list[AutopilotEvent] = []
+        self.on_notice: Callable[[str, str], None] | None = None
+        """Called with (text, level) for every STATUSTEXT of severity warning or worse and
+        every EVENT of level warning or worse, so that the agent's log shows refusals."""
         self.next_hb = 0.0
         self.streams_on = False
         self.heard_s: dict[int, float] = {}     # message id -> wall time last heard
@@ -105,6 +172,8 @@ class AutopilotLink:
         self.next_ask_s = 0.0
         self.home_seen = False
         self.home_z: float | None = None
+        self.params: dict[str, float] = {}
+        """PARAM_VALUEs heard (the autopilot's answer to a PARAM_SET)."""
 
     def request_streams(self) -> None:
         """Ask for every wanted message now and keep asking (from :meth:`recv`) for any that
@@ -149,6 +218,9 @@ class AutopilotLink:
             msg = self.m.recv_match(blocking=True, timeout=max(end - time.monotonic(), 0.0))
             if msg is None:
                 break
+            if msg.get_type() == "UNKNOWN_410":
+                self._event_frame(msg)
+                continue
             if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
                 continue
             reason = self.verifier.check(msg) if self.verifier is not None else None
@@ -165,13 +237,38 @@ class AutopilotLink:
                 # read now, or every later step would act on stale positions (seen diverge in
                 # altitude against ArduCopter SITL at --speedup 5 on a loaded machine)
                 while (more := self.m.recv_match(blocking=False)) is not None:
-                    if more.get_type() != "BAD_DATA" and more.get_srcSystem() == self.target:
+                    if more.get_type() == "UNKNOWN_410":
+                        self._event_frame(more)
+                    elif more.get_type() != "BAD_DATA" and more.get_srcSystem() == self.target:
                         self._track(more)
                         out.append(more)
                 break
             if time.monotonic() >= end:
                 break
         return out
+
+    def _event_frame(self, msg) -> None:
+        frame = bytes(msg.get_msgbuf())
+        ev = parse_event_frame(frame)
+        if ev is None:
+            self.refused["bad_event"] = self.refused.get("bad_event", 0) + 1
+            return
+        if ev.sysid != self.target or ev.compid != 1:
+            return
+        if self.verifier is not None and self.verifier.check_frame(frame, EVENT_MSG_ID, ev.sysid, ev.compid) is not None:
+            self.refused["unsigned_event"] = self.refused.get("unsigned_event", 0) + 1
+            return
+        self.heard_s[EVENT_MSG_ID] = time.monotonic()
+        self.events.append(ev)
+        del self.events[:-100]
+        text = ev.describe()
+        self.texts.append(text)
+        if ev.level <= 4:
+            self._notice(text, "WARN")
+
+    def _notice(self, text: str, level: str) -> None:
+        if self.on_notice is not None:
+            self.on_notice(text, level)
 
     def _track(self, msg) -> None:
         t = msg.get_type()
@@ -197,10 +294,15 @@ class AutopilotLink:
             self.home_z = float(msg.z)
         elif t == "COMMAND_ACK":
             self.acks[msg.command] = msg.result
+        elif t == "PARAM_VALUE":
+            self.params[msg.param_id] = float(msg.param_value)
         elif t == "OBSTACLE_DISTANCE":
             self.proximity = msg
         elif t == "STATUSTEXT":
             self.texts.append(msg.text)
+            del self.texts[:-100]
+            if msg.severity <= M.MAV_SEVERITY_WARNING:
+                self._notice(f"autopilot says: {msg.text.strip()}", "WARN")
 
     def command(self, cmd: int, *params: float, timeout_s: float = 0.5, retries: int = 3) -> int:
         p = list(params) + [0.0] * (7 - len(params))
@@ -213,6 +315,18 @@ class AutopilotLink:
                 if cmd in self.acks:
                     return self.acks[cmd]
         raise AgentError(f"autopilot did not acknowledge command {cmd} after {retries + 1} tries")
+
+    def set_param(self, name: str, value: float, *, timeout_s: float = 1.0, retries: int = 2) -> bool:
+        """PARAM_SET (a float), and whether the autopilot's PARAM_VALUE echoed the value."""
+        self.params.pop(name, None)
+        for _ in range(retries + 1):
+            self.m.mav.param_set_send(self.target, 1, name.encode(), float(value), M.MAV_PARAM_TYPE_REAL32)
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                self.recv(0.05)
+                if name in self.params and abs(self.params[name] - value) <= 1e-3 * max(1.0, abs(value)):
+                    return True
+        return False
 
     def set_interval(self, msg_id: int, hz: float) -> None:
         try:
