@@ -2,7 +2,7 @@
 take over a vehicle already flying in GUIDED/OFFBOARD), engage the offboard mode, land.
 
 :class:`MissionPhases` is a part of :class:`autonomy.flight.agent.Agent` (a mixin: it uses the
-agent's ``cfg``, ``stop_requested``, ``in_control``, ``ground_z`` and ``_event``).
+agent's ``cfg``, ``stop_requested``, ``in_control``, ``ground_z``, ``_event`` and ``_log``).
 """
 
 from __future__ import annotations
@@ -17,11 +17,22 @@ from .config import POS_ONLY, PX4_AUTO_LOITER, AgentError
 
 __all__ = ["MissionPhases"]
 
+SETTLE_ALT_M = 0.1
+"""Take-off is done once the altitude stays this close to the flight altitude..."""
+SETTLE_VZ_M_S = 0.2
+"""...with the vertical speed below this..."""
+SETTLE_S = 1.0
+"""...for this long (autopilot time)."""
+SETTLE_TIMEOUT_S = 30.0
+
 
 class MissionPhases:
     """Bring-up and landing, each flavour with its own conventions (ArduPilot, PX4)."""
 
     def _wait_heartbeat(self, ap: AutopilotLink) -> None:
+        # the autopilot's warnings and EVENTs (PX4 gives some refusals only as EVENTs) go into
+        # the agent's log from here on
+        ap.on_notice = lambda text, level: self._event(ap.t_boot_s, text, level)
         end = time.monotonic() + self.cfg.heartbeat_timeout_s
         while ap.flavour is None:
             if time.monotonic() > end:
@@ -73,16 +84,27 @@ class MissionPhases:
             ap.pos is not None and ap.pos[2] < z0 - 0.3)
 
     def _take_off(self, ap: AutopilotLink) -> None:
+        """Arm, take off with the autopilot's own take-off, then hold the flight altitude in
+        GUIDED/OFFBOARD until it has settled there (:meth:`_settle`): the formation flight
+        starts at its altitude, not on the tail of the climb."""
+        alt_ok = True
+        if ap.flavour == "px4":
+            # PX4 climbs to MIS_TAKEOFF_ALT above home (NAV_TAKEOFF's altitude is AMSL): set it
+            # before arming and wait for its echo, so that the take-off never reads the old value
+            alt_ok = ap.set_param("MIS_TAKEOFF_ALT", self.cfg.altitude_m)
         if ap.flavour == "ardupilot" and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
             raise AgentError("autopilot refused GUIDED mode")
         if ap.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
             raise AgentError("autopilot refused to arm: " + (ap.texts[-1] if ap.texts else "no reason given"))
         self.in_control = True  # from here on, a stop or an error lands the vehicle
-        if ap.flavour == "px4":
-            ap.m.mav.param_set_send(ap.target, 1, b"MIS_TAKEOFF_ALT", self.cfg.altitude_m, M.MAV_PARAM_TYPE_REAL32)
         alt = self.cfg.altitude_m if ap.flavour == "ardupilot" else math.nan
         z0 = float(ap.pos[2])
         self.ground_z = z0  # altitudes are above the take-off point (PX4's local origin sits off the ground)
+        self._log({"t_s": round(ap.t_boot_s, 3), "ground_z_m": round(z0, 3),
+                   "target_z_m": round(z0 - self.cfg.altitude_m, 3)})
+        if not alt_ok:
+            self._event(ap.t_boot_s, "MIS_TAKEOFF_ALT not confirmed: PX4 may climb to its own take-off altitude; "
+                                     "OFFBOARD takes the rest of the climb", "WARN")
         # NaN latitude/longitude: "here" (PX4 reads 0, 0 as a take-off towards latitude 0,
         # longitude 0); NaN yaw: keep the heading
         nan = math.nan
@@ -90,33 +112,71 @@ class MissionPhases:
         if res != 0:
             ap.recv(0.5)
             if not self._climbing(ap, z0):  # a retry refused because the first one is climbing is fine
-                raise AgentError(f"autopilot refused to take off (result {res})")
+                raise AgentError(f"autopilot refused to take off (result {res})"
+                                 + (f": {ap.texts[-1]}" if ap.texts else ""))
         self._event(ap.t_boot_s, f"armed, taking off to {self.cfg.altitude_m:.1f} m ({ap.flavour})")
+        z_target = z0 - self.cfg.altitude_m
         end = time.monotonic() + self.cfg.takeoff_timeout_s
+        seen_armed = False  # the heartbeat that says so may come after the arming's acknowledgement
         while True:
             msgs = ap.recv(0.2)
             if time.monotonic() > end:
-                raise AgentError(f"take-off did not reach {self.cfg.altitude_m} m in {self.cfg.takeoff_timeout_s:.0f} s"
+                raise AgentError(f"take-off did not reach {self.cfg.altitude_m} m in {self.cfg.takeoff_timeout_s:.0f} s "
+                                 f"(at {z0 - float(ap.pos[2]):.2f} m, custom_mode {ap.custom_mode})"
                                  + (f" (last autopilot text: {ap.texts[-1]!r})" if ap.texts else ""))
             if self.stop_requested:
                 raise KeyboardInterrupt
+            seen_armed = seen_armed or ap.armed
+            if seen_armed and not ap.armed:  # e.g. PX4's auto-disarm when the take-off never left the ground
+                raise AgentError("the autopilot disarmed during the take-off"
+                                 + (f" (last autopilot text: {ap.texts[-1]!r})" if ap.texts else ""))
             if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
                 continue
-            if ap.pos[2] < self.ground_z - self.cfg.altitude_m + 0.2:
+            if ap.pos[2] < z_target + 0.2:
                 break
-            # PX4 ends its take-off in AUTO LOITER at MIS_TAKEOFF_ALT above home, which may sit
-            # a few decimetres off our take-off point: done when it says so and is near
+            # PX4 ends its take-off in AUTO LOITER, counting it done inside its acceptance
+            # radius (seen ~0.7 m short) at MIS_TAKEOFF_ALT above home; from there OFFBOARD
+            # takes the vehicle the rest of the way (and all of it, had the take-off altitude
+            # not been taken)
             if (ap.flavour == "px4" and ap.custom_mode == PX4_AUTO_LOITER and ap.landed_state == M.MAV_LANDED_STATE_IN_AIR
-                    and ap.pos[2] < self.ground_z - self.cfg.altitude_m + 0.8):
+                    and ap.pos[2] < z0 - 1.0):
                 break
             ap.heartbeat()  # answers the lockstep step while climbing
-        self._engage(ap)
+        hold = ap.pos.copy()
+        hold[2] = z_target
+        self._engage(ap, hold)
+        self._settle(ap, hold)
 
-    def _engage(self, ap: AutopilotLink) -> None:
+    def _settle(self, ap: AutopilotLink, hold) -> None:
+        """Hold ``hold`` (GUIDED/OFFBOARD position setpoints, one per position report) until
+        the altitude has stayed within SETTLE_ALT_M of it, climbing or sinking slower than
+        SETTLE_VZ_M_S, for SETTLE_S of autopilot time. Past SETTLE_TIMEOUT_S it goes on with
+        a warning: the flight altitude loop keeps working on it."""
+        t_in = None
+        end = time.monotonic() + SETTLE_TIMEOUT_S
+        while True:
+            msgs = ap.recv(0.2)
+            if self.stop_requested:
+                raise KeyboardInterrupt
+            if not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs):
+                if time.monotonic() > end:
+                    break
+                continue
+            ap.setpoint(POS_ONLY, pos=hold)
+            ok = abs(float(ap.pos[2]) - hold[2]) <= SETTLE_ALT_M and abs(float(ap.vel[2])) <= SETTLE_VZ_M_S
+            t_in = (t_in if t_in is not None else ap.t_boot_s) if ok else None
+            if t_in is not None and ap.t_boot_s - t_in >= SETTLE_S:
+                return
+            if time.monotonic() > end:
+                break
+        self._event(ap.t_boot_s, f"altitude not settled within {SETTLE_ALT_M} m in {SETTLE_TIMEOUT_S:.0f} s "
+                                 f"(at {self.ground_z - float(ap.pos[2]):.2f} m): flying on", "WARN")
+
+    def _engage(self, ap: AutopilotLink, hold=None) -> None:
         """Into the mode that takes our setpoints: GUIDED (ArduPilot), OFFBOARD (PX4). PX4 makes
         OFFBOARD available once it holds a setpoint younger than COM_OF_LOSS_T: send a hold
-        setpoint, ask, and keep streaming while it refuses."""
-        hold = ap.pos.copy()
+        setpoint (``hold``, else where it is), ask, and keep streaming while it refuses."""
+        hold = ap.pos.copy() if hold is None else hold
         if ap.flavour == "ardupilot":
             if not ap.in_offboard_mode() and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
                 raise AgentError("autopilot refused GUIDED mode")
@@ -127,7 +187,8 @@ class MissionPhases:
             if ap.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0:
                 return
             if time.monotonic() > end:
-                raise AgentError("autopilot refused OFFBOARD for 10 s with setpoints streaming")
+                raise AgentError("autopilot refused OFFBOARD for 10 s with setpoints streaming"
+                                 + (f" (last autopilot text: {ap.texts[-1]!r})" if ap.texts else ""))
             if self.stop_requested:
                 raise KeyboardInterrupt
             ap.recv(0.1)
