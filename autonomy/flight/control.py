@@ -15,7 +15,18 @@ from .config import ACCEL_ONLY, ACCEL_XY_POS_Z, ALT_ACCEL_MAX, ALT_KD, ALT_KP, A
 from .safety import shield_acceleration
 from .sensing import discs_from_ranges, ranges_from_obstacle_distance
 
-__all__ = ["ControlStep"]
+__all__ = ["ControlStep", "PX4_ALT_LEAD", "PX4_ALT_LEAD_MAX_M"]
+
+# PX4 takes each axis of SET_POSITION_TARGET_LOCAL_NED on its own: the altitude from z, its
+# position controller asking for a vertical velocity of MPC_Z_P (1/s by default) times the
+# error. Its EKF's vertical velocity wanders from the derivative of its own height in SIH (the
+# integrated velocity ran 1.8 m away from the height in 15 s): the velocity loop tracks that
+# velocity, and the height drifts until MPC_Z_P's pull balances it, 0.2-0.3 m off at 1/s. The
+# z sent leads the target by PX4_ALT_LEAD times the error, doubling the pull; z alone keeps the
+# masks (and a simulator that reads them as PX4 does) as they were.
+PX4_ALT_LEAD = 1.0
+"""z sent = target + PX4_ALT_LEAD * (target - z): the altitude loop's gain times 1 + this."""
+PX4_ALT_LEAD_MAX_M = 0.5
 
 
 class ControlStep:
@@ -149,18 +160,19 @@ class ControlStep:
         self.stats.shield_steps += acted > 0
         z_target = self.ground_z - self.cfg.altitude_m  # local NED: the estimator's origin need not be the ground
         z_err = z_target - float(ap.pos[2])  # > 0 means too high
+        z_px4 = z_target + float(np.clip(PX4_ALT_LEAD * z_err, -PX4_ALT_LEAD_MAX_M, PX4_ALT_LEAD_MAX_M))
         if self.cfg.setpoint == "accel":
             # an acceleration-only setpoint leaves nothing holding altitude on PX4 (it crept
             # 1 m in a minute there): the vertical component is our own altitude loop
             if ap.flavour == "px4":
-                ap.setpoint(ACCEL_XY_POS_Z, pos=(0.0, 0.0, z_target), acc=(accel[0], accel[1], 0.0))
+                ap.setpoint(ACCEL_XY_POS_Z, pos=(0.0, 0.0, z_px4), acc=(accel[0], accel[1], 0.0))
             else:  # ArduPilot integrates the acceleration into its targets: az closes our loop
                 az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
                 ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
             self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
-            if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position
-                ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, z_target), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
+            if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position (led: PX4_ALT_LEAD)
+                ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, z_px4), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
             else:
                 ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
         self.stats.steps += 1
