@@ -48,6 +48,14 @@ def _steps(log: Path) -> list[dict]:
     return [r for r in map(json.loads, log.read_text().splitlines()) if "pos_ned_m" in r]
 
 
+def _ground_z(log: Path) -> float:
+    """The local z the agent took off from (its altitudes are above it): PX4's EKF origin sits
+    off the ground (seen 0.2-0.4 m above the vehicle at arming), ArduPilot's on it."""
+    rows = [r for r in map(json.loads, log.read_text().splitlines()) if "ground_z_m" in r]
+    assert rows, f"no take-off record (ground_z_m) in {log}"
+    return rows[0]["ground_z_m"]
+
+
 def _land_mode(ap: aps.Autopilot) -> int:
     return aps.ARDU_LAND if ap.flavour == "ardupilot" else aps.PX4_LAND
 
@@ -68,9 +76,10 @@ def test_sigint_during_the_climb_lands(tmp_path, flavour, request):
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_flies_to_the_target_takes_over_after_a_restart_and_lands_on_sigint(tmp_path, flavour, request):
-    # PX4 SIH's take-off is intermittent on a loaded machine ("take-off did not reach 5.0 m" in
-    # about 3 of 12 runs, issue 14's note): that one start-up failure gets one fresh autopilot
-    # and agent; any other failure, or a second one, fails the test
+    # PX4 SIH's take-off was intermittent on a loaded machine ("take-off did not reach 5.0 m" in
+    # about 3 of 12 runs, issue 14's note; not seen again in 16 take-offs of that agent nor in
+    # 18 since OFFBOARD finishes the climb, loads 0.5-12): that one start-up failure still gets
+    # one fresh autopilot and agent; any other failure, or a second one, fails the test
     for attempt in range(2 if flavour == "px4" else 1):
         ap = _start(flavour, tmp_path / f"ap{attempt}", request.getfixturevalue("px4_dir") if flavour == "px4" else None)
         agent, out = aps.start_agent(ap, tmp_path, target=TARGET, tag=f"first{attempt}")
@@ -94,15 +103,18 @@ def test_flies_to_the_target_takes_over_after_a_restart_and_lands_on_sigint(tmp_
                     break  # reached, and 3 s more flown there
             time.sleep(1.0)
         steps = _steps(log)
-        alt_err = max(abs(r["pos_ned_m"][2] + ALT) for r in steps)
-        print(f"{flavour}: closest to target {best:.2f} m, max altitude error {alt_err:.2f} m over {len(steps)} steps")
+        ground = _ground_z(log)
+        # altitude above the take-off point, over every step of the flight (the first one comes
+        # after the take-off has settled at the flight altitude)
+        alt_err = max(abs(r["pos_ned_m"][2] - (ground - ALT)) for r in steps)
+        origin_err = max(abs(r["pos_ned_m"][2] + ALT) for r in steps)
+        print(f"{flavour}: closest to target {best:.2f} m, max altitude error {alt_err:.2f} m over {len(steps)} steps "
+              f"(take-off point z {ground:+.2f} m; against the local origin {origin_err:.2f} m)")
         assert best < 1.0, f"{flavour}: came no closer than {best:.2f} m to the target"
-        # the issue's target is 0.3 m. ArduPilot holds it. PX4's own altitude loop (z as a position
-        # setpoint beside x/y accelerations) measured 0.12-0.35 m on a quiet machine but 0.47 and
-        # 0.93 m with PX4 SIH (--speedup 2) starved by other simulations on the same 2 cores: its
-        # altitude is printed and reported (issue 14: missed for PX4), asserted only as "flying"
-        limit = 0.3 if flavour == "ardupilot" else 2.0
-        assert alt_err < limit, f"{flavour}: altitude error up to {alt_err:.2f} m"
+        # issue 14's 0.3 m, for both. Measured on the autopilot's own estimate (LOCAL_POSITION_NED),
+        # which is what the agent flies on: PX4 SIH's estimate itself strays from SIH's true
+        # altitude by 0.4-0.9 m on a loaded machine, which no companion can see or correct
+        assert alt_err < 0.3, f"{flavour}: altitude error up to {alt_err:.2f} m"
         if flavour == "px4":
             # PX4 leaves OFFBOARD for a failsafe ~1 s after its companion falls silent, so
             # there is nothing to take over after a crash (test_px4_restart_...): SIGINT in flight
