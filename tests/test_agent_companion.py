@@ -217,3 +217,37 @@ def test_an_event_refusal_reaches_the_agents_log():
     finally:
         tx.close()
         ap.close()
+
+
+@pytest.mark.slow
+def test_policy_steps_at_its_own_period_when_positions_stream_faster(tmp_path):
+    """PX4's onboard link streams LOCAL_POSITION_NED at ~30 Hz; the policy was trained at 10 Hz
+    (its velocity command integrates accel x 0.1 s), so it must not step on every position."""
+    import json
+    import time
+
+    from pymavlink.dialects.v20 import common as M
+
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "2", "--estimator-delay", "3")
+    ap = _SitlAutopilot(p, base, "px4")
+    try:
+        agent, out = aps.start_agent(ap, tmp_path, target=(12.0, 0.0), tag="fast")
+        try:
+            assert aps.wait_text(out, "flying the formation policy", 120, agent), out.read_text()[-2000:]
+            for _ in range(3):  # then a GCS asks for positions at 30 Hz on the vehicle's one link
+                ap.gcs.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 33_333, 0, 0, 0, 0, 0)
+                time.sleep(0.2)
+            time.sleep(6.0)
+            assert aps.interrupt(agent) == 0
+        finally:
+            if agent.poll() is None:
+                agent.kill()
+        rows = [json.loads(x) for x in (tmp_path / "fast" / "agent_0.jsonl").read_text().splitlines()]
+        t = np.array([r["t_s"] for r in rows if "policy_accel" in r])
+        t = t[t > t[-1] - 4.0]  # the last 4 s: positions at 30 Hz
+        assert len(t) > 20
+        gaps = np.diff(t)
+        assert 0.075 <= np.median(gaps) <= 0.13, np.percentile(gaps, [10, 50, 90])
+    finally:
+        ap.close()

@@ -274,6 +274,8 @@ class Agent(ControlStep, MissionPhases):
             signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
             signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
         ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.signing_key)
+        # the autopilot's warnings and EVENTs (PX4 gives some refusals only as EVENTs) go into the log
+        ap.on_notice = lambda text, level: self._event(ap.t_boot_s, text, level)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
         # the radio's timers (state rate, heartbeats, reassembly time-outs) run on the autopilot's
         # clock: in SITL faster than real time (lockstep) a wall-clock state timer sent 2-3x the
@@ -333,6 +335,12 @@ class Agent(ControlStep, MissionPhases):
                     else:
                         ap.setpoint(POS_ONLY, pos=hold)
                         continue
+                last = self.stats.control_last_s
+                if last is not None and t - last < 0.75 * POLICY_DT_S:
+                    # positions faster than the policy's period (PX4's onboard link streams them at
+                    # ~30 Hz): the policy steps at the rate it was trained at; its velocity command
+                    # integrates accel x POLICY_DT_S, 3x too fast if it stepped on every position
+                    continue
                 if engaged and not ap.in_offboard_mode():
                     self._event(t, f"mode changed by someone else (custom_mode {ap.custom_mode}): pilot has control, "
                                    "agent stops commanding", "WARN")

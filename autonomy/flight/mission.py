@@ -30,9 +30,6 @@ class MissionPhases:
     """Bring-up and landing, each flavour with its own conventions (ArduPilot, PX4)."""
 
     def _wait_heartbeat(self, ap: AutopilotLink) -> None:
-        # the autopilot's warnings and EVENTs (PX4 gives some refusals only as EVENTs) go into
-        # the agent's log from here on
-        ap.on_notice = lambda text, level: self._event(ap.t_boot_s, text, level)
         end = time.monotonic() + self.cfg.heartbeat_timeout_s
         while ap.flavour is None:
             if time.monotonic() > end:
