@@ -1,11 +1,16 @@
 """Simulator benchmarks (issue: sitl). Prints figures; asserts nothing.
 
 1. Batched dynamics kernel: UAV-steps/s on one core, N = 8 alone and 1024 envs x 8 UAVs.
-2. Vehicles served in real time at 50 Hz telemetry: late-tick fraction for growing N.
+2. Vehicles served in real time (10 Hz telemetry, 50 Hz physics by default) to one client
+   process that flies them all over real UDP: it arms every vehicle, takes off, switches to
+   OFFBOARD and answers every LOCAL_POSITION_NED with a setpoint echoing its time_boot_ms
+   (as the agent does). Late physics ticks, late telemetry ticks (the telemetry had not all
+   left half a physics period after the tick's schedule), tick lateness p99/max, the
+   simulator's CPU, and telemetry -> setpoint latency as the simulator measured it.
 3. Lockstep: simulated seconds per wall second with N = 8 scripted pymavlink controllers,
    one process each, measured while all are armed.
 
-    .venv/bin/python bench/bench_sitl.py [--quick]
+    .venv/bin/python bench/bench_sitl.py [--quick] [--n 250] [--seconds 10] [--only 2]
 """
 
 from __future__ import annotations
@@ -50,53 +55,107 @@ def bench_kernel(b: int, n: int, seconds: float = 2.0) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def _drain_client(ports: list[int], seconds: float) -> int:
-    socks = []
+_LPN = 32  # LOCAL_POSITION_NED
+_VEL_XY_POS_Z = 0b1101_1100_0011  # PX4: north/east velocity, altitude from z, no yaw
+
+
+def _swarm_client(ports: list[int], seconds: float, *, altitude_m: float = 5.0) -> dict:
+    """One process flying every vehicle: non-blocking sockets under one epoll selector.
+
+    Telemetry is not decoded (one frame per datagram: the message id and LOCAL_POSITION_NED's
+    time_boot_ms are read from the raw MAVLink 2 frame), so the client stays light beside the
+    simulator on a shared CPU."""
+    import selectors
+    import struct
+
     from pymavlink.dialects.v20 import common as M
-    mav = M.MAVLink(None, 255, 190)
-    hb = mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav)
-    for p in ports:
+    n = len(ports)
+    mavs = [M.MAVLink(None, 255, 190) for _ in ports]
+    socks, sel = [], selectors.DefaultSelector()
+    for i, p in enumerate(ports):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         s.setblocking(False)
         s.connect(("127.0.0.1", p))
+        sel.register(s, selectors.EVENT_READ, i)
         socks.append(s)
-    got, end, next_hb = 0, time.monotonic() + seconds, 0.0
-    import selectors
-    sel = selectors.DefaultSelector()
-    for s in socks:
-        sel.register(s, selectors.EVENT_READ)
-    while time.monotonic() < end:
-        if time.monotonic() >= next_hb:
-            next_hb = time.monotonic() + 1.0
-            for s in socks:
-                s.send(hb)
-        for key, _ in sel.select(0.05):
+
+    def send(i: int, msg) -> None:
+        try:
+            socks[i].send(msg.pack(mavs[i]))
+        except OSError:
+            pass
+
+    got = answered = 0
+    lpn = [0] * n
+    t0 = time.monotonic()
+    # (time after start, action): arm, take off, then OFFBOARD (PX4 needs the setpoint stream first)
+    plan = [(0.3, lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)),
+            (0.6, lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, float("nan"),
+                                                     float("nan"), float("nan"), altitude_m)),
+            (min(5.0, 0.5 * seconds), lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0,
+                                                                         0, 0, 0, 0))]
+    next_hb, end = t0, t0 + seconds
+    while (now := time.monotonic()) < end:
+        if now >= next_hb:
+            next_hb = now + 1.0
+            for i in range(n):
+                send(i, mavs[i].heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        while plan and now - t0 >= plan[0][0]:
+            _, make = plan.pop(0)
+            for i in range(n):
+                send(i, make(i, mavs[i]))
+        for key, _ in sel.select(min(0.05, max(next_hb - now, 0.0))):
+            i, s = key.data, key.fileobj
             while True:
                 try:
-                    key.fileobj.recv(65535)
-                    got += 1
-                except BlockingIOError:
+                    data = s.recv(65535)
+                except (BlockingIOError, InterruptedError):
                     break
-    return got
+                except OSError:
+                    break
+                got += 1
+                if len(data) >= 14 and data[0] == 0xFD and (data[7] | data[8] << 8 | data[9] << 16) == _LPN:
+                    lpn[i] += 1
+                    ms = struct.unpack_from("<I", data, 10)[0]
+                    k = 0.3 * (i % 7 - 3)
+                    send(i, mavs[i].set_position_target_local_ned_encode(ms, i + 1, 1, M.MAV_FRAME_LOCAL_NED,
+                                                                        _VEL_XY_POS_Z, 0, 0, -altitude_m,
+                                                                        0.2 * k, 0.2, 0, 0, 0, 0, 0, 0))
+                    answered += 1
+    for s in socks:
+        s.close()
+    return {"client_received": got, "client_answers": answered, "client_lpn_min": min(lpn), "client_lpn_max": max(lpn)}
 
 
-def bench_realtime(n: int, seconds: float) -> dict:
-    base = free_port_block(n)
+def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physics_hz: float = 50.0,
+                   base_port: int | None = None, profile: str = "") -> dict:
+    base = base_port or free_port_block(n)
     with tempfile.TemporaryDirectory() as d:
         summ = Path(d) / "s.json"
-        sim = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet",
-                                "--telemetry-hz", "50", "--physics-hz", "50", "--camera-hz", "0",
-                                # PX4 streams its telemetry unasked (a stock ArduPilot would not)
-                                "--flavour", "px4", "--estimator-delay", "0",
-                                "--duration", str(seconds + 3), "--summary", str(summ)], stdout=subprocess.PIPE, text=True)
+        pre = [sys.executable, "-m", "cProfile", "-o", profile, "-m", "sitl"] if profile else [sys.executable, "-m", "sitl"]
+        sim = subprocess.Popen(pre + ["-n", str(n), "--base-port", str(base), "--quiet",
+                                      "--telemetry-hz", str(telemetry_hz), "--physics-hz", str(physics_hz),
+                                      "--camera-hz", "0",
+                                      # PX4 streams its telemetry unasked (a stock ArduPilot would not)
+                                      "--flavour", "px4", "--estimator-delay", "0",
+                                      "--duration", str(seconds + 1.5), "--summary", str(summ)],
+                               stdout=subprocess.PIPE, text=True)
         while "ready" not in sim.stdout.readline():
             pass
-        got = _drain_client([base + i for i in range(n)], seconds + 2)
-        sim.wait(timeout=60)
+        c = _swarm_client([base + i for i in range(n)], seconds + 1.0)
+        sim.wait(timeout=120)
         s = json.loads(summ.read_text())
+    cs = s["control_steps"]
     return {"n": n, "late_pct": 100.0 * s["late_ticks"] / max(s["ticks"], 1), "ticks": s["ticks"],
-            "datagrams_out": s["datagrams_out"], "client_received": got}
+            "ticks_per_s": s["ticks"] / max(s["wall_s"], 1e-9),
+            "late_telemetry_pct": 100.0 * s["late_telemetry_ticks"] / max(s["telemetry_ticks"], 1),
+            "telemetry_ticks": s["telemetry_ticks"], "tick_p99_ms": s["tick_lateness"]["p99_ms"],
+            "tick_max_ms": s["tick_lateness"]["max_ms"], "telemetry_p99_ms": s["telemetry_lateness"]["p99_ms"],
+            "cpu_pct": 100.0 * s["cpu_s"] / max(s["wall_s"], 1e-9), "datagrams_out": s["datagrams_out"],
+            "airborne": sum(v["mode"] == "GUIDED" for v in s["vehicles"]),
+            "answer_p50_ms": cs["latency"]["p50_ms"], "answer_p99_ms": cs["latency"]["p99_ms"],
+            "answers_on_time_pct": 100.0 * cs["on_time"] / max(cs["on_time"] + cs["late"] + cs["skipped"], 1), **c}
 
 
 def bench_lockstep(n: int = 8) -> dict:
@@ -123,29 +182,53 @@ def bench_lockstep(n: int = 8) -> dict:
     return {"n": n, "sim_s": round(t_sim, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_sim / wall, 2)}
 
 
+def print_realtime(r: dict) -> None:
+    print(f"N={r['n']:4d}: late physics ticks {r['late_pct']:5.2f} % of {r['ticks']} ({r['ticks_per_s']:.1f} ticks/s, "
+          f"lateness p99 {r['tick_p99_ms']} ms, max {r['tick_max_ms']} ms); late telemetry ticks "
+          f"{r['late_telemetry_pct']:5.2f} % of {r['telemetry_ticks']} (p99 {r['telemetry_p99_ms']} ms); "
+          f"sitl CPU {r['cpu_pct']:.0f} %")
+    print(f"        {r['airborne']}/{r['n']} in OFFBOARD at the end; client answered {r['client_answers']} telemetry "
+          f"(per vehicle {r['client_lpn_min']}..{r['client_lpn_max']}); telemetry->setpoint at the sitl p50 "
+          f"{r['answer_p50_ms']} ms, p99 {r['answer_p99_ms']} ms, on time {r['answers_on_time_pct']:.1f} %  "
+          f"{'ok' if r['late_pct'] <= 1.0 and r['late_telemetry_pct'] <= 1.0 else 'over 1 %'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs")
+    ap.add_argument("--n", type=int, action="append", help="vehicles for section 2 (repeat; default a sweep "
+                    "16, 64, 128, 250 that stops at the first over 1 %%); sitl serves 1..250 (MAVLink system ids)")
+    ap.add_argument("--seconds", type=float, default=None, help="section 2: wall s per run (default 10, quick 3)")
+    ap.add_argument("--telemetry-hz", type=float, default=10.0)
+    ap.add_argument("--physics-hz", type=float, default=50.0)
+    ap.add_argument("--base-port", type=int, default=None, help="section 2: first UDP port (default: a free block)")
+    ap.add_argument("--profile", default="", help="section 2: write the simulator's cProfile stats here")
+    ap.add_argument("--only", type=int, choices=(1, 2, 3), action="append", help="run only these sections")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    print("== 1. batched dynamics kernel (one core) ==")
-    for b, n in ((1, 8), (1024, 8)):
-        dyn, both = bench_kernel(b, n, 1.0 if a.quick else 3.0)
-        print(f"B={b:5d} N={n}: step {dyn / 1e6:7.2f} M UAV-steps/s   step+collisions {both / 1e6:7.2f} M UAV-steps/s")
-    print("== 2. vehicles served in real time, 50 Hz telemetry + physics ==")
-    best = 0
-    for n in (16, 32, 64, 96, 128):
-        r = bench_realtime(n, 4.0 if a.quick else 10.0)
-        ok = r["late_pct"] <= 1.0
-        best = n if ok else best
-        print(f"N={n:4d}: late ticks {r['late_pct']:5.2f} % of {r['ticks']}, datagrams out {r['datagrams_out']}, "
-              f"received {r['client_received']}  {'ok' if ok else 'over 1 %'}")
-        if not ok:
-            break
-    print(f"largest N with <= 1 % late ticks: {best}")
-    print("== 3. lockstep, N = 8 scripted pymavlink controllers (one process each) ==")
-    r = bench_lockstep(8)
-    print(f"{r['sim_s']} simulated s in {r['wall_s']} wall s while all armed: {r['sim_s_per_wall_s']} x real time")
+    only = set(a.only or (1, 2, 3))
+    if 1 in only:
+        print("== 1. batched dynamics kernel (one core) ==")
+        for b, n in ((1, 8), (1024, 8)):
+            dyn, both = bench_kernel(b, n, 1.0 if a.quick else 3.0)
+            print(f"B={b:5d} N={n}: step {dyn / 1e6:7.2f} M UAV-steps/s   step+collisions {both / 1e6:7.2f} M UAV-steps/s")
+    if 2 in only:
+        print(f"== 2. vehicles served in real time, {a.telemetry_hz:g} Hz telemetry, {a.physics_hz:g} Hz physics, "
+              "one client flying them all ==")
+        best, sweep = 0, a.n or ([8] if a.quick else [16, 64, 128, 250])
+        for n in sweep:
+            r = bench_realtime(n, a.seconds or (3.0 if a.quick else 10.0), telemetry_hz=a.telemetry_hz,
+                               physics_hz=a.physics_hz, base_port=a.base_port, profile=a.profile)
+            print_realtime(r)
+            ok = r["late_pct"] <= 1.0 and r["late_telemetry_pct"] <= 1.0
+            best = n if ok else best
+            if not ok and not a.n:
+                break
+        print(f"largest N with <= 1 % late physics and telemetry ticks: {best}")
+    if 3 in only:
+        print("== 3. lockstep, N = 8 scripted pymavlink controllers (one process each) ==")
+        r = bench_lockstep(8)
+        print(f"{r['sim_s']} simulated s in {r['wall_s']} wall s while all armed: {r['sim_s_per_wall_s']} x real time")
 
 
 if __name__ == "__main__":
