@@ -42,7 +42,8 @@ from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
-from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
+from .vehicle import (BATCHED_MSG_IDS, DEFAULT_INTERVALS_S, NEEDS_POSITION, ControlRow, Kinematics, MavVehicle,
+                      VehicleConfig, obstacle_distance_frames, telemetry_frames)
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
 __all__ = ["ServerConfig", "SimServer", "proximity_ranges", "CLOCKS",
@@ -217,7 +218,8 @@ class Stats:
     """Real-time clock: physics ticks that started more than half a period after their schedule."""
     ticks: int = 0
     telemetry_ticks: int = 0
-    """Real-time clock: ticks on which the telemetry_hz telemetry (LOCAL_POSITION_NED) fell due."""
+    """Real-time clock: ticks that sent LOCAL_POSITION_NED to some vehicle (with 50 Hz physics and
+    10 Hz telemetry: every tick, each for a fifth of the swarm)."""
     late_telemetry_ticks: int = 0
     """Telemetry ticks whose telemetry had not all left more than half a physics period after the
     tick's schedule (the lateness a controller sees, the tick's own work included)."""
@@ -278,9 +280,18 @@ class SimServer:
                                      sysid_enforce=float(cfg.sysid_enforce), gcs_sysid=float(cfg.gcs_sysid)),
                        self.airframe, starts[0, i], start_wall_s=self.start_wall_s, unix_epoch_s=unix0)
             for i in range(cfg.n_vehicles)]
-        for v in self.vehicles:
+        # real time: vehicle i's streams and proximity run on phase (i mod k) physics ticks of the
+        # telemetry period, so each tick sends 1/k of the swarm's telemetry instead of all of it every
+        # k-th tick (250 vehicles' telemetry on one tick made it ~30 ms long: late). Lockstep sends
+        # every vehicle's telemetry of a step together, as before.
+        k = max(1, int(round(cfg.physics_hz / cfg.telemetry_hz))) if cfg.clock == "realtime" else 1
+        self.phase_s = np.array([(i % k) / cfg.physics_hz for i in range(cfg.n_vehicles)])
+        for i, v in enumerate(self.vehicles):
             for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
                 v.set_default_interval(msg_id, 1.0 / cfg.telemetry_hz)
+            if k > 1:
+                v.stream_phase_s = float(self.phase_s[i])
+                v.next_heartbeat_wall_s += float(self.phase_s[i])
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         self.parser = new_parser()  # reset for every datagram: frames never span two
         self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
@@ -319,11 +330,12 @@ class SimServer:
         self.resolved: list[list] = []
         """Control steps resolved since the last truth line: [vehicle, t_s, latency_ms | None,
         waited_ms | None]; a skipped step's waited_ms is how long until a newer one was answered."""
-        self.next_telemetry_s = 0.0
+        self.lpn_sent = 0
+        """LOCAL_POSITION_NED frames the latest emit_telemetry sent (a telemetry tick if any)."""
         self.collided_prev = np.zeros(cfg.n_vehicles, bool)
         self.new_contacts: list[int] = []
         self.next_camera_s = 0.0
-        self.next_proximity_s = 0.0
+        self.next_proximity_s = self.phase_s.copy()  # per vehicle
         self.frame_id = 0
         self.answered = [False] * cfg.n_vehicles
         self.step_sent_wall_s = time.monotonic()
@@ -508,13 +520,44 @@ class SimServer:
         self.collided_prev = hit
 
     def emit_telemetry(self) -> None:
+        """Every vehicle's due output (what ``MavVehicle.periodic`` gives each), the streamed
+        messages encoded per message type for all vehicles due at once."""
         now = time.monotonic()
-        for i, v in enumerate(self.vehicles):
-            connected = bool(self.peers[i])
-            out = v.periodic(self.t_sim_s, now, self.kin(i), connected=connected)
-            if connected and any(_msg_id(b) == _LPN_ID for b in out):
-                self._control_due(i, now)
-            self._send(i, out, now)
+        t = self.t_sim_s
+        vs = self.vehicles
+        outs: list[list[bytes]] = []
+        due: dict[int, list[int]] = {}
+        for i, v in enumerate(vs):
+            outs.append(v.pending_and_heartbeat(t, now))
+            if self.peers[i]:
+                for msg_id in v.due_streams(t):
+                    due.setdefault(msg_id, []).append(i)
+        if due:
+            s = self.state
+            for msg_id in DEFAULT_INTERVALS_S:  # the order periodic() sends them in
+                rows = due.get(msg_id)
+                if not rows:
+                    continue
+                if msg_id in NEEDS_POSITION:
+                    rows = [i for i in rows if vs[i].estimator_ready]
+                if msg_id in BATCHED_MSG_IDS:
+                    idx = np.array(rows, np.intp)
+                    frames = telemetry_frames(msg_id, [vs[i] for i in rows], t, s.pos_ned_m[0, idx],
+                                              s.vel_ned_m_s[0, idx], s.accel_ned_m_s2[0, idx], s.yaw_rad[0, idx])
+                    for i, f in zip(rows, frames):
+                        outs[i].append(f)
+                else:
+                    for i in rows:
+                        msg = vs[i]._message(msg_id, t, self.kin(i))
+                        if msg is not None:
+                            outs[i].append(vs[i]._pack(msg))
+        lpn = {i for i in due.get(_LPN_ID, ()) if vs[i].estimator_ready}
+        self.lpn_sent = len(lpn)
+        for i, out in enumerate(outs):
+            if out:
+                self._send(i, out, now)
+                if i in lpn:  # a control step is due from the moment its telemetry left
+                    self._control_due(i, time.monotonic())
         self._camera(now)
         self._proximity(now)
 
@@ -565,20 +608,26 @@ class SimServer:
             self.resolved.append([i, round(t_s, 3), round(1e3 * lat, 2), None])
 
     def _proximity(self, now_wall_s: float) -> None:
-        if self.cfg.proximity_range_m <= 0 or self.t_sim_s + 1e-9 < self.next_proximity_s:
+        if self.cfg.proximity_range_m <= 0:
             return
-        self.next_proximity_s = max(self.next_proximity_s + 1.0 / self.cfg.proximity_hz, self.t_sim_s)
+        due = self.t_sim_s + 1e-9 >= self.next_proximity_s
+        if not due.any():
+            return
+        self.next_proximity_s[due] = np.maximum(self.next_proximity_s[due] + 1.0 / self.cfg.proximity_hz, self.t_sim_s)
+        rows = [int(i) for i in np.flatnonzero(due) if self.peers[i] and self.vehicles[i].airborne]
+        if not rows:
+            return
         obs, rad = self.world.obstacles(0)
-        ranges = proximity_ranges(self.state.pos_ned_m[0, :, :2], obs, rad, self.cfg.proximity_range_m)
+        r = proximity_ranges(self.state.pos_ned_m[0, rows, :2], obs, rad, self.cfg.proximity_range_m)
         max_cm = int(round(self.cfg.proximity_range_m * 100))
-        for i, v in enumerate(self.vehicles):
-            if not self.peers[i] or not v.airborne:
-                continue
-            cm = np.where(np.isfinite(ranges[i]), np.round(ranges[i] * 100), max_cm + 1).astype(int)
-            msg = v.mav.obstacle_distance_encode(int(self.t_sim_s * 1e6), mavlink.MAV_DISTANCE_SENSOR_LASER,
-                                                 np.clip(cm, 0, max_cm + 1).tolist(), PROXIMITY_SECTOR_DEG, 10,
-                                                 max_cm, float(PROXIMITY_SECTOR_DEG), 0.0, mavlink.MAV_FRAME_LOCAL_NED)
-            self._send(i, [v._pack(msg)], now_wall_s)
+        cm = np.clip(np.where(np.isfinite(r), np.round(r * 100), max_cm + 1), 0, max_cm + 1).astype(np.int64)
+        frames = obstacle_distance_frames([self.vehicles[i] for i in rows], self.t_sim_s, cm,
+                                          sensor_type=mavlink.MAV_DISTANCE_SENSOR_LASER,
+                                          increment_deg=PROXIMITY_SECTOR_DEG, min_cm=10, max_cm=max_cm,
+                                          increment_f_deg=float(PROXIMITY_SECTOR_DEG), angle_offset_deg=0.0,
+                                          frame=mavlink.MAV_FRAME_LOCAL_NED)
+        for i, f in zip(rows, frames):
+            self._send(i, [f], now_wall_s)
 
     def _camera(self, now_wall_s: float) -> None:
         ci = self.cfg.camera_vehicle
@@ -646,8 +695,7 @@ class SimServer:
                     self.poll(0.0)
                     self.physics_step(dt)
                     self.emit_telemetry()
-                    if self.t_sim_s + 1e-9 >= self.next_telemetry_s:
-                        self.next_telemetry_s = max(self.next_telemetry_s + 1.0 / self.cfg.telemetry_hz, self.t_sim_s)
+                    if self.lpn_sent:
                         sent_late_s = time.monotonic() - next_tick
                         self.stats.telemetry_ticks += 1
                         self.stats.late_telemetry_ticks += sent_late_s > late_s
