@@ -165,3 +165,25 @@ def test_64_vehicles_over_udp_all_answer_and_stream(tmp_path):
         c = v["control"]
         assert c["telemetry_sent"] >= 10 and c["on_time"] + c["late"] >= 1, v
     assert s["control_steps"]["latency"]["count"] >= n
+
+
+def test_control_steps_matched_by_echoed_time_boot_ms():
+    """A setpoint echoing a telemetry's time_boot_ms (or the millisecond below: the agent's
+    float round trip) answers it; older unanswered steps are then skipped; repeats count once."""
+    base = free_port_block(1)
+    srv = SimServer(ServerConfig(n_vehicles=1, base_port=base, camera_hz=0.0))
+    try:
+        now = time.monotonic()
+        for k, t in enumerate((4.35, 4.45, 4.55, 4.65)):
+            srv.t_sim_s = t
+            srv._control_due(0, now + 0.1 * k)
+        first = next(iter(srv.unanswered[0]))
+        srv._answered(0, first - 1, now + 0.02)  # echoed a millisecond low: still answers it, on time
+        srv._answered(0, first - 1, now + 0.03)  # a repeat: ignored
+        srv._answered(0, list(srv.unanswered[0])[-1], now + 0.3 + 0.25)  # skips 4.45 and 4.55; 250 ms: late
+        c = srv.control[0]
+        assert (c.telemetry_sent, c.on_time, c.late, c.skipped) == (4, 1, 1, 2)
+        assert not srv.unanswered[0]
+        assert srv.answer_latency.n == 2
+    finally:
+        srv.close()
