@@ -22,12 +22,14 @@ that is what ground stations time out on.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import selectors
 import socket
+import struct
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import asdict, dataclass, field
 
 import cv2
@@ -40,7 +42,8 @@ from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
-from .vehicle import ControlRow, Kinematics, MavVehicle, VehicleConfig
+from .vehicle import (BATCHED_MSG_IDS, DEFAULT_INTERVALS_S, NEEDS_POSITION, ControlRow, Kinematics, MavVehicle,
+                      VehicleConfig, obstacle_distance_frames, telemetry_frames)
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
 __all__ = ["ServerConfig", "SimServer", "proximity_ranges", "CLOCKS",
@@ -163,11 +166,63 @@ class _Peer:
     last_seen_wall_s: float
 
 
+# log-spaced latency bins (s): 0.1 ms .. ~13 s, about 12 % wide; constant memory however long the run
+_LAT_EDGES_S = [1e-4 * 1.12 ** k for k in range(104)]
+
+
+class LatencyHist:
+    """Counts of latencies in log-spaced bins, the exact maximum, and percentiles read off the bins
+    (the upper edge of the bin the rank falls in: at most ~12 % high). Constant memory, so an
+    hour's soak does not grow the simulator."""
+
+    __slots__ = ("counts", "n", "max_s")
+
+    def __init__(self) -> None:
+        self.counts = [0] * (len(_LAT_EDGES_S) + 1)
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, x_s: float) -> None:
+        self.counts[bisect.bisect_left(_LAT_EDGES_S, x_s)] += 1
+        self.n += 1
+        if x_s > self.max_s:
+            self.max_s = x_s
+
+    def percentile_s(self, q: float) -> float | None:
+        if not self.n:
+            return None
+        rank, acc = q / 100.0 * self.n, 0
+        for k, c in enumerate(self.counts):
+            acc += c
+            if acc >= rank and c:
+                return min(_LAT_EDGES_S[k] if k < len(_LAT_EDGES_S) else self.max_s, self.max_s)
+        return self.max_s
+
+    def summary(self, coarse_ms=(1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)) -> dict:
+        """p50/p90/p99/max (ms) and a coarse histogram: counts at or below each edge (ms), then over."""
+        hist, k0 = {}, 0
+        for e in coarse_ms:
+            k1 = bisect.bisect_left(_LAT_EDGES_S, e * 1e-3 * (1 + 1e-9))
+            hist[f"<={e}ms"] = sum(self.counts[k0:k1])
+            k0 = k1
+        hist[f">{coarse_ms[-1]}ms"] = sum(self.counts[k0:])
+        r = (lambda x: None if x is None else round(1e3 * x, 3))
+        return {"count": self.n, "p50_ms": r(self.percentile_s(50)), "p90_ms": r(self.percentile_s(90)),
+                "p99_ms": r(self.percentile_s(99)), "max_ms": r(self.max_s) if self.n else None, "hist": hist}
+
+
 @dataclass
 class Stats:
     steps: int = 0
     late_ticks: int = 0
+    """Real-time clock: physics ticks that started more than half a period after their schedule."""
     ticks: int = 0
+    telemetry_ticks: int = 0
+    """Real-time clock: ticks that sent LOCAL_POSITION_NED to some vehicle (with 50 Hz physics and
+    10 Hz telemetry: every tick, each for a fifth of the swarm)."""
+    late_telemetry_ticks: int = 0
+    """Telemetry ticks whose telemetry had not all left more than half a physics period after the
+    tick's schedule (the lateness a controller sees, the tick's own work included)."""
     lockstep_stalls: int = 0
     datagrams_in: int = 0
     datagrams_out: int = 0
@@ -178,6 +233,26 @@ class Stats:
     collisions_bounds: int = 0
     min_separation_m: float = float("inf")
     extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class ControlCounters:
+    """One vehicle's control steps as the simulator sees them: every LOCAL_POSITION_NED sent is a
+    control step due; a SET_POSITION_TARGET_LOCAL_NED whose time_boot_ms echoes that telemetry's
+    (what the agent does, to the millisecond) answers it. Answered within one telemetry period
+    (wall, speedup applied): on time; later: late; never, or only a newer tick answered: skipped."""
+
+    telemetry_sent: int = 0
+    on_time: int = 0
+    late: int = 0
+    skipped: int = 0
+    latency_max_ms: float = 0.0
+
+
+_LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_ANSWER_WAIT_S = 2.0
+"""Wall s a control step may stay unanswered before it counts as skipped."""
 
 
 class SimServer:
@@ -196,6 +271,7 @@ class SimServer:
         self.camera = CameraModel()
         self.t_sim_s = 0.0
         self.start_wall_s = time.monotonic()
+        self.start_cpu_s = time.process_time()
         unix0 = time.time()
         self.vehicles = [
             MavVehicle(VehicleConfig(sysid=i + 1, flavour=cfg.flavour, setpoint_timeout_s=cfg.setpoint_timeout_s,
@@ -204,9 +280,18 @@ class SimServer:
                                      sysid_enforce=float(cfg.sysid_enforce), gcs_sysid=float(cfg.gcs_sysid)),
                        self.airframe, starts[0, i], start_wall_s=self.start_wall_s, unix_epoch_s=unix0)
             for i in range(cfg.n_vehicles)]
-        for v in self.vehicles:
+        # real time: vehicle i's streams and proximity run on phase (i mod k) physics ticks of the
+        # telemetry period, so each tick sends 1/k of the swarm's telemetry instead of all of it every
+        # k-th tick (250 vehicles' telemetry on one tick made it ~30 ms long: late). Lockstep sends
+        # every vehicle's telemetry of a step together, as before.
+        k = max(1, int(round(cfg.physics_hz / cfg.telemetry_hz))) if cfg.clock == "realtime" else 1
+        self.phase_s = np.array([(i % k) / cfg.physics_hz for i in range(cfg.n_vehicles)])
+        for i, v in enumerate(self.vehicles):
             for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
                 v.set_default_interval(msg_id, 1.0 / cfg.telemetry_hz)
+            if k > 1:
+                v.stream_phase_s = float(self.phase_s[i])
+                v.next_heartbeat_wall_s += float(self.phase_s[i])
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         self.parser = new_parser()  # reset for every datagram: frames never span two
         self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
@@ -233,10 +318,24 @@ class SimServer:
             self.sel.register(s, selectors.EVENT_READ, i)
             self.socks.append(s)
         self.stats = Stats()
+        self.tick_lateness = LatencyHist()
+        """Real-time clock: how late each physics tick started."""
+        self.telemetry_lateness = LatencyHist()
+        """Real-time clock: how late each telemetry tick's telemetry had all left."""
+        self.answer_latency = LatencyHist()
+        """Telemetry sent -> the setpoint answering it received, all vehicles."""
+        self.control = [ControlCounters() for _ in range(cfg.n_vehicles)]
+        # per vehicle: time_boot_ms of each LOCAL_POSITION_NED not yet answered -> (wall sent, t_sim)
+        self.unanswered: list[OrderedDict] = [OrderedDict() for _ in range(cfg.n_vehicles)]
+        self.resolved: list[list] = []
+        """Control steps resolved since the last truth line: [vehicle, t_s, latency_ms | None,
+        waited_ms | None]; a skipped step's waited_ms is how long until a newer one was answered."""
+        self.lpn_sent = 0
+        """LOCAL_POSITION_NED frames the latest emit_telemetry sent (a telemetry tick if any)."""
         self.collided_prev = np.zeros(cfg.n_vehicles, bool)
         self.new_contacts: list[int] = []
         self.next_camera_s = 0.0
-        self.next_proximity_s = 0.0
+        self.next_proximity_s = self.phase_s.copy()  # per vehicle
         self.frame_id = 0
         self.answered = [False] * cfg.n_vehicles
         self.step_sent_wall_s = time.monotonic()
@@ -352,6 +451,9 @@ class SimServer:
         if peer is None:
             return
         peer.last_seen_wall_s = now
+        for m in good:
+            if m.get_msgId() == _SETPOINT_ID:
+                self._answered(i, int(m.time_boot_ms), now)
         kin = self.kin(i)
         out: list[bytes] = []
         for m in good:
@@ -398,7 +500,8 @@ class SimServer:
                                          "pos_ned_m": np.round(self.state.pos_ned_m[0], 4).tolist(),
                                          "vel_ned_m_s": np.round(self.state.vel_ned_m_s[0], 3).tolist(),
                                          "armed": [v.armed for v in self.vehicles],
-                                         "contacts": self.new_contacts}) + "\n")
+                                         "contacts": self.new_contacts, "control": self.resolved}) + "\n")
+            self.resolved = []
 
     def _collisions(self) -> None:
         airborne = np.array([[v.airborne for v in self.vehicles]])
@@ -417,28 +520,114 @@ class SimServer:
         self.collided_prev = hit
 
     def emit_telemetry(self) -> None:
+        """Every vehicle's due output (what ``MavVehicle.periodic`` gives each), the streamed
+        messages encoded per message type for all vehicles due at once."""
         now = time.monotonic()
-        for i, v in enumerate(self.vehicles):
-            connected = bool(self.peers[i])
-            self._send(i, v.periodic(self.t_sim_s, now, self.kin(i), connected=connected), now)
+        t = self.t_sim_s
+        vs = self.vehicles
+        outs: list[list[bytes]] = []
+        due: dict[int, list[int]] = {}
+        for i, v in enumerate(vs):
+            outs.append(v.pending_and_heartbeat(t, now))
+            if self.peers[i]:
+                for msg_id in v.due_streams(t):
+                    due.setdefault(msg_id, []).append(i)
+        if due:
+            s = self.state
+            for msg_id in DEFAULT_INTERVALS_S:  # the order periodic() sends them in
+                rows = due.get(msg_id)
+                if not rows:
+                    continue
+                if msg_id in NEEDS_POSITION:
+                    rows = [i for i in rows if vs[i].estimator_ready]
+                if msg_id in BATCHED_MSG_IDS:
+                    idx = np.array(rows, np.intp)
+                    frames = telemetry_frames(msg_id, [vs[i] for i in rows], t, s.pos_ned_m[0, idx],
+                                              s.vel_ned_m_s[0, idx], s.accel_ned_m_s2[0, idx], s.yaw_rad[0, idx])
+                    for i, f in zip(rows, frames):
+                        outs[i].append(f)
+                else:
+                    for i in rows:
+                        msg = vs[i]._message(msg_id, t, self.kin(i))
+                        if msg is not None:
+                            outs[i].append(vs[i]._pack(msg))
+        lpn = {i for i in due.get(_LPN_ID, ()) if vs[i].estimator_ready}
+        self.lpn_sent = len(lpn)
+        for i, out in enumerate(outs):
+            if out:
+                self._send(i, out, now)
+                if i in lpn:  # a control step is due from the moment its telemetry left
+                    self._control_due(i, time.monotonic())
         self._camera(now)
         self._proximity(now)
 
+    # ---- control steps: telemetry out, the setpoint answering it in --------------------------
+
+    def _control_due(self, i: int, now: float) -> None:
+        pend = self.unanswered[i]
+        while pend:
+            ms, (sent, t_s) = next(iter(pend.items()))
+            if now - sent <= _ANSWER_WAIT_S:
+                break
+            pend.popitem(last=False)
+            self._skipped(i, t_s, None)
+        pend[int(self.t_sim_s * 1000) & 0xFFFFFFFF] = (now, self.t_sim_s)
+        self.control[i].telemetry_sent += 1
+
+    def _skipped(self, i: int, t_s: float, waited_s: float | None) -> None:
+        self.control[i].skipped += 1
+        if self.truth:
+            self.resolved.append([i, round(t_s, 3), None, None if waited_s is None else round(1e3 * waited_s, 2)])
+
+    def _answered(self, i: int, time_boot_ms: int, now: float) -> None:
+        """A setpoint echoing ``time_boot_ms`` came in: it answers that telemetry (the agent's
+        float round trip may give the millisecond below); older unanswered steps are skipped."""
+        pend = self.unanswered[i]
+        key = time_boot_ms if time_boot_ms in pend else time_boot_ms + 1
+        hit = pend.pop(key, None)
+        if hit is None:
+            return  # a repeat answer, or a setpoint not answering our telemetry
+        while pend:
+            ms, (sent, t_s) = next(iter(pend.items()))
+            if ms > key:
+                break
+            pend.popitem(last=False)
+            self._skipped(i, t_s, now - sent)
+        sent, t_s = hit
+        lat = now - sent
+        c = self.control[i]
+        interval = self.vehicles[i].intervals_s.get(_LPN_ID, 0.0) or 1.0 / self.cfg.telemetry_hz
+        period = interval / self.cfg.speedup if self.cfg.clock == "realtime" else interval
+        if lat <= period:
+            c.on_time += 1
+        else:
+            c.late += 1
+        c.latency_max_ms = max(c.latency_max_ms, round(1e3 * lat, 3))
+        self.answer_latency.add(lat)
+        if self.truth:
+            self.resolved.append([i, round(t_s, 3), round(1e3 * lat, 2), None])
+
     def _proximity(self, now_wall_s: float) -> None:
-        if self.cfg.proximity_range_m <= 0 or self.t_sim_s + 1e-9 < self.next_proximity_s:
+        if self.cfg.proximity_range_m <= 0:
             return
-        self.next_proximity_s = max(self.next_proximity_s + 1.0 / self.cfg.proximity_hz, self.t_sim_s)
+        due = self.t_sim_s + 1e-9 >= self.next_proximity_s
+        if not due.any():
+            return
+        self.next_proximity_s[due] = np.maximum(self.next_proximity_s[due] + 1.0 / self.cfg.proximity_hz, self.t_sim_s)
+        rows = [int(i) for i in np.flatnonzero(due) if self.peers[i] and self.vehicles[i].airborne]
+        if not rows:
+            return
         obs, rad = self.world.obstacles(0)
-        ranges = proximity_ranges(self.state.pos_ned_m[0, :, :2], obs, rad, self.cfg.proximity_range_m)
+        r = proximity_ranges(self.state.pos_ned_m[0, rows, :2], obs, rad, self.cfg.proximity_range_m)
         max_cm = int(round(self.cfg.proximity_range_m * 100))
-        for i, v in enumerate(self.vehicles):
-            if not self.peers[i] or not v.airborne:
-                continue
-            cm = np.where(np.isfinite(ranges[i]), np.round(ranges[i] * 100), max_cm + 1).astype(int)
-            msg = v.mav.obstacle_distance_encode(int(self.t_sim_s * 1e6), mavlink.MAV_DISTANCE_SENSOR_LASER,
-                                                 np.clip(cm, 0, max_cm + 1).tolist(), PROXIMITY_SECTOR_DEG, 10,
-                                                 max_cm, float(PROXIMITY_SECTOR_DEG), 0.0, mavlink.MAV_FRAME_LOCAL_NED)
-            self._send(i, [v._pack(msg)], now_wall_s)
+        cm = np.clip(np.where(np.isfinite(r), np.round(r * 100), max_cm + 1), 0, max_cm + 1).astype(np.int64)
+        frames = obstacle_distance_frames([self.vehicles[i] for i in rows], self.t_sim_s, cm,
+                                          sensor_type=mavlink.MAV_DISTANCE_SENSOR_LASER,
+                                          increment_deg=PROXIMITY_SECTOR_DEG, min_cm=10, max_cm=max_cm,
+                                          increment_f_deg=float(PROXIMITY_SECTOR_DEG), angle_offset_deg=0.0,
+                                          frame=mavlink.MAV_FRAME_LOCAL_NED)
+        for i, f in zip(rows, frames):
+            self._send(i, [f], now_wall_s)
 
     def _camera(self, now_wall_s: float) -> None:
         ci = self.cfg.camera_vehicle
@@ -496,14 +685,21 @@ class SimServer:
             if self.cfg.clock == "realtime":
                 if now >= next_tick:
                     self.stats.ticks += 1
-                    if now - next_tick > 0.5 * dt / self.cfg.speedup:
+                    late_s = 0.5 * dt / self.cfg.speedup
+                    if now - next_tick > late_s:
                         self.stats.late_ticks += 1
+                    self.tick_lateness.add(now - next_tick)
                     # read what has arrived first: a simulator running behind (CPU starved) must not
                     # step physics on stale input, nor take controllers queued in its socket for
                     # silent ones (the link-loss failsafe landed a whole 16-UAV swarm that way)
                     self.poll(0.0)
                     self.physics_step(dt)
                     self.emit_telemetry()
+                    if self.lpn_sent:
+                        sent_late_s = time.monotonic() - next_tick
+                        self.stats.telemetry_ticks += 1
+                        self.stats.late_telemetry_ticks += sent_late_s > late_s
+                        self.telemetry_lateness.add(sent_late_s)
                     next_tick += dt / self.cfg.speedup
                     if now - next_tick > 1.0:  # far behind (suspended?): resynchronise, do not spiral
                         next_tick = now
@@ -542,13 +738,27 @@ class SimServer:
         coll = s.collisions_obstacle + s.collisions_uav + s.collisions_bounds
         return (f"t_sim {self.t_sim_s:8.2f} s  x{self.t_sim_s / max(wall, 1e-9):5.2f} real time  links {links}/"
                 f"{len(self.vehicles)}  armed {armed}  airborne {air}  collisions {coll}  in {s.datagrams_in}  "
-                f"out {s.datagrams_out}  bad {s.bad_datagrams}  late {s.late_ticks}/{s.ticks}  stalls {s.lockstep_stalls}")
+                f"out {s.datagrams_out}  bad {s.bad_datagrams}  late {s.late_ticks}/{s.ticks}  "
+                f"late telemetry {s.late_telemetry_ticks}/{s.telemetry_ticks}  stalls {s.lockstep_stalls}")
 
     def summary(self) -> dict:
         d = asdict(self.stats)
         d["t_sim_s"] = self.t_sim_s
+        d["wall_s"] = round(time.monotonic() - self.start_wall_s, 3)
+        d["cpu_s"] = round(time.process_time() - self.start_cpu_s, 3)  # this process, since start-up
+        d["tick_lateness"] = self.tick_lateness.summary()
+        d["telemetry_lateness"] = self.telemetry_lateness.summary()
+        ctl = [asdict(c) for c in self.control]
+        d["control_steps"] = {
+            "definition": "a LOCAL_POSITION_NED sent is a control step due; the setpoint echoing its time_boot_ms "
+                          "answers it: on time within one telemetry period (wall), late after, skipped if never "
+                          "answered (or only a newer one was)",
+            **{k: sum(c[k] for c in ctl) for k in ("telemetry_sent", "on_time", "late", "skipped")},
+            "pending": sum(len(p) for p in self.unanswered),
+            "latency": self.answer_latency.summary()}
         d["vehicles"] = [{"sysid": v.cfg.sysid, "armed": v.armed, "mode": v.mode, "collided": v.collided,
-                          **asdict(v.counters), "refused": dict(self.security[i]), "peers": len(self.peers[i])}
+                          **asdict(v.counters), "refused": dict(self.security[i]), "peers": len(self.peers[i]),
+                          "control": ctl[i]}
                          for i, v in enumerate(self.vehicles)]
         d["signing"] = bool(self.cfg.signing_key)
         d["refused"] = dict(sum(self.security, Counter()))
