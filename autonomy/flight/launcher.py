@@ -356,7 +356,11 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "lost_uavs": sorted({u for k in killed for u in k.get("uavs", [])}
                             | set(crashed.get("uavs", []) if crashed else [])),
         "shim": shim_last.get("totals", shim_last) if shim_last else None,
-        "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames")},
+        "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames",
+                                                 "ticks", "late_ticks", "telemetry_ticks", "late_telemetry_ticks",
+                                                 "tick_lateness", "telemetry_lateness", "control_steps",
+                                                 "cpu_s", "wall_s")},
+        "mission_started_s": mission.started_s,
         "crashed": crashed,
         "faults_injected": killed,
         "sitl_vehicles": [{k: v.get(k) for k in ("sysid", "mode", "armed", "failsafe_brake", "failsafe_land", "collided")}
