@@ -1,7 +1,7 @@
-"""Pick the shipped run of each policy among the training seeds of train_route.sh or train_frame.sh, on validation only.
+"""Pick the shipped run of each policy among the training seeds of train_route.sh, train_frame.sh or train_dense.sh, on validation only.
 
 Each run keeps its best periodic evaluation (validation worlds, seed 10000: wall, cul_de_sac and
-dense at N = 8 (train_route.sh) or N = 8 and 16 (train_frame.sh), 16 episodes each; score = success - collisions averaged over the scenes). This
+dense at N = 8 (train_route.sh) or N = 8 and 16 (train_frame.sh, train_dense.sh), 16 episodes each; score = success - collisions averaged over the scenes). This
 script reads every run's log, prints the spread over seeds (per scene, at each run's kept
 iterate) and copies the run with the best kept score to models/ (ties: the lower seed). The
 test set (policy-eval's seeds) is never looked at here.
@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                                           for k, v in runs.items()},
                                 "picked_seed": best}
             man["recipe"] = ("bash autonomy/configs/train_all.sh (from nothing: train_shipped.sh, train_route.sh + "
-                             "pick_route.py --runs runs/route, train_frame.sh + pick_route.py --runs runs/frame); "
+                             "pick_route.py --runs runs/route, train_frame.sh + pick_route.py --runs runs/frame, "
+                             "train_dense.sh + pick_route.py --runs runs/dense); "
                              f"this file: the pick over {a.runs}")
             (Path(a.models) / f"{dest}.manifest.json").write_text(json.dumps(man, indent=1) + "\n")
     if not a.dry_run:

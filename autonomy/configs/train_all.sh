@@ -3,8 +3,9 @@
 # each step starting from the pair the step before shipped (docs/policy.md says why each exists).
 #   1. train_shipped.sh                      session 2: stages a, b, c        -> policy_*_session2.pt
 #   2. train_route.sh + pick_route.py        session 3: route-aware stage c   -> policy_*_session3.pt
-#   3. train_frame.sh + pick_route.py        session 5: route-frame stage c   -> policy_*.pt (shipped)
-# About an hour of this 2-core machine in all (~32 + ~15 + ~10 min; docs/policy.md).
+#   3. train_frame.sh + pick_route.py        session 5: route-frame stage c   -> policy_*_session5.pt
+#   4. train_dense.sh + pick_route.py        session 6: dense-weighted stage c -> policy_*.pt (shipped)
+# About 70 minutes of this 2-core machine in all (~32 + ~15 + ~10 + ~12 min; docs/policy.md).
 # The wall gain the tests re-measure (models/policy_gain.json) is recorded by the last pick.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -21,3 +22,6 @@ bash autonomy/configs/train_route.sh
 keep session3
 bash autonomy/configs/train_frame.sh
 .venv/bin/python autonomy/configs/pick_route.py --runs runs/frame
+keep session5
+bash autonomy/configs/train_dense.sh
+.venv/bin/python autonomy/configs/pick_route.py --runs runs/dense
