@@ -23,7 +23,8 @@ from scipy.sparse.csgraph import dijkstra
 
 from autonomy.policy import route
 from autonomy.policy.formation_env import EnvConfig, FormationEnv, WorldPool
-from autonomy.policy.route import _NBR, _NBR_W, FieldBank, GeodesicField, RouteConfig, route_targets, route_targets_batched
+from autonomy.policy.geodesic import _NBR, _NBR_W, FieldBank, GeodesicField, RouteConfig
+from autonomy.policy.route import route_targets, route_targets_batched
 from sitl.world import generate_worlds, scenario_by_name
 
 # ---- frozen reference: the code before the batched paths (verbatim but for the names) -------

@@ -9,7 +9,8 @@ import pytest
 
 from autonomy.policy.formation_env import EnvConfig, FormationEnv
 from autonomy.policy.map_source import perception_rates
-from autonomy.policy.route import RouteConfig, geodesic_field, route_targets, segment_blocked
+from autonomy.policy.geodesic import RouteConfig, geodesic_field, segment_blocked
+from autonomy.policy.route import route_targets
 from sitl.world import SCENARIOS, generate_worlds
 
 CFG = RouteConfig()

@@ -108,7 +108,7 @@ class Agent(ControlStep, MissionPhases):
             raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
                              f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
         self.obs_cfg = self.policy.cfg.observation
-        from ..policy.route import RouteConfig
+        from ..policy.geodesic import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})
         # the planner as the policy was trained with it (its manifest's env); one design for both
         from ..policy.formation_env import EnvConfig

@@ -27,9 +27,10 @@ from scipy.optimize import linear_sum_assignment
 from sitl.dynamics import AIRFRAMES, DEFAULT_AIRFRAME, MODE_ACCEL, Command, detect_collisions, initial_state, step
 from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
 
+from .geodesic import FieldBank, RouteConfig, geodesic_field
 from .map_source import FootprintMaps, perception_rates
 from .observation import ObservationConfig, build_observation
-from .route import FieldBank, RouteConfig, geodesic_field, route_targets_batched
+from .route import route_targets_batched
 
 __all__ = [
     "OBSTACLE_SOURCES",
