@@ -67,7 +67,7 @@ def _perception(p: dict) -> dict:
 
     from autonomy.perception.detector import load_detector
     from autonomy.perception.evaluate import Condition, raw_metrics
-    from autonomy.perception.train import CodecChannel
+    from autonomy.perception.train_data import CodecChannel
     from sitl.camera import CameraModel, sample_training_views
 
     det = load_detector(p["detector"])

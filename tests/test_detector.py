@@ -9,8 +9,9 @@ import torch
 
 from autonomy.perception.detector import (Detector, DetectorConfig, decode_grid, load_detector, match_detections,
                                nms_circles, split_ground_truth)
-from autonomy.perception.train import (TrainConfig, build_targets, degrade, detection_loss, dihedral,
-                                     evaluate_detections, main)
+from autonomy.perception.train import TrainConfig, main
+from autonomy.perception.train_data import degrade, dihedral
+from autonomy.perception.train_targets import build_targets, detection_loss, evaluate_detections
 from comms.codec.weights import WeightsError, manifest_path, save_weights
 
 CFG = DetectorConfig()
@@ -173,7 +174,7 @@ def _untrained_codec(tmp_path):
 
 
 def test_codec_channel_reconstructs_seeded(tmp_path):
-    from autonomy.perception.train import CodecChannel
+    from autonomy.perception.train_data import CodecChannel
 
     ch = CodecChannel(_untrained_codec(tmp_path))
     imgs = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
@@ -229,7 +230,7 @@ def test_pixel_error_std_interpolates_codec_metrics():
 
 
 def test_edge_views_are_seeded_and_labelled():
-    from autonomy.perception.train import render_edge_views
+    from autonomy.perception.train_data import render_edge_views
     from sitl.camera import CameraModel
 
     a, ca, ma = render_edge_views(CameraModel(), 6, 11, None)

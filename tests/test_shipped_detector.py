@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from autonomy.perception.detector import DEFAULT_DETECTOR_PATH, load_detector
-from autonomy.perception.train import evaluate_detections, render_views
+from autonomy.perception.train_data import render_views
+from autonomy.perception.train_targets import evaluate_detections
 from comms.codec.weights import manifest_path
 from sitl.camera import CameraModel
 
@@ -32,7 +33,7 @@ def test_the_map_noise_the_detector_reports_matches_a_measurement():
     neither optimistic nor a loose upper bound. Measured on the floor set (200 views, seed
     777): centre std 0.458 / 0.543 px (codec_ppo AWGN / Rayleigh), 0.464 / 0.518 (codec_mse);
     radius 0.272 / 0.286, 0.297 / 0.323; reported (0.535, 0.329)."""
-    from autonomy.perception.train import CodecChannel
+    from autonomy.perception.train_data import CodecChannel
 
     torch.set_num_threads(1)
     det = load_detector(DEFAULT_DETECTOR_PATH)
@@ -63,7 +64,7 @@ def test_shipped_detector_meets_its_floor():
 
 
 def test_shipped_detector_meets_its_floor_through_the_codecs_it_was_tuned_on():
-    from autonomy.perception.train import CodecChannel
+    from autonomy.perception.train_data import CodecChannel
 
     torch.set_num_threads(1)
     det = load_detector(DEFAULT_DETECTOR_PATH)

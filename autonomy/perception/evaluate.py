@@ -32,7 +32,7 @@ from .detector import DEFAULT_DETECTOR_PATH, Detector, load_detector, match_dete
 from .localise import localise, measurement_cov, points_in_footprint
 from .matching import match_to_truth
 from .obstacle_map import ObstacleMap, ObstacleMapConfig
-from .train import CodecChannel, degrade, render_edge_views
+from .train_data import CodecChannel, degrade, render_edge_views
 
 __all__ = [
     "Condition",
