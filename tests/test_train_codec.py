@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from comms.codec.semantic import CodecConfig, Decoder, load_codec
-from comms.codec.train import (RunConfig, TrainConfig, _exploration_noise, _rollout_reward, load_run_config,
-                               ppo_loss, psnr_reward_db)
+from comms.codec.ppo import _exploration_noise, _rollout_reward, ppo_loss, psnr_reward_db
+from comms.codec.train_config import RunConfig, TrainConfig, load_run_config
 from sitl.codec_views import train_main as main
 
 

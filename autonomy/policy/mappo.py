@@ -232,7 +232,7 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_v
 def policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
     """Clipped PPO surrogate, to minimise: -mean(min(r A, clip(r, 1-e, 1+e) A)). (The codec's
     trainer has its own copy of these lines, inside a one-step-bandit loss: see
-    comms.codec.train.ppo_loss for why the two cores stay apart.)"""
+    comms.codec.ppo.ppo_loss for why the two cores stay apart.)"""
     ratio = (new_logp - old_logp).exp()
     return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
 

@@ -1,7 +1,8 @@
 """Training of the semantic broadcast codec: PPO (the paper's method) and end-to-end MSE.
 
-Read top to bottom, CleanRL-style: the config, the data, the small pure pieces (the PPO loss,
-the reward), then one training loop per algorithm, then ``main``.
+Read top to bottom, CleanRL-style: the data, then one training loop per algorithm, then
+``main``. The run's config is :mod:`comms.codec.train_config`; the small pure pieces (the PPO
+loss, the reward, the value baseline) are :mod:`comms.codec.ppo`.
 
 PPO (``algo = "ppo"``), alternating per round:
 
@@ -40,149 +41,21 @@ import math
 import shlex
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
 
 import numpy as np
 import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..channel import apply_channel_torch, normalize_power_torch
-from .semantic import CodecConfig, Decoder, Encoder, SemanticCodec
+from ..channel import normalize_power_torch
 from .evaluate import EVAL_SEED, ViewSource, evaluate_semantic, render_eval_images
+from .ppo import ValueNet, _channel, _exploration_noise, _rollout_reward, ppo_loss
+from .semantic import CodecConfig, Decoder, Encoder, SemanticCodec
+from .train_config import RunConfig, TrainConfig, load_run_config
 from .weights import save_weights
 
-__all__ = [
-    "TrainConfig",
-    "RunConfig",
-    "load_run_config",
-    "ppo_loss",
-    "psnr_reward_db",
-    "ValueNet",
-    "ImagePool",
-    "train",
-    "main",
-]
-
-ALGOS = ("ppo", "mse")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Training hyper-parameters. Defaults are the shipped PPO run (comms/configs/codec_ppo.json)."""
-
-    algo: str = "ppo"
-    """'ppo' (alternating: decoders supervised, encoder by PPO) or 'mse' (end to end)."""
-    seed: int = 1
-    """Seeds the torch generator (init, sampling, channel) and the data chunks."""
-    init_from: str = "models/codec_mse.pt"
-    """A codec file (same codec config) whose encoder and decoders start the run; "" starts
-    from random init. The shipped PPO codec starts from the MSE codec, because PPO from
-    scratch barely moved the encoder in our CPU budget (see docs/codec.md)."""
-    rounds: int = 400
-    """Training rounds (PPO: L decoder updates + one PPO update each; MSE: one step each)."""
-    batch_size: int = 32
-    """Images per decoder update, per PPO rollout and per MSE step."""
-    decoder_lr: float = 1e-3
-    encoder_lr: float = 3e-5
-    """PPO: Adam step for the encoder policy, small because one step's KL grows as
-    D * delta^2 / std^2 over the D = 2k = 1024 action values (3e-4 gave KL ~ 2 per step);
-    MSE: the encoder's step in the joint update (its config sets 1e-3)."""
-    value_lr: float = 1e-3
-    local_updates: int = 2
-    """L: supervised decoder updates per round before each encoder update (PPO only)."""
-    ppo_epochs: int = 4
-    """Passes of the clipped-surrogate update over one rollout (one mini-batch, as MAPPO)."""
-    samples_per_image: int = 8
-    """Actions drawn per image in a rollout; more samples cut the policy-gradient variance."""
-    antithetic: bool = True
-    """Draw the exploration noise in mirrored pairs (+eps, -eps) and let each pair meet the
-    same channel realisation (common random numbers): the pair's reward difference then
-    comes from the action alone, which cuts the policy-gradient variance several-fold
-    without biasing it (each sample is still a draw from the policy)."""
-    clip_coef: float = 0.2
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
-    """Entropy bonus on the mean per-value entropy; 0 lets the learned std shrink (CleanRL's
-    continuous-action default)."""
-    max_grad_norm: float = 0.5
-    target_kl: float = 0.15
-    """Stop a round's PPO epochs once the approximate KL exceeds this (CleanRL's target_kl);
-    0 disables."""
-    finetune_updates: int = 200
-    """PPO only: decoder steps on the deterministic mean after the last round."""
-    pool_size: int = 2048
-    """Ring buffer of rendered training views."""
-    pool_refresh: int = 16
-    """Fresh views rendered into the buffer each round."""
-    scenario_names: tuple[str, ...] = ("sparse", "dense", "corridor", "empty")
-    eval_every: int = 100
-    eval_images: int = 32
-    eval_snrs_db: tuple[float, ...] = (-5.0, 0.0, 5.0, 10.0, 20.0)
-    ckpt_every: int = 100
-    run_dir: str = "runs/codec_ppo"
-    """Checkpoints, the run's config file and metrics.jsonl go here (git-ignored)."""
-    out: str = "models/codec_ppo.pt"
-    """The shipped weights file (plus its .manifest.json)."""
-    storage_dtype: str = "float16"
-    """Halves the shipped file; the quality test checks that quality holds."""
-    floor_margin_db: float = 0.5
-    """The manifest's quality floor = final eval PSNR minus this margin."""
-
-    def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        object.__setattr__(self, "scenario_names", tuple(self.scenario_names))
-        object.__setattr__(self, "eval_snrs_db", tuple(float(s) for s in self.eval_snrs_db))
-        for name in ("rounds", "batch_size", "local_updates", "ppo_epochs", "samples_per_image",
-                     "pool_size", "pool_refresh", "eval_every", "eval_images", "ckpt_every"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.target_kl < 0:
-            raise ValueError("target_kl must be >= 0 (0 disables)")
-        if self.finetune_updates < 0:
-            raise ValueError("finetune_updates must be >= 0")
-        if self.antithetic and self.samples_per_image % 2:
-            raise ValueError("antithetic sampling needs an even samples_per_image")
-        if self.pool_refresh > self.pool_size:
-            raise ValueError("pool_refresh must not exceed pool_size")
-        for name in ("decoder_lr", "encoder_lr", "value_lr", "clip_coef", "max_grad_norm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """One run = a codec shape + how to train it; this is what a config file holds."""
-
-    codec: CodecConfig = dataclasses.field(default_factory=CodecConfig)
-    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
-
-    def to_dict(self) -> dict:
-        t = dataclasses.asdict(self.train)
-        t = {k: list(v) if isinstance(v, tuple) else v for k, v in t.items()}
-        return {"codec": self.codec.to_dict(), "train": t}
-
-
-def load_run_config(data: Mapping[str, Any] | str | Path) -> RunConfig:
-    """A JSON config file (or its dict) -> RunConfig; unknown keys anywhere fail loudly."""
-    if not isinstance(data, Mapping):
-        path = Path(data)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"cannot read run config {path}: {e}") from None
-    unknown = sorted(set(data) - {"codec", "train"})
-    if unknown:
-        raise ValueError(f"run config: unknown top-level keys {unknown}; use 'codec' and 'train'")
-    tdata = dict(data.get("train", {}))
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    bad = sorted(set(tdata) - names)
-    if bad:
-        raise ValueError(f"train config: unknown keys {bad}; allowed keys are {sorted(names)}")
-    return RunConfig(codec=CodecConfig.from_dict(data.get("codec", {})), train=TrainConfig(**tdata))
+__all__ = ["ImagePool", "train", "main"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -219,101 +92,6 @@ class ImagePool:
         idx = torch.randint(0, self.cfg.pool_size, (n,), generator=gen).numpy()
         x = self.images[idx].astype(np.float32) / 255.0
         return torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
-
-
-# ---------------------------------------------------------------------------------------
-# Small pure pieces
-# ---------------------------------------------------------------------------------------
-def ppo_loss(new_logprob: torch.Tensor, old_logprob: torch.Tensor, advantages: torch.Tensor,
-             new_value: torch.Tensor, returns: torch.Tensor, entropy: torch.Tensor, *,
-             clip_coef: float, vf_coef: float, ent_coef: float) -> tuple[torch.Tensor, dict]:
-    """PPO's clipped surrogate + value loss - entropy bonus, all per-sample vectors [N].
-
-    Returns the scalar loss and detached stats (policy loss, value loss, entropy, clip
-    fraction, approximate KL).
-
-    Why not MAPPO's core (autonomy.policy.mappo: gae, policy_loss, value_loss, ValueNorm): the
-    codec's episode is one step (encode one image, get its PSNR), so its return is the reward
-    itself: no GAE, no bootstrapped or normalised value targets, and a plain squared-error
-    baseline V(image) instead of MAPPO's clipped Huber loss on normalised returns. What the two
-    share is the clipped surrogate's three lines; sharing them would make comms import autonomy
-    (the package rule is the other way) or add a package for them.
-    """
-    log_ratio = new_logprob - old_logprob
-    ratio = log_ratio.exp()
-    pg1 = -advantages * ratio
-    pg2 = -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)
-    pg_loss = torch.max(pg1, pg2).mean()
-    v_loss = 0.5 * (new_value - returns).pow(2).mean()
-    ent = entropy.mean()
-    loss = pg_loss - ent_coef * ent + vf_coef * v_loss
-    with torch.no_grad():
-        stats = {"pg_loss": pg_loss.item(), "v_loss": v_loss.item(), "entropy": ent.item(),
-                 "clipfrac": ((ratio - 1.0).abs() > clip_coef).float().mean().item(),
-                 "approx_kl": ((ratio - 1.0) - log_ratio).mean().item()}
-    return loss, stats
-
-
-def psnr_reward_db(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-image PSNR in dB of images in [0, 1] ([B,3,H,W] -> [B]); the receivers' reward.
-
-    PSNR rather than -MSE: it is the evaluation metric, and being logarithmic it weighs a
-    relative improvement on a plain frame and on a busy one alike, so one value baseline
-    fits both.
-    """
-    mse = (recon - target).pow(2).flatten(1).mean(1)
-    return -10.0 * torch.log10(mse.clamp_min(1e-10))
-
-
-class ValueNet(nn.Module):
-    """V(image): expected reward (dB) of the current policy; the PPO baseline."""
-
-    def __init__(self, cfg: CodecConfig):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(3, 16, 5, stride=4, padding=2), nn.ReLU(),
-            nn.Conv2d(16, 32, 5, stride=4, padding=2), nn.ReLU(),
-            nn.Flatten(), nn.LazyLinear(64), nn.ReLU(), nn.Linear(64, 1),
-        )
-        self.net(torch.zeros(1, 3, cfg.image_height_px, cfg.image_width_px))  # materialise lazy layer
-        # Start near typical rewards so early advantages are not dominated by the offset.
-        nn.init.constant_(self.net[-1].bias, 15.0)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x - 0.5).squeeze(-1)
-
-
-def _channel(tx: torch.Tensor, recv, gen: torch.Generator) -> torch.Tensor:
-    """One receiver's channel, with per-image SNR uniform in its range."""
-    u = torch.rand(tx.shape[0], generator=gen)
-    snr = recv.snr_min_db + (recv.snr_max_db - recv.snr_min_db) * u
-    return apply_channel_torch(tx, kind=recv.channel, snr_db=snr, generator=gen, csi=recv.csi)
-
-
-def _exploration_noise(shape: torch.Size, antithetic: bool, gen: torch.Generator) -> torch.Tensor:
-    """Standard normal noise [S*B, D]; antithetic: the second half mirrors the first."""
-    if not antithetic:
-        return torch.randn(shape, generator=gen)
-    half = torch.randn((shape[0] // 2, *shape[1:]), generator=gen)
-    return torch.cat([half, -half])
-
-
-def _rollout_reward(tx: torch.Tensor, x: torch.Tensor, cc: CodecConfig, decs, antithetic: bool,
-                    gen: torch.Generator) -> torch.Tensor:
-    """Mean PSNR reward over the receivers [S*B]; with antithetic pairs both halves see the
-    same SNR draw, fade and noise (the generator is rewound between halves)."""
-    rewards = []
-    for r, d in zip(cc.receivers, decs):
-        if antithetic:
-            h = tx.shape[0] // 2
-            state = gen.get_state()
-            y1 = _channel(tx[:h], r, gen)
-            gen.set_state(state)
-            y = torch.cat([y1, _channel(tx[h:], r, gen)])
-        else:
-            y = _channel(tx, r, gen)
-        rewards.append(psnr_reward_db(d(y), x))
-    return torch.stack(rewards).mean(0)
 
 
 # ---------------------------------------------------------------------------------------
