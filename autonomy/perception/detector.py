@@ -9,7 +9,7 @@ rather than a box; NMS runs on the circles' bounding squares through ``cv2.dnn.N
 Also owns :func:`match_detections` (Hungarian matching of detections to ground-truth
 circles, used by the trainer, the evaluation and the tests alike) and :func:`load_detector`,
 the one loader for ``models/detector.pt`` (verified by ``comms.codec.weights``). Training lives in
-``autonomy/perception/train.py``.
+``autonomy/perception/train.py`` (+ ``train_data.py``, ``train_targets.py``).
 """
 
 from __future__ import annotations

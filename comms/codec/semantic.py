@@ -4,7 +4,7 @@ Owns the shape of the leader's shared encoder and the followers' decoders (one p
 channel condition), the mapping images <-> power-normalised real channel symbols, the
 transport quantisation of those symbols, and :func:`load_codec`, the one loader that tests,
 SITL and companion mode use for ``models/codec_*.pt``. Training lives in
-``comms/codec/train.py``; channels in ``comms/channel.py``.
+``comms/codec/train.py`` (+ ``train_config.py``, ``ppo.py``); channels in ``comms/channel.py``.
 
 Layout of one image's symbols: ``k`` complex channel uses as ``2k`` real values
 ``[re0, im0, re1, im1, ...]`` (the convention of ``comms.channel``), unit mean power per
