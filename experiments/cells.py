@@ -16,7 +16,7 @@ import numpy as np
 
 __all__ = ["CELL_VERSION", "cell_models", "run_cell", "sha256_file"]
 
-CELL_VERSION = {"codec": 1, "perception": 1, "formation": 1, "flight": 1}
+CELL_VERSION = {"codec": 1, "digital": 1, "perception": 1, "formation": 1, "flight": 1}
 
 _FLIGHT_POLICY = {"none": "models/policy_decaf.pt"}
 
@@ -33,6 +33,8 @@ def cell_models(kind: str, p: dict) -> list[str]:
     """The model (and measured-table) files a cell's result depends on."""
     if kind == "codec":
         return [p["codec"]]
+    if kind == "digital":
+        return []  # HEVC + LDPC + QAM: no learned weights (its code is under CELL_VERSION)
     if kind == "perception":
         return [p["detector"]] + ([p["codec"]] if p["codec"] else [])
     if kind == "formation":
@@ -62,6 +64,35 @@ def _codec(p: dict) -> dict:
             "images": len(images), "channel_uses": int(codec.config.n_real // 2)}
 
 
+def _digital_images(images: np.ndarray, p: dict, rng: np.random.Generator):
+    """The digital baseline's reconstructions of ``images`` (HEVC + LDPC + QAM in
+    ``channel_uses``), the receiver's mean-view fallback where it has nothing."""
+    from comms.codec.digital import digital_transmit
+    from comms.codec.evaluate import fallback_image
+    from comms.codec.semantic import CodecConfig
+    from sitl.codec_views import render_views
+
+    cfg = CodecConfig(image_height_px=images.shape[1], image_width_px=images.shape[2])
+    return digital_transmit(images, scheme=p["digital_scheme"] if "digital_scheme" in p and p["digital_scheme"]
+                            else p["scheme"], channel_uses=int(p["channel_uses"]), channel=p["channel"],
+                            snr_db=float(p["snr_db"]), rng=rng, fallback=fallback_image(cfg, views=render_views))
+
+
+def _digital(p: dict) -> dict:
+    from comms.codec.evaluate import psnr_db, render_eval_images, ssim
+    from comms.codec.semantic import CodecConfig
+    from sitl.codec_views import render_views
+
+    images = render_eval_images(CodecConfig(), int(p["images"]), views=render_views, seed=int(p["seed"]))
+    rng = np.random.default_rng([int(p["seed"]), int(round(float(p["snr_db"]) * 100)) + 20_000])
+    res = _digital_images(images, p, rng)
+    ps, ss = psnr_db(images, res.images), ssim(images, res.images)
+    return {"psnr_db": float(ps.mean()), "psnr_ci95": _ci95(ps), "ssim": float(ss.mean()), "ssim_ci95": _ci95(ss),
+            "images": len(images), "channel_uses": int(p["channel_uses"]),
+            "payload_bytes": float(res.payload_bytes.mean()), "n_fallback": int(res.n_fallback),
+            "n_link_failures": int(res.n_link_failures)}
+
+
 def _perception(p: dict) -> dict:
     import torch
 
@@ -73,6 +104,10 @@ def _perception(p: dict) -> dict:
     det = load_detector(p["detector"])
     cam = CameraModel()
     images, meta = sample_training_views(cam, int(p["views"]), np.random.default_rng(int(p["seed"])))
+    if p["digital_scheme"]:
+        cam_images = _digital_images(images, p, np.random.default_rng(int(p["seed"]) + 10)).images
+        m = raw_metrics(det, cam, cam_images, meta)
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in m.items()}
     if p["codec"]:
         kind = Path(p["codec"]).stem
         cond = Condition(kind, channel=p["channel"], snr_db=float(p["snr_db"]))
@@ -119,4 +154,5 @@ def _flight(p: dict) -> dict:
 def run_cell(kind: str, p: dict) -> dict:
     import torch
     torch.set_num_threads(1)  # one thread per task: the tasks share the cores
-    return {"codec": _codec, "perception": _perception, "formation": _formation, "flight": _flight}[kind](p)
+    return {"codec": _codec, "digital": _digital, "perception": _perception, "formation": _formation,
+            "flight": _flight}[kind](p)

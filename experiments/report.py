@@ -20,6 +20,8 @@ __all__ = ["write_report", "METRICS"]
 
 METRICS = {
     "codec": ["psnr_db", "psnr_ci95", "ssim", "ssim_ci95", "images", "channel_uses"],
+    "digital": ["psnr_db", "psnr_ci95", "ssim", "payload_bytes", "channel_uses", "n_fallback", "n_link_failures",
+                "images"],
     "perception": ["precision", "recall", "position_error_mean_m", "position_error_p95_m", "false_positives_per_image",
                    "n_images"],
     "formation": ["success_rate", "success_ci95", "collision_rate", "time_to_target_s", "formation_error_m",

@@ -1,7 +1,9 @@
 """The experiments file: profiles of cell grids, expanded into cells with a stable hash.
 
 A profile holds tables; each table names its ``kind`` (codec, perception, formation, flight),
-the grid axes (lists: every combination is one cell) and the fixed parameters::
+the grid axes (lists: every combination is one cell) and the fixed parameters. ``digital`` is
+the HEVC + LDPC + QAM baseline at a channel-use budget; a ``perception`` cell with a
+``digital_scheme`` detects on the digital baseline's reconstructions::
 
     [profile.quick.tables.formation_wall]
     kind = "formation"
@@ -31,8 +33,10 @@ REQUIRED = "<required>"
 KINDS: dict[str, dict[str, object]] = {
     # kind -> its parameters and their defaults
     "codec": {"codec": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004},
+    "digital": {"scheme": "ldpc23_16qam", "channel_uses": 1152, "channel": "awgn", "snr_db": 10.0, "images": 256,
+                "seed": 4004},
     "perception": {"codec": "", "channel": "awgn", "snr_db": 10.0, "views": 200, "seed": 3003,
-                   "detector": "models/detector.pt"},
+                   "detector": "models/detector.pt", "digital_scheme": "", "channel_uses": 0},
     "formation": {"policy": REQUIRED, "scene": "sparse", "n_uavs": 8, "episodes": 100, "seed": 7,
                   "source": "", "perception_scheme": "", "channel": "", "snr_db": None},
     "flight": {"scheme": "semantic", "scene": "sparse", "n_uavs": 4, "seed": 0, "timeout_s": 90.0,

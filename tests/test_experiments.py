@@ -54,8 +54,8 @@ def test_quick_profile_on_ray_writes_the_report_and_a_rerun_comes_from_the_cache
     assert r.returncode == 0, r.stderr[-3000:]
     rep = tmp_path / "docs" / "report"
     record = json.loads((rep / "report.json").read_text())
-    assert record["stats"]["ray_tasks"] == record["stats"]["cells"] == 9
-    for name in ("codec_snr", "perception_snr", "formation_wall", "flight_sparse"):
+    assert record["stats"]["ray_tasks"] == record["stats"]["cells"] == 11
+    for name in ("codec_snr", "digital_snr", "perception_snr", "formation_wall", "flight_sparse"):
         assert (rep / "tables" / f"{name}.csv").exists() and (rep / "tables" / f"{name}.md").exists()
     html = (rep / "index.html").read_text()
     assert html.count("data:image/png;base64,") == 3  # the plots inlined: the page stands alone
