@@ -1,5 +1,5 @@
 """sitl: the simulator. World and scenarios, batched multirotor dynamics, the leader's camera,
-and (in ``sitl.vehicle`` / ``sitl.server``) MAVLink vehicles that behave like ArduPilot or PX4.
+and (in ``sitl.vehicle`` / ``sitl.server`` and the modules beside them) MAVLink vehicles that behave like ArduPilot or PX4.
 
 The pure parts (world, dynamics, camera) import nothing but numpy/cv2 and are shared with
 the training environment and the perception code.

@@ -10,8 +10,8 @@ import sys
 from comms.radio.signing import KeyError_, load_key
 
 from .dynamics import AIRFRAMES
+from .flavours import FLAVOURS
 from .server import CLOCKS, ServerConfig, SimServer
-from .vehicle import FLAVOURS
 from .world import SCENARIOS, ScenarioError, scenario_by_name
 
 

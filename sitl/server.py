@@ -42,8 +42,10 @@ from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, verified_
 from .authorise import sender_allowed
 from .camera import CameraModel, CameraPose, png_with_pose, read_png_pose, render_camera
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
-from .vehicle import (BATCHED_MSG_IDS, DEFAULT_INTERVALS_S, NEEDS_POSITION, ControlRow, Kinematics, MavVehicle,
-                      VehicleConfig, obstacle_distance_frames, telemetry_frames)
+from .flavours import DEFAULT_INTERVALS_S, NEEDS_POSITION
+from .telemetry_batch import BATCHED_MSG_IDS, obstacle_distance_frames, telemetry_frames
+from .vehicle import MavVehicle
+from .vehicle_types import ControlRow, Kinematics, VehicleConfig
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
 __all__ = ["ServerConfig", "SimServer", "proximity_ranges", "CLOCKS",

@@ -14,8 +14,9 @@ from pymavlink.dialects.v20 import common as M
 
 from sitl.dynamics import DEFAULT_AIRFRAME
 from sitl.server import LatencyHist, ServerConfig, SimServer, _Peer
-from sitl.vehicle import (BATCHED_MSG_IDS, Kinematics, MavVehicle, VehicleConfig, obstacle_distance_frames,
-                          telemetry_frames)
+from sitl.telemetry_batch import BATCHED_MSG_IDS, obstacle_distance_frames, telemetry_frames
+from sitl.vehicle import MavVehicle
+from sitl.vehicle_types import Kinematics, VehicleConfig
 from tests.mav_client import free_port_block, start_sitl, stop
 
 
