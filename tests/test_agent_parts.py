@@ -9,7 +9,8 @@ from autonomy.flight.launcher import LaunchConfig
 from autonomy.flight.run_summary import Mission
 from autonomy.flight.sensing import discs_from_ranges, ranges_from_obstacle_distance
 from sitl.camera import CameraModel, CameraPose, png_with_pose, render_camera
-from sitl.server import PROXIMITY_SECTOR_DEG, PROXIMITY_SECTORS, SimServer, proximity_ranges
+from sitl.server import SimServer
+from sitl.server_sensors import PROXIMITY_SECTOR_DEG, PROXIMITY_SECTORS, proximity_ranges
 from sitl.vehicle import MavVehicle
 from sitl.vehicle_types import VehicleConfig
 from sitl.dynamics import Airframe

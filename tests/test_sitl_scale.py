@@ -13,7 +13,9 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from sitl.dynamics import DEFAULT_AIRFRAME
-from sitl.server import LatencyHist, ServerConfig, SimServer, _Peer
+from sitl.server import ServerConfig, SimServer
+from sitl.server_links import _Peer
+from sitl.server_stats import LatencyHist
 from sitl.telemetry_batch import BATCHED_MSG_IDS, obstacle_distance_frames, telemetry_frames
 from sitl.vehicle import MavVehicle
 from sitl.vehicle_types import Kinematics, VehicleConfig
