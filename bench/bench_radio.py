@@ -29,7 +29,8 @@ from comms.radio.framing import encode_payload_frames, fragment_payload  # noqa:
 from comms.radio.payload import Footprint, LeaderPose, Payload  # noqa: E402
 from comms.radio.client import NeighbourState, RadioConfig, RadioLink, RadioProtocol, UavState, link_budget  # noqa: E402
 from comms.radio.reassembly import Reassembler  # noqa: E402
-from comms.radio.shim import ShimCore, load_config  # noqa: E402
+from comms.radio.shim_config import load_config  # noqa: E402
+from comms.radio.shim_core import ShimCore  # noqa: E402
 
 
 def _payload(image_id: int, n_real: int = 1024, bits: int = 8) -> Payload:

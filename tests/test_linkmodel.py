@@ -9,7 +9,7 @@ from comms.radio.linkmodel import (BandwidthConfig, LatencyConfig, LatencyModel,
                              LossModel, SnrConfig, TxQueue, config_from_mapping,
                              path_loss_snr_db)
 from comms.radio.client import RadioConfig, RadioProtocol, UavState, link_budget, state_rate_for
-from comms.radio.shim import ShimConfig, load_config
+from comms.radio.shim_config import ShimConfig, load_config
 
 
 def _draws(config, n=60000, seed=0):

@@ -21,7 +21,8 @@ from comms.radio.datagram import new_parser, parse_datagram
 from comms.radio.payload import Footprint, LeaderPose, Payload
 from comms.radio.client import NeighbourState, RadioConfig, RadioProtocol, UavState
 from comms.radio.reassembly import ReceivedPayload
-from comms.radio.shim import ShimCore, load_config
+from comms.radio.shim_config import load_config
+from comms.radio.shim_core import ShimCore
 from comms.radio.signing import (LINK_STATION, KeyError_, Verifier, key_file_for_tests, load_key, mavlink_timestamp,
                            new_key, sign_outgoing)
 from tests.mav_client import Gcs, free_port_block, start_sitl, stop

@@ -22,7 +22,8 @@ from comms.radio.framing import build_data_fragment, encapsulated_frame
 from comms.radio.payload import Footprint, LeaderPose, Payload
 from comms.radio.client import NeighbourState, RadioLink, RadioProtocol, UavState
 from comms.radio.reassembly import ReceivedPayload
-from comms.radio.shim import ShimCore, load_config
+from comms.radio.shim_config import load_config
+from comms.radio.shim_core import ShimCore
 
 REPO = Path(__file__).resolve().parents[1]
 FOOTPRINT = Footprint(((10, -5), (10, 5), (0, 5), (0, -5)))

@@ -11,6 +11,7 @@ _EXPORTS = {
     "comms.radio.reassembly": ["Reassembler", "ReassemblyConfig", "ReceivedPayload"],
     "comms.radio.client": ["RadioLink", "RadioProtocol", "RadioConfig", "UavState", "NeighbourState", "link_budget",
                            "LinkBudget", "state_rate_for"],
-    "comms.radio.shim": ["ShimConfig", "ShimCore", "load_config", "DEFAULT_PORT"],
+    "comms.radio.shim_config": ["ShimConfig", "load_config", "DEFAULT_PORT"],
+    "comms.radio.shim_core": ["ShimCore"],
 }
 __all__, __getattr__, __dir__ = lazy_exports("comms.radio", _EXPORTS)
