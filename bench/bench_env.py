@@ -29,7 +29,8 @@ import numpy as np
 
 def bench_formation(batch: int, n_uavs: int, steps: int, *, critic_state: bool, **env_kw) -> tuple[float, float]:
     """(agent-steps/s, worlds reset per step)."""
-    from autonomy.policy.formation_env import EnvConfig, FormationEnv
+    from autonomy.policy.env_config import EnvConfig
+    from autonomy.policy.formation_env import FormationEnv
 
     with tempfile.TemporaryDirectory() as d:
         sc = os.path.join(d, "bench8.toml")

@@ -22,7 +22,9 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from autonomy.policy import route
-from autonomy.policy.formation_env import EnvConfig, FormationEnv, WorldPool
+from autonomy.policy.env_config import EnvConfig
+from autonomy.policy.formation_env import FormationEnv
+from autonomy.policy.world_pool import WorldPool
 from autonomy.policy.route import _NBR, _NBR_W, FieldBank, GeodesicField, RouteConfig, route_targets, route_targets_batched
 from sitl.world import generate_worlds, scenario_by_name
 

@@ -6,8 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.policy.formation_env import (EnvConfig, EnvConfigError, FormationEnv, RewardConfig, anchored_template_distance,
-                                    formation_error, proximity_penalty, template_ne_m, template_radius_m)
+from autonomy.policy.env_config import EnvConfig, EnvConfigError, RewardConfig
+from autonomy.policy.formation_env import FormationEnv, proximity_penalty
+from autonomy.policy.formation_geometry import anchored_template_distance, formation_error, template_ne_m, template_radius_m
 from sitl.world import SCENARIOS
 
 
@@ -162,7 +163,7 @@ def test_pettingzoo_parallel_api():
 def test_assigned_template_distance_is_the_optimal_assignment():
     import itertools
 
-    from autonomy.policy.formation_env import assigned_template_distance
+    from autonomy.policy.formation_geometry import assigned_template_distance
     rng = np.random.default_rng(5)
     p = rng.normal(size=(3, 5, 2)) + [2.0, 1.0]
     tgt = np.array([[2.0, 1.0]] * 3)

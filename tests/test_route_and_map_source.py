@@ -7,7 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.policy.formation_env import EnvConfig, FormationEnv
+from autonomy.policy.env_config import EnvConfig
+from autonomy.policy.formation_env import FormationEnv
 from autonomy.policy.map_source import perception_rates
 from autonomy.policy.route import RouteConfig, geodesic_field, route_targets, segment_blocked
 from sitl.world import SCENARIOS, generate_worlds

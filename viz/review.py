@@ -59,7 +59,7 @@ def merge_and_verify(run: Path) -> dict:
 
 
 def _truth_series(run: Path, cfg: dict):
-    from autonomy.policy.formation_env import EnvConfig
+    from autonomy.policy.env_config import EnvConfig
     from autonomy.flight.run_summary import Mission
     from sitl.world import generate_worlds, scenario_by_name
 
@@ -157,7 +157,8 @@ def plot_trajectories(run: Path, cfg: dict, summary: dict, world, mission, path:
     for k, (c, r) in enumerate(zip(obstacles, radii)):
         ax.add_patch(Circle((c[1], c[0]), r, fc=(0.59, 0.27, 0.2), ec="none", alpha=0.85,
                             label="obstacle" if k == 0 else None))
-    from autonomy.policy.formation_env import EnvConfig, template_ne_m
+    from autonomy.policy.env_config import EnvConfig
+    from autonomy.policy.formation_geometry import template_ne_m
     tgt = world.target_ne_m[0]
     tpl = template_ne_m(cfg["n_uavs"], EnvConfig().formation_spacing_m) + tgt
     ax.plot(tpl[:, 1], tpl[:, 0], "o", mfc="none", mec=(0.16, 0.78, 0.24), ms=9, label="target formation")

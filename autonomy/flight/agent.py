@@ -111,7 +111,7 @@ class Agent(ControlStep, MissionPhases):
         from ..policy.route import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})
         # the planner as the policy was trained with it (its manifest's env); one design for both
-        from ..policy.formation_env import EnvConfig
+        from ..policy.env_config import EnvConfig
         self.planner = bool(env.get("planner", True))
         self.route_cfg = RouteConfig(**env.get("route", {}))
         self.route_reference = env.get("route_reference", EnvConfig.route_reference)

@@ -44,7 +44,8 @@ from sitl.world import generate_worlds, scenario_by_name
 from .children import Children
 from .config import resolve_model_path
 from .run_summary import Mission, agent_figures, covered_obstacles, format_summary, map_error, read_agent_summaries
-from ..policy.formation_env import EnvConfig, template_ne_m
+from ..policy.env_config import EnvConfig
+from ..policy.formation_geometry import template_ne_m
 
 ESTIMATOR_DELAY_S = 1.0
 """Simulated s until sitl's vehicles have a position (their realistic 40/5 s would only lengthen runs)."""

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..perception.matching import match_to_truth
-from ..policy.formation_env import formation_error
+from ..policy.formation_geometry import formation_error
 
 __all__ = ["Mission", "agent_figures", "covered_obstacles", "format_summary", "map_error", "read_agent_summaries"]
 

@@ -8,7 +8,9 @@ from comms.lazy import lazy_exports
 
 _EXPORTS = {
     "autonomy.policy.observation": ["ObservationConfig", "ObservationError", "build_observation"],
-    "autonomy.policy.formation_env": ["EnvConfig", "FormationEnv", "formation_error"],
+    "autonomy.policy.env_config": ["EnvConfig"],
+    "autonomy.policy.formation_env": ["FormationEnv"],
+    "autonomy.policy.formation_geometry": ["formation_error"],
     "autonomy.policy.model": ["FormationPolicy", "PolicyConfig"],
 }
 __all__, __getattr__, __dir__ = lazy_exports("autonomy.policy", _EXPORTS)

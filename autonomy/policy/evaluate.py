@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .formation_env import EnvConfig, FormationEnv
+from .env_config import EnvConfig
+from .formation_env import FormationEnv
 from .model import FormationPolicy
 
 __all__ = ["evaluate", "quality_check", "QUALITY_SET", "wilson_interval", "main"]

@@ -1,10 +1,11 @@
 """The batched formation environment: B worlds x N UAVs on the ``sitl`` world and dynamics.
 
-Owns: the environment config (:class:`EnvConfig` and its parts), the obstacle sources the
-policy sees (``global``: ground truth through :class:`PerceptionErrorModel`; ``local``:
-true obstacles within a sensing radius, the DecAF baseline), the adaptive-formation error
-(Hausdorff distance between the centred swarm and a sunflower-disc template scaled to N), the reward,
-the episode end rules, and the critic's agent-specific global state.
+Owns :class:`FormationEnv`: resets, the obstacle lists the policy sees (``global``: ground
+truth through the config's :class:`PerceptionErrorModel`; ``local``: true obstacles within a
+sensing radius, the DecAF baseline; ``footprint``: the leader's broadcast map), the reward
+(with :func:`proximity_penalty`), the episode end rules, and the critic's agent-specific
+global state. Its parts: the config (``autonomy.policy.env_config``), the formation template
+and error (``autonomy.policy.formation_geometry``), the world pool (``autonomy.policy.world_pool``).
 
 Physics is ``sitl.dynamics.step`` in ``MODE_ACCEL`` at the scenario's flight altitude and
 ``sitl.dynamics.detect_collisions``; worlds come from ``sitl.world.generate_worlds`` and the
@@ -18,346 +19,23 @@ Arrays are batch first: ``[B, N, ...]``. The action is a horizontal acceleration
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-from sitl.dynamics import AIRFRAMES, DEFAULT_AIRFRAME, MODE_ACCEL, Command, detect_collisions, initial_state, step
-from sitl.world import SCENARIOS, ScenarioConfig, World, generate_worlds, scenario_by_name, start_positions
+from sitl.dynamics import AIRFRAMES, MODE_ACCEL, Command, detect_collisions, initial_state, step
+from sitl.world import World, generate_worlds, start_positions
 
+from .env_config import EnvConfig, EnvConfigError, RewardConfig
+from .formation_geometry import assigned_template_distance, formation_error, template_radius_m
 from .map_source import FootprintMaps, perception_rates
-from .observation import ObservationConfig, build_observation
-from .route import FieldBank, RouteConfig, geodesic_field, route_targets_batched
+from .observation import build_observation
+from .route import FieldBank, geodesic_field, route_targets_batched
+from .world_pool import WorldPool
 
-__all__ = [
-    "OBSTACLE_SOURCES",
-    "EnvConfigError",
-    "PerceptionErrorModel",
-    "RewardConfig",
-    "EnvConfig",
-    "StepResult",
-    "WorldPool",
-    "FormationEnv",
-    "template_ne_m",
-    "template_radius_m",
-    "formation_error",
-    "anchored_template_distance",
-    "assigned_template_distance",
-    "proximity_penalty",
-    "GLOBAL_EXTRA_DIM",
-]
+__all__ = ["GLOBAL_EXTRA_DIM", "StepResult", "FormationEnv", "proximity_penalty"]
 
-OBSTACLE_SOURCES = ("footprint", "global", "local", "none")
 GLOBAL_EXTRA_DIM = 8
-
-
-class EnvConfigError(ValueError):
-    """The environment config is invalid; the message names the field and what is allowed."""
-
-
-def _from_dict(cls, data: dict, where: str):
-    allowed = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise EnvConfigError(f"{where}: unknown field(s) {unknown}; allowed fields are {sorted(allowed)}")
-    return cls(**data)
-
-
-def _positive(obj, names, *, allow_zero=False):
-    for n in names:
-        v = getattr(obj, n)
-        ok = isinstance(v, (int, float)) and np.isfinite(v) and (v >= 0 if allow_zero else v > 0)
-        if not ok:
-            raise EnvConfigError(f"{type(obj).__name__}.{n} must be a finite {'non-negative' if allow_zero else 'positive'} "
-                                 f"number, got {v!r}")
-
-
-@dataclass(frozen=True)
-class PerceptionErrorModel:
-    """Error of the obstacle list a follower gets from the leader's broadcast (``global`` source).
-
-    Until the perception work measures its error, plain noise: Gaussian centre error with
-    ``position_std_m`` per axis and a per-obstacle miss probability. Drop the measured values
-    in here (same names) when they exist. Redrawn every policy step, one draw per world and
-    obstacle: every follower decodes the same broadcast.
-    """
-
-    position_std_m: float = 0.1
-    """Std of the obstacle centre error per axis (placeholder until perception measures it)."""
-    radius_std_m: float = 0.0
-    """Std of the obstacle radius error."""
-    miss_probability: float = 0.02
-    """Probability that an obstacle is missing from the list at a step."""
-
-    def __post_init__(self) -> None:
-        _positive(self, ("position_std_m", "radius_std_m"), allow_zero=True)
-        if not (0.0 <= self.miss_probability < 1.0):
-            raise EnvConfigError(f"PerceptionErrorModel.miss_probability must be in [0, 1), got {self.miss_probability!r}")
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    """Per-agent reward terms (weights and shapes start from the analogues in NOTES.md)."""
-
-    navigation_weight: float = 4.0
-    """Per metre of progress toward the template disc laid on the target (analogue weight 4);
-    ~0.4 per step at full speed."""
-    formation_weight: float = 1.0
-    """Per step per metre of formation error (mean of swarm Hausdorff and own template distance)."""
-    anchor_weight: float = 0.5
-    """Per step per metre from the UAV's assigned point of the template laid on the target, counted
-    up to anchor_distance_cap_m: a persistent per-agent pull near the target, where progress
-    alone (a few cm per step) is too weak a signal."""
-    anchor_distance_cap_m: float = 3.0
-    proximity_weight: float = 1.0
-    """Scale of the piecewise proximity penalty (analogue shape, not its weight 100: our terms are per step)."""
-    safety_distance_m: float = 0.2
-    """Minimum safety distance (UAV-UAV centres; UAV centre to obstacle surface)."""
-    warning_distance_m: float = 0.5
-    """Warning distance: the penalty starts here."""
-    obstacle_warning_distance_m: float = 0.8
-    """Warning distance to an obstacle surface: wider than between UAVs, because steering round
-    a 0.5-0.9 m disc at 1 m/s must start earlier than the 0.5 m band leaves time for."""
-    hit_slope: float = 24.0
-    """Penalty below the safety distance: hit_slope * (safety - d) + hit_offset (analogue 24, 3)."""
-    hit_offset: float = 3.0
-    warn_slope: float = 8.0
-    """Penalty in the warning band: warn_slope * (warning - d) + warn_offset (analogue 8, 1)."""
-    warn_offset: float = 1.0
-    closing_weight: float = 0.0
-    """Per step per m/s of velocity toward the nearest obstacle surface inside its warning
-    distance, scaled by how deep in the band the UAV is ((w - d) / w): an immediate signal
-    for the action that causes a contact, where the proximity and collision terms only pay
-    a step or more later. 0 in the first shipped files."""
-    collision_penalty: float = 30.0
-    """One-off penalty to an agent that collides (obstacle, UAV or arena bounds). It must exceed
-    the discounted cost of flying on (about -1.6 per step in transit, -16 over the 1/(1-gamma)
-    horizon), or ending the episode by a crash pays."""
-    success_bonus: float = 10.0
-    """One-off bonus to every agent when the swarm succeeds."""
-
-    def __post_init__(self) -> None:
-        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "closing_weight", "hit_slope", "hit_offset",
-                         "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
-        _positive(self, ("safety_distance_m", "warning_distance_m", "obstacle_warning_distance_m"))
-        if self.warning_distance_m <= self.safety_distance_m:
-            raise EnvConfigError("RewardConfig.warning_distance_m must exceed safety_distance_m")
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """One batched environment: B worlds of one scenario, N UAVs each."""
-
-    n_uavs: int = 8
-    """Swarm size N (the template is scaled to it)."""
-    batch_size: int = 64
-    """Number of parallel worlds B."""
-    scenario: str = "sparse"
-    """A name in sitl.world.SCENARIOS or a .toml/.json scenario file."""
-    target_jitter_m: float | None = None
-    """Override of the scenario's target jitter (training diversity); None keeps the scenario's."""
-    obstacle_source: str = "global"
-    """'footprint' (SemanticBC-DecAF as it flies: the leader's camera footprint history through
-    the measured perception of ``perception_scheme`` at ``channel``/``snr_db`` and the EKF map,
-    autonomy.policy.map_source), 'global' (ablation: every obstacle of the world, truth + the
-    placeholder ``perception`` error), 'local' (DecAF: sensing radius), 'none'."""
-    sensing_radius_m: float = 1.5
-    """Local sensing range (obstacle surface distance) of the 'local' source."""
-    perception_scheme: str = "codec_ppo"
-    """'footprint' source: whose measured perception (codec_ppo, codec_mse, digital, clean)."""
-    channel: str = "awgn"
-    """'footprint' source: the broadcast channel (awgn, rayleigh)."""
-    snr_db: float = 10.0
-    """'footprint' source: the broadcast SNR."""
-    planner: bool = True
-    """The policy's target block points along the planned route round the obstacles the UAV
-    knows (autonomy.policy.route); False: straight at the mission target (the session 2 design)."""
-    route: RouteConfig = field(default_factory=RouteConfig)
-    route_reference: str = "centroid"
-    """Where each UAV's route is followed from: 'own' (its own position: UAVs either side of
-    a watershed go different ways) or 'centroid' (the swarm's path, from the centroid of
-    the UAVs it sees, each UAV taking its own lookahead point on it: one route per swarm)."""
-    geodesic_reward: bool = True
-    """Navigation progress is measured along the shortest path round the TRUE obstacles
-    (a reward-side, centralised signal), not in a straight line: flying into a dead end
-    earns nothing."""
-    route_time_scale: bool = True
-    """Each world's time limit is max_steps x (shortest route / straight line) from the start
-    to the target, so a detour the scene forces does not time out."""
-    perception: PerceptionErrorModel = field(default_factory=PerceptionErrorModel)
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    observation: ObservationConfig = field(default_factory=ObservationConfig)
-    airframe: str = DEFAULT_AIRFRAME.name
-    """Name in sitl.dynamics.AIRFRAMES."""
-    dt_s: float = 0.1
-    """Policy step (10 Hz, the MAVLink agents' rate)."""
-    substeps: int = 1
-    """Dynamics sub-steps per policy step."""
-    max_steps: int = 400
-    """Timeout in policy steps (40 s; the 18 m route takes about 20 s at 1 m/s)."""
-    end_on_collision: bool = True
-    """End the episode at the first collision (else only penalise and count it)."""
-    formation_spacing_m: float = 0.8
-    """Neighbour spacing of the template (> warning distance, so a formed swarm is penalty free)."""
-    success_radius_m: float = 1.0
-    """Success needs the swarm centroid within this distance of the target ..."""
-    formation_tolerance_m: float = 0.5
-    """... and the formation error (Hausdorff) at most this."""
-    start_jitter_m: float = 0.1
-    """Uniform jitter of each start position (keeps > 0.2 m spacing on the 0.8 m grid)."""
-    world_pool_size: int = 0
-    """Worlds drawn once and re-used on reset (0: a fresh draw at every reset, exact seeding)."""
-    autoreset: bool = True
-    """Reset finished worlds inside step (training); else they freeze until reset (evaluation)."""
-
-    def __post_init__(self) -> None:
-        for name, typ in (("perception", PerceptionErrorModel), ("reward", RewardConfig), ("observation", ObservationConfig),
-                          ("route", RouteConfig)):
-            v = getattr(self, name)
-            if isinstance(v, dict):
-                object.__setattr__(self, name, _from_dict(typ, v, f"EnvConfig.{name}"))
-            elif not isinstance(v, typ):
-                raise EnvConfigError(f"EnvConfig.{name} must be a {typ.__name__} or a dict, got {type(v).__name__}")
-        if not (isinstance(self.n_uavs, int) and 2 <= self.n_uavs <= 64):
-            raise EnvConfigError(f"EnvConfig.n_uavs must be an integer in 2..64, got {self.n_uavs!r}")
-        for n in ("batch_size", "substeps", "max_steps"):
-            if not (isinstance(getattr(self, n), int) and getattr(self, n) >= 1):
-                raise EnvConfigError(f"EnvConfig.{n} must be a positive integer, got {getattr(self, n)!r}")
-        if not (isinstance(self.world_pool_size, int) and self.world_pool_size >= 0):
-            raise EnvConfigError(f"EnvConfig.world_pool_size must be an integer >= 0, got {self.world_pool_size!r}")
-        if self.obstacle_source not in OBSTACLE_SOURCES:
-            raise EnvConfigError(f"EnvConfig.obstacle_source must be one of {OBSTACLE_SOURCES}, got {self.obstacle_source!r} "
-                                 "(the live perception map is fed to build_observation by the flying agent)")
-        if self.obstacle_source == "footprint":
-            try:
-                perception_rates(self.perception_scheme, self.channel, self.snr_db)
-            except (ValueError, OSError, KeyError) as e:
-                raise EnvConfigError(f"EnvConfig footprint source: {e}") from None
-        if self.route_reference not in ("own", "centroid"):
-            raise EnvConfigError(f"EnvConfig.route_reference must be 'own' or 'centroid', got {self.route_reference!r}")
-        if self.airframe not in AIRFRAMES:
-            raise EnvConfigError(f"EnvConfig.airframe must be one of {sorted(AIRFRAMES)}, got {self.airframe!r}")
-        _positive(self, ("sensing_radius_m", "dt_s", "formation_spacing_m", "success_radius_m", "formation_tolerance_m"))
-        _positive(self, ("start_jitter_m",), allow_zero=True)
-        if self.target_jitter_m is not None:
-            _positive(self, ("target_jitter_m",), allow_zero=True)
-        if not isinstance(self.scenario, str):
-            raise EnvConfigError(f"EnvConfig.scenario must be a scenario name or file path, got {self.scenario!r}")
-        sc = self.scenario_config  # raises ScenarioError for an unknown name
-        if self.start_jitter_m * 2 >= sc.start_spacing_m - self.reward.safety_distance_m:
-            raise EnvConfigError(f"EnvConfig.start_jitter_m {self.start_jitter_m} would let start positions come "
-                                 f"within the safety distance; keep it below {(sc.start_spacing_m - self.reward.safety_distance_m) / 2:.2f} m")
-
-    @property
-    def scenario_config(self) -> ScenarioConfig:
-        sc = scenario_by_name(_resolve_scenario(self.scenario))
-        if self.target_jitter_m is not None:
-            sc = replace(sc, target_jitter_m=float(self.target_jitter_m))
-        return sc
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "EnvConfig":
-        return _from_dict(cls, dict(data), "EnvConfig")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def _resolve_scenario(name: str) -> str:
-    """A scenario name, a file path, or a file under autonomy/ (e.g. 'configs/empty_near.toml')."""
-    if name in SCENARIOS or Path(name).exists():
-        return name
-    here = Path(__file__).parent.parent / name
-    return str(here) if here.exists() else name
-
-
-# ---- pure pieces ---------------------------------------------------------------------------
-
-_TEMPLATES: dict[tuple[int, float], np.ndarray] = {}
-_GOLDEN_ANGLE_RAD = np.pi * (3.0 - np.sqrt(5.0))
-
-
-def template_ne_m(n_uavs: int, spacing_m: float) -> np.ndarray:
-    """The formation template for N UAVs, centred, ``[N, 2]`` metres: a sunflower (Vogel)
-    disc, point k at radius ~sqrt(k + 1/2) and angle k x golden angle, scaled so that the
-    median nearest-neighbour spacing is ``spacing_m``. Evenly spaced and compact for any N,
-    so it scales with the swarm instead of assigning slots."""
-    key = (int(n_uavs), float(spacing_m))
-    if key not in _TEMPLATES:
-        k = np.arange(n_uavs) + 0.5
-        p = np.stack((np.sqrt(k) * np.cos(k * _GOLDEN_ANGLE_RAD), np.sqrt(k) * np.sin(k * _GOLDEN_ANGLE_RAD)), -1)
-        p -= p.mean(0)
-        if n_uavs > 1:
-            d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(n_uavs) * 1e9
-            p *= spacing_m / np.median(d.min(1))
-        _TEMPLATES[key] = p
-    return _TEMPLATES[key]
-
-
-def template_radius_m(n_uavs: int, spacing_m: float) -> float:
-    """Outer radius of the template: within it of the target, a UAV has arrived."""
-    return float(np.linalg.norm(template_ne_m(n_uavs, spacing_m), axis=-1).max())
-
-
-def _nearest_template(pos_ne_m: np.ndarray, template_ne_m_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Squared distances [..., N uav, N template] reduced both ways: (per UAV, per template point)."""
-    dn = pos_ne_m[..., :, None, 0] - template_ne_m_[..., None, :, 0]
-    de = pos_ne_m[..., :, None, 1] - template_ne_m_[..., None, :, 1]
-    d2 = dn * dn + de * de
-    return d2.min(-1), d2.min(-2)
-
-
-def formation_error(pos_ne_m: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Hausdorff distance between the centred swarm and the template scaled to N.
-
-    ``pos_ne_m`` ``[..., N, 2]``. Returns ``(hausdorff_m [...], own_m [..., N])`` where
-    ``own_m`` is each UAV's distance to its nearest template point (the directed part). No
-    UAV owns a slot (Hausdorff is assignment free). The template keeps a fixed orientation in
-    NED, so every UAV knows it from its own frame; searching rotations would cost more than
-    the rest of an environment step.
-    """
-    p = np.asarray(pos_ne_m, dtype=np.float64)
-    c = p - p.mean(axis=-2, keepdims=True)
-    per_uav, per_point = _nearest_template(c, template_ne_m(p.shape[-2], spacing_m))
-    return np.sqrt(np.maximum(per_uav.max(-1), per_point.max(-1))), np.sqrt(per_uav)
-
-
-def assigned_template_distance(pos_ne_m: np.ndarray, target_ne_m: np.ndarray, spacing_m: float,
-                               active: np.ndarray | None = None) -> np.ndarray:
-    """Each UAV's distance to its point of the template laid on the target under the optimal
-    one-to-one assignment (Hungarian, recomputed at every call: no fixed slots), ``[B, N]``.
-
-    A reward-side signal (training is centralised): unlike the nearest point, an assignment
-    leaves no template point uncovered, which is the half of the Hausdorff distance a
-    nearest-point pull cannot teach. Worlds where ``active`` [B] is False get +inf (skipped:
-    far from the target the capped term is constant anyway).
-    """
-    p = np.asarray(pos_ne_m, dtype=np.float64)
-    b, n, _ = p.shape
-    t = template_ne_m(n, spacing_m)
-    out = np.full((b, n), np.inf)
-    idx = np.arange(b) if active is None else np.flatnonzero(active)
-    if idx.size == 0:
-        return out
-    pts = t[None] + np.asarray(target_ne_m)[idx, None, :]
-    d = np.linalg.norm(p[idx, :, None, :] - pts[:, None, :, :], axis=-1)  # [b', N uav, N point]
-    for row, w in enumerate(idx):
-        r, c = linear_sum_assignment(d[row])
-        out[w, r] = d[row, r, c]
-    return out
-
-
-def anchored_template_distance(pos_ne_m: np.ndarray, target_ne_m: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Each UAV's distance to the nearest point of the template laid on the target, ``[..., N]``.
-
-    Unlike the centred error, a UAV can compute this from its own observation (relative
-    target, swarm size), which makes it a per-agent signal a decentralised policy can learn.
-    """
-    p = np.asarray(pos_ne_m, dtype=np.float64)
-    t = template_ne_m(p.shape[-2], spacing_m) + np.asarray(target_ne_m)[..., None, :]
-    return np.sqrt(_nearest_template(p, t)[0])
 
 
 def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig, warning_distance_m: float | None = None) -> np.ndarray:
@@ -367,42 +45,6 @@ def proximity_penalty(distance_m: np.ndarray, rc: RewardConfig, warning_distance
     hit = rc.hit_slope * (rc.safety_distance_m - d) + rc.hit_offset
     warn = rc.warn_slope * (w - d) + rc.warn_offset
     return np.where(d < rc.safety_distance_m, hit, np.where(d < w, warn, 0.0))
-
-
-class WorldPool:
-    """Worlds drawn once (clear of a 16-UAV start cluster) and sampled on reset: a rejection-
-    sampled dense world costs milliseconds of Python, too slow to draw at every reset."""
-
-    def __init__(self, scenario: ScenarioConfig, size: int, rng: np.random.Generator, *, n_uavs_clear: int = 16):
-        w = generate_worlds(scenario, size, rng, n_uavs=n_uavs_clear)
-        self.target_ne_m, self.obstacle_ne_m = w.target_ne_m, w.obstacle_ne_m
-        self.obstacle_radius_m, self.obstacle_valid = w.obstacle_radius_m, w.obstacle_valid
-
-        self._true_banks: dict = {}
-
-    def draw_index(self, count: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.integers(0, len(self.target_ne_m), count)
-
-    def draw(self, count: int, rng: np.random.Generator):
-        i = self.draw_index(count, rng)
-        return self.target_ne_m[i], self.obstacle_ne_m[i], self.obstacle_radius_m[i], self.obstacle_valid[i]
-
-    def true_fields(self, idx: np.ndarray, scenario: ScenarioConfig, route: RouteConfig) -> tuple[FieldBank, np.ndarray]:
-        """The reward's shortest-path fields of pool worlds ``idx`` (whole arena, no clearance
-        cost: they depend on the world alone), built once per pool world and route config.
-        Returns the bank and each world's row in it (-1: no obstacle, no field)."""
-        key = (route, tuple(scenario.arena_north_m), tuple(scenario.arena_east_m))
-        if key not in self._true_banks:
-            self._true_banks[key] = (FieldBank(len(self.target_ne_m), route.resolution_m), np.zeros(len(self.target_ne_m), bool))
-        bank, built = self._true_banks[key]
-        for i in np.unique(idx[~built[idx]]):
-            v = self.obstacle_valid[i]
-            if v.any():
-                bank.put(int(i), geodesic_field(self.obstacle_ne_m[i][v], self.obstacle_radius_m[i][v], self.target_ne_m[i],
-                                                np.zeros((0, 2)), scenario.arena_north_m, scenario.arena_east_m, route,
-                                                window=False))
-            built[i] = True
-        return bank, np.where(bank.filled[idx], idx, -1)
 
 
 @dataclass

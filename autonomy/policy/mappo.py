@@ -35,7 +35,9 @@ from tqdm import tqdm
 from comms.codec.weights import save_weights
 
 from .avoidance_prior import field_per_row, fit_prior
-from .formation_env import EnvConfig, FormationEnv, PerceptionErrorModel, RewardConfig, WorldPool
+from .env_config import EnvConfig, PerceptionErrorModel, RewardConfig
+from .formation_env import FormationEnv
+from .world_pool import WorldPool
 from .model import POLICY_KIND, Actor, Critic, PolicyConfig
 
 __all__ = ["Args", "CheckpointError", "gae", "policy_loss", "value_loss", "ValueNorm", "train", "main",

@@ -17,7 +17,8 @@ from pettingzoo import ParallelEnv
 
 from sitl.dynamics import AIRFRAMES
 
-from .formation_env import EnvConfig, FormationEnv
+from .env_config import EnvConfig
+from .formation_env import FormationEnv
 
 __all__ = ["FormationParallelEnv", "parallel_env"]
 
