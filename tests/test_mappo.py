@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from autonomy.policy.mappo import CheckpointError, ValueNorm, gae, main, policy_loss, value_loss
+from autonomy.policy.mappo import main
+from autonomy.policy.mappo_checkpoint import CheckpointError
+from autonomy.policy.ppo import ValueNorm, gae, policy_loss, value_loss
 from autonomy.policy.observation import ObservationError
 from autonomy.policy.model import FormationPolicy, SwarmSizeError
 from comms.codec.weights import WeightsError
@@ -157,7 +159,7 @@ def test_corrupt_policy_file_is_refused(tiny_run, tmp_path):
 
 
 def test_checkpoint_errors_are_clear(tmp_path):
-    from autonomy.policy.mappo import load_checkpoint
+    from autonomy.policy.mappo_checkpoint import load_checkpoint
     with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(str(tmp_path / "none.ckpt"))
     (tmp_path / "x.ckpt").write_bytes(b"not a checkpoint")

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from autonomy.policy.avoidance_prior import PriorConfig, field_per_row, fit_prior
-from autonomy.policy.formation_env import EnvConfig, FormationEnv, RewardConfig
-from autonomy.policy.mappo import Args, collect_prior_observations, main
+from autonomy.policy.env_config import EnvConfig, RewardConfig
+from autonomy.policy.formation_env import FormationEnv
+from autonomy.policy.mappo import collect_prior_observations, main
+from autonomy.policy.mappo_args import Args
 from autonomy.policy.observation import ObservationConfig, build_observation
 from autonomy.policy.model import Actor, FormationPolicy, PolicyConfig
 from sitl.dynamics import AIRFRAMES
@@ -162,7 +164,7 @@ def test_prior_needs_the_per_row_architecture():
 
 
 def test_training_keeps_a_scenarios_own_larger_target_jitter():
-    from autonomy.policy.mappo import env_config
+    from autonomy.policy.mappo_envs import env_config
 
     a = Args()
     assert env_config(a, "configs/empty_wide.toml", 4, 1, train=True).scenario_config.target_jitter_m == 6.0

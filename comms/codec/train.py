@@ -232,7 +232,7 @@ def ppo_loss(new_logprob: torch.Tensor, old_logprob: torch.Tensor, advantages: t
     Returns the scalar loss and detached stats (policy loss, value loss, entropy, clip
     fraction, approximate KL).
 
-    Why not MAPPO's core (autonomy.policy.mappo: gae, policy_loss, value_loss, ValueNorm): the
+    Why not MAPPO's core (autonomy.policy.ppo: gae, policy_loss, value_loss, ValueNorm): the
     codec's episode is one step (encode one image, get its PSNR), so its return is the reward
     itself: no GAE, no bootstrapped or normalised value targets, and a plain squared-error
     baseline V(image) instead of MAPPO's clipped Huber loss on normalised returns. What the two
