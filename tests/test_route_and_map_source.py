@@ -7,7 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from autonomy.policy.formation_env import EnvConfig, FormationEnv
+from autonomy.policy.env_config import EnvConfig
+from autonomy.policy.formation_env import FormationEnv
 from autonomy.policy.map_source import perception_rates
 from autonomy.policy.geodesic import RouteConfig, geodesic_field, segment_blocked
 from autonomy.policy.route import route_targets
