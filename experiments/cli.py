@@ -33,6 +33,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _shown(path: str) -> str:
+    """The experiments file as the report names it: relative to the project where it lies
+    inside, else its name only (a report is shipped; no machine's paths in it)."""
+    if not path:
+        return "default"
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(ROOT))
+    except ValueError:
+        return p.name
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
@@ -70,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-experiments: error: {e}", file=sys.stderr)
         return 2
     stats["wall_s"] = round(time.monotonic() - t0, 1)
-    rep = write_report(Path(a.out), a.profile, tables, results, stats, experiments_file=a.file or "default", root=ROOT)
+    rep = write_report(Path(a.out), a.profile, tables, results, stats, experiments_file=_shown(a.file), root=ROOT)
     print(f"swarm-experiments: {stats['cells']} cells ({stats['computed']} computed, {stats['cached']} cached, "
           f"{stats['ray_tasks']} Ray tasks) in {stats['wall_s']:.0f} s; report {rep / 'index.md'}")
     return 0
