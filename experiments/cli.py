@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-experiments: error: {e}", file=sys.stderr)
         return 2
     stats["wall_s"] = round(time.monotonic() - t0, 1)
+    stats["only"] = list(a.only)
     rep = write_report(Path(a.out), a.profile, tables, results, stats, experiments_file=_shown(a.file), root=ROOT)
     print(f"swarm-experiments: {stats['cells']} cells ({stats['computed']} computed, {stats['cached']} cached, "
           f"{stats['ray_tasks']} Ray tasks) in {stats['wall_s']:.0f} s; report {rep / 'index.md'}")

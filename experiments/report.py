@@ -56,7 +56,7 @@ def _fmt(v) -> str:
 
 
 def _rows(table: Table, results: list[dict]) -> tuple[list[str], list[list]]:
-    cols = list(table.grid_axes) + METRICS[table.kind]
+    cols = list(table.grid_axes) + [m for m in METRICS[table.kind] if m not in table.grid_axes]
     rows = []
     for r in results:
         vals = {**r["cell"]["params"], **r["row"]}
@@ -131,7 +131,8 @@ def write_report(out: Path, profile: str, tables: list[Table], results: list[dic
     md = [f"# Experiments report: profile `{profile}`", "",
           f"Code revision `{rev}`; experiments file `{experiments_file}`; {stats['cells']} cells "
           f"({stats['computed']} computed, {stats['cached']} from the cache; {stats['ray_tasks']} Ray tasks); "
-          f"wall time {stats.get('wall_s', 0):.0f} s.", ""]
+          f"wall time {stats.get('wall_s', 0):.0f} s."
+          + (f" Only the tables {', '.join(stats['only'])} of the profile (`--only`)." if stats.get("only") else ""), ""]
     parts_html = []
     record = {"profile": profile, "revision": rev, "stats": stats, "tables": {}}
     for t in tables:
