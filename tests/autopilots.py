@@ -139,11 +139,24 @@ def start_px4(run_dir: Path, px4_dir: Path, speedup: float | None = None, instan
     run_dir.mkdir(parents=True, exist_ok=True)
     speedup = float(os.environ.get("SWARM_PX4_SPEEDUP", 2.0)) if speedup is None else speedup
     global _px4_instance
-    _px4_instance = _px4_instance % 3 + 1  # instance k (1..3, never the last one's): ports shift by k, MAV_SYS_ID k + 1
-    k = _px4_instance if instance is None else instance
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim", PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
-    proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(run_dir), str(px4_dir / "etc")],
-                            cwd=run_dir, env=env, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
+    log = run_dir / "autopilot.log"
+    for _ in range(3 if instance is None else 1):
+        _px4_instance = _px4_instance % 3 + 1  # instance k (1..3, never the last one's): ports shift by k, MAV_SYS_ID k + 1
+        k = _px4_instance if instance is None else instance
+        proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(run_dir), str(px4_dir / "etc")],
+                                cwd=run_dir, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+        # a PX4 left running by an interrupted run holds its instance: the new one would only
+        # say so and exit, and the test would talk to the stale vehicle. Take another instance.
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and "already running" not in log.read_text() and proc.poll() is None:
+            time.sleep(0.1)
+        if "already running" not in log.read_text():
+            break
+        proc.wait(timeout=10)
+    else:
+        raise RuntimeError(f"every PX4 SITL instance (1..3) is held by a PX4 left running (see {log}): "
+                           "kill the stale bin/px4 processes")
     # onboard link: PX4 sends to 14540 + k, where a companion listens
     # GCS link: PX4 listens on 18570 + k (and sends to 14550 for every instance): talk to it
     return Autopilot("px4", proc, f"udpin:127.0.0.1:{14540 + k}", f"udpout:127.0.0.1:{18570 + k}", sysid=k + 1, uav=k)
