@@ -11,7 +11,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -55,10 +54,10 @@ def test_micro_batcher_runs_concurrent_calls_as_one_batch_and_returns_each_its_r
 
 
 def test_micro_batcher_does_not_wait_past_its_window_for_callers_that_never_come():
-    b = MicroBatcher(lambda rows: [r + 1 for r in rows], window_s=0.05, expected=lambda: 8)
-    t = time.monotonic()
-    assert b(1) == 2
-    assert time.monotonic() - t < 5.0  # one caller of eight: it runs alone after the window
+    sizes = []
+    b = MicroBatcher(lambda rows: sizes.append(len(rows)) or [r + 1 for r in rows], window_s=0.05, expected=lambda: 8)
+    assert b(1) == 2  # one caller of eight: it returns at all, alone, once the window is over
+    assert sizes == [1] and b.rounds == 1
 
 
 def test_micro_batcher_fails_every_caller_of_a_round_whose_function_raises():
