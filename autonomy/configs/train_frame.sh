@@ -13,26 +13,5 @@
 # never policy-eval's test seeds. Then pick_route.py --runs runs/frame picks one run per policy.
 # SEEDS and ITERS may be overridden from the environment.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
-SEEDS=${SEEDS:-"21 22 23"}
-ITERS=${ITERS:-30}
-mkdir -p runs/frame
-POLICY="--action velocity --avoidance-gain 2 --avoidance-arch per_obstacle --formation-bounded --frame route"
-COMMON="--stages c --gamma 0.97 $POLICY --critic-warmup-iters 5 --eval-n-uavs 8,16 \
-  --eval-scenarios wall,cul_de_sac,dense --eval-episodes 16 --eval-every 10 --iters-c $ITERS --lr-c 3e-4 \
-  --c-avoidance-lr-scale 0.1 --groups-per-iter 2 --num-envs 16 --world-pool 256 --final-eval-episodes 8 \
-  --scenarios-bc sparse,dense,wall,cul_de_sac,lane,configs/empty_wide.toml --no-progress --eval-at-start"
-job() {  # job NAME SEED
-    if [ "$1" = semanticbc ]; then
-        SRC="--init-weights models/policy_semanticbc_session3.pt --obstacle-source footprint \
-             --perception-scheme codec_ppo --channel awgn --snr-db 10 --planner"
-    else
-        SRC="--init-weights models/policy_decaf_session3.pt --obstacle-source local --no-planner"
-    fi
-    .venv/bin/policy-train $COMMON $SRC --run-dir runs/frame/$1_s$2 --seed $2 --out runs/frame/$1_s$2/policy.pt \
-        > runs/frame/$1_s$2.log 2>&1
-}
-export -f job; export COMMON
-# two at a time (one per core), in this order as slots free (a DecAF run takes ~2 min, a
-# SemanticBC-DecAF one ~15: the planner and the footprint map)
-for seed in $SEEDS; do echo "semanticbc $seed"; echo "decaf $seed"; done | xargs -P 2 -L 1 bash -c 'job "$0" "$1"'
+START=session3 RUNS=frame SCENES_BC=sparse,dense,wall,cul_de_sac,lane,configs/empty_wide.toml SEEDS=${SEEDS:-"21 22 23"} \
+    exec bash "$(dirname "$0")/finetune_pair.sh"
