@@ -133,18 +133,34 @@ def test_closing_weight_penalises_flying_at_an_obstacle_more_than_away_from_it()
     assert rewards[0] < rewards[1] - 0.5
 
 
+def test_uav_closing_weight_prices_closing_on_a_neighbour_and_nothing_else():
+    """Two UAVs 0.3 m apart (inside the 0.5 m warning band): closing on each other costs more
+    with the weight than without; moving apart, or the same closing 0.7 m apart, costs the same."""
+    def reward(weight, sign, gap_m):
+        env = FormationEnv(EnvConfig(n_uavs=2, batch_size=1, scenario="empty", obstacle_source="none",
+                                     reward=RewardConfig(uav_closing_weight=weight)), np.random.default_rng(3))
+        env.reset()
+        env.state.pos_ned_m[0, 1, :2] = env.state.pos_ned_m[0, 0, :2] + [0.0, gap_m]
+        env.state.vel_ned_m_s[0, 0, :2] = [0.0, sign * 0.5]
+        return env.step(np.zeros((1, 2, 2))).reward[0, 0]
+    assert reward(8.0, 1.0, 0.3) < reward(0.0, 1.0, 0.3) - 0.2
+    assert reward(8.0, -1.0, 0.3) == pytest.approx(reward(0.0, -1.0, 0.3))
+    assert reward(8.0, 1.0, 0.7) == pytest.approx(reward(0.0, 1.0, 0.7))
+
+
 def test_trainer_runs_with_every_new_option(tmp_path):
     out = tmp_path / "v.pt"
     argv = ["--iters-a", "2", "--iters-b", "2", "--iters-c", "2", "--num-envs", "4", "--num-steps", "8",
             "--eval-every", "2", "--eval-episodes", "2", "--checkpoint-every", "2", "--n-uavs-min", "4",
             "--n-uavs-max", "8", "--epochs", "1", "--minibatches", "2", "--final-eval-episodes", "2", "--no-progress",
             "--action", "velocity", "--avoidance-gain", "2", "--avoidance-arch", "per_obstacle", "--formation-bounded",
-            "--frame", "route", "--avoidance-prior-steps", "20", "--closing-weight", "4", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0", "--groups-per-iter", "2",
+            "--frame", "route", "--avoidance-prior-steps", "20", "--closing-weight", "4", "--uav-closing-weight", "8", "--eval-at-start", "--eval-n-uavs", "4,8", "--c-avoidance-lr-scale", "0", "--groups-per-iter", "2",
             "--run-dir", str(tmp_path / "run"), "--out", str(out)]
     assert main(argv) == 0
     man = json.loads(out.with_name("v.manifest.json").read_text())
     assert man["avoidance_prior"]["neighbour_rows"] > 0  # a 2-iteration stage (a) may not reach an obstacle
     assert man["config"]["env"]["reward"]["closing_weight"] == 4.0
+    assert man["config"]["env"]["reward"]["uav_closing_weight"] == 8.0
     pol = FormationPolicy.load(out)
     # stage (c) with the avoidance part frozen leaves it as stage (b) ended
     b_end = torch.load(tmp_path / "run" / "stage_b_best.ckpt", weights_only=True)["actor"]
@@ -195,3 +211,59 @@ def test_action_layer_shield_and_observation_read_the_airframe_not_a_copy():
         env_af = AIRFRAMES[pol.manifest.get("config", {}).get("env", {}).get("airframe", af.name)]
         assert (pol.cfg.max_accel_m_s2, pol.cfg.tau_s, pol.cfg.drag_per_s, pol.cfg.observation.max_speed_m_s) == \
             (env_af.max_accel_m_s2, env_af.tau_s, env_af.drag_per_s, env_af.max_speed_m_s), name
+
+
+def _one_neighbour_obs(cfg: PolicyConfig, rel_ne, nb_vel_ne, own_vel_ne=(0.0, 0.0)):
+    """One UAV's observation with a single neighbour at ``rel_ne`` (m) flying ``nb_vel_ne``."""
+    obs = build_observation(own_pos_ne=np.zeros(2), own_vel_ne=np.asarray(own_vel_ne, float), target_ne=np.array([10.0, 0.0]),
+                            neighbour_pos_ne=np.asarray([rel_ne], float), neighbour_vel_ne=np.asarray([nb_vel_ne], float),
+                            neighbour_valid=np.ones(1, bool), obstacle_ne=np.zeros((0, 2)), obstacle_radius=np.zeros(0),
+                            obstacle_valid=np.zeros(0, bool), n_uavs=8, cfg=cfg.observation)
+    return torch.as_tensor(obs, dtype=torch.float32)[None]
+
+
+@pytest.mark.parametrize("rel, nb_vel, capped", [
+    ((0.3, 0.0), (0.0, 0.0), True),     # 0.3 m ahead, hovering: closing capped at 2 x 0.05 m/s
+    ((0.3, 0.0), (1.0, 0.0), False),    # flying away as fast as we want to follow: nothing to cap
+    ((0.0, 0.7), (0.0, 0.0), False),    # beyond the 0.6 m range
+    ((0.0, -0.3), (0.0, 0.0), False),   # beside us, and we fly north: no closing at all
+])
+def test_separation_layer_caps_only_the_closing_speed_on_a_near_neighbour(rel, nb_vel, capped):
+    cfg = PolicyConfig(action="velocity", separation_gain_per_s=2.0)
+    actor = Actor(cfg)
+    obs = _one_neighbour_obs(cfg, rel, nb_vel)
+    v_des = torch.tensor([[1.0, 0.0]])
+    out = actor.separate(v_des, torch.zeros(1, 2), obs)
+    u = torch.tensor(rel) / torch.tensor(rel).norm()
+    closing = float((out[0] - torch.tensor(nb_vel)) @ u)
+    if capped:
+        assert closing == pytest.approx(2.0 * (0.3 - 0.25), abs=1e-4)
+        # only the component toward the neighbour changed
+        assert float(out[0] @ torch.tensor([-u[1], u[0]])) == pytest.approx(float(v_des[0] @ torch.tensor([-u[1], u[0]])), abs=1e-5)
+    else:
+        assert torch.allclose(out, v_des)
+
+
+def test_separation_layer_off_is_the_old_action_map():
+    cfg_off, cfg_on = PolicyConfig(action="velocity"), PolicyConfig(action="velocity", separation_gain_per_s=2.0)
+    a_off, a_on = Actor(cfg_off), Actor(cfg_on)
+    a_on.load_state_dict(a_off.state_dict())
+    obs = _one_neighbour_obs(cfg_off, (0.3, 0.0), (0.0, 0.0), own_vel_ne=(0.5, 0.0))
+    u = torch.tensor([[1.0, 0.0]])
+    assert not torch.allclose(a_off.to_accel(u, obs), a_on.to_accel(u, obs))
+    far = _one_neighbour_obs(cfg_off, (2.0, 0.0), (0.0, 0.0), own_vel_ne=(0.5, 0.0))
+    assert torch.allclose(a_off.to_accel(u, far), a_on.to_accel(u, far))
+    with pytest.raises(ValueError, match="velocity"):
+        PolicyConfig(action="accel", separation_gain_per_s=2.0)
+
+
+def test_policy_eval_separation_ablation_adds_a_row_per_gain(tmp_path):
+    from pathlib import Path
+
+    from autonomy.policy.evaluate import main as eval_main
+    shipped = Path(__file__).resolve().parents[1] / "models" / "policy_decaf.pt"
+    assert eval_main([str(shipped), "--scenes", "sparse", "--n-uavs", "4", "--episodes", "2",
+                      "--separation-ablation", "0", "4", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "policy_eval.json").read_text())
+    assert [r["separation_gain_per_s"] for r in rows] == [FormationPolicy.load(shipped).cfg.separation_gain_per_s, 0.0, 4.0]
+    assert len({r["policy"] for r in rows}) == 3

@@ -100,6 +100,11 @@ class RewardConfig:
     distance, scaled by how deep in the band the UAV is ((w - d) / w): an immediate signal
     for the action that causes a contact, where the proximity and collision terms only pay
     a step or more later. 0 in the first shipped files."""
+    uav_closing_weight: float = 0.0
+    """The same signal between UAVs: per step per m/s of closing speed on the nearest neighbour
+    inside warning_distance_m, scaled by (w - d) / w. The UAV-UAV contacts of the session 6
+    pair were slow squeezes (0.2-0.6 m/s over 0.5-1 s, the obstacle rows pushing UAVs into each
+    other) that the proximity band alone did not price. 0 in files made before it existed."""
     collision_penalty: float = 30.0
     """One-off penalty to an agent that collides (obstacle, UAV or arena bounds). It must exceed
     the discounted cost of flying on (about -1.6 per step in transit, -16 over the 1/(1-gamma)
@@ -108,7 +113,7 @@ class RewardConfig:
     """One-off bonus to every agent when the swarm succeeds."""
 
     def __post_init__(self) -> None:
-        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "closing_weight", "hit_slope", "hit_offset",
+        _positive(self, ("navigation_weight", "formation_weight", "anchor_weight", "anchor_distance_cap_m", "proximity_weight", "closing_weight", "uav_closing_weight", "hit_slope", "hit_offset",
                          "warn_slope", "warn_offset", "collision_penalty", "success_bonus"), allow_zero=True)
         _positive(self, ("safety_distance_m", "warning_distance_m", "obstacle_warning_distance_m"))
         if self.warning_distance_m <= self.safety_distance_m:

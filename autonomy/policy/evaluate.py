@@ -310,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=7, help="base seed; each setting adds its own offset")
     p.add_argument("--cross", action="store_true", help="also run each policy with the other obstacle sources")
     p.add_argument("--planner-ablation", action="store_true", help="also run each policy with the planner toggled")
+    p.add_argument("--separation-ablation", type=float, nargs="+", default=[], metavar="GAIN",
+                   help="also run each policy with its action's separation layer at these gains (1/s; 0: off)")
     p.add_argument("--sweep", action="store_true",
                    help="footprint policies: also every --sweep-schemes x --sweep-channels x --sweep-snr condition")
     p.add_argument("--sweep-schemes", nargs="+", default=["codec_ppo", "codec_mse", "digital"])
@@ -328,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         pols = {path: FormationPolicy.load(path) for path in a.policies}
-        jobs = []
+        jobs, pols_extra = [], {}
         for path, pol in pols.items():
             own = pol.manifest["config"].get("obstacle_source", "global")
             own_planner = EnvConfig.from_dict(pol.manifest["config"].get("env", {})).planner
@@ -339,6 +341,12 @@ def main(argv: list[str] | None = None) -> int:
                 for sc in a.scenes:
                     for n in a.n_uavs:
                         jobs.append((path, src, cond, sc, n, a.episodes, False))
+            for g in a.separation_ablation:
+                key = f"{path}#separation={g:g}"
+                pols_extra[key] = pol.with_separation(g)
+                for sc in a.scenes:
+                    for n in a.n_uavs:
+                        jobs.append((key, own, {}, sc, n, a.episodes, False))
             if a.sweep and own == "footprint":
                 for scheme in a.sweep_schemes:
                     for ch in a.sweep_channels:
@@ -347,13 +355,17 @@ def main(argv: list[str] | None = None) -> int:
                                 for n in a.sweep_n_uavs:
                                     jobs.append((path, own, {"perception_scheme": scheme, "channel": ch, "snr_db": snr},
                                                  sc, n, a.sweep_episodes, True))
-        for path, src, cond, sc, n, eps, sweep in tqdm(jobs, desc="policy-eval", unit="row", file=sys.stderr):
+        for key, src, cond, sc, n, eps, sweep in tqdm(jobs, desc="policy-eval", unit="row", file=sys.stderr):
             # the same seed for every policy: all face the same worlds
             seed = a.seed + 1000 * n + _scene_offset(sc)
-            r = evaluate(pols[path], scenario=sc, n_uavs=n, episodes=eps, seed=seed, obstacle_source=src,
+            path, _, variant = key.partition("#")
+            pol = pols_extra.get(key) or pols[path]
+            r = evaluate(pol, scenario=sc, n_uavs=n, episodes=eps, seed=seed, obstacle_source=src,
                          formation_tolerance_m=a.formation_tolerance_m, condition=cond)
-            r["policy"] = Path(path).stem
-            r["label"] = _label(path, r)
+            tag = f" [{variant} /s]" if variant else ""
+            r["policy"] = Path(path).stem + tag
+            r["separation_gain_per_s"] = pol.cfg.separation_gain_per_s
+            r["label"] = _label(path, r) + tag
             r["sweep"] = sweep
             rows.append(r)
             tqdm.write(f"{r['label']:58s} {sc:10s} N={n:2d}: success {r['success_rate']:.3f} "

@@ -306,6 +306,16 @@ class FormationEnv:
         ), axis=-1).astype(np.float32)
         return np.concatenate((obs, extra), axis=-1)
 
+    def _uav_closing(self, p: np.ndarray, v: np.ndarray, d2_pair: np.ndarray, d_uav: np.ndarray) -> np.ndarray:
+        """Closing speed on the nearest neighbour, m/s (>= 0), times how deep in the UAV warning
+        band it is ((w - d) / w; 0 outside it): RewardConfig.uav_closing_weight's signal."""
+        w = self.cfg.reward.warning_distance_m
+        j = d2_pair.argmin(-1)[..., None]  # [B, N, 1]
+        rel = np.take_along_axis(p, j, 1) - p
+        rel /= np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-6)
+        closing = np.maximum(((v - np.take_along_axis(v, j, 1)) * rel).sum(-1), 0.0)
+        return closing * np.clip((w - d_uav) / w, 0.0, 1.0)
+
     # -- step ---------------------------------------------------------------------------------
     def step(self, accel_ne_m_s2: np.ndarray) -> StepResult:
         a = np.asarray(accel_ne_m_s2, dtype=np.float64)
@@ -340,7 +350,8 @@ class FormationEnv:
         # nearest neighbour and obstacle surface distances for the proximity penalty
         dn = p[:, :, None, 0] - p[:, None, :, 0]
         de = p[:, :, None, 1] - p[:, None, :, 1]
-        d_uav = np.sqrt(np.where(self._not_self, dn * dn + de * de, np.inf).min(-1))
+        d2_pair = np.where(self._not_self, dn * dn + de * de, np.inf)
+        d_uav = np.sqrt(d2_pair.min(-1))
         if self.k:
             dc = np.linalg.norm(p[:, :, None] - self.obstacle_ne_m[:, None], axis=-1) - self.obstacle_radius_m[:, None]
             dc = np.where(self.obstacle_valid[:, None], dc, np.inf)
@@ -355,6 +366,8 @@ class FormationEnv:
                 prox = prox + rc.closing_weight / max(rc.proximity_weight, 1e-9) * closing * np.clip((w - d_obs) / w, 0.0, 1.0)
         else:
             prox = proximity_penalty(d_uav, rc)
+        if rc.uav_closing_weight > 0 and self.n > 1:
+            prox = prox + rc.uav_closing_weight / max(rc.proximity_weight, 1e-9) * self._uav_closing(p, st.vel_ned_m_s[..., :2], d2_pair, d_uav)
         h, own = formation_error(p, cfg.formation_spacing_m)
         phi = self._disc_distance(p, self.target_ne_m)
         centroid_dist = np.linalg.norm(p.mean(axis=1) - self.target_ne_m, axis=-1)

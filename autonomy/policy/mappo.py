@@ -56,6 +56,13 @@ def _stage_setup(stage: str, args: Args, actor: Actor, critic: Critic):
     if stage == "c" and args.c_avoidance_lr_scale == 0.0:
         for p in actor.avoidance_parameters():
             p.requires_grad_(False)
+    if stage == "c" and args.c_freeze:
+        parts = {"formation": actor.formation, "obstacle_rows": actor.avoidance, "neighbour_rows": actor.avoidance_nb}
+        for name in filter(None, (x.strip() for x in args.c_freeze.split(","))):
+            if name not in parts or parts[name] is None:
+                raise ValueError(f"--c-freeze: unknown or absent part {name!r}; the parts are {sorted(k for k, v in parts.items() if v is not None)}")
+            for p in parts[name].parameters():
+                p.requires_grad_(False)
     avoid_ids = {id(p) for p in actor.avoidance_parameters()}
     params = [p for p in actor.parameters() if p.requires_grad]
     scale = args.c_avoidance_lr_scale if stage == "c" else 1.0
@@ -123,7 +130,7 @@ def train(args: Args, command: str = "") -> dict:
     pcfg = PolicyConfig(n_uavs_min=args.n_uavs_min, n_uavs_max=args.n_uavs_max, avoidance_gated=args.avoidance_gated,
                         action=args.action, avoidance_gain=args.avoidance_gain,
                         avoidance_arch=args.avoidance_arch, formation_bounded=args.formation_bounded,
-                        frame=args.frame)
+                        frame=args.frame, separation_gain_per_s=args.separation_gain_per_s)
     actor, critic, vnorm = Actor(pcfg), Critic(pcfg), ValueNorm()
     run_dir = Path(args.run_dir)
     stage_seconds: dict[str, float] = {}
@@ -152,7 +159,7 @@ def train(args: Args, command: str = "") -> dict:
     elif args.init_weights:
         from .model import FormationPolicy
         shipped = FormationPolicy.load(args.init_weights)
-        if {**shipped.cfg.to_dict(), "frame": pcfg.frame} != pcfg.to_dict():
+        if {**shipped.cfg.to_dict(), "frame": pcfg.frame, "separation_gain_per_s": pcfg.separation_gain_per_s} != pcfg.to_dict():
             raise CheckpointError(f"{args.init_weights}: its PolicyConfig differs from this run's "
                                   "(pass the same --action/--avoidance-* flags)")
         actor.load_state_dict(shipped.actor.state_dict())
@@ -292,6 +299,7 @@ def train(args: Args, command: str = "") -> dict:
         resume_ck = None
     result = {"stage_seconds": stage_seconds, "best_iteration": best_iteration, "history_tail": history[-5:],
               "avoidance_prior": prior_fit}
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "history.json").write_text(json.dumps(history, indent=1))
     if args.out:
         from .evaluate import evaluate, quality_record

@@ -76,6 +76,9 @@ class Args:
     c_avoidance_lr_scale: float = 1.0
     """Step size of the avoidance part in stage (c), relative to lr_c (0 freezes it: stage (c)
     then teaches the formation part to fly among obstacles round a fixed avoidance part)."""
+    c_freeze: str = ""
+    """Comma-separated parts the stage (c) update leaves as they are: 'formation', 'obstacle_rows'
+    (the per-obstacle network), 'neighbour_rows' (the per-neighbour network). Empty: none."""
     critic_lr: float = 1e-3
     gamma: float = 0.9
     """Discount: 10 steps = 1 s = 1 m at full speed, about the look-ahead an obstacle needs (analogue 0.8)."""
@@ -103,6 +106,8 @@ class Args:
     closing_weight: float = 0.0
     """RewardConfig.closing_weight: per-step penalty on speed toward a near obstacle (0 in the
     shipped recipe)."""
+    uav_closing_weight: float = 0.0
+    """RewardConfig.uav_closing_weight: the same between UAVs (0 before session 7)."""
     sensing_radius_m: float = 1.5
     """Local source: sensing range (obstacle surface distance)."""
     eval_every: int = 40
@@ -127,6 +132,9 @@ class Args:
     recipe) or 'per_obstacle' (one network per obstacle row and one per neighbour row, summed)."""
     formation_bounded: bool = False
     """PolicyConfig.formation_bounded: the formation part's norm squashed below the limit."""
+    separation_gain_per_s: float = 0.0
+    """PolicyConfig.separation_gain_per_s: the action's separation layer (0: off). A
+    --init-weights file without it is accepted: its networks start the new action map."""
     frame: str = "ned"
     """PolicyConfig.frame: 'ned' (the networks see north/east) or 'route' (every vector
     turned into the target direction's frame: rotation-equivariant by construction). A
@@ -158,6 +166,8 @@ class Args:
             raise ValueError("need 2 <= --n-uavs-min <= --n-uavs-max <= 64")
         for n in ("iters_a", "iters_b", "iters_c", "num_envs", "num_steps", "groups_per_iter", "epochs", "minibatches", "eval_episodes",
                   "eval_every", "checkpoint_every", "final_eval_episodes"):
+            if n == "iters_c" and self.iters_c == 0 and self.init_weights and self.stages == "c":
+                continue  # no update: the --init-weights networks saved with this run's PolicyConfig (a new action layer)
             if getattr(self, n) < 1:
                 raise ValueError(f"--{n.replace('_', '-')} must be >= 1")
         try:

@@ -28,7 +28,7 @@ def env_config(args: Args, scenario: str, n_uavs: int, batch: int, *, train: boo
                      sensing_radius_m=args.sensing_radius_m, formation_tolerance_m=args.formation_tolerance_m,
                      perception=PerceptionErrorModel(position_std_m=args.perception_std_m,
                                                      miss_probability=args.perception_miss_probability),
-                     reward=RewardConfig(closing_weight=args.closing_weight),
+                     reward=RewardConfig(closing_weight=args.closing_weight, uav_closing_weight=args.uav_closing_weight),
                      end_on_collision=args.end_on_collision_train if train else True, autoreset=train)
     if train:  # the training jitter, or the scenario's own where that is larger
         cfg = dataclasses.replace(cfg, target_jitter_m=max(args.target_jitter_m, cfg.scenario_config.target_jitter_m))

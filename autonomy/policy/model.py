@@ -25,7 +25,7 @@ agent gets ``accel_ne_m_s2`` directly.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -127,6 +127,25 @@ class PolicyConfig:
     it is north/east; in between its first axis is the normalised blend of the two directions.
     A frame that followed the target direction all the way in spun as UAVs passed round the
     target point and broke the formation (wall N = 16: 96 -> 71 % success, zero-shot)."""
+    separation_gain_per_s: float = 0.0
+    """'velocity': the separation layer of the action (0: off, files made before it existed).
+    The desired velocity's closing speed on each neighbour row nearer than separation_range_m
+    (relative to that neighbour's own velocity, both read from the row) is capped at
+    gain x (distance - separation_min_m): a barrier-function condition, applied from the
+    farthest such row to the nearest, before the velocity loop. It reads only the observation,
+    so it is the same function in training (where PPO sees it as part of the action map),
+    evaluation and flight, for both policies. Why: the contacts left after session 6 were slow
+    squeezes, the obstacle rows (gain 2) pushing UAVs into each other faster than the learnt
+    neighbour rows pushed them apart."""
+    separation_min_m: float = 0.25
+    """Centre distance at which the allowed closing speed reaches zero (the 0.2 m safety distance + 0.05)."""
+    separation_range_m: float = 0.6
+    """Neighbours nearer than this (centre distance) and known obstacle surfaces nearer than this
+    constrain the action; the formation's 0.8 m spacing stays free."""
+    separation_obstacle_margin_m: float = 0.15
+    """Surface distance at which the allowed closing speed on an obstacle reaches zero (body 0.1 + 0.05)."""
+    separation_rounds: int = 3
+    """Cyclic projection passes over the caps (1: each cap once, in row order)."""
     init_log_std: float = -0.5
     """Initial log std of the Gaussian action, in action units (std 0.6 x 2 m/s^2)."""
     n_uavs_min: int = 4
@@ -154,6 +173,15 @@ class PolicyConfig:
                              f"target_distance_clip_m, got {self.route_frame_near_m}, {self.route_frame_far_m}")
         if self.action not in ACTIONS:
             raise ValueError(f"PolicyConfig.action must be one of {ACTIONS}, got {self.action!r}")
+        if not (self.separation_gain_per_s >= 0 and 0 < self.separation_min_m < self.separation_range_m
+                <= self.observation.observation_distance_m):
+            raise ValueError("PolicyConfig: need separation_gain_per_s >= 0 and 0 < separation_min_m < separation_range_m "
+                             f"<= observation_distance_m, got {self.separation_gain_per_s}, {self.separation_min_m}, "
+                             f"{self.separation_range_m}")
+        if not (isinstance(self.separation_rounds, int) and self.separation_rounds >= 1 and self.separation_obstacle_margin_m >= 0):
+            raise ValueError("PolicyConfig: need separation_rounds >= 1 (an int) and separation_obstacle_margin_m >= 0")
+        if self.separation_gain_per_s > 0 and self.action != "velocity":
+            raise ValueError("PolicyConfig.separation_gain_per_s needs action = 'velocity'")
         if not (self.tau_s > 0 and self.dt_s > 0 and self.drag_per_s >= 0):
             raise ValueError("PolicyConfig: need tau_s > 0, dt_s > 0 and drag_per_s >= 0")
 
@@ -219,6 +247,10 @@ class Actor(nn.Module):
         # 'per_obstacle' also keeps the neighbours apart while it turns the swarm round obstacles
         self.avoidance_nb = (mlp(lay.self_dim + lay.neighbour_row, cfg.avoidance_hidden, 2, 0.01)
                              if self.per_obstacle else None)
+        self.separation_gain = float(cfg.separation_gain_per_s)
+        self.separation_min_m, self.separation_range_m = float(cfg.separation_min_m), float(cfg.separation_range_m)
+        self.separation_obstacle_margin_m = float(cfg.separation_obstacle_margin_m)
+        self.separation_rounds = int(cfg.separation_rounds)
         self.log_std = nn.Parameter(torch.full((2,), float(cfg.init_log_std)))
         self.avoidance_gain = float(cfg.avoidance_gain)
         self.action = cfg.action
@@ -320,9 +352,40 @@ class Actor(nn.Module):
             n = v_des.norm(dim=-1, keepdim=True)
             v_des = v_des * (self.max_speed / n.clamp(min=self.max_speed))
             v = obs[..., 0:2] * self.max_speed
+            if self.separation_gain > 0:
+                v_des = self.separate(v_des, v, obs)
             a = (v_des - v) * self.loop_gain + self.drag * v
         n = a.norm(dim=-1, keepdim=True)
         return a * (self.max_accel / n.clamp(min=self.max_accel))
+
+    def separate(self, v_des: torch.Tensor, v: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """The separation layer (PolicyConfig.separation_gain_per_s): ``v_des [..., 2]`` moved the
+        least way that caps its closing speed on every near neighbour row (relative to that
+        neighbour's velocity) and every near obstacle row it knows (the obstacle is still) at
+        gain x (gap - margin). The caps are half-planes in velocity space; cyclic projection onto
+        them (separation_rounds passes) approaches the nearest velocity that meets them all, so a
+        UAV squeezed between a neighbour and a disc is not pushed from one into the other."""
+        lead = obs.shape[:-1]
+        nb = obs[..., self.neighbours_start:self.obstacles_start].reshape(*lead, self.n_neighbours, self.neighbour_row)
+        rel = nb[..., 0:2] * self.neighbour_scale_m                      # [..., M, 2] metres
+        v_nb = v[..., None, :] + nb[..., 2:4] * (2.0 * self.max_speed)  # the neighbour's velocity
+        d = rel.norm(dim=-1)                                             # [..., M]
+        u = [rel / d.clamp(min=1e-6)[..., None]]
+        act = [(nb[..., -1] > 0.5) & (d < self.separation_range_m)]
+        cap = [self.separation_gain * (d - self.separation_min_m) + (v_nb * u[0]).sum(-1)]  # on v_des . u
+        if self.n_obstacles:
+            ob = obs[..., self.obstacles_start:].reshape(*lead, self.n_obstacles, self.obstacle_row)
+            gap = ob[..., 2] * self.obstacle_clip_m                      # surface distance, m
+            u.append(ob[..., 0:2] / ob[..., 0:2].norm(dim=-1, keepdim=True).clamp(min=1e-6))
+            act.append((ob[..., -1] > 0.5) & (gap < self.separation_range_m))
+            cap.append(self.separation_gain * (gap - self.separation_obstacle_margin_m))
+        u, act, cap = torch.cat(u, -2), torch.cat(act, -1), torch.cat(cap, -1)
+        for _ in range(self.separation_rounds):
+            for k in range(u.shape[-2]):
+                excess = (v_des * u[..., k, :]).sum(-1) - cap[..., k]
+                excess = torch.where(act[..., k], excess.clamp(min=0.0), torch.zeros_like(excess))
+                v_des = v_des - excess[..., None] * u[..., k, :]
+        return v_des
 
     def distribution(self, obs: torch.Tensor, avoidance_on: bool = True) -> torch.distributions.Normal:
         mu = self.mean(obs, avoidance_on)
@@ -361,6 +424,14 @@ class FormationPolicy:
             raise WeightsError(f"{path}: policy weights do not fit their config ({e}); retrain with the "
                                f"manifest's command") from None
         return cls(cfg, actor, manifest)
+
+    def with_separation(self, gain_per_s: float) -> "FormationPolicy":
+        """The same networks with the action's separation layer at ``gain_per_s`` (0: off): an
+        ablation of the layer, not a file; the manifest says which gain the file ships."""
+        cfg = replace(self.cfg, separation_gain_per_s=float(gain_per_s))
+        actor = Actor(cfg)
+        actor.load_state_dict(self.actor.state_dict())
+        return FormationPolicy(cfg, actor, self.manifest)
 
     def check(self, obs: np.ndarray) -> torch.Tensor:
         """Validate an observation batch and return it as a tensor."""
