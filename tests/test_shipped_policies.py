@@ -90,3 +90,22 @@ def test_shipped_policy_flies_at_a_target_in_any_direction(name):
                 v = v + (pol.act(obs)[0] - drag * v) * dt
             err = np.degrees(np.arccos(np.clip(v @ t / np.linalg.norm(v), -1, 1)))
             assert err < 10 and np.linalg.norm(v) > 0.8 * vmax, (n, np.degrees(bearing), err, v)
+
+
+SEPARATION_SET = {"scenario": "dense", "n_uavs": 16, "episodes": 48, "seed": 515151}
+"""Not policy-eval's test seeds (7 + 1000 N + offset) nor the validation seeds the gain was picked on (400 000 + 1000 N)."""
+
+
+def test_shipped_semanticbc_separation_layer_keeps_dense_collisions_rare():
+    """Session 7: the shipped SemanticBC-DecAF flies with its action's separation layer on
+    (manifest gain 2 /s). On a dense seeded set at N = 16 it must keep collision episodes within
+    2 of 48 and at most what the same networks have with the layer off."""
+    from autonomy.policy.evaluate import evaluate
+
+    pol = FormationPolicy.load(MODELS / "policy_semanticbc.pt")
+    assert pol.cfg.separation_gain_per_s > 0
+    on = evaluate(pol, **SEPARATION_SET)
+    off = evaluate(pol.with_separation(0.0), **SEPARATION_SET)
+    assert on["_n_collision"] <= 2, on
+    assert on["_n_collision"] <= off["_n_collision"], (on["_n_collision"], off["_n_collision"])
+    assert on["success_rate"] >= 0.9, on

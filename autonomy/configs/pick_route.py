@@ -1,4 +1,4 @@
-"""Pick the shipped run of each policy among the training seeds of train_route.sh, train_frame.sh or train_dense.sh, on validation only.
+"""Pick the shipped run of each policy among the training seeds of train_route.sh, train_frame.sh, train_dense.sh or train_separation.sh, on validation only.
 
 Each run keeps its best periodic evaluation (validation worlds, seed 10000: wall, cul_de_sac and
 dense at N = 8 (train_route.sh) or N = 8 and 16 (train_frame.sh, train_dense.sh), 16 episodes each; score = success - collisions averaged over the scenes). This
@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
                                 "picked_seed": best}
             man["recipe"] = ("bash autonomy/configs/train_all.sh (from nothing: train_shipped.sh, train_route.sh + "
                              "pick_route.py --runs runs/route, train_frame.sh + pick_route.py --runs runs/frame, "
-                             "train_dense.sh + pick_route.py --runs runs/dense); "
+                             "train_dense.sh + pick_route.py --runs runs/dense, train_separation.sh + pick_route.py --runs "
+                             "runs/separation); "
                              f"this file: the pick over {a.runs}")
             (Path(a.models) / f"{dest}.manifest.json").write_text(json.dumps(man, indent=1) + "\n")
     if not a.dry_run:
