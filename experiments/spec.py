@@ -24,6 +24,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from comms.dataclass_config import dataclass_from_mapping
+
 __all__ = ["Cell", "SpecError", "Table", "load_profile", "KINDS", "DEFAULT_FILE"]
 
 DEFAULT_FILE = Path(__file__).with_name("default.toml")
@@ -77,15 +79,24 @@ class Table:
     plot: dict = field(default_factory=dict, hash=False)
 
 
-def _expand(name: str, spec: dict) -> Table:
-    allowed_keys = {"kind", "title", "grid", "params", "plot"}
-    if unknown := set(spec) - allowed_keys:
-        raise SpecError(f"table {name!r}: unknown keys {sorted(unknown)}; allowed: {sorted(allowed_keys)}")
-    kind = spec.get("kind")
+@dataclass(frozen=True)
+class _TableSpec:
+    """One ``[profile.P.tables.T]`` table as written (which parameters a kind takes is KINDS')."""
+
+    kind: str = ""
+    title: str | None = None
+    grid: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+    plot: dict = field(default_factory=dict)
+
+
+def _expand(name: str, table: dict) -> Table:
+    spec = dataclass_from_mapping(_TableSpec, table, f"table {name!r}", SpecError)
+    kind = spec.kind
     if kind not in KINDS:
         raise SpecError(f"table {name!r}: kind must be one of {sorted(KINDS)}, got {kind!r}")
     defaults = KINDS[kind]
-    grid, params = dict(spec.get("grid", {})), dict(spec.get("params", {}))
+    grid, params = dict(spec.grid), dict(spec.params)
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise SpecError(f"table {name!r}: grid axis {k!r} must be a non-empty list, got {v!r}")
@@ -101,7 +112,7 @@ def _expand(name: str, spec: dict) -> Table:
         if missing := [k for k, v in p.items() if v == REQUIRED]:
             raise SpecError(f"table {name!r}: {kind} cells need {missing}")
         cells.append(Cell(kind, p, name))
-    return Table(name, kind, str(spec.get("title", name)), tuple(cells), tuple(axes), dict(spec.get("plot", {})))
+    return Table(name, kind, name if spec.title is None else spec.title, tuple(cells), tuple(axes), dict(spec.plot))
 
 
 def load_profile(profile: str, path: str | Path | None = None) -> list[Table]:

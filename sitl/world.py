@@ -16,6 +16,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import dacite
 import numpy as np
 
 __all__ = [
@@ -115,15 +116,15 @@ class ScenarioConfig:
 
     @classmethod
     def from_dict(cls, data: dict, *, source: str = "scenario") -> "ScenarioConfig":
-        allowed = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - allowed)
-        if unknown:
-            raise ScenarioError(f"{source}: unknown field(s) {unknown}; allowed fields are {sorted(allowed)}")
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        # dacite in strict mode, as comms.dataclass_config loads the other packages' configs
         try:
-            return cls(**kw)
-        except TypeError as e:  # e.g. a string where a pair was expected
-            raise ScenarioError(f"{source}: {e}") from None
+            return dacite.from_dict(cls, data, dacite.Config(cast=[tuple], strict=True))
+        except dacite.UnexpectedDataError as e:
+            raise ScenarioError(f"{source}: unknown keys {sorted(e.keys)}; allowed keys are "
+                                f"{sorted(f.name for f in fields(cls))}") from None
+        except dacite.WrongTypeError as e:  # e.g. a string where a pair was expected
+            raise ScenarioError(f"{source}: {e.field_path} must be {getattr(e.field_type, '__name__', e.field_type)}, "
+                                f"got {data[e.field_path]!r}") from None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

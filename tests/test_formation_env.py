@@ -125,13 +125,13 @@ def test_same_seed_same_episode():
 
 
 def test_config_validation():
-    with pytest.raises(EnvConfigError, match="unknown field"):
+    with pytest.raises(EnvConfigError, match=r"unknown keys \['n_uav'\]; allowed keys are .*'n_uavs'"):
         EnvConfig.from_dict({"n_uav": 4})
     with pytest.raises(EnvConfigError, match="obstacle_source"):
         EnvConfig(obstacle_source="perfect")
     with pytest.raises(EnvConfigError, match="n_uavs"):
         EnvConfig(n_uavs=1)
-    with pytest.raises(EnvConfigError, match="unknown field"):
+    with pytest.raises(EnvConfigError, match=r"EnvConfig.reward: unknown keys \['formation'\]"):
         EnvConfig(reward={"formation": 1.0})
     with pytest.raises(EnvConfigError, match="start_jitter_m"):
         EnvConfig(start_jitter_m=0.4)

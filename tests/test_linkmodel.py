@@ -79,7 +79,7 @@ def test_snr_models():
 
 
 def test_config_errors_say_what_to_do():
-    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['los'\].*known keys"):
+    with pytest.raises(ValueError, match=r"unknown keys \['los'\]; allowed keys are .*'loss'"):
         load_config(None, {"los.loss_rate": 0.1})
     with pytest.raises(ValueError, match="choose one of"):
         load_config(None, {"channel.kind": "rician"})

@@ -355,7 +355,7 @@ def test_cli_refuses_a_bad_config_with_the_known_keys():
                          cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert "unknown config key(s) ['lossy']" in out.stderr and "known keys" in out.stderr
+    assert "unknown keys ['lossy']; allowed keys are" in out.stderr and "'loss'" in out.stderr
 
 
 def test_agent_side_survives_garbage_and_mutated_datagrams():

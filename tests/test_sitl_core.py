@@ -194,7 +194,7 @@ def test_scenario_files_and_errors(tmp_path):
     assert scenario_by_name(str(j)) == SCENARIOS["sparse"]
     bad = tmp_path / "bad.toml"
     bad.write_text('n_obstacle = 3\n')
-    with pytest.raises(ScenarioError, match=r"unknown field.*n_obstacle.*allowed fields.*n_obstacles"):
+    with pytest.raises(ScenarioError, match=r"unknown keys.*n_obstacle.*allowed keys.*n_obstacles"):
         load_scenario(bad)
     bad.write_text('layout = "spiral"\n')
     with pytest.raises(ScenarioError, match=r"layout must be one of \('random', 'corridor', 'cul_de_sac', 'lane'\)"):

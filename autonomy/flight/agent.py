@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from comms.channel import complex_to_real, real_to_complex
+from comms.dataclass_config import dataclass_from_mapping
 from comms.radio.client import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
 from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio.reassembly import ReceivedPayload
@@ -113,7 +114,7 @@ class Agent(ControlStep, MissionPhases):
         # the planner as the policy was trained with it (its manifest's env); one design for both
         from ..policy.env_config import EnvConfig
         self.planner = bool(env.get("planner", True))
-        self.route_cfg = RouteConfig(**env.get("route", {}))
+        self.route_cfg = dataclass_from_mapping(RouteConfig, env.get("route", {}), f"{cfg.policy_path} env.route", AgentError)
         self.route_reference = env.get("route_reference", EnvConfig.route_reference)
         self._route_cache: dict = {}
         self.use_payload = cfg.scheme in ("semantic", "digital")

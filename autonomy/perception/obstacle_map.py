@@ -20,7 +20,6 @@ Pure pieces (tested on their own): :func:`mahalanobis_sq`, :func:`associate`,
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -28,6 +27,8 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
+
+from comms.dataclass_config import dataclass_from_mapping
 
 __all__ = [
     "ObstacleMapConfig",
@@ -99,11 +100,7 @@ class ObstacleMapConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ObstacleMapConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"obstacle map config: unknown keys {unknown}; allowed keys are {sorted(names)}")
-        return cls(**d)
+        return dataclass_from_mapping(cls, d, "obstacle map config")
 
 
 @dataclass(frozen=True)

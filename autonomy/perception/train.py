@@ -129,6 +129,14 @@ class TrainConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
+@dataclass(frozen=True)
+class _ConfigFile:
+    """What a detector config file holds: a [detector] and a [train] table."""
+
+    detector: DetectorConfig = dataclasses.field(default_factory=DetectorConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+
 def load_config(path: str | Path | None) -> tuple[DetectorConfig, TrainConfig]:
     """Read a TOML file with ``[detector]`` and ``[train]`` tables; missing tables = defaults."""
     if path is None:
@@ -140,10 +148,8 @@ def load_config(path: str | Path | None) -> tuple[DetectorConfig, TrainConfig]:
         raise SystemExit(f"cannot read detector config {p}: {e.strerror}") from None
     except tomllib.TOMLDecodeError as e:
         raise SystemExit(f"detector config {p} is not valid TOML: {e}") from None
-    unknown = sorted(set(data) - {"detector", "train"})
-    if unknown:
-        raise ValueError(f"{p}: unknown tables {unknown}; use [detector] and [train]")
-    return DetectorConfig.from_dict(data.get("detector", {})), TrainConfig.from_dict(data.get("train", {}))
+    f = dataclass_from_mapping(_ConfigFile, data, f"detector config {p}")
+    return f.detector, f.train
 
 
 # --------------------------------------------------------------------------------------

@@ -5,11 +5,12 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from comms.dataclass_config import dataclass_from_mapping
 from sitl.dynamics import AIRFRAMES, DEFAULT_AIRFRAME
 from sitl.world import SCENARIOS, ScenarioConfig, scenario_by_name
 
@@ -24,14 +25,6 @@ OBSTACLE_SOURCES = ("footprint", "global", "local", "none")
 
 class EnvConfigError(ValueError):
     """The environment config is invalid; the message names the field and what is allowed."""
-
-
-def _from_dict(cls, data: dict, where: str):
-    allowed = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise EnvConfigError(f"{where}: unknown field(s) {unknown}; allowed fields are {sorted(allowed)}")
-    return cls(**data)
 
 
 def _positive(obj, names, *, allow_zero=False):
@@ -191,7 +184,7 @@ class EnvConfig:
                           ("route", RouteConfig)):
             v = getattr(self, name)
             if isinstance(v, dict):
-                object.__setattr__(self, name, _from_dict(typ, v, f"EnvConfig.{name}"))
+                object.__setattr__(self, name, dataclass_from_mapping(typ, v, f"EnvConfig.{name}", EnvConfigError))
             elif not isinstance(v, typ):
                 raise EnvConfigError(f"EnvConfig.{name} must be a {typ.__name__} or a dict, got {type(v).__name__}")
         if not (isinstance(self.n_uavs, int) and 2 <= self.n_uavs <= 64):
@@ -233,7 +226,7 @@ class EnvConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "EnvConfig":
-        return _from_dict(cls, dict(data), "EnvConfig")
+        return dataclass_from_mapping(cls, data, "EnvConfig", EnvConfigError)
 
     def to_dict(self) -> dict:
         return asdict(self)

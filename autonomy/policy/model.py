@@ -25,13 +25,14 @@ agent gets ``accel_ne_m_s2`` directly.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 from torch import nn
 
 from comms.codec.weights import WeightsError, load_weights
+from comms.dataclass_config import dataclass_from_mapping
 from sitl.dynamics import DEFAULT_AIRFRAME, velocity_loop_gain
 
 from .observation import ObservationConfig, ObservationError, ObservationLayout
@@ -199,11 +200,7 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "PolicyConfig":
-        allowed = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - allowed)
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig field(s) {unknown}; allowed: {sorted(allowed)}")
-        return cls(**data)
+        return dataclass_from_mapping(cls, data, "PolicyConfig")
 
 
 def layer_init(layer: nn.Linear, gain: float = float(np.sqrt(2))) -> nn.Linear:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from comms.dataclass_config import dataclass_from_mapping
 from sitl.dynamics import DEFAULT_AIRFRAME
 
 __all__ = [
@@ -74,11 +75,7 @@ class ObservationConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ObservationConfig":
-        allowed = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - allowed)
-        if unknown:
-            raise ObservationError(f"unknown ObservationConfig field(s) {unknown}; allowed: {sorted(allowed)}")
-        return cls(**data)
+        return dataclass_from_mapping(cls, data, "ObservationConfig", ObservationError)
 
     @property
     def layout(self) -> "ObservationLayout":

@@ -154,11 +154,6 @@ class CodecConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CodecConfig":
-        d = dict(d)
-        if "receivers" in d:
-            d["receivers"] = tuple(ReceiverConfig.from_dict(r) for r in d["receivers"])
-        if "conv_channels" in d:
-            d["conv_channels"] = tuple(d["conv_channels"])
         return dataclass_from_mapping(cls, d, "codec config")
 
     def to_dict(self) -> dict:

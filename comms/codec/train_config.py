@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from ..dataclass_config import dataclass_from_mapping
 from .semantic import CodecConfig
 
 __all__ = ["ALGOS", "TrainConfig", "RunConfig", "load_run_config"]
@@ -117,18 +118,12 @@ class RunConfig:
 
 def load_run_config(data: Mapping[str, Any] | str | Path) -> RunConfig:
     """A JSON config file (or its dict) -> RunConfig; unknown keys anywhere fail loudly."""
+    where = "run config"
     if not isinstance(data, Mapping):
         path = Path(data)
         try:
             data = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"cannot read run config {path}: {e}") from None
-    unknown = sorted(set(data) - {"codec", "train"})
-    if unknown:
-        raise ValueError(f"run config: unknown top-level keys {unknown}; use 'codec' and 'train'")
-    tdata = dict(data.get("train", {}))
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    bad = sorted(set(tdata) - names)
-    if bad:
-        raise ValueError(f"train config: unknown keys {bad}; allowed keys are {sorted(names)}")
-    return RunConfig(codec=CodecConfig.from_dict(data.get("codec", {})), train=TrainConfig(**tdata))
+        where = f"run config {path}"
+    return dataclass_from_mapping(RunConfig, data, where)

@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import typing
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
+
+from ..dataclass_config import dataclass_from_mapping
 
 __all__ = [
     "ChannelConfig",
@@ -278,34 +279,10 @@ class TxQueue:
 
 
 def config_from_mapping(cls: type, mapping: Mapping[str, Any] | None, where: str = "") -> Any:
-    """Build a (nested) frozen config dataclass from a plain mapping (TOML/JSON).
-
-    Unknown keys fail loudly with the list of known ones, so a typo never silently falls back
-    to a default.
-    """
-    mapping = dict(mapping or {})
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(mapping) - set(fields))
-    if unknown:
-        raise ValueError(f"unknown config key(s) {unknown} in [{where or cls.__name__}]; "
-                         f"known keys: {sorted(fields)}")
-    kwargs = {}
-    for name, value in mapping.items():
-        hint = hints[name]
-        sub = f"{where}.{name}" if where else name
-        if dataclasses.is_dataclass(hint):
-            if not isinstance(value, Mapping):
-                raise ValueError(f"[{sub}] must be a table of keys, got {value!r}")
-            kwargs[name] = config_from_mapping(hint, value, sub)
-        elif hint is float and isinstance(value, int) and not isinstance(value, bool):
-            kwargs[name] = float(value)
-        else:
-            kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as err:
-        raise ValueError(f"bad value in [{where or cls.__name__}]: {err}") from None
+    """Build a (nested) frozen config dataclass from a plain mapping (TOML/JSON), strictly:
+    unknown keys fail loudly with the list of allowed ones (``comms.dataclass_config``), so a
+    typo never silently falls back to a default."""
+    return dataclass_from_mapping(cls, mapping or {}, where or cls.__name__)
 
 
 def config_to_mapping(config: Any) -> dict:
