@@ -72,3 +72,38 @@ def test_geofence_walls_hold_the_vehicle_inside():
             s = step(s, c, Airframe(), 0.02)
         af_gaps.append(24.0 - s.pos_ned_m[0, 0, 0])
     assert min(af_gaps) > 0.1
+
+
+def test_flying_command_is_the_policy_desired_velocity_with_its_separation_layer_and_the_shield_edit():
+    """The agent's velocity setpoint for a 'velocity' policy is the actor's desired velocity,
+    separation layer included (session 7: flight used the raw network output, so with the
+    shield off the shipped layer never flew), and a shield change of the acceleration adds
+    da / loop gain on top of it instead of replacing the command."""
+    from types import SimpleNamespace
+
+    from autonomy.flight.control import ControlStep
+    from autonomy.flight.models import Models
+    from autonomy.policy.observation import build_observation
+
+    models = Models()
+    policy = models.policy("models/policy_semanticbc.pt")
+    assert policy.cfg.separation_gain_per_s > 0
+    vel = np.array([0.8, 0.0])
+    # a neighbour 0.35 m ahead flying at us at 1 m/s, the target far beyond it
+    obs = build_observation(np.zeros(2), vel, np.array([[0.35, 0.0]]), np.array([[-1.0, 0.0]]), np.ones(1, bool),
+                            np.array([15.0, 0.0]), np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), 8,
+                            policy.cfg.observation)
+    f, a, accel, v_des = models.act_parts(policy, obs)
+    raw = (f + a) * policy.cfg.observation.max_speed_m_s
+    raw *= min(1.0, policy.cfg.observation.max_speed_m_s / np.linalg.norm(raw))
+    cap = policy.cfg.separation_gain_per_s * (0.35 - policy.cfg.separation_min_m) - 1.0  # on v . north
+    assert v_des[0] <= cap + 1e-4 < raw[0]  # the layer capped the closing speed the networks asked for
+    step = SimpleNamespace(obs_cfg=policy.cfg.observation, policy=policy, stats=SimpleNamespace(steps=1), vel_cmd=vel)
+    vmax = policy.cfg.observation.max_speed_m_s
+
+    def clipped(v):  # the setpoint never exceeds the speed limit
+        return v * min(1.0, vmax / np.linalg.norm(v))
+    np.testing.assert_allclose(ControlStep._velocity_command(step, vel, accel, v_des, accel), clipped(v_des), atol=1e-9)
+    da = np.array([0.5, 0.2])
+    np.testing.assert_allclose(ControlStep._velocity_command(step, vel, accel + da, v_des, accel),
+                               clipped(v_des + da / float(policy.actor.loop_gain)), atol=1e-9)

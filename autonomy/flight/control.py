@@ -77,28 +77,26 @@ class ControlStep:
         """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
         'velocity' policy) the desired velocity it stands for."""
         # through the process's models: in an agent host one pass serves all its UAVs' steps
-        f, a, accel = self.models.act_parts(self.policy, obs)
+        f, a, accel, v_des = self.models.act_parts(self.policy, obs)
         cfg = self.policy.cfg
         scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
-        v_des = None
-        if cfg.action == "velocity":
-            v_des = (f + a) * cfg.observation.max_speed_m_s
-            n = np.linalg.norm(v_des)
-            v_des *= min(1.0, cfg.observation.max_speed_m_s / max(n, 1e-9))
         return f[None] * scale, a[None] * scale, accel, v_des
 
-    def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, shielded: bool) -> np.ndarray:
-        """The velocity setpoint: the policy's own desired velocity (a 'velocity' policy), or the
-        velocity the shield's acceleration leads to through the airframe's velocity loop; an
-        'accel' policy integrates its accelerations on the command, not on the measured velocity
-        (measured + a*dt brakes weakly behind a lagging velocity loop: 18 m became 22.8 m on PX4)."""
+    def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, policy_accel: np.ndarray) -> np.ndarray:
+        """The velocity setpoint. A 'velocity' policy: its desired velocity (after the action's
+        separation layer, as in training), plus the shield's change of the acceleration turned
+        into velocity through the action model (a = (v_cmd - v) x gain + drag x v, so a change
+        da is a change da / gain). The shield thus edits the policy's command rather than
+        replacing it; before session 7 a shielded step sent the one-step velocity of the clipped
+        acceleration instead (a 1 m/s command became ~0.4 m/s and back the next step), and
+        shield-on flights had UAV-UAV contacts that shield-off flights did not.
+        An 'accel' policy integrates its accelerations on the command, not on the measured
+        velocity (measured + a*dt brakes weakly behind a lagging velocity loop: 18 m became
+        22.8 m on PX4)."""
         vmax = self.obs_cfg.max_speed_m_s
         actor = self.policy.actor
         if self.policy.cfg.action == "velocity":
-            if v_des is not None and not shielded:
-                cmd = v_des
-            else:  # invert the action model: a = (v_cmd - v) * gain + drag * v
-                cmd = vel + (accel - float(actor.drag) * vel) / float(actor.loop_gain)
+            cmd = v_des + (accel - policy_accel) / float(actor.loop_gain)
         else:
             base = self.vel_cmd if self.stats.steps else vel
             cmd = np.clip(base + accel * POLICY_DT_S, vel - 1.0, vel + 1.0)  # never far from what it flies
@@ -165,7 +163,7 @@ class ControlStep:
                 az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
                 ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
-            self.vel_cmd = self._velocity_command(vel, accel, v_des, acted > 0)
+            self.vel_cmd = self._velocity_command(vel, accel, v_des, policy_accel)
             if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position (led: PX4_ALT_LEAD)
                 ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, z_px4), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
             else:

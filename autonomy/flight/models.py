@@ -158,9 +158,11 @@ class Models:
 
     # -- the calls -------------------------------------------------------------------------
 
-    def act_parts(self, policy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One observation [obs_dim] -> (formation part, avoidance part, acceleration action),
-        the parts in the actor's normalised units, the action in m/s^2, each [2]."""
+    def act_parts(self, policy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """One observation [obs_dim] -> (formation part, avoidance part, acceleration action,
+        desired velocity), the parts in the actor's normalised units, the action in m/s^2, the
+        desired velocity (after the action's separation layer; None for an 'accel' policy) in
+        m/s, each [2]."""
         if self.window_s <= 0:
             return _act_rows(policy, [obs])[0]
         return self._batcher(("act", id(policy)), "act", lambda rows: _act_rows(policy, rows))(obs)
@@ -203,8 +205,10 @@ def _act_rows(policy, rows: list[np.ndarray]) -> list:
     with torch.no_grad():
         f, a = actor.parts(o)
         accel = actor.to_accel(f + a, o)
+        v_des = actor.desired_velocity(f + a, o) if policy.cfg.action == "velocity" else None
     f, a, accel = (x.numpy().astype(np.float64) for x in (f, a, accel))
-    return [(f[i], a[i], accel[i]) for i in range(len(rows))]
+    v_des = None if v_des is None else v_des.numpy().astype(np.float64)
+    return [(f[i], a[i], accel[i], None if v_des is None else v_des[i]) for i in range(len(rows))]
 
 
 def _decode_rows(codec, receiver: int, rows: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:

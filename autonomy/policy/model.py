@@ -345,15 +345,21 @@ class Actor(nn.Module):
         if self.action == "accel":
             a = u * self.max_accel
         else:
-            v_des = u * self.max_speed
-            n = v_des.norm(dim=-1, keepdim=True)
-            v_des = v_des * (self.max_speed / n.clamp(min=self.max_speed))
             v = obs[..., 0:2] * self.max_speed
-            if self.separation_gain > 0:
-                v_des = self.separate(v_des, v, obs)
-            a = (v_des - v) * self.loop_gain + self.drag * v
+            a = (self.desired_velocity(u, obs) - v) * self.loop_gain + self.drag * v
         n = a.norm(dim=-1, keepdim=True)
         return a * (self.max_accel / n.clamp(min=self.max_accel))
+
+    def desired_velocity(self, u: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """'velocity': network-space ``u [..., 2]`` -> the desired velocity, m/s: u x max speed,
+        norm-clipped to it, then the separation layer (if on). What the velocity loop tracks in
+        training and evaluation, and the velocity setpoint a flying agent sends."""
+        v_des = u * self.max_speed
+        n = v_des.norm(dim=-1, keepdim=True)
+        v_des = v_des * (self.max_speed / n.clamp(min=self.max_speed))
+        if self.separation_gain > 0:
+            v_des = self.separate(v_des, obs[..., 0:2] * self.max_speed, obs)
+        return v_des
 
     def separate(self, v_des: torch.Tensor, v: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """The separation layer (PolicyConfig.separation_gain_per_s): ``v_des [..., 2]`` moved the
