@@ -9,6 +9,7 @@ changes what it measures, so cached rows of the old code are not reused.
 from __future__ import annotations
 
 import hashlib
+import json
 import tempfile
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 
 __all__ = ["CELL_VERSION", "cell_models", "run_cell", "sha256_file"]
 
-CELL_VERSION = {"codec": 1, "digital": 1, "perception": 1, "formation": 1, "flight": 1}
+CELL_VERSION = {"codec": 1, "digital": 1, "perception": 1, "formation": 2, "flight": 1}
 
 _FLIGHT_POLICY = {"none": "models/policy_decaf.pt"}
 
@@ -38,7 +39,11 @@ def cell_models(kind: str, p: dict) -> list[str]:
     if kind == "perception":
         return [p["detector"]] + ([p["codec"]] if p["codec"] else [])
     if kind == "formation":
-        return [p["policy"], "models/perception_error.json"]  # the footprint source draws its errors from the table
+        # the footprint source draws its errors from the tables; a manifest's fallback policy flies too
+        man = Path(p["policy"]).with_suffix(".manifest.json")
+        fb = json.loads(man.read_text()).get("fallback_policy") if man.exists() else None
+        return [p["policy"], "models/perception_error.json", "models/digital_link.json"] + \
+            ([str(Path(p["policy"]).parent / fb)] if fb else [])
     if kind == "flight":
         policy = _FLIGHT_POLICY.get(p["scheme"], "models/policy_semanticbc.pt")
         return [policy, "models/detector.pt"] + (["models/codec_ppo.pt"] if p["scheme"] == "semantic" else [])
@@ -131,7 +136,7 @@ def _formation(p: dict) -> dict:
     # policy-eval's seeding: every policy of a table faces the same worlds
     seed = int(p["seed"]) + 1000 * n + _scene_offset(p["scene"])
     r = evaluate(pol, scenario=p["scene"], n_uavs=n, episodes=int(p["episodes"]), seed=seed,
-                 obstacle_source=p["source"] or None, condition=cond or None)
+                 obstacle_source=p["source"] or None, condition=cond or None, fallback=pol.fallback())
     return {k: v for k, v in r.items() if not k.startswith("_")}
 
 

@@ -22,6 +22,10 @@ EVAL = re.compile(r"\[stage c it (\d+)\] eval (\S+) N=(\d+): success ([\d.]+) co
 KEEP = re.compile(r"\[stage c\] keeping iteration (\d+) \(score (-?[\d.]+)\)")
 
 
+FALLBACK_NOTE = ("a follower with no decoded broadcast for 3 s (policy-eval: no image in its world's map; "
+                 "swarm-agent --fallback) flies this DecAF file: local sensing, its own planner setting")
+
+
 def read_run(log: Path) -> dict | None:
     text = log.read_text()
     keep = KEEP.findall(text)
@@ -71,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
                              "train_dense.sh + pick_route.py --runs runs/dense, train_separation.sh + pick_route.py --runs "
                              "runs/separation); "
                              f"this file: the pick over {a.runs}")
+            if name == "semanticbc":  # its followers fly DecAF while they have no fresh broadcast
+                man["fallback_policy"] = "policy_decaf.pt"
+                man["fallback_note"] = FALLBACK_NOTE
             (Path(a.models) / f"{dest}.manifest.json").write_text(json.dumps(man, indent=1) + "\n")
     if not a.dry_run:
         (Path(a.runs) / "selection.json").write_text(json.dumps(report, indent=1))

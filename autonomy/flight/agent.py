@@ -75,6 +75,8 @@ class AgentStats:
     """Control steps in which the collision shield changed the policy's acceleration."""
     fallback_steps: int = 0
     fallback_events: int = 0
+    fallback_policy_steps: int = 0
+    """Control steps flown by the fallback policy (no decoded payload for payload_fallback_s)."""
     capture_to_map_ms: list = field(default_factory=list)
     step_ms: list = field(default_factory=list)
     """Wall time from a control step's telemetry to its setpoint (perception included)."""
@@ -109,6 +111,14 @@ class Agent(ControlStep, MissionPhases):
             raise AgentError(f"the policy {cfg.policy_path} was trained for swarms of {lo}..{hi} UAVs, not "
                              f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
         self.obs_cfg = self.policy.cfg.observation
+        self.fallback_policy, self.fallback_planner, self._policy_t0 = None, False, None
+        fb_name = self.policy.manifest.get("fallback_policy")
+        if fb_name and cfg.fallback_policy and cfg.role == "follower" and cfg.scheme in ("semantic", "digital"):
+            fb_path = str(Path(cfg.policy_path).parent / fb_name)
+            self.fallback_policy = self.models.policy(fb_path)
+            if self.fallback_policy.cfg.observation != self.obs_cfg:
+                raise AgentError(f"the fallback policy {fb_path} reads another observation than {cfg.policy_path}")
+            self.fallback_planner = bool(self.fallback_policy.manifest.get("config", {}).get("env", {}).get("planner", True))
         from ..policy.geodesic import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})
         # the planner as the policy was trained with it (its manifest's env); one design for both

@@ -43,6 +43,9 @@ def build_parser():
     p.add_argument("--state-rate", type=float, default=d.state_rate_hz,
                    help="state broadcasts per second (0: the highest of 10/5/2 Hz the radio budget allows for the swarm)")
     p.add_argument("--fallback", type=float, default=d.payload_fallback_s, help="s without payload before local sensing")
+    p.add_argument("--no-fallback-policy", action="store_true",
+                   help="follower: after --fallback s without a payload keep the policy on local sensing instead of "
+                        "flying its manifest's fallback policy (DecAF)")
     p.add_argument("--setpoint", choices=SETPOINTS, default=d.setpoint)
     p.add_argument("--no-shield", action="store_true", help="fly the policy without the collision shield")
     p.add_argument("--geofence", default="", help="n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside")
@@ -91,7 +94,7 @@ def config_from_args(a, *, uav: int | None = None, role: str | None = None, auto
                        channel_uses=a.channel_uses, target_ne_m=(tn, te),
                        altitude_m=a.altitude, policy_path=a.policy, codec_path=a.codec, detector_path=a.detector,
                        receiver=a.receiver, image_rate_hz=a.image_rate, state_rate_hz=a.state_rate,
-                       payload_fallback_s=a.fallback,
+                       payload_fallback_s=a.fallback, fallback_policy=not a.no_fallback_policy,
                        setpoint=a.setpoint, shield=not a.no_shield, camera=a.camera, log_observation=a.log_obs,
                        geofence_ne_m=tuple(float(x) for x in a.geofence.split(",")) if a.geofence else None,
                        heartbeat_timeout_s=a.heartbeat_timeout, ready_timeout_s=a.ready_timeout,

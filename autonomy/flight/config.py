@@ -72,7 +72,12 @@ class AgentConfig:
     """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
     budget within 90 % of the radio (comms.radio.client.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
     payload_fallback_s: float = 3.0
-    """No payload for this long: fall back to local sensing (DecAF), until payloads return."""
+    """No payload for this long: fall back to local sensing (DecAF), until payloads return.
+    A follower also flies the policy's fallback policy then (fallback_policy), as policy-eval does."""
+    fallback_policy: bool = True
+    """Follower: fly the policy manifest's ``fallback_policy`` (SemanticBC-DecAF names DecAF)
+    after payload_fallback_s without a decoded payload (the start of the policy counts as one);
+    False keeps the policy with local sensing (the behaviour before session 7)."""
     setpoint: str = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
     sensing_radius_m: float = 1.5

@@ -73,12 +73,13 @@ class ControlStep:
         self._local_memo = (prox, key, discs)
         return discs
 
-    def _act(self, obs: np.ndarray):
-        """One actor pass: the formation and avoidance parts, the acceleration action, and (for a
-        'velocity' policy) the desired velocity it stands for."""
+    def _act(self, obs: np.ndarray, policy=None):
+        """One actor pass of ``policy`` (default the agent's): the formation and avoidance parts,
+        the acceleration action, and (for a 'velocity' policy) the desired velocity it stands for."""
+        policy = policy or self.policy
         # through the process's models: in an agent host one pass serves all its UAVs' steps
-        f, a, accel, v_des = self.models.act_parts(self.policy, obs)
-        cfg = self.policy.cfg
+        f, a, accel, v_des = self.models.act_parts(policy, obs)
+        cfg = policy.cfg
         scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
         return f[None] * scale, a[None] * scale, accel, v_des
 
@@ -103,14 +104,28 @@ class ControlStep:
         n = np.linalg.norm(cmd)
         return cmd * min(1.0, vmax / max(n, 1e-9))
 
+    def flying_policy(self, t_s: float):
+        """The policy for this step: the fallback policy (a follower's DecAF) once no payload has
+        decoded for payload_fallback_s, counting the first step as one (policy-eval's rule), else
+        the agent's. Returns (policy, its planner setting)."""
+        if self.fallback_policy is None:
+            return self.policy, self.planner
+        if self._policy_t0 is None:
+            self._policy_t0 = t_s
+        last = self.last_payload_s if self.last_payload_s is not None else self._policy_t0
+        if t_s - last > self.cfg.payload_fallback_s:
+            self.stats.fallback_policy_steps += 1
+            return self.fallback_policy, self.fallback_planner
+        return self.policy, self.planner
+
     def route_target(self, pos: np.ndarray, ob_ne: np.ndarray, ob_r: np.ndarray,
-                     nb_pos: np.ndarray | None = None) -> np.ndarray:
+                     nb_pos: np.ndarray | None = None, planner: bool | None = None) -> np.ndarray:
         """The point the policy's target block takes: the mission target, or with the planner
         the route target round the obstacles this UAV knows (autonomy.policy.route, as in training):
         with ``route_reference`` 'centroid' on the swarm's path, from the centroid of this UAV
         and the neighbours ``nb_pos`` it hears."""
         target = np.asarray(self.cfg.target_ne_m, np.float64)
-        if not self.planner or len(ob_r) == 0:
+        if not (self.planner if planner is None else planner) or len(ob_r) == 0:
             return target
         from ..policy.route import route_targets
         g = self.cfg.geofence_ne_m or (-1e3, 1e3, -1e3, 1e3)
@@ -131,7 +146,8 @@ class ControlStep:
         nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
         nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
         ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        route_t = self.route_target(pos, ob_ne, ob_r, nb_pos)  # planned on the broadcast map (or local discs)
+        policy, planner = self.flying_policy(t_s)
+        route_t = self.route_target(pos, ob_ne, ob_r, nb_pos, planner)  # planned on the broadcast map (or local discs)
         if source == "map":
             # the observation rows add the proximity sensor's discs that the map lacks, as in
             # training (formation_env's footprint source): outside the leader's footprint a
@@ -143,7 +159,7 @@ class ControlStep:
                 ob_ne, ob_r = np.concatenate((ob_ne, loc_ne[new])), np.concatenate((ob_r, loc_r[new]))
         obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), route_t,
                                 ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
-        form, avoid, policy_accel, v_des = self._act(obs)
+        form, avoid, policy_accel, v_des = self._act(obs, policy)
         # the shield sees what the policy saw plus the proximity sensor, which is always there
         loc_ne, loc_r = self._local_discs(ap)
         accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,

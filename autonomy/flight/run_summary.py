@@ -130,6 +130,7 @@ def agent_figures(agent_summaries: dict, n_uavs: int) -> dict:
         "payloads_incomplete": sum(s.get("payloads_incomplete", 0) for s in agent_summaries.values()),
         "payloads_undecodable": sum(s.get("payloads_undecodable", 0) for s in agent_summaries.values()),
         "fallback_events": sum(s.get("fallback_events", 0) for s in agent_summaries.values()),
+        "fallback_policy_steps": sum(s.get("fallback_policy_steps", 0) for s in agent_summaries.values()),
         "shield_steps": sum(s.get("shield_steps", 0) for s in agent_summaries.values()),
         "state_rate_hz": max([s.get("state_rate_hz", 0) for s in agent_summaries.values()], default=None),
         "radio_bytes_sent": sum(s.get("radio", {}).get("bytes_out", 0) for s in agent_summaries.values()),

@@ -44,6 +44,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return float(max(0.0, ci.low)), float(min(1.0, ci.high))
 
 
+FALLBACK_S = 3.0
+"""Seconds without a decoded payload before a follower flies its fallback (swarm-agent's
+--fallback default, AgentConfig.payload_fallback_s)."""
+
+
 def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,
                       obstacle_source: str | None = None, formation_tolerance_m: float | None = None,
                       condition: dict | None = None) -> EnvConfig:
@@ -64,13 +69,21 @@ def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, ep
 
 def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int, seed: int,
              obstacle_source: str | None = None, formation_tolerance_m: float | None = None,
-             record: bool = False, condition: dict | None = None, chunk: int = 100) -> dict:
-    """Run ``episodes`` seeded episodes (one world each, ``chunk`` in parallel) until all end."""
+             record: bool = False, condition: dict | None = None, chunk: int = 100,
+             fallback: FormationPolicy | None = None, fallback_s: float = FALLBACK_S) -> dict:
+    """Run ``episodes`` seeded episodes (one world each, ``chunk`` in parallel) until all end.
+
+    ``fallback`` (a footprint policy's DecAF, FormationPolicy.fallback()): a follower whose
+    world has had no image reach the broadcast map for ``fallback_s`` (the episode's start
+    counts as one) flies it instead, with local sensing and its own planner setting, as a
+    flying follower does after ``swarm-agent --fallback`` seconds without a decoded payload.
+    The leader (UAV 0) keeps its own camera's map in flight, so it keeps the policy."""
     if episodes > chunk and not record:
         # large batches in chunks: the same seeded stream per chunk index, bounded memory
         parts = [evaluate(policy, scenario=scenario, n_uavs=n_uavs, episodes=min(chunk, episodes - i), seed=seed + 7919 * (i // chunk),
                           obstacle_source=obstacle_source, formation_tolerance_m=formation_tolerance_m,
-                          condition=condition, chunk=chunk) for i in range(0, episodes, chunk)]
+                          condition=condition, chunk=chunk, fallback=fallback, fallback_s=fallback_s)
+                 for i in range(0, episodes, chunk)]
         return _merge(parts)
     cfg = policy_env_config(policy, scenario=scenario, n_uavs=n_uavs, episodes=episodes, obstacle_source=obstacle_source,
                             formation_tolerance_m=formation_tolerance_m, condition=condition)
@@ -81,8 +94,24 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
     steps, form = np.zeros(episodes, np.int64), np.zeros(episodes)
     track = [env.state.pos_ned_m[..., :2].copy()] if record else None
     world = (env.obstacle_ne_m.copy(), env.obstacle_radius_m.copy(), env.obstacle_valid.copy(), env.target_ne_m.copy())
+    use_fallback = fallback is not None and env.maps is not None
+    if use_fallback:
+        if fallback.cfg.observation != policy.cfg.observation:
+            raise ValueError("the fallback policy reads another observation layout than the policy")
+        fb_steps = int(round(fallback_s / cfg.dt_s))
+        fb_planner = EnvConfig.from_dict(fallback.manifest.get("config", {}).get("env", {})).planner
+        follower = np.arange(n_uavs) > 0
+    fallback_steps = 0
     while not done.all():
         a = policy.act(obs.reshape(-1, obs.shape[-1])).reshape(episodes, n_uavs, 2)
+        if use_fallback:
+            stale = (env.steps - env.maps.last_delivery > fb_steps) & ~done  # [B]
+            if stale.any():
+                o_fb = env.observe("local", planner=fb_planner)
+                a_fb = fallback.act(o_fb.reshape(-1, o_fb.shape[-1])).reshape(episodes, n_uavs, 2)
+                m = stale[:, None] & follower[None]
+                a = np.where(m[..., None], a_fb, a)
+                fallback_steps += int(m.sum())
         r = env.step(a)
         new = r.done & ~done
         success |= new & r.success
@@ -99,6 +128,8 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
            "perception_scheme": cfg.perception_scheme if cfg.obstacle_source == "footprint" else None,
            "channel": cfg.channel if cfg.obstacle_source == "footprint" else None,
            "snr_db": cfg.snr_db if cfg.obstacle_source == "footprint" else None,
+           "fallback": (fallback.path.name if fallback.path else "yes") if use_fallback else None,
+           "_fallback_steps": fallback_steps,
            "_n_success": int(success.sum()), "_n_collision": int(collision.sum()),
            "_time_sum": float(steps[success].sum() * cfg.dt_s), "_form_sum": float(form.sum()),
            "success_rate": float(success.mean()), "success_ci95": [lo, hi],
@@ -121,7 +152,8 @@ def _merge(parts: list[dict]) -> dict:
     out.update(episodes=n, success_rate=k / n, success_ci95=[lo, hi], collision_rate=c / n,
                time_to_target_s=sum(p["_time_sum"] for p in parts) / k if k else None,
                formation_error_m=sum(p["_form_sum"] for p in parts) / n, _n_success=k, _n_collision=c,
-               _time_sum=sum(p["_time_sum"] for p in parts), _form_sum=sum(p["_form_sum"] for p in parts))
+               _time_sum=sum(p["_time_sum"] for p in parts), _form_sum=sum(p["_form_sum"] for p in parts),
+               _fallback_steps=sum(p.get("_fallback_steps", 0) for p in parts))
     out.pop("formation_error_success_m", None)
     return out
 
@@ -312,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--planner-ablation", action="store_true", help="also run each policy with the planner toggled")
     p.add_argument("--separation-ablation", type=float, nargs="+", default=[], metavar="GAIN",
                    help="also run each policy with its action's separation layer at these gains (1/s; 0: off)")
+    p.add_argument("--no-fallback", action="store_true",
+                   help="footprint policies: never fly the manifest's fallback policy (DecAF) on a stale broadcast (ablation)")
     p.add_argument("--sweep", action="store_true",
                    help="footprint policies: also every --sweep-schemes x --sweep-channels x --sweep-snr condition")
     p.add_argument("--sweep-schemes", nargs="+", default=["codec_ppo", "codec_mse", "digital"])
@@ -330,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         pols = {path: FormationPolicy.load(path) for path in a.policies}
+        fallbacks = {path: None if a.no_fallback else pol.fallback() for path, pol in pols.items()}
         jobs, pols_extra = [], {}
         for path, pol in pols.items():
             own = pol.manifest["config"].get("obstacle_source", "global")
@@ -361,7 +396,8 @@ def main(argv: list[str] | None = None) -> int:
             path, _, variant = key.partition("#")
             pol = pols_extra.get(key) or pols[path]
             r = evaluate(pol, scenario=sc, n_uavs=n, episodes=eps, seed=seed, obstacle_source=src,
-                         formation_tolerance_m=a.formation_tolerance_m, condition=cond)
+                         formation_tolerance_m=a.formation_tolerance_m, condition=cond,
+                         fallback=fallbacks[path] if src == "footprint" else None)
             tag = f" [{variant} /s]" if variant else ""
             r["policy"] = Path(path).stem + tag
             r["separation_gain_per_s"] = pol.cfg.separation_gain_per_s

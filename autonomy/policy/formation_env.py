@@ -238,12 +238,14 @@ class FormationEnv:
         # 'none'
         return np.zeros((b, n, 0, 2)), np.zeros((b, n, 0)), np.zeros((b, n, 0), bool)
 
-    def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray) -> np.ndarray:
+    def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray,
+                      planner: bool | None = None) -> np.ndarray:
         """The target block's point for every UAV ``[B, N, 2]``: the mission target, or with
-        the planner the route target round what the UAV knows (autonomy.policy.route)."""
+        the planner (``planner``, default the config's) the route target round what the UAV
+        knows (autonomy.policy.route)."""
         b, n = self.b, self.n
         tgt = np.broadcast_to(self.target_ne_m[:, None], (b, n, 2))
-        if not self.cfg.planner or ctr.shape[-2] == 0:
+        if not (self.cfg.planner if planner is None else planner) or ctr.shape[-2] == 0:
             return tgt
         p = self.state.pos_ned_m[..., :2]
         sc = self.scenario
@@ -272,7 +274,7 @@ class FormationEnv:
                                     versions=versions, reference_ne=ref)
         return out.reshape(b, n, 2)
 
-    def observe(self, source: str | None = None) -> np.ndarray:
+    def observe(self, source: str | None = None, planner: bool | None = None) -> np.ndarray:
         p = self.state.pos_ned_m[..., :2]
         v = self.state.vel_ned_m_s[..., :2]
         b, n = self.b, self.n
@@ -282,7 +284,7 @@ class FormationEnv:
             p, v,
             np.broadcast_to(p[:, None], (b, n, n, 2)), np.broadcast_to(v[:, None], (b, n, n, 2)),
             np.broadcast_to(self._not_self, (b, n, n)),
-            self.route_targets(source, ctr, rad, val),
+            self.route_targets(source, ctr, rad, val, planner),
             ctr, rad, val, n, self.obs_cfg)
 
     def global_state(self) -> np.ndarray:

@@ -141,6 +141,9 @@ class FootprintMaps:
         self._val = np.zeros((batch, k_max), bool)
         self.frames = 0
         self.lost_frames = 0
+        self.last_delivery = np.zeros(batch, np.int64)
+        """Each world's step of its last image that reached the map (0 at reset: the episode's
+        start counts as one, the grace a flying follower has before its first payload)."""
 
     def reset(self, idx: np.ndarray) -> None:
         for w in np.asarray(idx).reshape(-1):
@@ -149,6 +152,7 @@ class FootprintMaps:
             self.covered[w] = False
             self._val[w] = False
             self.version[w] += 1
+            self.last_delivery[w] = 0
 
     def _corners(self, c: np.ndarray) -> np.ndarray:
         h = self.half
@@ -192,6 +196,7 @@ class FootprintMaps:
                     mp.predict(t)
                 else:
                     mp.update(obs, t, R, footprint_ne_m=self._corners(c))
+                    self.last_delivery[w] = s
                 self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
                 self.version[w] += 1
 

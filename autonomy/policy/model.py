@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -414,6 +415,15 @@ class FormationPolicy:
         self.cfg = cfg
         self.actor = actor.eval()
         self.manifest = manifest or {}
+        self.path: Path | None = None
+
+    def fallback(self) -> "FormationPolicy | None":
+        """The policy a follower flies while it has no fresh broadcast: the manifest's
+        ``fallback_policy`` (a file beside this one; SemanticBC-DecAF names DecAF), or None."""
+        name = self.manifest.get("fallback_policy")
+        if not name or self.path is None:
+            return None
+        return FormationPolicy.load(self.path.parent / name)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FormationPolicy":
@@ -426,7 +436,9 @@ class FormationPolicy:
         except (KeyError, ValueError, RuntimeError) as e:
             raise WeightsError(f"{path}: policy weights do not fit their config ({e}); retrain with the "
                                f"manifest's command") from None
-        return cls(cfg, actor, manifest)
+        pol = cls(cfg, actor, manifest)
+        pol.path = Path(path)
+        return pol
 
     def with_separation(self, gain_per_s: float) -> "FormationPolicy":
         """The same networks with the action's separation layer at ``gain_per_s`` (0: off): an
@@ -434,7 +446,9 @@ class FormationPolicy:
         cfg = replace(self.cfg, separation_gain_per_s=float(gain_per_s))
         actor = Actor(cfg)
         actor.load_state_dict(self.actor.state_dict())
-        return FormationPolicy(cfg, actor, self.manifest)
+        out = FormationPolicy(cfg, actor, self.manifest)
+        out.path = self.path
+        return out
 
     def check(self, obs: np.ndarray) -> torch.Tensor:
         """Validate an observation batch and return it as a tensor."""
