@@ -221,9 +221,12 @@ class _ReferenceEnv(FormationEnv):
                     d[row] = np.where(np.isfinite(g), np.maximum(g, d[row]), d[row])
         return np.maximum(d - self.arrive_r, 0.0)
 
-    def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray) -> np.ndarray:
+    def route_targets(self, source: str, ctr: np.ndarray, rad: np.ndarray, val: np.ndarray,
+                      planner: bool | None = None) -> np.ndarray:
         """The target block's point for every UAV ``[B, N, 2]``: the mission target, or with
-        the planner the route target round what the UAV knows (autonomy.policy.route)."""
+        the planner the route target round what the UAV knows (autonomy.policy.route).
+        (``planner``, the fallback's override, came later; the reference always plans as configured.)"""
+        assert planner is None
         b, n = self.b, self.n
         tgt = np.broadcast_to(self.target_ne_m[:, None], (b, n, 2))
         if not self.cfg.planner or ctr.shape[-2] == 0:
