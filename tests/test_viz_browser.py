@@ -42,7 +42,9 @@ def short_run(tmp_path_factory):
     _browser_or_skip()
     out = tmp_path_factory.mktemp("browser") / "run"
     r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--out", str(out), "--base-port",
-                        str(free_port_block(8)), "--timeout", "3"], capture_output=True, text=True, timeout=240)
+                        # 6 s of policy: every follower's map gets several images (at 3 s, in one CI run, a
+                        # follower had decoded a single image and its map stream was still empty)
+                        str(free_port_block(8)), "--timeout", "6"], capture_output=True, text=True, timeout=240)
     assert (out / "summary.json").exists(), r.stdout[-2000:] + r.stderr[-2000:]
     r = subprocess.run([sys.executable, "-m", "viz.review", str(out)], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
