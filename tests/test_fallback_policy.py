@@ -11,7 +11,8 @@ from types import SimpleNamespace
 import pytest
 
 from autonomy.flight.control import ControlStep
-from autonomy.policy.evaluate import FALLBACK_S, evaluate
+from autonomy.policy.evaluate import evaluate
+from autonomy.policy.map_source import FALLBACK_S
 from autonomy.policy.model import FormationPolicy
 
 MODELS = Path(__file__).resolve().parents[1] / "models"

@@ -15,6 +15,8 @@ import numpy as np
 
 from sitl.camera import CameraPose
 
+from ..policy.map_source import FALLBACK_S
+
 if TYPE_CHECKING:
     from .agent import Agent
 
@@ -71,7 +73,7 @@ class AgentConfig:
     state_rate_hz: float = 0.0
     """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
     budget within 90 % of the radio (comms.radio.client.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
-    payload_fallback_s: float = 3.0
+    payload_fallback_s: float = FALLBACK_S
     """No payload for this long: fall back to local sensing (DecAF), until payloads return.
     A follower also flies the policy's fallback policy then (fallback_policy), as policy-eval does."""
     fallback_policy: bool = True

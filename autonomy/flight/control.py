@@ -83,7 +83,8 @@ class ControlStep:
         scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
         return f[None] * scale, a[None] * scale, accel, v_des
 
-    def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, policy_accel: np.ndarray) -> np.ndarray:
+    def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, policy_accel: np.ndarray,
+                          policy=None) -> np.ndarray:
         """The velocity setpoint. A 'velocity' policy: its desired velocity (after the action's
         separation layer, as in training), plus the shield's change of the acceleration turned
         into velocity through the action model (a = (v_cmd - v) x gain + drag x v, so a change
@@ -95,8 +96,9 @@ class ControlStep:
         velocity (measured + a*dt brakes weakly behind a lagging velocity loop: 18 m became
         22.8 m on PX4)."""
         vmax = self.obs_cfg.max_speed_m_s
-        actor = self.policy.actor
-        if self.policy.cfg.action == "velocity":
+        policy = policy or self.policy  # the one flying this step (the agent's or its fallback)
+        actor = policy.actor
+        if policy.cfg.action == "velocity":
             cmd = v_des + (accel - policy_accel) / float(actor.loop_gain)
         else:
             base = self.vel_cmd if self.stats.steps else vel
@@ -179,7 +181,7 @@ class ControlStep:
                 az = float(np.clip(ALT_KP * z_err - ALT_KD * float(ap.vel[2]), -ALT_ACCEL_MAX, ALT_ACCEL_MAX))
                 ap.setpoint(ACCEL_ONLY, acc=(accel[0], accel[1], az))
         else:
-            self.vel_cmd = self._velocity_command(vel, accel, v_des, policy_accel)
+            self.vel_cmd = self._velocity_command(vel, accel, v_des, policy_accel, policy)
             if ap.flavour == "px4":  # PX4 holds the altitude itself from a z position (led: PX4_ALT_LEAD)
                 ap.setpoint(VEL_XY_POS_Z, pos=(0.0, 0.0, z_px4), vel=(self.vel_cmd[0], self.vel_cmd[1], 0.0))
             else:

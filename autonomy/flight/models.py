@@ -204,8 +204,7 @@ def _act_rows(policy, rows: list[np.ndarray]) -> list:
         return out
     with torch.no_grad():
         f, a = actor.parts(o)
-        accel = actor.to_accel(f + a, o)
-        v_des = actor.desired_velocity(f + a, o) if policy.cfg.action == "velocity" else None
+        accel, v_des = actor.accel_and_velocity(f + a, o)
     f, a, accel = (x.numpy().astype(np.float64) for x in (f, a, accel))
     v_des = None if v_des is None else v_des.numpy().astype(np.float64)
     return [(f[i], a[i], accel[i], None if v_des is None else v_des[i]) for i in range(len(rows))]

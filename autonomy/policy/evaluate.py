@@ -25,6 +25,7 @@ import numpy as np
 
 from .env_config import EnvConfig
 from .formation_env import FormationEnv
+from .map_source import FALLBACK_S
 from .model import FormationPolicy
 
 __all__ = ["evaluate", "quality_check", "QUALITY_SET", "wilson_interval", "main"]
@@ -42,11 +43,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
     ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=2 * norm.cdf(z) - 1, method="wilson")
     return float(max(0.0, ci.low)), float(min(1.0, ci.high))
-
-
-FALLBACK_S = 3.0
-"""Seconds without a decoded payload before a follower flies its fallback (swarm-agent's
---fallback default, AgentConfig.payload_fallback_s)."""
 
 
 def policy_env_config(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: int,

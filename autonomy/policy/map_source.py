@@ -29,10 +29,17 @@ import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..perception.obstacle_map import ObstacleMap, ObstacleMapConfig
+if TYPE_CHECKING:  # the map (filterpy, scipy: ~0.6 s) loads with the first FootprintMaps, so that
+    # FALLBACK_S reaches swarm-agent's config without it
+    from ..perception.obstacle_map import ObstacleMapConfig
+
+FALLBACK_S = 3.0
+"""Seconds without an image reaching the map (in flight: a decoded payload) after which a follower
+flies its policy's fallback: policy-eval's rule and swarm-agent's --fallback default."""
 
 __all__ = ["SCHEMES", "CHANNELS", "PerceptionRates", "perception_rates", "FootprintMaps", "MODELS_DIR"]
 
@@ -131,8 +138,11 @@ class FootprintMaps:
         self.latency = max(int(round(latency_s / dt_s)), 0)
         self.radius_range = radius_range_m
         self.k_max = k_max
+        from ..perception.obstacle_map import ObstacleMap, ObstacleMapConfig
+
         self.map_config = map_config or ObstacleMapConfig()
-        self.maps = [ObstacleMap(self.map_config) for _ in range(batch)]
+        self._new_map = lambda: ObstacleMap(self.map_config)
+        self.maps = [self._new_map() for _ in range(batch)]
         self.covered = np.zeros((batch, k_true), bool)
         self.version = np.zeros(batch, np.int64)
         self._pending: list[list[tuple[int, tuple | None, np.ndarray, float]]] = [[] for _ in range(batch)]
@@ -147,7 +157,7 @@ class FootprintMaps:
 
     def reset(self, idx: np.ndarray) -> None:
         for w in np.asarray(idx).reshape(-1):
-            self.maps[w] = ObstacleMap(self.map_config)
+            self.maps[w] = self._new_map()
             self._pending[w] = []
             self.covered[w] = False
             self._val[w] = False

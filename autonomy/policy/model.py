@@ -133,8 +133,9 @@ class PolicyConfig:
     """'velocity': the separation layer of the action (0: off, files made before it existed).
     The desired velocity's closing speed on each neighbour row nearer than separation_range_m
     (relative to that neighbour's own velocity, both read from the row) is capped at
-    gain x (distance - separation_min_m): a barrier-function condition, applied from the
-    farthest such row to the nearest, before the velocity loop. It reads only the observation,
+    gain x (distance - separation_min_m), and on each known obstacle row nearer than that at
+    gain x (gap - separation_obstacle_margin_m): barrier-function conditions, met by cyclic
+    projection (Actor.separate) before the velocity loop. It reads only the observation,
     so it is the same function in training (where PPO sees it as part of the action map),
     evaluation and flight, for both policies. Why: the contacts left after session 6 were slow
     squeezes, the obstacle rows (gain 2) pushing UAVs into each other faster than the learnt
@@ -343,13 +344,20 @@ class Actor(nn.Module):
         """Network-space action ``u [..., 2]`` -> acceleration setpoint, m/s^2, norm-clipped to
         the airframe limit. 'velocity': u x max speed, norm-clipped to it, tracked by the
         airframe's velocity loop over one step from the own velocity (obs[..., 0:2])."""
+        return self.accel_and_velocity(u, obs)[0]
+
+    def accel_and_velocity(self, u: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(to_accel's acceleration, the desired velocity it tracks: None for 'accel'), the
+        separation layer run once for both (a flying agent sends one and logs the other)."""
+        v_des = None
         if self.action == "accel":
             a = u * self.max_accel
         else:
             v = obs[..., 0:2] * self.max_speed
-            a = (self.desired_velocity(u, obs) - v) * self.loop_gain + self.drag * v
+            v_des = self.desired_velocity(u, obs)
+            a = (v_des - v) * self.loop_gain + self.drag * v
         n = a.norm(dim=-1, keepdim=True)
-        return a * (self.max_accel / n.clamp(min=self.max_accel))
+        return a * (self.max_accel / n.clamp(min=self.max_accel)), v_des
 
     def desired_velocity(self, u: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """'velocity': network-space ``u [..., 2]`` -> the desired velocity, m/s: u x max speed,
@@ -410,12 +418,13 @@ class Critic(nn.Module):
 class FormationPolicy:
     """Inference: observations ``[M, obs_dim]`` -> ``accel_ne_m_s2 [M, 2]`` (deterministic mean)."""
 
-    def __init__(self, cfg: PolicyConfig, actor: Actor, manifest: dict | None = None):
+    def __init__(self, cfg: PolicyConfig, actor: Actor, manifest: dict | None = None, path: Path | None = None):
         torch.set_num_threads(1)  # the companion computer and the shared CI box have few cores
         self.cfg = cfg
         self.actor = actor.eval()
         self.manifest = manifest or {}
-        self.path: Path | None = None
+        self.path = path
+        """The file it was loaded from (its manifest's fallback_policy is named beside it)."""
 
     def fallback(self) -> "FormationPolicy | None":
         """The policy a follower flies while it has no fresh broadcast: the manifest's
@@ -436,9 +445,7 @@ class FormationPolicy:
         except (KeyError, ValueError, RuntimeError) as e:
             raise WeightsError(f"{path}: policy weights do not fit their config ({e}); retrain with the "
                                f"manifest's command") from None
-        pol = cls(cfg, actor, manifest)
-        pol.path = Path(path)
-        return pol
+        return cls(cfg, actor, manifest, Path(path))
 
     def with_separation(self, gain_per_s: float) -> "FormationPolicy":
         """The same networks with the action's separation layer at ``gain_per_s`` (0: off): an
@@ -446,9 +453,7 @@ class FormationPolicy:
         cfg = replace(self.cfg, separation_gain_per_s=float(gain_per_s))
         actor = Actor(cfg)
         actor.load_state_dict(self.actor.state_dict())
-        out = FormationPolicy(cfg, actor, self.manifest)
-        out.path = self.path
-        return out
+        return FormationPolicy(cfg, actor, self.manifest, self.path)
 
     def check(self, obs: np.ndarray) -> torch.Tensor:
         """Validate an observation batch and return it as a tensor."""
