@@ -89,22 +89,40 @@ class Gcs:
                 self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
             try:
                 data, _ = self.sock.recvfrom(65535)
-                for m in self.mav.parse_buffer(data) or []:
-                    if m.get_type() == "BAD_DATA":
-                        continue
-                    if self.verifier is not None and self.verifier.check(m) is not None:
-                        continue
-                    out.append(m)
-                    self.last[m.get_type()] = m
-                    if m.get_type() == "STATUSTEXT":
-                        self.texts.append(m.text)
+                out.extend(self._ingest(data))
             except socket.timeout:
                 pass
             if time.monotonic() >= end:
                 return out
 
+    def _ingest(self, data: bytes) -> list:
+        out = []
+        for m in self.mav.parse_buffer(data) or []:
+            if m.get_type() == "BAD_DATA":
+                continue
+            if self.verifier is not None and self.verifier.check(m) is not None:
+                continue
+            out.append(m)
+            self.last[m.get_type()] = m
+            if m.get_type() == "STATUSTEXT":
+                self.texts.append(m.text)
+        return out
+
+    def drain(self) -> None:
+        """Read and drop what the socket already holds: all of it was sent before now."""
+        self.sock.setblocking(False)
+        try:
+            while True:
+                self._ingest(self.sock.recvfrom(65535)[0])
+        except (BlockingIOError, InterruptedError):
+            pass
+        finally:
+            self.sock.settimeout(0.05)
+
     def wait(self, mtype: str, cond=lambda m: True, timeout_s: float = 5.0, *, fresh: bool = False):
-        """First message of mtype meeting cond; from the backlog too unless ``fresh``."""
+        """First message of mtype meeting cond; from the backlog too unless ``fresh``. Fresh
+        skips only what was already parsed: call :meth:`drain` first for a state report sent
+        after some event (an unread heartbeat queued before an ARM's ACK still says disarmed)."""
         if not fresh:
             for k, m in enumerate(self.backlog):
                 if m.get_type() == mtype and cond(m):

@@ -98,6 +98,8 @@ def test_load_key_formats_and_one_line_errors(tmp_path):
 # ---- sitl: signing -----------------------------------------------------------------------------
 
 def armed(g):
+    """The arm state in the first heartbeat the vehicle sends from now on."""
+    g.drain()
     hb = g.wait("HEARTBEAT", fresh=True, timeout_s=3.0)
     return bool(hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
 
