@@ -1,4 +1,6 @@
-"""The one way to build a frozen config dataclass from a TOML/JSON table: ``dacite`` in strict mode.
+"""The one way to build a frozen config dataclass: from a TOML/JSON table with ``dacite`` in
+strict mode (:func:`dataclass_from_mapping`), and from a command line with ``tyro``
+(:func:`cli_from_dataclass`, each flag declared once, as the field it fills).
 
 :func:`dataclass_from_mapping` is every config loader of comms, autonomy and experiments
 (sitl, which imports no other package of ours, calls dacite itself for its flat scenario
@@ -26,7 +28,7 @@ from typing import Any, Callable
 import dacite
 from dacite.types import is_generic_collection
 
-__all__ = ["dataclass_from_mapping"]
+__all__ = ["cli_from_dataclass", "dataclass_from_mapping", "text_flag"]
 
 
 class _Refused(dacite.DaciteFieldError):
@@ -114,3 +116,36 @@ def dataclass_from_mapping(cls: type, data: Mapping[str, Any], where: str, error
         if isinstance(e, dacite.MissingValueError):
             raise error(f"{at} is required") from None
         raise error(f"{at}: {e.reason if isinstance(e, _Refused) else e}") from None
+
+
+# ---- command lines from the same dataclasses: tyro ------------------------------------------------
+
+def text_flag(parse: Callable[[str], Any], show: Callable[[Any], str], metavar: str):
+    """``Annotated[T, text_flag(...)]``: a flag whose one string ``parse`` turns into the field's
+    value (a ValueError is the user's error, shown with the flag), and ``show`` turns a value
+    (the default in ``--help``) back into that string: ``--radio HOST:PORT``, ``--target N,E``."""
+    from tyro.constructors import PrimitiveConstructorSpec
+    return PrimitiveConstructorSpec(nargs=1, metavar=metavar, instance_from_str=lambda args: parse(args[0]),
+                                    is_instance=lambda _: True, str_from_instance=lambda v: [show(v)])
+
+
+def cli_from_dataclass(cls: type, argv: list[str] | None, *, prog: str, description: str, default: Any = None):
+    """Parse ``argv`` (None: ``sys.argv[1:]``) into the dataclass ``cls`` with tyro: one flag per
+    field (``--field-name``, or the name its ``tyro.conf.arg`` gives), its docstring the help,
+    bools as ``--x/--no-x``, fields of a nested dataclass without a prefix. Bad input (an unknown
+    flag, a wrong type, a ValueError from ``__post_init__`` or a :func:`text_flag`) is printed
+    with the flag it concerns and exits with status 2."""
+    import tyro
+    _join_docstring_lines()
+    return tyro.cli(cls, args=argv, prog=prog, description=description, default=default,
+                    config=(tyro.conf.OmitArgPrefixes,))
+
+
+@functools.cache
+def _join_docstring_lines() -> None:
+    """tyro 1.0 joins a field docstring's lines before it dedents them, so each indented
+    continuation line of ours became a line break in ``--help``: dedent first (the first line
+    has no indent in an attribute docstring)."""
+    from tyro import _strings
+    join = _strings.remove_single_line_breaks
+    _strings.remove_single_line_breaks = lambda text: join(_strings.dedent(text))

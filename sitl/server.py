@@ -34,16 +34,19 @@ import socket
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from tyro.conf import arg
 
+from comms.dataclass_config import text_flag
 from comms.radio.datagram import new_parser
-from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier
+from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, load_key
 
 from .camera import CameraModel
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
-from .flavours import DEFAULT_INTERVALS_S, NEEDS_POSITION
+from .flavours import DEFAULT_INTERVALS_S, FLAVOURS, NEEDS_POSITION
 from .server_links import LinksMixin, _Peer
 from .server_sensors import SensorsMixin
 from .server_stats import _LPN_ID, ControlCounters, LatencyHist, Stats, StatsMixin
@@ -57,43 +60,64 @@ __all__ = ["ServerConfig", "SimServer", "CLOCKS"]
 CLOCKS = ("realtime", "lockstep")
 
 
+_KEY = text_flag(lambda path: load_key(path) if path else None, lambda v: "", "FILE")
+
+
 @dataclass(frozen=True)
 class ServerConfig:
-    n_vehicles: int = 4
+    """The simulated swarm; every field is a ``sitl`` flag."""
+
+    n_vehicles: Annotated[int, arg(name="vehicles", aliases=("-n",))] = 4
+    """Number of vehicles."""
     scenario: str = "sparse"
+    """A built-in scenario (sitl.world.SCENARIOS) or a .toml/.json scenario file."""
     seed: int = 0
-    flavour: str = "ardupilot"
+    """World and noise seed."""
+    flavour: Literal[tuple(sorted(FLAVOURS))] = "ardupilot"
+    """The autopilot to imitate."""
     host: str = "127.0.0.1"
+    """Address to bind."""
     base_port: int = 15760
     """Vehicle i listens on base_port + i."""
-    clock: str = "realtime"
+    clock: Literal[CLOCKS] = "realtime"
+    """Real time, or lockstep with the controllers."""
     speedup: float = 1.0
+    """Real-time clock: simulated s per wall s."""
     physics_hz: float = 50.0
-    lockstep_period_s: float = 0.1
+    """Physics rate (simulated Hz)."""
+    lockstep_period_s: Annotated[float, arg(name="lockstep-period")] = 0.1
     """Simulated time per lockstep step: the controllers' period (10 Hz policy)."""
-    lockstep_timeout_s: float = 1.0
+    lockstep_timeout_s: Annotated[float, arg(name="lockstep-timeout")] = 1.0
+    """Lockstep: wall s to wait for a silent controller."""
     telemetry_hz: float = 10.0
     """Rate of LOCAL_POSITION_NED and ATTITUDE where the flavour streams them unasked (PX4);
     ArduPilot streams them only at the rates a client asks for, as ArduCopter does."""
-    estimator_delay_s: float | None = None
-    """Simulated s from start until the vehicles have a position estimate; None: the flavour's
-    realistic figure (ArduPilot 40 s, PX4 5 s)."""
+    estimator_delay_s: Annotated[float | None, arg(name="estimator-delay")] = None
+    """Simulated s from start until the vehicles have a position estimate (LOCAL_POSITION_NED,
+    GPS health, arming); None: the flavour's realistic figure (ArduPilot 40 s, PX4 5 s)."""
     camera_hz: float = 2.0
+    """Camera frames to the leader, per simulated s."""
     camera_vehicle: int = 0
     """Index of the vehicle whose link receives camera frames (the leader); -1 for none."""
-    airframe: str = DEFAULT_AIRFRAME.name
-    setpoint_timeout_s: float = 1.0
-    link_timeout_s: float = 5.0
-    wind_gust_std_m_s: float = 0.0
-    proximity_range_m: float = 3.0
+    airframe: Literal[tuple(sorted(AIRFRAMES))] = DEFAULT_AIRFRAME.name
+    """The airframe's dynamics (sitl.dynamics.AIRFRAMES)."""
+    setpoint_timeout_s: Annotated[float, arg(name="setpoint-timeout")] = 1.0
+    """S without a setpoint in guided/offboard flight: brake and hold after."""
+    link_timeout_s: Annotated[float, arg(name="link-timeout")] = 5.0
+    """S of link silence in flight: land after."""
+    wind_gust_std_m_s: Annotated[float, arg(name="wind-gust")] = 0.0
+    """Gust std, m/s."""
+    proximity_range_m: Annotated[float, arg(name="proximity-range")] = 3.0
     """Range of the simulated 360-degree proximity sensor (OBSTACLE_DISTANCE, 72 x 5 degree
     sectors, 10 Hz, to the vehicle's own link): what local sensing (DecAF) sees. 0 = off."""
     proximity_hz: float = 10.0
+    """Proximity sensor rate (simulated Hz)."""
     truth_log: str = ""
     """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
-    signing_key: bytes | None = field(default=None, repr=False)
-    """MAVLink 2 signing key (32 bytes): every vehicle signs what it sends and acts only on
-    correctly signed, fresh frames (comms.radio.signing). None: unsigned links, as stock autopilots."""
+    signing_key: Annotated[bytes | None, _KEY] = field(default=None, repr=False)
+    """MAVLink 2 signing key FILE (64 hex digits or 32 bytes; /dev/fd/N for an inherited pipe):
+    every vehicle signs what it sends and acts only on correctly signed, fresh frames
+    (comms.radio.signing). None: unsigned links, as stock autopilots."""
     sysid_enforce: bool = False
     """ArduPilot flavour: SYSID_ENFORCE = 1 at boot (obey only gcs_sysid and the vehicle's own id)."""
     gcs_sysid: int = 255

@@ -400,19 +400,36 @@ def _run(*cmd, cwd=None):
     return subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
-@pytest.mark.parametrize("cmd", [
-    ("sitl", "--telemetry-hz", "0"), ("sitl", "--telemetry-hz", "-5"), ("sitl", "--telemetry-hz", "nan"),
-    ("sitl", "--signing-key", "/nonexistent/key"), ("sitl", "--flavour", "px4", "--sysid-enforce"),
-    ("comms.radio.shim", "--port", "70000"), ("comms.radio.shim", "--signing-key", "/nonexistent/key"),
-    ("autonomy.flight.agent", "--radio", "localhost"), ("autonomy.flight.agent", "--radio", "h:x"),
-    ("autonomy.flight.launcher", "-n", "2"), ("autonomy.flight.launcher", "--signing-key", "/nonexistent/key"),
+def _flat(text: str) -> str:
+    """stderr as one line of words: tyro boxes its errors (box characters, wrapped at 80 columns)."""
+    return " ".join(text.replace("\u2502", " ").split())
+
+
+@pytest.mark.parametrize("cmd, reason", [
+    (("sitl", "--telemetry-hz", "0"), "telemetry_hz must be > 0"),
+    (("sitl", "--telemetry-hz", "-5"), "telemetry_hz must be > 0"),
+    (("sitl", "--telemetry-hz", "nan"), "telemetry_hz must be a finite number"),
+    (("sitl", "--signing-key", "/nonexistent/key"), "cannot read signing key /nonexistent/key"),
+    (("sitl", "--flavour", "px4", "--sysid-enforce"), "enforcement is an ArduPilot option"),
+    (("sitl", "--flavour", "inav"), "inav"),
+    (("sitl", "--vehicels", "3"), "--vehicles"),  # a typo: the flag it meant is suggested
+    (("comms.radio.shim", "--port", "70000"), "70000"),
+    (("comms.radio.shim", "--signing-key", "/nonexistent/key"), "cannot read signing key"),
+    (("autonomy.flight.agent", "--radio", "localhost"), "--radio wants HOST:PORT"),
+    (("autonomy.flight.agent", "--radio", "h:x"), "--radio wants HOST:PORT"),
+    (("autonomy.flight.agent", "--target", "18"), "--target wants NORTH,EAST"),
+    (("autonomy.flight.agent", "--geofence=-1,1,2"), "--geofence wants n_min,n_max,e_min,e_max"),
+    (("autonomy.flight.agent", "--signing-key", "/nonexistent/key"), "cannot read signing key"),
+    (("autonomy.flight.agent", "--role", "leader", "--uav", "2"), "the leader is uav_index 0"),
+    (("autonomy.flight.launcher", "-n", "2"), "n_uavs must be in 4..16"),
+    (("autonomy.flight.launcher", "--signing-key", "/nonexistent/key"), "cannot read signing key"),
+    (("autonomy.flight.launcher", "--kill", "agent9@3"), "expected NAME@SECONDS"),
+    (("autonomy.policy.mappo", "--stages", "ca"), "--stages must be an ordered subset"),
 ])
-def test_bad_cli_input_is_one_line_and_exit_2(cmd):
+def test_bad_cli_input_exits_2_with_the_reason_and_no_traceback(cmd, reason):
     r = _run(*cmd)
     assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert "Traceback" not in r.stderr and "error" in lines[-1], r.stderr
-    assert len([ln for ln in lines if not ln.startswith(("usage:", " "))]) == 1, r.stderr  # one line (after usage)
+    assert "Traceback" not in r.stderr and reason in _flat(r.stderr), r.stderr
 
 
 def test_shim_on_an_occupied_port_is_one_line_and_exit_2():

@@ -7,12 +7,16 @@ flags fill in) and :class:`AgentError` (a condition the agent cannot fly with).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
+from tyro.conf import arg
 
+from comms.dataclass_config import text_flag
+from comms.radio.signing import load_key
 from sitl.camera import CameraPose
 
 from ..policy.map_source import FALLBACK_S
@@ -44,70 +48,121 @@ class AgentError(RuntimeError):
     """A condition the agent cannot fly with; the message says what to check."""
 
 
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--radio wants HOST:PORT with a port in 1..65535, got {text!r}")
+    return host, int(port)
+
+
+def _numbers(text: str, n: int, flag: str, what: str) -> tuple[float, ...]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{flag} wants {what} (finite numbers), got {text!r}")
+    return v
+
+
+def _key_file(path: str) -> bytes | None:
+    return load_key(path) if path else None
+
+
+_RADIO = text_flag(_host_port, lambda v: "%s:%d" % v, "HOST:PORT")
+_TARGET = text_flag(lambda t: _numbers(t, 2, "--target", "NORTH,EAST in metres"), lambda v: "%g,%g" % v, "N,E")
+_FENCE = text_flag(lambda t: _numbers(t, 4, "--geofence", "n_min,n_max,e_min,e_max in metres") if t else None,
+                   lambda v: "" if v is None else ",".join("%g" % x for x in v), "N0,N1,E0,E1")
+_KEY = text_flag(_key_file, lambda v: "", "FILE")
+
+
 @dataclass(frozen=True)
 class AgentConfig:
-    role: str = "follower"
-    uav_index: int = 1
-    """0 is the leader; the MAVLink system id is uav_index + 1."""
+    """One UAV: its identity and links, its models, its mission and its safety."""
+
+    role: Literal[ROLES] = "follower"
+    """The leader (UAV 0, flies the camera) or a follower."""
+    uav_index: Annotated[int, arg(name="uav")] = 1
+    """UAV index (0 = leader); the MAVLink system id is index + 1."""
     n_uavs: int = 4
+    """Swarm size."""
     autopilot: str = "udpout:127.0.0.1:15760"
-    """pymavlink connection string (udpout:, udpin:, tcp:, or a serial device)."""
+    """pymavlink connection: udpout:HOST:PORT (SITL), udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0."""
     baud: int = 57600
-    radio_host: str = "127.0.0.1"
-    radio_port: int = 14600
-    scheme: str = "semantic"
+    """Serial baud rate."""
+    radio: Annotated[tuple[str, int], _RADIO] = ("127.0.0.1", 14600)
+    """The swarm radio shim, HOST:PORT."""
+    scheme: Literal[SCHEMES] = "semantic"
     """'semantic' (leader broadcasts its encoded camera), 'digital' (HEVC + 5G LDPC + QAM
     baseline in the same channel uses), or 'none' (DecAF: local sensing only)."""
     digital_scheme: str = "ldpc23_16qam"
-    """Digital baseline configuration (comms.codec.digital.DIGITAL_SCHEMES)."""
+    """Digital baseline: LDPC rate and QAM order (comms.codec.digital.DIGITAL_SCHEMES)."""
     channel_uses: int = 512
-    """Complex channel uses per image for the digital baseline: the semantic codec's budget."""
-    target_ne_m: tuple[float, float] = (18.0, 0.0)
-    altitude_m: float = 5.0
-    policy_path: str = "models/policy_semanticbc.pt"
-    codec_path: str = "models/codec_ppo.pt"
-    detector_path: str = "models/detector.pt"
+    """Digital baseline: complex channel uses per image (the semantic codec's budget)."""
+    target_ne_m: Annotated[tuple[float, float], arg(name="target"), _TARGET] = (18.0, 0.0)
+    """Target north,east in metres (local NED)."""
+    altitude_m: Annotated[float, arg(name="altitude")] = 5.0
+    """Flight altitude, m."""
+    policy_path: Annotated[str, arg(name="policy")] = "models/policy_semanticbc.pt"
+    """Policy weights (.pt with its manifest)."""
+    codec_path: Annotated[str, arg(name="codec")] = "models/codec_ppo.pt"
+    """Semantic codec weights."""
+    detector_path: Annotated[str, arg(name="detector")] = "models/detector.pt"
+    """Obstacle detector weights."""
     receiver: str = "awgn"
     """Which decoder of the codec this follower uses (its channel kind)."""
-    image_rate_hz: float = 2.0
-    state_rate_hz: float = 0.0
+    image_rate_hz: Annotated[float, arg(name="image-rate")] = 2.0
+    """Leader: payloads per second."""
+    state_rate_hz: Annotated[float, arg(name="state-rate")] = 0.0
     """State broadcasts per second; 0: the highest of 10/5/2 Hz that keeps the swarm's link
     budget within 90 % of the radio (comms.radio.client.state_rate_for: 10 Hz up to 8 UAVs, 5 Hz up to 16)."""
-    payload_fallback_s: float = FALLBACK_S
-    """No payload for this long: fall back to local sensing (DecAF), until payloads return.
-    A follower also flies the policy's fallback policy then (fallback_policy), as policy-eval does."""
+    payload_fallback_s: Annotated[float, arg(name="fallback")] = FALLBACK_S
+    """Follower: s without a payload before local sensing (DecAF), until payloads return; it
+    also flies the policy's fallback policy then (--fallback-policy), as policy-eval does."""
     fallback_policy: bool = True
-    """Follower: fly the policy manifest's ``fallback_policy`` (SemanticBC-DecAF names DecAF)
-    after payload_fallback_s without a decoded payload (the start of the policy counts as one);
-    False keeps the policy with local sensing (the behaviour before session 7)."""
-    setpoint: str = "accel"
+    """Follower: fly the policy manifest's fallback_policy (SemanticBC-DecAF names DecAF) after
+    the fallback delay without a decoded payload (the start counts as one); off, the policy
+    keeps flying on local sensing (the behaviour before session 7)."""
+    setpoint: Literal[SETPOINTS] = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
     sensing_radius_m: float = 1.5
-    geofence_ne_m: tuple[float, float, float, float] | None = None
-    """(north_min, north_max, east_min, east_max) the shield keeps the vehicle inside; None: no fence."""
+    """Local sensing range (obstacle surface distance), m."""
+    geofence_ne_m: Annotated[tuple[float, float, float, float] | None, arg(name="geofence"), _FENCE] = None
+    """n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside; empty: no fence."""
     shield: bool = True
-    """Collision shield between the policy and the autopilot (autonomy.flight.safety); off = the policy alone."""
+    """Collision shield between the policy and the autopilot (autonomy.flight.safety); --no-shield: the policy alone."""
     min_obstacle_radius_m: float = 0.3
     """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
     UAV shadows are 0.18 m)."""
     uav_exclusion_m: float = 0.4
     """Detections this close to a known UAV position (own, or a neighbour's broadcast) are that UAV."""
-    assemble_timeout_s: float = 60.0
+    assemble_timeout_s: Annotated[float, arg(name="assemble-timeout")] = 60.0
     """After take-off, hold position until every other UAV broadcasts that it is at altitude,
     or this many seconds have passed (then fly with whoever is up)."""
-    heartbeat_timeout_s: float = 15.0
+    heartbeat_timeout_s: Annotated[float, arg(name="heartbeat-timeout")] = 15.0
     """Wall s to wait for the autopilot's first heartbeat."""
-    ready_timeout_s: float = 180.0
+    ready_timeout_s: Annotated[float, arg(name="ready-timeout")] = 180.0
     """Wall s to wait for the estimator (LOCAL_POSITION_NED) and the pre-arm checks after the
     heartbeat: ArduCopter's EKF uses GPS ~40 s after boot in SITL, longer on hardware."""
-    takeoff_timeout_s: float = 60.0
+    takeoff_timeout_s: Annotated[float, arg(name="takeoff-timeout")] = 60.0
+    """Wall s to reach altitude."""
     camera: str = "mavlink"
-    """'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
+    """Leader: 'mavlink' (frames over the autopilot link, SITL), a folder of images, or a cv2 device/file."""
     log_dir: str = ""
-    log_observation: bool = False
+    """Write agent_<uav>.jsonl here."""
+    log_observation: Annotated[bool, arg(name="log-obs")] = False
     """Also log each step's policy observation vector (for debugging a policy in flight)."""
-    signing_key: bytes | None = field(default=None, repr=False)
-    """MAVLink 2 signing key for both links (autopilot and radio); None: unsigned links."""
+    signing_key: Annotated[bytes | None, _KEY] = field(default=None, repr=False)
+    """MAVLink 2 signing key FILE for the autopilot and radio links (64 hex digits or 32 bytes;
+    /dev/fd/N for an inherited pipe); none: unsigned links."""
+
+    @property
+    def radio_host(self) -> str:
+        return self.radio[0]
+
+    @property
+    def radio_port(self) -> int:
+        return self.radio[1]
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:

@@ -21,16 +21,21 @@ comma-separated list with one connection per UAV; every other flag is ``swarm-ag
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
 import traceback
+from dataclasses import dataclass, field
+
+from comms.dataclass_config import cli_from_dataclass
 
 from .agent import Agent, AgentError
-from .cli import build_parser as agent_parser, config_from_args, construct, rerun_hooks
+from .cli import construct, rerun_hooks
+from .config import AgentConfig
 from .models import Models
 
-__all__ = ["AgentHost", "build_parser", "main", "parse_uavs"]
+__all__ = ["AgentHost", "HostCli", "main", "parse_args", "parse_uavs"]
 
 BATCH_WINDOW_S = 0.004
 """How long the first caller of a batched call waits for the host's other agents (s): the
@@ -122,17 +127,29 @@ class AgentHost:
         return max(self.codes.values(), default=1)
 
 
-def build_parser():
-    p = agent_parser()
-    p.prog = "swarm-host"
-    p.description = ("The agent host: flies K UAVs in one process, each with its own autopilot link, radio "
-                     "identity, map and failsafes, sharing the models and batching their calls.")
-    p.add_argument("--uavs", required=True, help="the UAV indices this host flies, e.g. 0-3 or 4,5,7 (0 = leader)")
-    p.add_argument("--port-base", type=int, default=0,
-                   help="with {port} in --autopilot: UAV i's port is PORT_BASE + i")
-    p.add_argument("--rrd-dir", default="", help="write this host's Rerun recording here (host<first uav>.rrd)")
-    p.set_defaults(autopilot="udpout:127.0.0.1:{port}", port_base=15760)
-    return p
+@dataclass(frozen=True)
+class HostCli:
+    """``swarm-host``'s flags: the UAVs it flies, where their autopilots are, and the agent's
+    flags (one AgentConfig per UAV, the index, role and autopilot set per UAV)."""
+
+    uavs: str
+    """The UAV indices this host flies, e.g. 0-3 or 4,5,7 (0 = leader)."""
+    agent: AgentConfig = field(default_factory=lambda: AgentConfig(autopilot="udpout:127.0.0.1:{port}"))
+    port_base: int = 15760
+    """With {port} in --autopilot: UAV i's port is PORT_BASE + i."""
+    rrd_dir: str = ""
+    """Write this host's Rerun recording here (host<first uav>.rrd)."""
+    rrd: str = ""
+    """Write this host's Rerun recording to this file instead."""
+    recording_id: str = ""
+    """Rerun recording id shared by the run's processes (empty: a new one)."""
+
+
+def parse_args(argv: list[str] | None = None) -> HostCli:
+    return cli_from_dataclass(HostCli, argv, prog="swarm-host", description=(
+        "The agent host: flies K UAVs in one process, each with its own autopilot link, radio identity, map "
+        "and failsafes, sharing the models and batching their calls. --autopilot takes {port} or {uav} (one "
+        "connection per UAV), or a comma-separated list of connections."))
 
 
 def _autopilots(template: str, uavs: list[int], port_base: int) -> list[str]:
@@ -148,16 +165,14 @@ def _autopilots(template: str, uavs: list[int], port_base: int) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from comms.radio.signing import KeyError_, load_key
-
-    a = build_parser().parse_args(argv)
+    a = parse_args(argv)
+    d = a.agent
     try:
         uavs = parse_uavs(a.uavs)
-        conns = _autopilots(a.autopilot, uavs, a.port_base)
-        key = load_key(a.signing_key) if a.signing_key else None
-        cfgs = [config_from_args(a, uav=u, role="leader" if u == 0 else "follower", autopilot=c, key=key)
+        conns = _autopilots(d.autopilot, uavs, a.port_base)
+        cfgs = [dataclasses.replace(d, uav_index=u, role="leader" if u == 0 else "follower", autopilot=c)
                 for u, c in zip(uavs, conns)]
-    except (KeyError_, ValueError) as e:
+    except ValueError as e:
         print(f"swarm-host: error: {e}", file=sys.stderr)
         return 2
     logger, hooks = None, None
@@ -168,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         from viz.rerun_log import RunLogger
         path = a.rrd or str(Path(a.rrd_dir) / f"host{uavs[0]}.rrd")
         logger = RunLogger(recording_id=a.recording_id or str(uuid.uuid4()), process=f"host{uavs[0]}", path=path)
-        hooks = [_SharedLoggerHooks(rerun_hooks(logger, u, a.altitude)) for u in uavs]
+        hooks = [_SharedLoggerHooks(rerun_hooks(logger, u, d.altitude_m)) for u in uavs]
     host = construct("swarm-host", lambda: AgentHost(cfgs, hooks=hooks))
     if host is None:
         return 2

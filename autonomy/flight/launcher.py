@@ -25,7 +25,6 @@ run folder. ArduPilot vehicles also boot with SYSID_ENFORCE = 1 (SYSID_MYGCS 255
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -34,9 +33,12 @@ import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+from tyro.conf import UseAppendAction, arg
 
+from comms.dataclass_config import cli_from_dataclass
 from comms.radio.signing import KeyError_, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name
@@ -56,45 +58,67 @@ __all__ = ["LaunchConfig", "launch", "main"]
 
 @dataclass(frozen=True)
 class LaunchConfig:
-    n_uavs: int = 4
+    """One SITL swarm run; every field is a ``swarm-launch`` flag."""
+
+    n_uavs: Annotated[int, arg(name="uavs", aliases=("-n",))] = 4
+    """Swarm size (the policy's trained range: 4..16 for the shipped ones)."""
     scenario: str = "sparse"
+    """A built-in scenario (sitl.world.SCENARIOS) or a .toml/.json scenario file."""
     seed: int = 0
-    scheme: str = "semantic"
-    digital_scheme: str = "ldpc23_16qam"
-    channel: str = "awgn"
+    """World and noise seed."""
+    scheme: Literal["semantic", "digital", "none"] = "semantic"
+    """Semantic broadcast, digital (HEVC + 5G LDPC + QAM) baseline, or none = DecAF (local sensing)."""
+    digital_scheme: Literal["ldpc13_4qam", "ldpc23_4qam", "ldpc13_16qam", "ldpc23_16qam"] = "ldpc23_16qam"
+    """Digital baseline: LDPC rate and QAM order."""
+    channel: Literal["awgn", "rayleigh"] = "awgn"
+    """The broadcast channel of the radio shim."""
     snr_db: float = 10.0
-    flavour: str = "ardupilot"
-    clock: str = "lockstep"
-    timeout_s: float = 90.0
+    """The broadcast channel's SNR, dB."""
+    flavour: Literal["ardupilot", "px4"] = "ardupilot"
+    """Which autopilot the simulator imitates."""
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    """Lockstep with the controllers (as fast as they run), or real time."""
+    timeout_s: Annotated[float, arg(name="timeout")] = 90.0
     """Simulated seconds, from the moment every UAV is airborne, before the mission counts as failed."""
-    startup_timeout_s: float = 180.0
+    startup_timeout_s: Annotated[float, arg(name="startup-timeout")] = 180.0
     """Wall seconds for every agent to start, arm and take off."""
-    wall_timeout_s: float = 600.0
+    wall_timeout_s: Annotated[float, arg(name="wall-timeout")] = 600.0
+    """Wall seconds for the whole run."""
     end_on_collision: bool = False
-    policy_path: str = ""
-    codec_path: str = "models/codec_ppo.pt"
-    detector_path: str = "models/detector.pt"
+    """End the run at the first contact."""
+    policy_path: Annotated[str, arg(name="policy")] = ""
+    """Policy weights; empty: the shipped policy for the scheme."""
+    codec_path: Annotated[str, arg(name="codec")] = "models/codec_ppo.pt"
+    """Semantic codec weights."""
+    detector_path: Annotated[str, arg(name="detector")] = "models/detector.pt"
+    """Obstacle detector weights."""
     base_port: int = 15760
+    """UDP port of vehicle 1 (vehicle i: base + i - 1)."""
     shim_port: int = 0
     """0: the shim picks a free port and the launcher reads it."""
-    out_dir: str = ""
+    out_dir: Annotated[str, arg(name="out")] = ""
+    """Run folder (default runs/<time>_<scenario>_n<N>_<scheme>)."""
     rerun: bool = True
+    """Write Rerun recordings (--no-rerun: none)."""
     shield: bool = True
     """The agents' collision shield (autonomy.flight.safety); off flies the policy alone."""
-    log_observations: bool = False
+    log_observations: Annotated[bool, arg(name="log-obs")] = False
     """Agents log each step's policy observation vector too (debugging a policy in flight)."""
-    extra_shim: tuple[str, ...] = ()
-    signing_key_file: str = ""
-    """A signing key file to use instead of a fresh one (a ground station that holds it can take over)."""
+    extra_shim: Annotated[tuple[str, ...], arg(name="shim-set", metavar="KEY=VALUE"), UseAppendAction] = ()
+    """Extra shim config KEY=VALUE (repeatable)."""
+    signing_key_file: Annotated[str, arg(name="signing-key", metavar="FILE")] = ""
+    """Sign every link with the key in this file (64 hex digits or 32 bytes) instead of a fresh
+    one per run, so that a ground station holding it can take over."""
     signing: bool = True
-    """Sign every link (off only to measure what signing costs)."""
-    faults: tuple[str, ...] = ()
-    """Fault injection, ``"agent2@15"``: kill that child at 15 simulated seconds after take-off
+    """Sign every link (--no-signing only to measure what signing costs)."""
+    faults: Annotated[tuple[str, ...], arg(name="kill", metavar="NAME@SECONDS"), UseAppendAction] = ()
+    """Fault injection (repeatable), e.g. agent2@15: kill that child 15 simulated s after take-off
     (robustness experiments; a killed child is not reported as a crash). With several UAVs per
-    process, ``agentN`` kills the process that flies UAV N, and with it the others it flies."""
-    agents_per_process: int = 0
-    """UAVs per agent process (an agent host, ``autonomy.flight.host``, when > 1); 0: chosen by
-    N and the core count (:func:`default_agents_per_process`)."""
+    process, agentN kills the process that flies UAV N, and with it the others it flies; shim
+    and sitl kill those."""
+    agents_per_process: Annotated[int, arg(metavar="K")] = 0
+    """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: 1 up to N = 8,
+    else enough to keep max(8, 4 x cores) processes (default_agents_per_process)."""
 
     def __post_init__(self) -> None:
         if self.scheme not in ("semantic", "digital", "none"):
@@ -248,9 +272,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                 cmd += ["--no-shield"]
             if cfg.log_observations:
                 cmd += ["--log-obs"]
-            else:  # the arena is the geofence: leaving it counts as a collision
-                # one token with '=': the value starts with '-', which argparse would take for an option
-                cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
+            # the arena is the geofence: leaving it counts as a collision (one token with '=': the
+            # value starts with '-', which a parser could take for an option)
+            cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
             kids.start(name, cmd, key=key)
             proc_of.update({u: name for u in uavs})
         uavs_of = {name: sorted(u for u, p in proc_of.items() if p == name) for name in set(proc_of.values())}
@@ -374,56 +398,13 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     return summary
 
 
-def build_parser() -> argparse.ArgumentParser:
-    d = LaunchConfig()
-    p = argparse.ArgumentParser(prog="swarm-launch", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("-n", "--uavs", type=int, default=d.n_uavs, help="swarm size (the policy's trained range: 4..16 for the shipped ones)")
-    p.add_argument("--scenario", default=d.scenario)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--scheme", choices=("semantic", "digital", "none"), default=d.scheme,
-                   help="semantic broadcast, digital (HEVC + 5G LDPC + QAM) baseline, or none = DecAF (local sensing)")
-    p.add_argument("--digital-scheme", default=d.digital_scheme,
-                   choices=("ldpc13_4qam", "ldpc23_4qam", "ldpc13_16qam", "ldpc23_16qam"))
-    p.add_argument("--channel", choices=("awgn", "rayleigh"), default=d.channel)
-    p.add_argument("--snr-db", type=float, default=d.snr_db)
-    p.add_argument("--flavour", choices=("ardupilot", "px4"), default=d.flavour)
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default=d.clock)
-    p.add_argument("--timeout", type=float, default=d.timeout_s, help="simulated seconds")
-    p.add_argument("--end-on-collision", action="store_true")
-    p.add_argument("--policy", default="", help="default: the shipped policy for the scheme")
-    p.add_argument("--codec", default=d.codec_path)
-    p.add_argument("--detector", default=d.detector_path)
-    p.add_argument("--base-port", type=int, default=d.base_port)
-    p.add_argument("--shim-set", action="append", default=[], help="extra shim config KEY=VALUE (repeatable)")
-    p.add_argument("--out", default="", help="run folder (default runs/<time>_<scenario>_n<N>_<scheme>)")
-    p.add_argument("--no-rerun", action="store_true", help="do not write Rerun recordings")
-    p.add_argument("--no-shield", action="store_true", help="agents fly the policy without the collision shield")
-    p.add_argument("--log-obs", action="store_true", help="agents also log each step's policy observation vector")
-    p.add_argument("--signing-key", default="", metavar="FILE",
-                   help="sign every link with this key (64 hex digits or 32 bytes) instead of a fresh one per run, "
-                        "so that a ground station holding it can take over")
-    p.add_argument("--no-signing", action="store_true", help="unsigned links (only to measure what signing costs)")
-    p.add_argument("--kill", action="append", default=[], metavar="NAME@SECONDS",
-                   help="fault injection: kill agent<i> (the process flying UAV i), shim or sitl this many "
-                        "simulated s after take-off")
-    p.add_argument("--agents-per-process", type=int, default=d.agents_per_process, metavar="K",
-                   help="UAVs flown by one agent process (an agent host when K > 1); 0: 1 up to N = 8, "
-                        "else enough to keep max(8, 4 x cores) processes")
-    return p
+def parse_args(argv: list[str] | None = None) -> LaunchConfig:
+    return cli_from_dataclass(LaunchConfig, argv, prog="swarm-launch", description=__doc__.split("\n\n")[0])
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    cfg = parse_args(argv)
     try:
-        cfg = LaunchConfig(n_uavs=a.uavs, scenario=a.scenario, seed=a.seed, scheme=a.scheme,
-                           digital_scheme=a.digital_scheme, channel=a.channel,
-                           snr_db=a.snr_db, flavour=a.flavour, clock=a.clock, timeout_s=a.timeout,
-                           end_on_collision=a.end_on_collision, policy_path=a.policy, codec_path=a.codec,
-                           detector_path=a.detector, base_port=a.base_port, out_dir=a.out, rerun=not a.no_rerun,
-                           extra_shim=tuple(a.shim_set), faults=tuple(a.kill), shield=not a.no_shield, log_observations=a.log_obs,
-                           signing_key_file=a.signing_key, signing=not a.no_signing,
-                           agents_per_process=a.agents_per_process)
         if cfg.signing_key_file:
             load_key(cfg.signing_key_file)
         scenario_by_name(cfg.scenario)

@@ -22,7 +22,6 @@ stage's list, so one policy serves all sizes. The default Args are the shipped r
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -34,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from comms.codec.weights import save_weights
+from comms.dataclass_config import cli_from_dataclass
 
 from .avoidance_prior import field_per_row, fit_prior
 from .formation_env import FormationEnv
@@ -325,15 +325,8 @@ def train(args: Args, command: str = "") -> dict:
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            typ = {"int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-            p.add_argument(flag, type=typ, default=f.default)
-    return Args(**vars(p.parse_args(argv)))
+    """``policy-train``'s flags: one per :class:`Args` field, its docstring the help (tyro)."""
+    return cli_from_dataclass(Args, argv, prog="policy-train", description=__doc__.split("\n")[0])
 
 
 def main(argv: list[str] | None = None) -> int:
