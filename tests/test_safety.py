@@ -50,6 +50,63 @@ def test_passes_through_outside_the_warning_band():
     assert n == 0
 
 
+def _crossing(n: int, seed: int, *, cfg: ShieldConfig, stale_steps: int = 2, steps: int = 150):
+    """n UAVs on a ring round a disc, each flying at 1 m/s for the point opposite its start,
+    through the disc and each other; each shields with neighbour states ``stale_steps`` policy
+    periods old, reckoned forward with their (as old) velocity, as the radio gives them.
+    Returns the closest any two came (centre distance, m) and the closest disc gap."""
+    rng = np.random.default_rng(seed)
+    while True:
+        ang, rad = rng.uniform(0, 2 * np.pi, n), rng.uniform(2.0, 3.0, n)
+        p0 = np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+        d0 = np.linalg.norm(p0[:, None] - p0[None], axis=-1) + 9 * np.eye(n)
+        if d0.min() > 0.7:
+            break
+    s = initial_state(np.concatenate([p0, np.full((n, 1), -5.0)], -1)[None])
+    c, af = hold_command(s, MODE_ACCEL), Airframe()
+    disc, r = np.zeros((1, 2)), np.array([0.6])
+    past, closest, disc_gap = [], np.inf, np.inf
+    for _ in range(steps):
+        p, v = s.pos_ned_m[0, :, :2].copy(), s.vel_ned_m_s[0, :, :2].copy()
+        past.append((p, v))
+        pn, vn = past[max(0, len(past) - 1 - stale_steps)]
+        for i in range(n):
+            to = -p0[i] - p[i]
+            err = to / max(np.linalg.norm(to), 1e-6) - v[i]  # towards 1 m/s at the far point
+            cmd = 2.0 * err / max(np.linalg.norm(err), 0.5)
+            o = np.arange(n) != i
+            a, _ = shield_acceleration(cmd, p[i], v[i], neighbour_ne=pn[o] + vn[o] * 0.1 * stale_steps,
+                                       neighbour_vel_ne=vn[o], obstacle_ne=disc, obstacle_radius_m=r, cfg=cfg)
+            c.accel_ned_m_s2[0, i, :2] = a
+        for _ in range(5):
+            s = step(s, c, af, 0.02)
+        q = s.pos_ned_m[0, :, :2]
+        closest = min(closest, (np.linalg.norm(q[:, None] - q[None], axis=-1) + 9 * np.eye(n)).min())
+        disc_gap = min(disc_gap, (np.linalg.norm(q - disc, axis=-1) - r).min())
+    return closest, disc_gap
+
+
+@pytest.mark.parametrize("n", [6, 10])
+def test_a_crowd_crossing_through_each_other_never_touches(n):
+    """Many contacts at once (the case the session 7 flights failed): the shield's bounds hold
+    jointly. The shield before session 8 (one edit and one push per contact, summed) let 2-8
+    of 10 such crossings touch (centre distance < 0.2 m, the sitl's contact) at N = 10."""
+    on = [_crossing(n, seed, cfg=ShieldConfig()) for seed in range(10)]
+    assert min(c for c, _ in on) > 0.2 and min(g for _, g in on) > 0.1
+    off = [_crossing(n, seed, cfg=ShieldConfig(enabled=False))[0] for seed in range(3)]
+    assert max(off) < 0.2  # the same commands collide without it: the test can fail
+
+
+def test_command_that_keeps_its_distance_passes_unchanged_inside_the_band():
+    """Inside the warning band the shield changes nothing the bounds allow: a UAV flying past
+    a disc (moving tangentially) keeps the policy's command exactly."""
+    a, n = shield_acceleration(np.array([0.0, 1.0]), np.zeros(2), np.array([0.0, 0.8]),
+                               neighbour_ne=np.zeros((0, 2)), neighbour_vel_ne=np.zeros((0, 2)),
+                               obstacle_ne=np.array([[1.2, 0.0]]), obstacle_radius_m=np.array([0.5]))
+    np.testing.assert_array_equal(a, [0.0, 1.0])
+    assert n == 0
+
+
 def test_config_is_validated():
     with pytest.raises(ValueError):
         ShieldConfig(safety_m=0.6, warning_m=0.5)

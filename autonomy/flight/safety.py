@@ -1,12 +1,17 @@
 """A last-line collision shield between the formation policy and the autopilot.
 
 Flying code should not trust a learned policy alone near obstacles and neighbours: like
-ArduPilot's simple avoidance or PX4's collision prevention, this filter only acts inside a
-warning band and otherwise passes the policy's acceleration through unchanged. For every
-obstacle surface or neighbour closer than ``warning_m`` it removes the part of the
-acceleration that pushes towards it, brakes the closing speed so that the vehicle can stop
-before the safety distance, and adds a push away that grows as the gap shrinks. Pure: arrays
-in, arrays out; the agent counts how often it intervenes.
+ArduPilot's simple avoidance or PX4's collision prevention, this filter passes the policy's
+acceleration through unchanged unless it would close on something too fast. For every
+obstacle surface, geofence wall or neighbour closer than ``warning_m`` it bounds the closing
+speed one policy period from now by ``closing_gain_per_s`` x the room left before the safety
+distance (a discrete control-barrier condition: the room then shrinks at most exponentially
+and never reaches zero; inside the safety distance it asks for separation at that rate). All
+contacts' bounds are half-planes on the acceleration; the command is moved onto their
+intersection by cyclic projection, the least change that satisfies them all, so a push away
+from one contact is never a push into another (the shield before session 8 summed one edit
+and one push per contact, and a UAV squeezed between neighbours was pushed into them). Pure:
+arrays in, arrays out; the agent counts the steps on which it changed the command.
 """
 
 from __future__ import annotations
@@ -25,24 +30,31 @@ class ShieldConfig:
     enabled: bool = True
     safety_m: float = 0.2
     """Gap never to be crossed (the paper's minimum safety distance, UAV to UAV)."""
-    warning_m: float = 0.5
-    """Gap below which the shield acts (the paper's warning distance)."""
+    warning_m: float = 1.0
+    """Gap below which a contact is considered (the closing-speed bound is inactive further out:
+    gain x the room exceeds any closing speed this airframe reaches)."""
     obstacle_margin_m: float = 0.15
     """Extra gap kept from obstacle surfaces (the vehicle's body radius and some)."""
-    neighbour_margin_m: float = 0.1
-    """Extra gap kept from neighbours: their positions come over the radio at 10 Hz with
-    latency, so they are up to ~0.1 s (0.1-0.2 m at closing speed) old."""
+    neighbour_margin_m: float = 0.15
+    """Extra gap kept from neighbours: their states come over the radio at 5-10 Hz with latency,
+    so they are up to ~0.2 s old (reckoned forward with a velocity that old)."""
     max_accel_m_s2: float = DEFAULT_AIRFRAME.max_accel_m_s2
     """The airframe's horizontal acceleration limit (sitl.dynamics, not a copy)."""
-    push_gain_m_s2: float = 2.0
-    """Push away at the safety distance; zero at the warning distance."""
+    closing_gain_per_s: float = 1.5
+    """Closing speed allowed per metre of room left before the safety distance (1/s): the room
+    decays no faster than exp(-gain t). With neighbour states 0.2 s old, 1.5 with the 0.15 m
+    margin kept 10-UAV crossings contact-free where 2.0 with 0.1 m did not (tests/test_safety.py)."""
+    period_s: float = 0.1
+    """The policy period: the bound is on the closing speed one period after the command."""
+    rounds: int = 4
+    """Rounds of cyclic projection over the contacts' half-planes."""
 
     def __post_init__(self) -> None:
         if not 0 < self.safety_m < self.warning_m:
             raise ValueError(f"need 0 < safety_m < warning_m, got {self.safety_m}, {self.warning_m}")
-        if not (self.max_accel_m_s2 > 0 and self.push_gain_m_s2 >= 0 and self.obstacle_margin_m >= 0
-                and self.neighbour_margin_m >= 0):
-            raise ValueError("max_accel_m_s2 must be > 0; push_gain_m_s2 and the margins >= 0")
+        if not (self.max_accel_m_s2 > 0 and self.closing_gain_per_s > 0 and self.period_s > 0 and self.rounds >= 1
+                and self.obstacle_margin_m >= 0 and self.neighbour_margin_m >= 0):
+            raise ValueError("max_accel_m_s2, closing_gain_per_s, period_s and rounds must be > 0; the margins >= 0")
 
 
 def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.ndarray, *,
@@ -50,7 +62,7 @@ def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.nda
                         obstacle_ne: np.ndarray, obstacle_radius_m: np.ndarray,
                         fence_ne_m: tuple[float, float, float, float] | None = None,
                         cfg: ShieldConfig = ShieldConfig()) -> tuple[np.ndarray, int]:
-    """Return (the shielded acceleration [2], the number of contacts it acted on).
+    """Return (the shielded acceleration [2], the number of contacts whose bound changed it).
 
     ``fence_ne_m`` = (north_min, north_max, east_min, east_max) adds the geofence's four walls,
     each as a contact at the nearest point of the wall.
@@ -64,31 +76,30 @@ def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.nda
         walls = np.array([[n0, pos[1]], [n1, pos[1]], [pos[0], e0], [pos[0], e1]])
         obstacle_ne = np.concatenate((np.asarray(obstacle_ne, np.float64).reshape(-1, 2), walls))
         obstacle_radius_m = np.concatenate((np.asarray(obstacle_radius_m, np.float64).reshape(-1), np.zeros(4)))
-    # contacts: (unit vector towards it, gap, closing speed)
+    # contacts: direction towards it, gap, and the velocity it closes with (a neighbour's own
+    # velocity taken as constant; each UAV keeps the whole bound, so two that meet both brake)
     rel_n = np.asarray(neighbour_ne, np.float64).reshape(-1, 2) - pos
-    dist_n = np.linalg.norm(rel_n, axis=-1)
-    gap_n = dist_n - cfg.neighbour_margin_m
-    rv_n = vel - np.asarray(neighbour_vel_ne, np.float64).reshape(-1, 2)
     rel_o = np.asarray(obstacle_ne, np.float64).reshape(-1, 2) - pos
-    dist_o = np.linalg.norm(rel_o, axis=-1)
-    gap_o = dist_o - np.asarray(obstacle_radius_m, np.float64).reshape(-1) - cfg.obstacle_margin_m
-    rel = np.concatenate((rel_n, rel_o))
-    dist = np.concatenate((dist_n, dist_o))
-    gap = np.concatenate((gap_n, gap_o))
-    rv = np.concatenate((rv_n, np.repeat(vel[None], len(rel_o), axis=0)))
-    acted = 0
-    for k in np.flatnonzero(gap < cfg.warning_m):
-        u = rel[k] / max(dist[k], 1e-6)
-        closing = float(rv[k] @ u)
-        room = max(gap[k] - cfg.safety_m, 0.0)
-        # stop within the room left: v^2 = 2 a d  ->  the deceleration this closing speed needs
-        brake = closing * closing / (2.0 * max(room, 0.02)) if closing > 0 else 0.0
-        towards = float(a @ u)
-        a -= max(towards, 0.0) * u                      # no acceleration into the contact
-        a -= min(brake, cfg.max_accel_m_s2) * u          # cancel the closing speed in time
-        a -= cfg.push_gain_m_s2 * (cfg.warning_m - gap[k]) / (cfg.warning_m - cfg.safety_m) * u
-        acted += 1
+    dist_n, dist_o = np.linalg.norm(rel_n, axis=-1), np.linalg.norm(rel_o, axis=-1)
+    gap = np.concatenate((dist_n - cfg.neighbour_margin_m,
+                          dist_o - np.asarray(obstacle_radius_m, np.float64).reshape(-1) - cfg.obstacle_margin_m))
+    near = gap < cfg.warning_m
+    if not near.any():
+        return a, 0
+    rel = np.concatenate((rel_n, rel_o))[near]
+    u = rel / np.maximum(np.linalg.norm(rel, axis=-1), 1e-6)[:, None]
+    other_vel = np.concatenate((np.asarray(neighbour_vel_ne, np.float64).reshape(-1, 2), np.zeros_like(rel_o)))[near]
+    # (vel + a T - other_vel) . u <= gain (gap - safety)   <=>   a . u <= bound
+    bound = (cfg.closing_gain_per_s * (gap[near] - cfg.safety_m) - np.einsum("kd,kd->k", vel - other_vel, u)) \
+        / cfg.period_s
+    changed = np.zeros(len(u), bool)
+    for _ in range(cfg.rounds):
+        for k in range(len(u)):
+            excess = float(a @ u[k]) - bound[k]
+            if excess > 1e-9:
+                a -= excess * u[k]
+                changed[k] = True
     n = np.linalg.norm(a)
     if n > cfg.max_accel_m_s2:
         a *= cfg.max_accel_m_s2 / n
-    return a, acted
+    return a, int(changed.sum())
