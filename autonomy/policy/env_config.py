@@ -164,6 +164,11 @@ class EnvConfig:
     """Dynamics sub-steps per policy step."""
     max_steps: int = 400
     """Timeout in policy steps (40 s; the 18 m route takes about 20 s at 1 m/s)."""
+    size_time_ref_n: int = 16
+    """Swarms larger than this get their time limit scaled by sqrt(N / this) too: the
+    template's radius, the start grid and each UAV's way to its slot grow as sqrt N (at N = 32
+    the shipped policy's sparse episodes were still closing in on the formation at 40 s).
+    Sizes up to it (every size trained before session 8) keep max_steps; 0: off."""
     end_on_collision: bool = True
     """End the episode at the first collision (else only penalise and count it)."""
     formation_spacing_m: float = 0.8
@@ -192,6 +197,8 @@ class EnvConfig:
         for n in ("batch_size", "substeps", "max_steps"):
             if not (isinstance(getattr(self, n), int) and getattr(self, n) >= 1):
                 raise EnvConfigError(f"EnvConfig.{n} must be a positive integer, got {getattr(self, n)!r}")
+        if not (isinstance(self.size_time_ref_n, int) and self.size_time_ref_n >= 0):
+            raise EnvConfigError(f"EnvConfig.size_time_ref_n must be an integer >= 0 (0: off), got {self.size_time_ref_n!r}")
         if not (isinstance(self.world_pool_size, int) and self.world_pool_size >= 0):
             raise EnvConfigError(f"EnvConfig.world_pool_size must be an integer >= 0, got {self.world_pool_size!r}")
         if self.obstacle_source not in OBSTACLE_SOURCES:

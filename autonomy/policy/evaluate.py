@@ -353,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="", help="folder for policy_eval.json/.md and img/ plots")
     p.add_argument("--formation-tolerance-m", type=float, default=None,
                    help="override the success tolerance of the policy's manifest (e.g. 0.5 for the strict figure)")
+    p.add_argument("--beyond-trained-range", action="store_true",
+                   help="also fly swarm sizes outside each policy's trained range (its manifest's n_uavs_min..max), "
+                        "up to the env's 64; such rows are marked 'beyond trained N' (issue 13's N = 32 / 64 figures)")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.sweep_episodes < 1:
         p.error("--episodes and --sweep-episodes must be >= 1")
@@ -361,6 +364,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         pols = {path: FormationPolicy.load(path) for path in a.policies}
         fallbacks = {path: None if a.no_fallback else pol.fallback() for path, pol in pols.items()}
+        trained = {path: (pol.cfg.n_uavs_min, pol.cfg.n_uavs_max) for path, pol in pols.items()}
+        if a.beyond_trained_range:
+            for pol in [*pols.values(), *(f for f in fallbacks.values() if f is not None)]:
+                pol.cfg = dataclasses.replace(pol.cfg, n_uavs_min=2, n_uavs_max=64)
         jobs, pols_extra = [], {}
         for path, pol in pols.items():
             own = pol.manifest["config"].get("obstacle_source", "global")
@@ -395,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
                          formation_tolerance_m=a.formation_tolerance_m, condition=cond,
                          fallback=fallbacks[path] if src == "footprint" else None)
             tag = f" [{variant} /s]" if variant else ""
+            lo, hi = trained[path]
+            if not lo <= n <= hi:
+                tag += f" [beyond trained N {lo}..{hi}]"
             r["policy"] = Path(path).stem + tag
             r["separation_gain_per_s"] = pol.cfg.separation_gain_per_s
             r["label"] = _label(path, r) + tag

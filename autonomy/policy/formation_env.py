@@ -91,7 +91,9 @@ class FormationEnv:
         self.steps = np.zeros(b, np.int64)
         self.finished = np.zeros(b, bool)
         self._accel_cmd = np.zeros((b, n, 3))
-        self.max_steps_w = np.full(b, cfg.max_steps, np.int64)
+        ref = cfg.size_time_ref_n
+        self.size_time_scale = float(np.sqrt(n / ref)) if ref and n > ref else 1.0  # EnvConfig.size_time_ref_n
+        self.max_steps_w = np.full(b, int(np.ceil(cfg.max_steps * self.size_time_scale)), np.int64)
         # the reward's true shortest-path field of each world: a row of _true_bank (-1: none)
         self._true_bank = FieldBank(0 if pool is not None else b, cfg.route.resolution_m)
         self._true_row = np.full(b, -1, np.int64)
@@ -159,7 +161,7 @@ class FormationEnv:
                 if has.any():
                     geo[has] = self._true_bank.distance_at(rows[has], start[has])[0]
                 scale = np.where(np.isfinite(geo), np.maximum(1.0, geo / np.maximum(straight, 1e-6)), 1.0)
-                self.max_steps_w[idx] = np.ceil(cfg.max_steps * scale).astype(np.int64)
+                self.max_steps_w[idx] = np.ceil(cfg.max_steps * self.size_time_scale * scale).astype(np.int64)
         pos = self.state.pos_ned_m[idx, :, :2]
         self._phi[idx] = self._disc_distance(pos, self.target_ne_m[idx], idx)
 

@@ -159,7 +159,10 @@ def train(args: Args, command: str = "") -> dict:
     elif args.init_weights:
         from .model import FormationPolicy
         shipped = FormationPolicy.load(args.init_weights)
-        if {**shipped.cfg.to_dict(), "frame": pcfg.frame, "separation_gain_per_s": pcfg.separation_gain_per_s} != pcfg.to_dict():
+        # what the networks do not depend on may change: the frame, the separation layer, the
+        # swarm sizes trained for (the per-row networks see the K nearest, any N)
+        free = ("frame", "separation_gain_per_s", "n_uavs_min", "n_uavs_max")
+        if {**shipped.cfg.to_dict(), **{k: getattr(pcfg, k) for k in free}} != pcfg.to_dict():
             raise CheckpointError(f"{args.init_weights}: its PolicyConfig differs from this run's "
                                   "(pass the same --action/--avoidance-* flags)")
         actor.load_state_dict(shipped.actor.state_dict())
