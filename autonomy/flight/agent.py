@@ -112,12 +112,12 @@ class Agent(ControlStep, MissionPhases):
                              f"{cfg.n_uavs}: choose --n-uavs in that range or another --policy")
         self.obs_cfg = self.policy.cfg.observation
         self.fallback_policy, self.fallback_planner, self._policy_t0 = None, False, None
-        fb_name = self.policy.manifest.get("fallback_policy")
-        if fb_name and cfg.fallback_policy and cfg.role == "follower" and cfg.scheme in ("semantic", "digital"):
-            fb_path = str(Path(cfg.policy_path).parent / fb_name)
-            self.fallback_policy = self.models.policy(fb_path)
-            if self.fallback_policy.cfg.observation != self.obs_cfg:
-                raise AgentError(f"the fallback policy {fb_path} reads another observation than {cfg.policy_path}")
+        if cfg.fallback_policy and cfg.role == "follower" and cfg.scheme in ("semantic", "digital"):
+            try:
+                self.fallback_policy = self.policy.fallback(self.models.policy)
+            except ValueError as e:
+                raise AgentError(str(e)) from None
+        if self.fallback_policy is not None:
             self.fallback_planner = bool(self.fallback_policy.manifest.get("config", {}).get("env", {}).get("planner", True))
         from ..policy.geodesic import RouteConfig
         env = self.policy.manifest.get("config", {}).get("env", {})

@@ -91,9 +91,7 @@ def evaluate(policy: FormationPolicy, *, scenario: str, n_uavs: int, episodes: i
     track = [env.state.pos_ned_m[..., :2].copy()] if record else None
     world = (env.obstacle_ne_m.copy(), env.obstacle_radius_m.copy(), env.obstacle_valid.copy(), env.target_ne_m.copy())
     use_fallback = fallback is not None and env.maps is not None
-    if use_fallback:
-        if fallback.cfg.observation != policy.cfg.observation:
-            raise ValueError("the fallback policy reads another observation layout than the policy")
+    if use_fallback:  # policy.fallback() checked that it reads the same observation
         fb_steps = int(round(fallback_s / cfg.dt_s))
         fb_planner = EnvConfig.from_dict(fallback.manifest.get("config", {}).get("env", {})).planner
         follower = np.arange(n_uavs) > 0

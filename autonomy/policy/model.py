@@ -426,13 +426,19 @@ class FormationPolicy:
         self.path = path
         """The file it was loaded from (its manifest's fallback_policy is named beside it)."""
 
-    def fallback(self) -> "FormationPolicy | None":
+    def fallback(self, load=None) -> "FormationPolicy | None":
         """The policy a follower flies while it has no fresh broadcast: the manifest's
-        ``fallback_policy`` (a file beside this one; SemanticBC-DecAF names DecAF), or None."""
+        ``fallback_policy`` (a file beside this one; SemanticBC-DecAF names DecAF), or None.
+        ``load(path)`` loads it (default FormationPolicy.load; a flying agent passes its shared
+        models' loader). Raises ValueError if it reads another observation layout."""
         name = self.manifest.get("fallback_policy")
         if not name or self.path is None:
             return None
-        return FormationPolicy.load(self.path.parent / name)
+        path = self.path.parent / name
+        fb = (load or FormationPolicy.load)(str(path))
+        if fb.cfg.observation != self.cfg.observation:
+            raise ValueError(f"the fallback policy {path} reads another observation layout than {self.path}")
+        return fb
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FormationPolicy":
