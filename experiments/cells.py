@@ -17,7 +17,7 @@ import numpy as np
 
 __all__ = ["CELL_VERSION", "cell_models", "run_cell", "sha256_file"]
 
-CELL_VERSION = {"codec": 1, "digital": 1, "perception": 1, "formation": 2, "flight": 1}
+CELL_VERSION = {"codec": 1, "codec_pair": 1, "digital": 1, "perception": 2, "formation": 2, "flight": 1, "curve": 1}
 
 _FLIGHT_POLICY = {"none": "models/policy_decaf.pt"}
 
@@ -34,6 +34,11 @@ def cell_models(kind: str, p: dict) -> list[str]:
     """The model (and measured-table) files a cell's result depends on."""
     if kind == "codec":
         return [p["codec"]]
+    if kind == "codec_pair":
+        return [*p["a"], *p["b"]]
+    if kind == "curve":
+        from .curves import curve_sources
+        return curve_sources(p["model"])
     if kind == "digital":
         return []  # HEVC + LDPC + QAM: no learned weights (its code is under CELL_VERSION)
     if kind == "perception":
@@ -69,6 +74,44 @@ def _codec(p: dict) -> dict:
             "images": len(images), "channel_uses": int(codec.config.n_real // 2)}
 
 
+def _codec_pair(p: dict) -> dict:
+    """Codecs ``a`` against codecs ``b`` (each a list: training seeds of one recipe), paired:
+    every codec sees the same views and the same channel draws, so the per-view difference of
+    the two recipes' seed-mean PSNR carries no view-to-view or noise-to-noise spread."""
+    from comms.codec.evaluate import psnr_db, render_eval_images, semantic_transmit
+    from comms.codec.semantic import load_codec
+    from sitl.codec_views import render_views
+
+    codecs = {path: load_codec(path) for path in dict.fromkeys([*p["a"], *p["b"]])}
+    if len({c.config.n_real for c in codecs.values()}) != 1:
+        raise ValueError(f"codec_pair: {sorted(codecs)} do not send the same number of symbols")
+    first = next(iter(codecs.values()))
+    images = render_eval_images(first.config, int(p["images"]), views=render_views, seed=int(p["seed"]))
+    psnr = {}
+    for path, codec in codecs.items():
+        rng = np.random.default_rng([int(p["seed"]), int(round(float(p["snr_db"]) * 100)) + 30_000])
+        psnr[path] = psnr_db(images, semantic_transmit(codec, images, channel=p["channel"],
+                                                       snr_db=float(p["snr_db"]), rng=rng))
+    a = np.mean([psnr[m] for m in p["a"]], axis=0)
+    b = np.mean([psnr[m] for m in p["b"]], axis=0)
+    d = a - b
+    return {"psnr_a_db": float(a.mean()), "psnr_a_ci95": _ci95(a), "psnr_b_db": float(b.mean()),
+            "psnr_b_ci95": _ci95(b), "diff_db": float(d.mean()), "diff_ci95": _ci95(d),
+            "seed_means_a_db": [round(float(psnr[m].mean()), 3) for m in p["a"]],
+            "seed_means_b_db": [round(float(psnr[m].mean()), 3) for m in p["b"]],
+            "images": len(images), "channel_uses": int(first.config.n_real // 2)}
+
+
+def _curve(p: dict) -> dict:
+    from .curves import curve_series
+
+    series = curve_series(p["model"], p["metric"])
+    last = [s["y"][-1] for s in series]
+    return {"series": series, "runs": len(series), "points": sum(len(s["x"]) for s in series),
+            "first": float(np.mean([s["y"][0] for s in series])), "last": float(np.mean(last)),
+            "best": float(max(max(s["y"]) for s in series))}
+
+
 def _digital_images(images: np.ndarray, p: dict, rng: np.random.Generator):
     """The digital baseline's reconstructions of ``images`` (HEVC + LDPC + QAM in
     ``channel_uses``), the receiver's mean-view fallback where it has nothing."""
@@ -98,29 +141,52 @@ def _digital(p: dict) -> dict:
             "n_link_failures": int(res.n_link_failures)}
 
 
+class _DigitalCondition:
+    """A follower's image through the digital baseline, for ``map_flight``'s frames."""
+
+    def __init__(self, p: dict):
+        self.p = p
+
+    def apply(self, images: np.ndarray, rng: np.random.Generator, codecs, gen) -> np.ndarray:
+        return _digital_images(images, self.p, rng).images
+
+
+_MAP_SCENES = ("sparse", "dense", "corridor")  # perception-eval's map flights
+
+
 def _perception(p: dict) -> dict:
     import torch
 
     from autonomy.perception.detector import load_detector
-    from autonomy.perception.evaluate import Condition, raw_metrics
+    from autonomy.perception.evaluate import Condition, _summarise_map, map_flight, raw_metrics
     from autonomy.perception.train_data import CodecChannel
     from sitl.camera import CameraModel, sample_training_views
 
     det = load_detector(p["detector"])
     cam = CameraModel()
     images, meta = sample_training_views(cam, int(p["views"]), np.random.default_rng(int(p["seed"])))
+    codecs: dict = {}
     if p["digital_scheme"]:
-        cam_images = _digital_images(images, p, np.random.default_rng(int(p["seed"]) + 10)).images
-        m = raw_metrics(det, cam, cam_images, meta)
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in m.items()}
-    if p["codec"]:
-        kind = Path(p["codec"]).stem
-        cond = Condition(kind, channel=p["channel"], snr_db=float(p["snr_db"]))
-        codecs = {kind: CodecChannel(p["codec"])}
+        cond = _DigitalCondition(p)
+        cam_images = cond.apply(images, np.random.default_rng(int(p["seed"]) + 10), codecs, None)
     else:
-        cond, codecs = Condition("clean"), {}
-    imgs = cond.apply(images, np.random.default_rng(int(p["seed"]) + 10), codecs, torch.Generator().manual_seed(int(p["seed"])))
-    m = raw_metrics(det, cam, imgs, meta)
+        if p["codec"]:
+            kind = Path(p["codec"]).stem
+            cond = Condition(kind, channel=p["channel"], snr_db=float(p["snr_db"]))
+            codecs = {kind: CodecChannel(p["codec"])}
+        else:
+            cond = Condition("clean")
+        cam_images = cond.apply(images, np.random.default_rng(int(p["seed"]) + 10), codecs,
+                                torch.Generator().manual_seed(int(p["seed"])))
+    m = raw_metrics(det, cam, cam_images, meta)
+    if int(p["map_flights"]):
+        # the map's measurement noise is this condition's measured raw error, as perception-eval gives it
+        mpp = cam.metres_per_pixel(5.0)
+        pix = tuple(float(np.clip(np.nan_to_num(m[k] / mpp, nan=2.0), 0.2, None))
+                    for k in ("position_error_std_m", "radius_error_std_m"))
+        runs = [map_flight(det, cam, _MAP_SCENES[i % len(_MAP_SCENES)], int(p["seed"]) + 100 + i, cond, codecs,
+                           loss_prob=float(p["loss_prob"]), pixel_std=pix) for i in range(int(p["map_flights"]))]
+        m.update({f"map_{k}" if not k.startswith(("map_", "raw_")) else k: v for k, v in _summarise_map(runs).items()})
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in m.items()}
 
 
@@ -159,5 +225,5 @@ def _flight(p: dict) -> dict:
 def run_cell(kind: str, p: dict) -> dict:
     import torch
     torch.set_num_threads(1)  # one thread per task: the tasks share the cores
-    return {"codec": _codec, "digital": _digital, "perception": _perception, "formation": _formation,
+    return {"codec": _codec, "codec_pair": _codec_pair, "curve": _curve, "digital": _digital, "perception": _perception, "formation": _formation,
             "flight": _flight}[kind](p)

@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ray: cells as Ray tasks; local: one by one in this process")
     p.add_argument("--address", default="", help="join this Ray cluster (default: start Ray on this machine)")
     p.add_argument("--num-cpus", type=int, default=0, help="CPUs of the local Ray (0: all)")
+    p.add_argument("--no-docs", action="store_true",
+                   help="leave the marked report blocks of OUT/*.md as they are (experiments/docs_sync.py)")
     p.add_argument("--list", action="store_true", help="list the profile's tables and cells, run nothing")
     return p
 
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         tables = load_profile(a.profile, a.file or None)
+        profile_tables = [t.name for t in tables]
         if a.only:
             names = {t.name for t in tables}
             if unknown := [n for n in a.only if n not in names]:
@@ -83,8 +86,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stats["wall_s"] = round(time.monotonic() - t0, 1)
     stats["only"] = list(a.only)
-    rep = write_report(Path(a.out), a.profile, tables, results, stats, experiments_file=_shown(a.file), root=ROOT)
-    print(f"swarm-experiments: {stats['cells']} cells ({stats['computed']} computed, {stats['cached']} cached, "
+    rep = write_report(Path(a.out), a.profile, tables, results, stats, experiments_file=_shown(a.file), root=ROOT,
+                       profile_tables=profile_tables)
+    if not a.no_docs:
+        from .docs_sync import sync_docs
+        changed, missing = sync_docs(rep, sorted(Path(a.out).glob("*.md")))
+        for doc, names in changed.items():
+            print(f"swarm-experiments: {doc}: rewrote {', '.join(names)}")
+        if missing:
+            print(f"swarm-experiments: blocks whose table the report lacks (left as they are): {', '.join(missing)}")
+    shared = f"{stats['shared']} the same as another table's, " if stats.get("shared") else ""
+    print(f"swarm-experiments: {stats['cells']} cells ({stats['computed']} computed, {stats['cached']} cached, {shared}"
           f"{stats['ray_tasks']} Ray tasks) in {stats['wall_s']:.0f} s; report {rep / 'index.md'}")
     return 0
 

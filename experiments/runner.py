@@ -51,16 +51,20 @@ def run_cells(cells: list[Cell], cache_dir: Path, *, executor: str = "ray", addr
         raise FileNotFoundError(f"model files the cells need are missing: {missing}")
     shas = {m: sha256_file(_resolve(m)) for m in paths}
     results: list[dict | None] = [None] * len(cells)
-    todo = []
+    todo, same = [], {}  # same: cell indices waiting on an identical cell of another table
     for i, c in enumerate(cells):
         key = cache_key(c, shas)
         f = cache_dir / f"{key}.json"
         if use_cache and f.exists():
             results[i] = {**json.loads(f.read_text()), "cached": True}
+        elif key in same:
+            same[key].append(i)
         else:
+            same[key] = []
             todo.append((i, c, key))
-    stats = {"cells": len(cells), "cached": len(cells) - len(todo), "computed": len(todo), "executor": executor,
-             "ray_tasks": 0}
+    n_same = sum(len(v) for v in same.values())
+    stats = {"cells": len(cells), "cached": len(cells) - len(todo) - n_same, "computed": len(todo),
+             "shared": n_same, "executor": executor, "ray_tasks": 0}
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="experiments", unit="cell",
                file=sys.stderr, disable=not progress)
 
@@ -69,8 +73,10 @@ def run_cells(cells: list[Cell], cache_dir: Path, *, executor: str = "ray", addr
                "models": {m: shas[m] for m in cell_models(c.kind, c.params)}, **out}
         (cache_dir / f"{key}.json").write_text(json.dumps(rec, indent=1))
         results[i] = {**rec, "cached": False}
+        for j in same[key]:  # the same measurement in another table: computed once
+            results[j] = {**rec, "cell": {**rec["cell"], "table": cells[j].table}, "cached": False}
         bar.set_postfix_str(c.label[:60])
-        bar.update(1)
+        bar.update(1 + len(same[key]))
 
     if todo and executor == "ray":
         import ray

@@ -1,9 +1,12 @@
 """The experiments file: profiles of cell grids, expanded into cells with a stable hash.
 
-A profile holds tables; each table names its ``kind`` (codec, perception, formation, flight),
-the grid axes (lists: every combination is one cell) and the fixed parameters. ``digital`` is
-the HEVC + LDPC + QAM baseline at a channel-use budget; a ``perception`` cell with a
-``digital_scheme`` detects on the digital baseline's reconstructions::
+A profile holds tables; each table names its ``kind`` (``KINDS``), the grid axes (lists: every
+combination is one cell) and the fixed parameters. ``digital`` is the HEVC + LDPC + QAM
+baseline at a channel-use budget; a ``perception`` cell with a ``digital_scheme`` detects on
+the digital baseline's reconstructions, and with ``map_flights`` flies the obstacle map too;
+``codec_pair`` compares two recipes (lists of codecs: their training seeds) paired over the
+same views and channel draws; ``curve`` is a shipped model's training curve
+(``experiments/curves.py``)::
 
     [profile.quick.tables.formation_wall]
     kind = "formation"
@@ -35,10 +38,13 @@ REQUIRED = "<required>"
 KINDS: dict[str, dict[str, object]] = {
     # kind -> its parameters and their defaults
     "codec": {"codec": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004},
+    "codec_pair": {"a": REQUIRED, "b": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004},
+    "curve": {"model": REQUIRED, "metric": REQUIRED},
     "digital": {"scheme": "ldpc23_16qam", "channel_uses": 1152, "channel": "awgn", "snr_db": 10.0, "images": 256,
                 "seed": 4004},
     "perception": {"codec": "", "channel": "awgn", "snr_db": 10.0, "views": 200, "seed": 3003,
-                   "detector": "models/detector.pt", "digital_scheme": "", "channel_uses": 0},
+                   "detector": "models/detector.pt", "digital_scheme": "", "channel_uses": 0, "map_flights": 0,
+                   "loss_prob": 0.2},
     "formation": {"policy": REQUIRED, "scene": "sparse", "n_uavs": 8, "episodes": 100, "seed": 7,
                   "source": "", "perception_scheme": "", "channel": "", "snr_db": None},
     "flight": {"scheme": "semantic", "scene": "sparse", "n_uavs": 4, "seed": 0, "timeout_s": 90.0,

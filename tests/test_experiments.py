@@ -54,11 +54,12 @@ def test_quick_profile_on_ray_writes_the_report_and_a_rerun_comes_from_the_cache
     assert r.returncode == 0, r.stderr[-3000:]
     rep = tmp_path / "docs" / "report"
     record = json.loads((rep / "report.json").read_text())
-    assert record["stats"]["ray_tasks"] == record["stats"]["cells"] == 11
-    for name in ("codec_snr", "digital_snr", "perception_snr", "formation_wall", "flight_sparse"):
+    assert record["stats"]["ray_tasks"] == record["stats"]["cells"] == 14
+    for name in ("codec_snr", "digital_snr", "perception_snr", "codec_pair_snr", "curves_codec", "formation_wall",
+                 "flight_sparse"):
         assert (rep / "tables" / f"{name}.csv").exists() and (rep / "tables" / f"{name}.md").exists()
     html = (rep / "index.html").read_text()
-    assert html.count("data:image/png;base64,") == 3  # the plots inlined: the page stands alone
+    assert html.count("data:image/png;base64,") == 4  # the plots inlined: the page stands alone
     index = (rep / "index.md").read_text()
     assert "sha256" in index and "rebuild: `swarm-experiments --profile quick --only formation_wall`" in index
     t = record["tables"]
@@ -70,9 +71,39 @@ def test_quick_profile_on_ray_writes_the_report_and_a_rerun_comes_from_the_cache
     form = {c["params"]["policy"]: c["row"] for c in t["formation_wall"]["cells"]}
     sem, dec = form["models/policy_semanticbc.pt"], form["models/policy_decaf.pt"]
     assert sem["success_ci95"][0] > dec["success_ci95"][1], (sem, dec)
+    # the paired comparison is the difference of the two codecs' figures on the same views and draws
+    (pair,) = t["codec_pair_snr"]["cells"]
+    row = pair["row"]
+    assert row["diff_db"] == pytest.approx(row["psnr_a_db"] - row["psnr_b_db"], abs=1e-9)
+    assert row["diff_ci95"][0] < row["diff_db"] < row["diff_ci95"][1] and row["images"] == 16
+    # the perception cell measured the map after its flight too
+    assert all(c["row"]["map_flights"] == 1 and c["row"]["map_final_recall"] is not None
+               for c in t["perception_snr"]["cells"])
+    # the PPO fine-tune's curve carries on from the MSE codec's last round, which trained upwards
+    curves = {c["params"]["model"]: c["row"] for c in t["curves_codec"]["cells"]}
+    mse, ppo = curves["models/codec_mse.pt"], curves["models/codec_ppo.pt"]
+    assert mse["last"] > mse["first"] + 3.0 and ppo["series"][0]["x"][0] > mse["series"][0]["x"][-1]
     (flight,) = t["flight_sparse"]["cells"]
     assert flight["row"]["result"] == "success" and flight["row"]["collisions"] == 0, flight
     # a rerun computes nothing
     r2 = subprocess.run(cmd + ["--only", "codec_snr", "formation_wall"], capture_output=True, text=True, timeout=300)
     assert r2.returncode == 0, r2.stderr[-2000:]
     assert "6 cells (0 computed, 6 cached, 0 Ray tasks)" in r2.stdout, r2.stdout
+    # a run of some tables keeps the others in the report, whole
+    again = json.loads((rep / "report.json").read_text())
+    assert list(again["tables"]) == list(record["tables"])
+    assert "come from earlier runs" in (rep / "index.md").read_text()
+
+
+def test_a_cell_two_tables_share_is_computed_once(tmp_path):
+    from experiments.runner import run_cells
+
+    text = "".join(f'[profile.p.tables.{t}]\nkind = "curve"\ngrid = {{ model = ["models/codec_mse.pt"] }}\n'
+                   f'params = {{ metric = "awgn@10" }}\n' for t in ("one", "two"))
+    tables = load_profile("p", _write(tmp_path, text))
+    cells = [c for t in tables for c in t.cells]
+    results, stats = run_cells(cells, tmp_path / "cache", executor="local", progress=False)
+    assert (stats["computed"], stats["shared"], stats["cached"]) == (1, 1, 0)
+    assert [r["cell"]["table"] for r in results] == ["one", "two"] and results[0]["row"] == results[1]["row"]
+    _, again = run_cells(cells, tmp_path / "cache", executor="local", progress=False)
+    assert (again["computed"], again["shared"], again["cached"]) == (0, 0, 2)
