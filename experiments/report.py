@@ -38,7 +38,9 @@ def _git_revision(root: Path) -> str:
     try:
         rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                              text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        # what the report writes (docs/, the Markdown it rewrites) does not make the code modified
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)docs", ":(exclude)*.md"],
                                capture_output=True, text=True, timeout=10).stdout.strip()
         return (rev or "unknown") + ("+modified" if dirty else "")
     except (OSError, subprocess.SubprocessError):

@@ -238,6 +238,7 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
     from .detector import images_to_input
 
     step = 0
+    history: list[dict] = []  # per epoch: the training losses (the manifest's curve)
     for epoch in range(tcfg.epochs):
         net.train()
         order = rng.permutation(len(tr_img))
@@ -255,6 +256,8 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
             step += 1
             for key in sums:
                 sums[key] += parts[key]
+        history.append({"epoch": epoch + 1, "obj_loss": round(sums["obj"] / steps_per_epoch, 5),
+                        "box_loss": round(sums["box"] / steps_per_epoch, 6), "wall_s": round(time.time() - t0, 1)})
         log(f"epoch {epoch + 1}/{tcfg.epochs}: obj {sums['obj'] / steps_per_epoch:.3f} "
             f"box {sums['box'] / steps_per_epoch:.4f} ({time.time() - t0:.0f} s)")
 
@@ -346,7 +349,7 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
     return save_weights(tcfg.out, kind=DETECTOR_KIND, config={"detector": dcfg.to_dict()},
                         state_dicts=det.state_dicts(), metrics=metrics,
                         extra_manifest={"seed": tcfg.seed, "command": command, "data_recipe": recipe,
-                                        "train_config": tcfg.to_dict()})
+                                        "train_config": tcfg.to_dict(), "train_history": history})
 
 
 def load_detector_net(path: str, dcfg: DetectorConfig) -> DetectorNet:
