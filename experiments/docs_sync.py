@@ -21,7 +21,7 @@ from pathlib import Path
 
 __all__ = ["BLOCK", "render_block", "sync_docs", "stale_blocks"]
 
-BLOCK = re.compile(r"(<!-- report:(?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- /report:(?P=name) -->)", re.S)
+BLOCK = re.compile(r"(<!-- report:(?P<name>[A-Za-z_][\w.-]*) -->\n)(?P<body>.*?)(<!-- /report:(?P=name) -->)", re.S)
 
 
 def render_block(name: str, table: dict, doc: Path, report_dir: Path) -> str:
