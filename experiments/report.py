@@ -223,7 +223,9 @@ def write_report(out: Path, profile: str, tables: list[Table], results: list[dic
             f"({stats['computed']} computed, {stats['cached']} from the cache"
             + (f", {stats['shared']} the same as another table's" if stats.get("shared") else "")
             + f"; {stats['ray_tasks']} Ray tasks); "
-            f"wall time {stats.get('wall_s', 0):.0f} s."
+            f"wall time {stats.get('wall_s', 0):.0f} s; the report's cells took "
+            f"{sum(r.get('seconds') or 0 for sec in sections.values() for r in sec['cells']):.0f} task-seconds "
+            "when they were computed."
             + (f" This run made the tables {', '.join(stats['only'])} (`--only`)" if stats.get("only") else "")
             + (f"; {', '.join(kept)} come from earlier runs, at the revision each names." if kept else
                ("." if stats.get("only") else "")))
