@@ -52,6 +52,10 @@ KINDS: dict[str, dict[str, object]] = {
 }
 
 
+LIST_PARAMS = {"codec_pair": ("a", "b")}
+"""Parameters that are lists of model files (one per training seed of a recipe)."""
+
+
 class SpecError(ValueError):
     """The experiments file asks for something that does not exist."""
 
@@ -117,6 +121,9 @@ def _expand(name: str, table: dict) -> Table:
         p = {**defaults, **params, **dict(zip(axes, combo))}
         if missing := [k for k, v in p.items() if v == REQUIRED]:
             raise SpecError(f"table {name!r}: {kind} cells need {missing}")
+        for k in LIST_PARAMS.get(kind, ()):
+            if not isinstance(p[k], list) or not p[k] or not all(isinstance(x, str) for x in p[k]):
+                raise SpecError(f"table {name!r}: {kind}'s {k!r} is a list of model files, got {p[k]!r}")
         cells.append(Cell(kind, p, name))
     return Table(name, kind, name if spec.title is None else spec.title, tuple(cells), tuple(axes), dict(spec.plot))
 

@@ -28,6 +28,8 @@ def test_the_experiments_file_is_checked_before_anything_runs(tmp_path):
         '[profile.p.tables.t]\nkind = "codec"\nparams = { codec = "x.pt", snr = 3 }\n': "take no 'snr'",
         '[profile.p.tables.t]\nkind = "codec"\n': "need ['codec']",
         '[profile.p.tables.t]\nkind = "codec"\ncolour = 1\n': "unknown keys",
+        '[profile.p.tables.t]\nkind = "codec_pair"\nparams = { a = "models/codec_ppo.pt", b = ["x.pt"] }\n':
+            "'a' is a list of model files",
     }
     for text, msg in bad.items():
         with pytest.raises(SpecError, match=msg.replace("[", r"\[").replace("]", r"\]")):
