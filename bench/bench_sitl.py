@@ -171,15 +171,25 @@ def bench_lockstep(n: int = 8) -> dict:
         ctl = [subprocess.Popen([sys.executable, "-m", "sitl.scripted", "--port", str(base + i), "--sysid", str(i + 1),
                                  "--waypoints", "4,0;4,4;0,4;0,0"], stdout=subprocess.DEVNULL)
                for i in range(n)]
-        for c in ctl:
-            c.wait(timeout=300)
+        codes = [c.wait(timeout=300) for c in ctl]
         sim.terminate()
         sim.wait(timeout=20)
         rows = [json.loads(line) for line in truth.read_text().splitlines() if line.strip()]
+    if any(codes):
+        raise RuntimeError(f"scripted controllers failed (exit codes {codes}); their reasons are on stderr above")
+    # the window with all N in the air; lockstep waits only for the controllers already live,
+    # so on a loaded machine the first ones can finish before the last one has started: then
+    # the window with any in the air, and the line says so
     armed = [r for r in rows if all(r["armed"])]
+    overlap = len(armed) >= 2
+    if not overlap:
+        armed = [r for r in rows if any(r["armed"])]
+    if len(armed) < 2:
+        raise RuntimeError(f"no vehicle was armed in the {len(rows)} truth rows of the lockstep run")
     t_sim = armed[-1]["t_s"] - armed[0]["t_s"]
     wall = armed[-1]["wall_s"] - armed[0]["wall_s"]
-    return {"n": n, "sim_s": round(t_sim, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_sim / wall, 2)}
+    return {"n": n, "sim_s": round(t_sim, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_sim / wall, 2),
+            "all_armed": overlap}
 
 
 def print_realtime(r: dict) -> None:
@@ -228,7 +238,10 @@ def main() -> None:
     if 3 in only:
         print("== 3. lockstep, N = 8 scripted pymavlink controllers (one process each) ==")
         r = bench_lockstep(8)
-        print(f"{r['sim_s']} simulated s in {r['wall_s']} wall s while all armed: {r['sim_s_per_wall_s']} x real time")
+        print(f"{r['sim_s']} simulated s in {r['wall_s']} wall s while "
+              + ("all armed" if r["all_armed"] else "any armed (the flights did not overlap: fewer than N controllers "
+                 "in the loop at a time, so this overstates the N-vehicle pace)")
+              + f": {r['sim_s_per_wall_s']} x real time")
 
 
 if __name__ == "__main__":
