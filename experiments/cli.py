@@ -19,12 +19,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "file run as Ray tasks (cached by their hash: a rerun computes only what changed), then one "
                     "report with provenance per figure (<out>/report/index.md and index.html).")
     p.add_argument("--profile", default="quick", help="profile of the experiments file (the default file has "
-                                                       "quick: a few minutes; full: the shipped evaluation)")
+                                                       "quick: about a minute; full: the shipped evaluation, "
+                                                       "about 45 minutes from an empty cache on 2 cores)")
     p.add_argument("--file", default="", help=f"experiments file (TOML; default {DEFAULT_FILE.relative_to(ROOT)})")
     p.add_argument("--out", default="docs", help="the report goes to OUT/report/")
     p.add_argument("--cache", default="runs/experiments_cache", help="cell results by hash")
     p.add_argument("--no-cache", action="store_true", help="recompute every cell (the cache is still written)")
-    p.add_argument("--only", nargs="+", default=[], metavar="TABLE", help="run only these tables")
+    p.add_argument("--only", nargs="+", default=[], metavar="TABLE", help="run only these tables (the report keeps the profile's others from its last run)")
     p.add_argument("--executor", choices=("ray", "local"), default="ray",
                    help="ray: cells as Ray tasks; local: one by one in this process")
     p.add_argument("--address", default="", help="join this Ray cluster (default: start Ray on this machine)")
