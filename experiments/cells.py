@@ -151,14 +151,11 @@ class _DigitalCondition:
         return _digital_images(images, self.p, rng).images
 
 
-_MAP_SCENES = ("sparse", "dense", "corridor")  # perception-eval's map flights
-
-
 def _perception(p: dict) -> dict:
     import torch
 
     from autonomy.perception.detector import load_detector
-    from autonomy.perception.evaluate import Condition, _summarise_map, map_flight, raw_metrics
+    from autonomy.perception.evaluate import Condition, raw_metrics, run_map_flights
     from autonomy.perception.train_data import CodecChannel
     from sitl.camera import CameraModel, sample_training_views
 
@@ -179,14 +176,11 @@ def _perception(p: dict) -> dict:
         cam_images = cond.apply(images, np.random.default_rng(int(p["seed"]) + 10), codecs,
                                 torch.Generator().manual_seed(int(p["seed"])))
     m = raw_metrics(det, cam, cam_images, meta)
-    if int(p["map_flights"]):
-        # the map's measurement noise is this condition's measured raw error, as perception-eval gives it
-        mpp = cam.metres_per_pixel(5.0)
-        pix = tuple(float(np.clip(np.nan_to_num(m[k] / mpp, nan=2.0), 0.2, None))
-                    for k in ("position_error_std_m", "radius_error_std_m"))
-        runs = [map_flight(det, cam, _MAP_SCENES[i % len(_MAP_SCENES)], int(p["seed"]) + 100 + i, cond, codecs,
-                           loss_prob=float(p["loss_prob"]), pixel_std=pix) for i in range(int(p["map_flights"]))]
-        m.update({f"map_{k}" if not k.startswith(("map_", "raw_")) else k: v for k, v in _summarise_map(runs).items()})
+    if int(p["map_flights"]):  # perception-eval's seeded map flights
+        _, summary = run_map_flights(det, cam, cond, codecs, m, flights=int(p["map_flights"]), seed=int(p["seed"]),
+                                     loss_prob=float(p["loss_prob"]))
+        summary.pop("measurement_std_px"), summary.pop("loss_prob")
+        m.update({f"map_{k}" if not k.startswith(("map_", "raw_")) else k: v for k, v in summary.items()})
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in m.items()}
 
 
@@ -225,5 +219,5 @@ def _flight(p: dict) -> dict:
 def run_cell(kind: str, p: dict) -> dict:
     import torch
     torch.set_num_threads(1)  # one thread per task: the tasks share the cores
-    return {"codec": _codec, "codec_pair": _codec_pair, "curve": _curve, "digital": _digital, "perception": _perception, "formation": _formation,
-            "flight": _flight}[kind](p)
+    return {"codec": _codec, "codec_pair": _codec_pair, "curve": _curve, "digital": _digital,
+            "perception": _perception, "formation": _formation, "flight": _flight}[kind](p)

@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="docs", help="the report goes to OUT/report/")
     p.add_argument("--cache", default="runs/experiments_cache", help="cell results by hash")
     p.add_argument("--no-cache", action="store_true", help="recompute every cell (the cache is still written)")
-    p.add_argument("--only", nargs="+", default=[], metavar="TABLE", help="run only these tables (the report keeps the profile's others from its last run)")
+    p.add_argument("--only", nargs="+", default=[], metavar="TABLE",
+                   help="run only these tables (the report keeps the profile's others from its last run)")
     p.add_argument("--executor", choices=("ray", "local"), default="ray",
                    help="ray: cells as Ray tasks; local: one by one in this process")
     p.add_argument("--address", default="", help="join this Ray cluster (default: start Ray on this machine)")

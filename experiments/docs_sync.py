@@ -38,11 +38,12 @@ def render_block(name: str, table: dict, doc: Path, report_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def _blocks(doc: Path, record: dict, report_dir: Path):
-    text = doc.read_text()
+def _blocks(text: str, doc: Path, record: dict, report_dir: Path):
+    """Each marked block of ``doc`` (its ``text``) and what the report renders there (None: the
+    report has no such table)."""
     for m in BLOCK.finditer(text):
         table = record["tables"].get(m["name"])
-        yield m, text, (render_block(m["name"], table, doc, report_dir) if table else None)
+        yield m, (render_block(m["name"], table, doc, report_dir) if table else None)
 
 
 def sync_docs(report_dir: Path, docs: list[Path]) -> tuple[dict[str, list[str]], list[str]]:
@@ -54,7 +55,7 @@ def sync_docs(report_dir: Path, docs: list[Path]) -> tuple[dict[str, list[str]],
     for doc in docs:
         text = doc.read_text()
         out, pos = [], 0
-        for m, _, body in _blocks(doc, record, report_dir):
+        for m, body in _blocks(text, doc, record, report_dir):
             if body is None:
                 missing.append(f"{doc.name}: {m['name']}")
                 continue
@@ -71,4 +72,4 @@ def stale_blocks(report_dir: Path, docs: list[Path]) -> list[str]:
     """The marked blocks that differ from what the report renders (or whose table it lacks)."""
     record = json.loads((report_dir / "report.json").read_text())
     return [f"{doc.name}: {m['name']}" + ("" if body is not None else " (not in the report)")
-            for doc in docs for m, _, body in _blocks(doc, record, report_dir) if m["body"] != body]
+            for doc in docs for m, body in _blocks(doc.read_text(), doc, record, report_dir) if m["body"] != body]

@@ -65,7 +65,7 @@ def run_cells(cells: list[Cell], cache_dir: Path, *, executor: str = "ray", addr
     n_same = sum(len(v) for v in same.values())
     stats = {"cells": len(cells), "cached": len(cells) - len(todo) - n_same, "computed": len(todo),
              "shared": n_same, "executor": executor, "ray_tasks": 0}
-    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="experiments", unit="cell",
+    bar = tqdm(total=len(cells), initial=stats["cached"], desc="experiments", unit="cell",
                file=sys.stderr, disable=not progress)
 
     def done(i: int, c: Cell, key: str, out: dict) -> None:

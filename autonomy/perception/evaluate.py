@@ -39,6 +39,9 @@ __all__ = [
     "ground_truth_in_image",
     "raw_metrics",
     "map_flight",
+    "run_map_flights",
+    "summarise_map",
+    "MAP_SCENES",
     "evaluate",
     "main",
 ]
@@ -172,7 +175,25 @@ def map_flight(detector: Detector, cam: CameraModel, scenario: str, seed: int, c
     return rows
 
 
-def _summarise_map(runs: list[list[dict]]) -> dict:
+MAP_SCENES = ("sparse", "dense", "corridor")
+"""The scenes of the seeded map flights, in turn."""
+
+
+def run_map_flights(detector: Detector, cam: CameraModel, cond, codecs: dict[str, CodecChannel], raw: dict, *,
+                flights: int, seed: int, loss_prob: float) -> tuple[list[list[dict]], dict]:
+    """``flights`` seeded map flights under ``cond`` (anything with Condition's ``apply``), the
+    map's measurement noise taken from the condition's measured raw error ``raw`` (as the
+    follower would); returns the runs and their summary (``summarise_map`` plus the noise)."""
+    mpp = cam.metres_per_pixel(5.0)
+    # no matched detections (nan) -> a wide 2 px: the map then leans on nothing it cannot trust
+    pix = tuple(float(np.clip(np.nan_to_num(raw[k] / mpp, nan=2.0), 0.2, None))
+                for k in ("position_error_std_m", "radius_error_std_m"))
+    runs = [map_flight(detector, cam, MAP_SCENES[i % len(MAP_SCENES)], seed + 100 + i, cond, codecs,
+                       loss_prob=loss_prob, pixel_std=pix) for i in range(flights)]
+    return runs, {**summarise_map(runs), "measurement_std_px": list(pix), "loss_prob": loss_prob}
+
+
+def summarise_map(runs: list[list[dict]]) -> dict:
     rows = [r for run in runs for r in run]
     last = [run[-1] for run in runs]
     map_err = np.array([e for r in rows for e in r["map_errors_m"]])
@@ -317,20 +338,12 @@ def evaluate(detector: Detector, codecs: dict[str, CodecChannel], *, views: int,
         main_kind = next(iter(codecs))  # the first --codec is the one the follower flies with
         map_conds = [Condition("clean")] + [Condition(main_kind, channel=ch, snr_db=s) for ch, s in
                                             (("awgn", 0.0), ("awgn", 10.0), ("rayleigh", 0.0), ("rayleigh", 10.0))]
-    scen = ["sparse", "dense", "corridor"]
     map_runs, map_summary = {}, {}
     for c in map_conds:
         label = c.label
-        # measurement noise from this condition's measured raw error (pixels), as the follower would
         r = next(x for x in raw if x["condition"] == c.to_dict()) if any(x["condition"] == c.to_dict() for x in raw) else raw[0]
-        mpp = cam.metres_per_pixel(5.0)
-        # no matched detections (nan) -> a wide 2 px: the map then leans on nothing it cannot trust
-        pix = tuple(float(np.clip(np.nan_to_num(r[k] / mpp, nan=2.0), 0.2, None))
-                    for k in ("position_error_std_m", "radius_error_std_m"))
-        runs = [map_flight(detector, cam, scen[i % len(scen)], seed + 100 + i, c, codecs, loss_prob=loss_prob,
-                           pixel_std=pix) for i in range(map_flights)]
-        map_runs[label] = runs
-        map_summary[label] = {**_summarise_map(runs), "measurement_std_px": list(pix), "loss_prob": loss_prob}
+        map_runs[label], map_summary[label] = run_map_flights(detector, cam, c, codecs, r, flights=map_flights,
+                                                              seed=seed, loss_prob=loss_prob)
         s = map_summary[label]
         print(f"map {label:26s} final P {s['final_precision']:.3f} R {s['final_recall']:.3f} "
               f"err mean {s['map_position_error_mean_m']:.3f} m p95 {s['map_position_error_p95_m']:.3f} m "
