@@ -154,12 +154,14 @@ def _airborne_rate(run: Path) -> tuple[float, float, float]:
     return t_sim, wall, t_sim / max(wall, 1e-9)
 
 
-def run_once(n: int, clock: str, seconds: float, scheme: str, base_port: int | None = None) -> dict:
+def run_once(n: int, clock: str, seconds: float, scheme: str, base_port: int | None = None,
+             agents_per_process: int = 0) -> dict:
     from autonomy.flight.launcher import LaunchConfig, launch
     from tests.mav_client import free_port_block
     out = Path(tempfile.mkdtemp(prefix=f"bench-stack-{clock}-"))
     cfg = LaunchConfig(n_uavs=n, scenario="sparse", seed=1, scheme=scheme, clock=clock, timeout_s=seconds,
-                       base_port=base_port or free_port_block(n), out_dir=str(out), rerun=False)
+                       base_port=base_port or free_port_block(n), out_dir=str(out), rerun=False,
+                       agents_per_process=agents_per_process)
     s = launch(cfg, progress=False)
     t_sim, wall, rate = _airborne_rate(out)
     s.update({"airborne_sim_s": round(t_sim, 2), "airborne_wall_s": round(wall, 2), "airborne_rate": round(rate, 2)})
@@ -197,6 +199,8 @@ def main() -> None:
     ap.add_argument("--base-port", type=int, default=None, help="first sitl UDP port (default: a free block)")
     ap.add_argument("--run-dir", default="", help="only re-read this finished real-time run folder")
     ap.add_argument("--quick", action="store_true", help="smoke run: 4 UAVs, 3 simulated s each")
+    ap.add_argument("--agents-per-process", type=int, default=0, metavar="K",
+                    help="UAVs per agent process (swarm-launch's flag; 0: the launcher's default for N)")
     a = ap.parse_args()
     if a.quick:
         a.n_lockstep, a.n_realtime, a.seconds = 4, 4, 3.0
@@ -206,15 +210,16 @@ def main() -> None:
         print_control_steps(run, summ.get("n_uavs", a.n_realtime), summ.get("t_sim_s"))
         return
     if a.only != "realtime":
-        print(f"== 1. lockstep, N = {a.n_lockstep}, semantic scheme, perception + policy in the loop ==")
-        s = run_once(a.n_lockstep, "lockstep", a.seconds, "semantic", a.base_port)
+        print(f"== 1. lockstep, N = {a.n_lockstep}, semantic scheme, perception + policy in the loop, "
+              f"UAVs per process: {a.agents_per_process or 'default'} ==")
+        s = run_once(a.n_lockstep, "lockstep", a.seconds, "semantic", a.base_port, a.agents_per_process)
         print(f"{s['airborne_sim_s']} simulated s in {s['airborne_wall_s']} wall s while airborne: "
               f"{s['airborne_rate']} x real time (result {s['result']}, collisions {s['collisions']})")
         print(f"agent step median {s['step_ms_median']} ms, capture->map median {s['capture_to_map_ms_median']} ms, "
               f"max agent RSS {s['agent_max_rss_mb']:.0f} MB")
     if a.only != "lockstep":
         print(f"== 2. real time, N = {a.n_realtime}, semantic scheme ==")
-        r = run_once(a.n_realtime, "realtime", a.seconds, "semantic", a.base_port)
+        r = run_once(a.n_realtime, "realtime", a.seconds, "semantic", a.base_port, a.agents_per_process)
         print(f"run folder {r['run_dir']} (result {r['result']}); agents' own count: {r['deadline_misses']} of "
               f"{r['agent_steps']} steps took over 100 ms to process; step median {r['step_ms_median']} ms; "
               f"capture->map median {r['capture_to_map_ms_median']} ms; max agent RSS {r['agent_max_rss_mb']:.0f} MB")

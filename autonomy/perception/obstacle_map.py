@@ -240,8 +240,14 @@ class ObstacleMap:
         t_s = float(t_s)
         if self._t_s is not None and t_s < self._t_s - 1e-9:
             raise ValueError(f"obstacle map time went back from {self._t_s} s to {t_s} s")
+        models: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # tracks mostly share their time
         for tr in self._tracks:
-            F, Q = motion_model(self.config, t_s - tr.t_s)
+            dt = t_s - tr.t_s
+            if dt <= 0.0:
+                continue  # F = I, Q = 0: the predict would leave x and P as they are (bit for bit)
+            if dt not in models:
+                models[dt] = motion_model(self.config, dt)
+            F, Q = models[dt]
             tr.kf.predict(F=F, Q=Q)
             tr.t_s = t_s
         self._t_s = t_s

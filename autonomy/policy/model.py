@@ -392,8 +392,12 @@ class Actor(nn.Module):
             act.append((ob[..., -1] > 0.5) & (gap < self.separation_range_m))
             cap.append(self.separation_gain * (gap - self.separation_obstacle_margin_m))
         u, act, cap = torch.cat(u, -2), torch.cat(act, -1), torch.cat(cap, -1)
+        # a row active nowhere in the batch moves nothing (its excess is an exact zero): leave it
+        # out of the loop. A flying UAV has one or two near rows of its 14-20; the result is
+        # bit-identical (tests/test_separation_layer.py)
+        rows = act.reshape(-1, act.shape[-1]).any(0).nonzero().flatten().tolist()
         for _ in range(self.separation_rounds):
-            for k in range(u.shape[-2]):
+            for k in rows:
                 excess = (v_des * u[..., k, :]).sum(-1) - cap[..., k]
                 excess = torch.where(act[..., k], excess.clamp(min=0.0), torch.zeros_like(excess))
                 v_des = v_des - excess[..., None] * u[..., k, :]
