@@ -128,12 +128,26 @@ def _swarm_client(ports: list[int], seconds: float, *, altitude_m: float = 5.0) 
     return {"client_received": got, "client_answers": answered, "client_lpn_min": min(lpn), "client_lpn_max": max(lpn)}
 
 
+def _wait_ready(sim: subprocess.Popen) -> None:
+    """Read the simulator's stdout up to its 'ready' line; fail if it exits first (a loop on
+    readline() alone spun for ever on the closed pipe of a sitl that had died)."""
+    while True:
+        line = sim.stdout.readline()
+        if "ready" in line:
+            return
+        if not line:
+            raise SystemExit(f"bench_sitl: the simulator exited (code {sim.wait()}) before it was ready")
+
+
 def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physics_hz: float = 50.0,
                    base_port: int | None = None, profile: str = "") -> dict:
     base = base_port or free_port_block(n)
     with tempfile.TemporaryDirectory() as d:
         summ = Path(d) / "s.json"
-        pre = [sys.executable, "-m", "cProfile", "-o", profile, "-m", "sitl"] if profile else [sys.executable, "-m", "sitl"]
+        # `python -m cProfile -m sitl` runs sitl's CLI module as __main__, where its config's
+        # annotations do not resolve (NameError: ServerConfig): profile its main() instead
+        pre = [sys.executable, "-c", "import cProfile, sys; from sitl.__main__ import main; "
+               f"sys.argv[0] = 'sitl'; cProfile.run('main()', {str(profile)!r})"] if profile else [sys.executable, "-m", "sitl"]
         sim = subprocess.Popen(pre + ["-n", str(n), "--base-port", str(base), "--quiet",
                                       "--telemetry-hz", str(telemetry_hz), "--physics-hz", str(physics_hz),
                                       "--camera-hz", "0",
@@ -141,8 +155,7 @@ def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physic
                                       "--flavour", "px4", "--estimator-delay", "0",
                                       "--duration", str(seconds + 1.5), "--summary", str(summ)],
                                stdout=subprocess.PIPE, text=True)
-        while "ready" not in sim.stdout.readline():
-            pass
+        _wait_ready(sim)
         c = _swarm_client([base + i for i in range(n)], seconds + 1.0)
         sim.wait(timeout=120)
         s = json.loads(summ.read_text())
@@ -166,8 +179,7 @@ def bench_lockstep(n: int = 8) -> dict:
                                 "--clock", "lockstep", "--camera-hz", "0", "--truth-log", str(truth),
                                 "--estimator-delay", "1"],
                                stdout=subprocess.PIPE, text=True)
-        while "ready" not in sim.stdout.readline():
-            pass
+        _wait_ready(sim)
         ctl = [subprocess.Popen([sys.executable, "-m", "sitl.scripted", "--port", str(base + i), "--sysid", str(i + 1),
                                  "--waypoints", "4,0;4,4;0,4;0,0"], stdout=subprocess.DEVNULL)
                for i in range(n)]

@@ -208,7 +208,9 @@ def _flight(p: dict) -> dict:
         cfg = LaunchConfig(n_uavs=int(p["n_uavs"]), scenario=p["scene"], seed=int(p["seed"]), scheme=p["scheme"],
                            flavour=p["flavour"], shield=bool(p["shield"]), channel=p["channel"],
                            snr_db=float(p["snr_db"]), timeout_s=float(p["timeout_s"]),
-                           base_port=free_port_block(int(p["n_uavs"])), out_dir=d, rerun=False)
+                           base_port=free_port_block(int(p["n_uavs"])), out_dir=d, rerun=False,
+                           # one companion computer per UAV, the layout these flights were recorded with
+                           agents_per_process=1)
         s = launch(cfg, progress=False)
     keep = ("result", "success", "time_to_target_s", "t_sim_s", "wall_s", "collisions", "collisions_by_kind",
             "min_separation_m", "closest_to_target_m", "formation_error_final_m", "map_error_mean_m",

@@ -8,6 +8,7 @@ the UAVs lost and the others fly on.
 """
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -125,6 +126,15 @@ def test_host_arguments_and_the_launchers_process_layout():
     assert default_agents_per_process(4, 2) == 1 and default_agents_per_process(8, 2) == 1
     assert default_agents_per_process(16, 2) == 2 and default_agents_per_process(64, 2) == 8
     assert default_agents_per_process(64, 16) == 1
+    # lockstep: one process per core; a --kill naming an agent: one UAV per process
+    assert default_agents_per_process(4, 2, clock="lockstep") == 2
+    assert default_agents_per_process(9, 2, clock="lockstep") == 5
+    assert default_agents_per_process(8, 16, clock="lockstep") == 1
+    assert default_agents_per_process(16, 2, clock="lockstep", agent_faults=True) == 1
+    assert len(LaunchConfig(n_uavs=8, clock="lockstep").uav_groups) == min(8, os.cpu_count() or 1)
+    assert LaunchConfig(n_uavs=8, clock="lockstep", faults=("agent2@5",)).uav_groups == [[i] for i in range(8)]
+    assert LaunchConfig(n_uavs=8, clock="lockstep", faults=("shim@5",)).uav_groups == LaunchConfig(
+        n_uavs=8, clock="lockstep").uav_groups
     assert LaunchConfig(n_uavs=10, agents_per_process=4).uav_groups == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
     with pytest.raises(ValueError):
         LaunchConfig(agents_per_process=-1)

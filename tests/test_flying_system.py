@@ -5,6 +5,7 @@ sitl in both flavours; fault injection (a follower or the leader killed mid-run)
 """
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -45,7 +46,12 @@ def test_launcher_n4_sparse_lockstep_flies_the_mission_safely(tmp_path):
     assert "verified" in rv.stdout and (out / "run.rrd").stat().st_size > 10_000
     assert (out / "plots" / "formation.png").exists()
     names = sorted(p.name for p in (out / "rrd").glob("*.rrd"))
-    assert names == ["agent0.rrd", "agent1.rrd", "agent2.rrd", "agent3.rrd", "launcher.rrd"]
+    # one recording per agent process (in lockstep one per core: an agent host named after its
+    # first UAV when it flies several) and the launcher's
+    k = s["agents_per_process"]
+    assert s["agent_processes"] == -(-4 // k) and k == -(-4 // min(4, os.cpu_count() or 1))
+    procs = [f"agent{i}.rrd" for i in range(4)] if k == 1 else [f"host{i}.rrd" for i in range(0, 4, k)]
+    assert names == sorted(procs + ["launcher.rrd"])
 
 
 def test_low_snr_semantic_maps_the_obstacles_decaf_maps_none_both_reach_the_target_safely(tmp_path):
@@ -169,7 +175,7 @@ def test_launcher_names_the_child_that_died(tmp_path):
     bad = tmp_path / "codec.pt"
     bad.write_bytes(b"\x00" * 100)
     r, s, _ = _launch(tmp_path, "crash", "-n", "4", "--codec", str(bad), "--no-rerun", timeout_s=300)
-    assert r.returncode == 1 and s["crashed"]["process"].startswith("agent")
+    assert r.returncode == 1 and s["crashed"]["process"].startswith(("agent", "host"))  # host: in lockstep, 2 cores
     assert "died with exit code 2" in r.stderr and "cannot load a model" in r.stderr
 
 

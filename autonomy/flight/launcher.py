@@ -117,8 +117,10 @@ class LaunchConfig:
     process, agentN kills the process that flies UAV N, and with it the others it flies; shim
     and sitl kill those."""
     agents_per_process: Annotated[int, arg(metavar="K")] = 0
-    """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: 1 up to N = 8,
-    else enough to keep max(8, 4 x cores) processes (default_agents_per_process)."""
+    """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: in lockstep
+    one process per core (fastest), in real time 1 up to N = 8, else enough to keep
+    max(8, 4 x cores) processes; one per UAV whenever --kill names an agent
+    (default_agents_per_process)."""
 
     def __post_init__(self) -> None:
         if self.scheme not in ("semantic", "digital", "none"):
@@ -146,7 +148,8 @@ class LaunchConfig:
     @property
     def uav_groups(self) -> list[list[int]]:
         """The UAV indices of each agent process, in order (UAV 0, the leader, in the first)."""
-        k = self.agents_per_process or default_agents_per_process(self.n_uavs)
+        k = self.agents_per_process or default_agents_per_process(
+            self.n_uavs, clock=self.clock, agent_faults=any(n.startswith("agent") for n, _ in self.fault_plan))
         return [list(range(i, min(i + k, self.n_uavs))) for i in range(0, self.n_uavs, k)]
 
     @property
@@ -160,12 +163,27 @@ class LaunchConfig:
         return "models/policy_decaf.pt" if self.scheme == "none" else "models/policy_semanticbc.pt"
 
 
-def default_agents_per_process(n_uavs: int, cores: int | None = None) -> int:
-    """UAVs per agent process: one each up to 8 UAVs (the layout of a real swarm, one
-    companion computer per UAV), else as many as keep the processes at max(8, 4 x cores):
-    enough processes to use every core (each host's agents share one interpreter lock), few
-    enough that the ~300 MB of torch and weights each one loads is not paid N times."""
+def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: str = "realtime",
+                               agent_faults: bool = False) -> int:
+    """UAVs per agent process.
+
+    - ``agent_faults`` (a --kill that names an agent): one each, so that killing agentN
+      kills UAV N alone.
+    - Lockstep: one process per core. Simulated time waits for the slowest agent of every
+      step, and a host's agents share one interpreter lock, so a step takes the work of the
+      busiest process; with as many processes as cores none waits for a core. On this 2-core
+      machine (bench/bench_stack.py --only lockstep, session 10): N = 4 3.2x -> 4.5x real
+      time, N = 8 2.0x -> 2.9x, N = 16 1.7x -> 2.1x against one UAV per process.
+    - Real time: one each up to 8 UAVs (the layout of a real swarm, one companion computer
+      per UAV), else as many as keep the processes at max(8, 4 x cores): enough processes to
+      use every core, few enough that the ~300 MB of torch and weights each one loads is not
+      paid N times.
+    """
     cores = cores or os.cpu_count() or 1
+    if agent_faults:
+        return 1
+    if clock == "lockstep":
+        return -(-n_uavs // cores)
     if n_uavs <= 8:
         return 1
     return -(-n_uavs // max(8, 4 * cores))
