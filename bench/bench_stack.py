@@ -190,6 +190,14 @@ def print_control_steps(run: Path, n: int, end_s: float | None) -> dict:
     return s
 
 
+def _cpu_line(s: dict) -> str:
+    """The agent processes' CPU (take-off and assembly included) over the control steps they ran."""
+    cpu, steps = s.get("agent_cpu_s_total"), s.get("agent_steps")
+    if not cpu or not steps:
+        return "agent CPU: not reported"
+    return f"agent CPU {cpu:.1f} s over {steps} control steps: {1000.0 * cpu / steps:.2f} ms per UAV and step"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n-lockstep", type=int, default=8)
@@ -217,12 +225,14 @@ def main() -> None:
               f"{s['airborne_rate']} x real time (result {s['result']}, collisions {s['collisions']})")
         print(f"agent step median {s['step_ms_median']} ms, capture->map median {s['capture_to_map_ms_median']} ms, "
               f"max agent RSS {s['agent_max_rss_mb']:.0f} MB")
+        print(f"{s['agent_processes']} agent processes x {s['agents_per_process']} UAVs; " + _cpu_line(s))
     if a.only != "lockstep":
         print(f"== 2. real time, N = {a.n_realtime}, semantic scheme ==")
         r = run_once(a.n_realtime, "realtime", a.seconds, "semantic", a.base_port, a.agents_per_process)
         print(f"run folder {r['run_dir']} (result {r['result']}); agents' own count: {r['deadline_misses']} of "
               f"{r['agent_steps']} steps took over 100 ms to process; step median {r['step_ms_median']} ms; "
               f"capture->map median {r['capture_to_map_ms_median']} ms; max agent RSS {r['agent_max_rss_mb']:.0f} MB")
+        print(f"{r['agent_processes']} agent processes x {r['agents_per_process']} UAVs; " + _cpu_line(r))
         print_control_steps(Path(r["run_dir"]), a.n_realtime, r.get("t_sim_s"))
 
 

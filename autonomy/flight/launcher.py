@@ -172,8 +172,9 @@ def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: 
     - Lockstep: one process per core. Simulated time waits for the slowest agent of every
       step, and a host's agents share one interpreter lock, so a step takes the work of the
       busiest process; with as many processes as cores none waits for a core. On this 2-core
-      machine (bench/bench_stack.py --only lockstep, session 10): N = 4 3.2x -> 4.5x real
-      time, N = 8 2.0x -> 2.9x, N = 16 1.7x -> 2.1x against one UAV per process.
+      machine (bench/bench_stack.py --only lockstep, session 10, 2-5 runs each): N = 4
+      3.2-4.2x real time with one UAV per process, 3.7-4.6x so; N = 8 2.0-2.5x, 2.8-3.4x;
+      N = 16 1.6x (2 per process), 1.7-2.1x.
     - Real time: one each up to 8 UAVs (the layout of a real swarm, one companion computer
       per UAV), else as many as keep the processes at max(8, 4 x cores): enough processes to
       use every core, few enough that the ~300 MB of torch and weights each one loads is not
