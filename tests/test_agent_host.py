@@ -124,8 +124,11 @@ def test_host_arguments_and_the_launchers_process_layout():
     with pytest.raises(ValueError):
         _autopilots("a,b,c", [0, 1], 0)
     assert default_agents_per_process(4, 2) == 1 and default_agents_per_process(8, 2) == 1
-    assert default_agents_per_process(16, 2) == 2 and default_agents_per_process(64, 2) == 8
-    assert default_agents_per_process(64, 16) == 1
+    # real time beyond 8 UAVs: max(cores, N / 8) processes, hosts of at most 8
+    assert default_agents_per_process(16, 2) == 8 and default_agents_per_process(64, 2) == 8
+    assert default_agents_per_process(12, 2) == 6 and default_agents_per_process(9, 2) == 5
+    assert default_agents_per_process(64, 16) == 4 and default_agents_per_process(16, 16) == 1
+    assert all(default_agents_per_process(n, c) <= 8 for n in range(1, 65) for c in (1, 2, 4, 16))
     # lockstep: one process per core; a --kill naming an agent: one UAV per process
     assert default_agents_per_process(4, 2, clock="lockstep") == 2
     assert default_agents_per_process(9, 2, clock="lockstep") == 5

@@ -118,8 +118,8 @@ class LaunchConfig:
     and sitl kill those."""
     agents_per_process: Annotated[int, arg(metavar="K")] = 0
     """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: in lockstep
-    one process per core (fastest), in real time 1 up to N = 8, else enough to keep
-    max(8, 4 x cores) processes; one per UAV whenever --kill names an agent
+    one process per core (fastest), in real time 1 up to N = 8, else max(cores, N / 8)
+    processes (hosts of at most 8); one per UAV whenever --kill names an agent
     (default_agents_per_process)."""
 
     def __post_init__(self) -> None:
@@ -176,9 +176,13 @@ def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: 
       3.2-4.2x real time with one UAV per process, 3.7-4.6x so; N = 8 2.0-2.5x, 2.8-3.4x;
       N = 16 1.6x (2 per process), 1.7-2.1x.
     - Real time: one each up to 8 UAVs (the layout of a real swarm, one companion computer
-      per UAV), else as many as keep the processes at max(8, 4 x cores): enough processes to
-      use every core, few enough that the ~300 MB of torch and weights each one loads is not
-      paid N times.
+      per UAV), else max(cores, N / 8) processes: every core used, a host's UAVs at most 8 (8
+      steps of ~5.5 ms CPU fit a 100 ms period with room), and the ~250 MB of torch and
+      weights each process loads paid as few times as that allows. At N = 16 on 2 cores
+      (`swarm-launch -n 16 --seed 2 --clock realtime --agents-per-process K`, three runs each
+      over sessions 8 and 10) hosts of 8 missed 1.51 / 0.87 / 2.00 % of control steps with
+      30-32 MB per UAV; the earlier default, 8 processes of 2, missed 1.08 / 2.40 / 2.44 % with
+      112 MB per UAV.
     """
     cores = cores or os.cpu_count() or 1
     if agent_faults:
@@ -187,7 +191,7 @@ def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: 
         return -(-n_uavs // cores)
     if n_uavs <= 8:
         return 1
-    return -(-n_uavs // max(8, 4 * cores))
+    return -(-n_uavs // max(cores, -(-n_uavs // 8)))
 
 
 def policy_n_range(policy_path: str) -> tuple[int, int]:
