@@ -365,6 +365,8 @@ def _twins(pool_size: int = 0, **kw):
 
 def _run_twins(new, ref, steps: int, *, scale: float = 1.5, critic_every: int = 3) -> dict:
     np.testing.assert_array_equal(new.reset(), ref.reset())
+    if critic_every == 1:  # as training reads it: on every observation, the reset's included
+        np.testing.assert_allclose(new.global_state(), ref.global_state(), rtol=0, atol=1e-6, err_msg="critic at reset")
     rng = np.random.default_rng(1)
     ends = {"done": 0, "steps": 0}
     for i in range(steps):
@@ -380,7 +382,11 @@ def _run_twins(new, ref, steps: int, *, scale: float = 1.5, critic_every: int = 
             np.testing.assert_allclose(new.global_state(), ref.global_state(), rtol=0, atol=1e-6, err_msg=f"critic at step {i}")
         ends["done"] += int(rn.done.sum())
         ends["steps"] += 1
-    assert new.route_stats == ref.route_stats
+    if new.cfg.obstacle_source != "global":
+        assert new.route_stats == ref.route_stats
+    else:  # the 'truth' critic re-uses the 'global' actor's fields and answers: no more work than the reference's
+        for k in ("queries", "blocked", "fields"):
+            assert new.route_stats.get(k, 0) <= ref.route_stats.get(k, 0)
     return ends
 
 
@@ -396,7 +402,10 @@ def _run_twins(new, ref, steps: int, *, scale: float = 1.5, critic_every: int = 
 ])
 def test_env_equals_reference(scene, n, source, pool):
     new, ref = _twins(pool, n_uavs=n, batch_size=6, scenario=scene, obstacle_source=source, max_steps=20)
-    ends = _run_twins(new, ref, 26)
+    # 'global' shares its fields with the critic: equal to the reference when the critic reads
+    # the state on every step, as training does (read less often, a field the actor kept is a
+    # window built at another step: the same path up to the grid, not the same bits)
+    ends = _run_twins(new, ref, 26, critic_every=1 if source == "global" else 3)
     assert ends["done"] > 0, "no world finished: the resets went untested"
 
 
@@ -404,13 +413,32 @@ def test_env_equals_reference(scene, n, source, pool):
                                 dict(route_time_scale=False), dict(autoreset=False)])
 def test_env_options_equal_reference(kw):
     new, ref = _twins(8, n_uavs=8, batch_size=6, scenario="sparse", obstacle_source="global", max_steps=15, **kw)
-    ends = _run_twins(new, ref, 20)
+    ends = _run_twins(new, ref, 20, critic_every=1)
     assert ends["done"] > 0
+
+
+def test_global_actor_and_truth_critic_share_their_fields():
+    """The 'global' source plans on the truth, as the critic's state does: with the critic read
+    on every step the env builds the fields of the actor alone, and the observations are the
+    actor-only run's, bit for bit."""
+    cfg = EnvConfig(world_pool_size=0, n_uavs=8, batch_size=6, scenario="wall", obstacle_source="global", max_steps=20)
+    a, c = FormationEnv(cfg, np.random.default_rng(5)), FormationEnv(cfg, np.random.default_rng(5))
+    np.testing.assert_array_equal(a.reset(), c.reset())
+    c.global_state()
+    rng = np.random.default_rng(2)
+    for _ in range(25):
+        act = rng.uniform(-1.5, 1.5, (a.b, a.n, 2))
+        ra, rc = a.step(act), c.step(act)
+        np.testing.assert_array_equal(ra.obs, rc.obs)
+        c.global_state()
+    assert a.route_stats["fields"] > 0
+    assert c.route_stats["fields"] == a.route_stats["fields"]
+    assert c.route_stats["queries"] == a.route_stats["queries"]  # the critic re-uses the actor's answer
 
 
 def test_pool_builds_each_reward_field_once():
     new, ref = _twins(4, n_uavs=4, batch_size=8, scenario="dense", max_steps=10)
-    _run_twins(new, ref, 15, critic_every=100)
+    _run_twins(new, ref, 15, critic_every=1)
     (bank, built), = new.pool._true_banks.values()
     assert built.all() and bank.filled.sum() == 4
     route_cfg = replace(new.cfg.route, clearance_weight=0.0)

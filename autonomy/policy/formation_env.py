@@ -98,6 +98,7 @@ class FormationEnv:
         self._true_bank = FieldBank(0 if pool is not None else b, cfg.route.resolution_m)
         self._true_row = np.full(b, -1, np.int64)
         self._route_banks: dict = {}
+        self._truth_route_memo = None  # (inputs, route targets) of the last truth-planned call
         self._episode = np.zeros(b, np.int64)
         self.route_stats: dict = {}
         self.maps = None
@@ -264,9 +265,17 @@ class FormationEnv:
                 versions = self._episode.copy()
         else:  # each UAV its own map: a field per query, never kept
             groups, versions = None, None
-        bank = self._route_banks.get(source)
+        # 'global' plans on the truth, as the critic's 'truth' observation does: one bank serves
+        # both (the same obstacles, targets, queries and versions give the same fields)
+        key = "truth" if source == "global" else source
+        bank = self._route_banks.get(key)
         if bank is None:
-            bank = self._route_banks[source] = FieldBank(b if shared else b * n, self.cfg.route.resolution_m)
+            bank = self._route_banks[key] = FieldBank(b if shared else b * n, self.cfg.route.resolution_m)
+        if key == "truth":  # the critic asks right after the actor: the answer of the same inputs
+            inputs = (p, versions, self.target_ne_m, self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid)
+            memo = self._truth_route_memo
+            if memo is not None and all(np.array_equal(a, c) for a, c in zip(inputs, memo[0])):
+                return memo[1].copy()
         ref = None
         if self.cfg.route_reference == "centroid":  # every UAV sees the whole swarm (its states are broadcast)
             ref = np.broadcast_to(p.mean(axis=1, keepdims=True), (b, n, 2)).reshape(-1, 2)
@@ -274,7 +283,10 @@ class FormationEnv:
                                     val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
                                     cfg=self.cfg.route, bank=bank, groups=groups, stats=self.route_stats,
                                     versions=versions, reference_ne=ref)
-        return out.reshape(b, n, 2)
+        out = out.reshape(b, n, 2)
+        if key == "truth":
+            self._truth_route_memo = (tuple(np.array(a, copy=True) for a in inputs), out.copy())
+        return out
 
     def observe(self, source: str | None = None, planner: bool | None = None) -> np.ndarray:
         p = self.state.pos_ned_m[..., :2]
