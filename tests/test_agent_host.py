@@ -8,7 +8,6 @@ the UAVs lost and the others fly on.
 """
 
 import json
-import os
 import subprocess
 import sys
 import threading
@@ -18,7 +17,7 @@ import pytest
 
 from autonomy.flight.agent import AgentStats, missed_steps
 from autonomy.flight.host import _autopilots, parse_uavs
-from autonomy.flight.launcher import LaunchConfig, default_agents_per_process
+from autonomy.flight.launcher import LaunchConfig, default_agents_per_process, usable_cores
 from autonomy.flight.models import MicroBatcher, Models
 from tests.mav_client import free_port_block
 
@@ -134,7 +133,8 @@ def test_host_arguments_and_the_launchers_process_layout():
     assert default_agents_per_process(9, 2, clock="lockstep") == 5
     assert default_agents_per_process(8, 16, clock="lockstep") == 1
     assert default_agents_per_process(16, 2, clock="lockstep", agent_faults=True) == 1
-    assert len(LaunchConfig(n_uavs=8, clock="lockstep").uav_groups) == min(8, os.cpu_count() or 1)
+    per = -(-8 // usable_cores())  # ceil(N / cores) UAVs per process: 6 cores give 4 processes of 2
+    assert len(LaunchConfig(n_uavs=8, clock="lockstep").uav_groups) == -(-8 // per)
     assert LaunchConfig(n_uavs=8, clock="lockstep", faults=("agent2@5",)).uav_groups == [[i] for i in range(8)]
     assert LaunchConfig(n_uavs=8, clock="lockstep", faults=("shim@5",)).uav_groups == LaunchConfig(
         n_uavs=8, clock="lockstep").uav_groups

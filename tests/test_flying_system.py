@@ -5,7 +5,6 @@ sitl in both flavours; fault injection (a follower or the leader killed mid-run)
 """
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as M
 
+from autonomy.flight.launcher import usable_cores
 from tests.mav_client import Gcs, free_port_block, start_sitl, stop
 
 pytestmark = pytest.mark.slow
@@ -49,7 +49,7 @@ def test_launcher_n4_sparse_lockstep_flies_the_mission_safely(tmp_path):
     # one recording per agent process (in lockstep one per core: an agent host named after its
     # first UAV when it flies several) and the launcher's
     k = s["agents_per_process"]
-    assert s["agent_processes"] == -(-4 // k) and k == -(-4 // min(4, os.cpu_count() or 1))
+    assert s["agent_processes"] == -(-4 // k) and k == -(-4 // min(4, usable_cores()))
     procs = [f"agent{i}.rrd" for i in range(4)] if k == 1 else [f"host{i}.rrd" for i in range(0, 4, k)]
     assert names == sorted(procs + ["launcher.rrd"])
 

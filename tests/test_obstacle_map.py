@@ -257,3 +257,24 @@ def test_associate_is_optimal_against_brute_force(t, m, seed):
     n_ref, cost_ref = best(0, frozenset())
     assert len(pairs) == n_ref
     assert d2[pairs[:, 0], pairs[:, 1]].sum() == pytest.approx(cost_ref) if len(pairs) else cost_ref == 0
+
+
+@pytest.mark.parametrize("model", ["static", "drift"])
+def test_predict_is_each_track_predicted_on_its_own(model):
+    """``predict`` shares one motion model among tracks with the same step and skips tracks
+    already at the time: bit for bit the per-track predict it replaced, jitter included (a
+    time a hair before the map's, which ``predict`` accepts)."""
+    import copy
+
+    m = ObstacleMap(ObstacleMapConfig(birth_hits=1, birth_window=1, motion_model=model))
+    m.update(_obs([[0.0, 0.0], [3.0, 1.0]], 0.5), 1.0)
+    m.update(_obs([[0.05, 0.0]], 0.5), 1.5)  # one track at 1.5 s, one left at 1.0 s
+    ref = copy.deepcopy(m)
+    for t in (1.5, 1.5 - 5e-10, 2.0, 2.0, 3.25):
+        m.predict(t)
+        for tr in ref._tracks:  # the old loop: every track, its own model
+            F, Q = motion_model(ref.config, t - tr.t_s)
+            tr.kf.predict(F=F, Q=Q)
+            tr.t_s = t
+        for a, b in zip(m._tracks, ref._tracks):
+            assert np.array_equal(a.kf.x, b.kf.x) and np.array_equal(a.kf.P, b.kf.P)

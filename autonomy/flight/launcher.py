@@ -118,7 +118,7 @@ class LaunchConfig:
     and sitl kill those."""
     agents_per_process: Annotated[int, arg(metavar="K")] = 0
     """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: in lockstep
-    one process per core (fastest), in real time 1 up to N = 8, else max(cores, N / 8)
+    ceil(N / cores) UAVs per process (fastest), in real time 1 up to N = 8, else max(cores, N / 8)
     processes (hosts of at most 8); one per UAV whenever --kill names an agent
     (default_agents_per_process)."""
 
@@ -163,15 +163,25 @@ class LaunchConfig:
         return "models/policy_decaf.pt" if self.scheme == "none" else "models/policy_semanticbc.pt"
 
 
+def usable_cores() -> int:
+    """The CPUs this process may run on (a container's or taskset's share, not the machine's)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
 def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: str = "realtime",
                                agent_faults: bool = False) -> int:
     """UAVs per agent process.
 
     - ``agent_faults`` (a --kill that names an agent): one each, so that killing agentN
       kills UAV N alone.
-    - Lockstep: one process per core. Simulated time waits for the slowest agent of every
-      step, and a host's agents share one interpreter lock, so a step takes the work of the
-      busiest process; with as many processes as cores none waits for a core. On this 2-core
+    - Lockstep: ceil(N / cores) UAVs per process (one process per core where the cores
+      divide N; fewer where they do not, the busiest process carrying the same count).
+      Simulated time waits for the slowest agent of every step, and a host's agents share
+      one interpreter lock, so a step takes the work of the busiest process; with no more
+      processes than cores none waits for a core. On this 2-core
       machine (bench/bench_stack.py --only lockstep, session 10, 2-5 runs each): N = 4
       3.2-4.2x real time with one UAV per process, 3.7-4.6x so; N = 8 2.0-2.5x, 2.8-3.4x;
       N = 16 1.6x (2 per process), 1.7-2.1x.
@@ -184,7 +194,7 @@ def default_agents_per_process(n_uavs: int, cores: int | None = None, *, clock: 
       30-32 MB per UAV; the earlier default, 8 processes of 2, missed 1.08 / 2.40 / 2.44 % with
       112 MB per UAV.
     """
-    cores = cores or os.cpu_count() or 1
+    cores = cores or usable_cores()
     if agent_faults:
         return 1
     if clock == "lockstep":

@@ -243,7 +243,7 @@ class ObstacleMap:
         models: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # tracks mostly share their time
         for tr in self._tracks:
             dt = t_s - tr.t_s
-            if dt <= 0.0:
+            if dt == 0.0:
                 continue  # F = I, Q = 0: the predict would leave x and P as they are (bit for bit)
             if dt not in models:
                 models[dt] = motion_model(self.config, dt)
