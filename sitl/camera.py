@@ -165,14 +165,22 @@ def render_camera(cam: CameraModel, pose: CameraPose, obstacle_ne_m: np.ndarray,
     obs = np.asarray(obstacle_ne_m, np.float64).reshape(-1, 2)
     rad = np.asarray(obstacle_radius_m, np.float64).reshape(-1)
     mpp = cam.metres_per_pixel(pose.height_m) / s
-    for j in range(len(obs)):
-        # work only on the disc's bounding box in the supersampled image
-        cu, cv_ = world_to_pixel(cam, pose, obs[j]) * s
-        rp = rad[j] / mpp + 2
+
+    def pixel_box(centre_ne: np.ndarray, radius_m: float):
+        """The supersampled pixel box (v0, v1, u0, u1) holding every pixel within ``radius_m``
+        of ``centre_ne``; None when it lies outside the image."""
+        cu, cv_ = world_to_pixel(cam, pose, centre_ne) * s
+        rp = radius_m / mpp + 2
         u0, u1 = int(max(cu - rp, 0)), int(min(cu + rp + 1, ws))
         v0, v1 = int(max(cv_ - rp, 0)), int(min(cv_ + rp + 1, hs))
-        if u0 >= u1 or v0 >= v1:
+        return None if u0 >= u1 or v0 >= v1 else (v0, v1, u0, u1)
+
+    for j in range(len(obs)):
+        # work only on the disc's bounding box in the supersampled image
+        b = pixel_box(obs[j], rad[j])
+        if b is None:
             continue
+        v0, v1, u0, u1 = b
         box = ne[v0:v1, u0:u1]
         d = np.hypot(box[..., 0] - obs[j, 0], box[..., 1] - obs[j, 1])
         inside = d < rad[j]
@@ -186,12 +194,10 @@ def render_camera(cam: CameraModel, pose: CameraPose, obstacle_ne_m: np.ndarray,
         for p in np.asarray(uav_ne_m, np.float64).reshape(-1, 2):
             # on the shadow's bounding box only, as for the discs: no pixel outside it is within
             # the shadow's radius (the image is the same as shading the whole frame, 7x cheaper)
-            cu, cv_ = world_to_pixel(cam, pose, p) * s
-            rp = _UAV_SHADOW_RADIUS_M / mpp + 2
-            u0, u1 = int(max(cu - rp, 0)), int(min(cu + rp + 1, ws))
-            v0, v1 = int(max(cv_ - rp, 0)), int(min(cv_ + rp + 1, hs))
-            if u0 >= u1 or v0 >= v1:
+            b = pixel_box(p, _UAV_SHADOW_RADIUS_M)
+            if b is None:
                 continue
+            v0, v1, u0, u1 = b
             box = ne[v0:v1, u0:u1]
             dn, de = box[..., 0] - p[0], box[..., 1] - p[1]
             arm = (np.abs(np.abs(dn) - np.abs(de)) < 0.05) & (np.hypot(dn, de) < _UAV_SHADOW_RADIUS_M)
