@@ -21,10 +21,10 @@ also its answer to the step):
 The pilot can always take over: once the vehicle leaves GUIDED/OFFBOARD the agent stops
 commanding and exits. Logging is injected (``hooks``); this module never calls Rerun.
 
-This module holds the agent's state, perception, the main loop and the ``swarm-agent`` CLI; its
-parts live beside it: ``config`` (AgentConfig, AgentError, hooks), ``camera`` (frame sources),
-``autopilot`` (the MAVLink link), ``neighbours`` (what the swarm says), ``control`` (one control
-step) and ``mission`` (take-off, take-over, landing).
+This module holds the agent's state, perception and the main loop; its parts live beside it:
+``config`` (AgentConfig, AgentError, hooks), ``camera`` (frame sources), ``autopilot`` (the
+MAVLink link), ``neighbours`` (what the swarm says), ``control`` (one control step), ``mission``
+(take-off, take-over, landing) and ``cli`` (the ``swarm-agent`` command line).
 """
 
 from __future__ import annotations
@@ -449,6 +449,8 @@ def _memory_mb() -> dict:
     return out
 
 
-if __name__ == "__main__":  # python -m autonomy.flight.agent: the swarm-agent CLI (autonomy.flight.cli)
-    from .cli import main
+if __name__ == "__main__":
+    # ``python -m autonomy.flight.agent`` (older command lines, the tests) runs the one CLI,
+    # autonomy.flight.cli; as __main__ this file is not the package's agent module, so no cycle
+    from autonomy.flight.cli import main
     raise SystemExit(main())

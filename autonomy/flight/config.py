@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from tyro.conf import arg
@@ -20,9 +20,6 @@ from comms.radio.signing import load_key
 from sitl.camera import CameraPose
 
 from ..policy.map_source import FALLBACK_S
-
-if TYPE_CHECKING:
-    from .agent import Agent
 
 __all__ = ["AgentConfig", "AgentError", "NullHooks", "resolve_model_path", "ROLES", "SCHEMES", "SETPOINTS"]
 
@@ -190,13 +187,15 @@ class AgentConfig:
 
 
 class NullHooks:
-    """Logging hooks the agent calls; the entry point passes a Rerun-backed implementation."""
+    """Logging hooks the agent calls (``agent``: the calling :class:`autonomy.flight.agent.Agent`;
+    this module knows nothing of it, so the package's imports stay a DAG); the entry point
+    passes a Rerun-backed implementation."""
 
-    def step(self, agent: "Agent", t_s: float, record: dict) -> None: ...
-    def camera(self, agent: "Agent", t_s: float, image: np.ndarray, pose: CameraPose | None = None) -> None: ...
-    def decoded(self, agent: "Agent", t_s: float, image: np.ndarray, dets: np.ndarray) -> None: ...
-    def obstacle_map(self, agent: "Agent", t_s: float, tracks: list) -> None: ...
-    def event(self, agent: "Agent", t_s: float, text: str, level: str = "INFO") -> None: ...
+    def step(self, agent, t_s: float, record: dict) -> None: ...
+    def camera(self, agent, t_s: float, image: np.ndarray, pose: CameraPose | None = None) -> None: ...
+    def decoded(self, agent, t_s: float, image: np.ndarray, dets: np.ndarray) -> None: ...
+    def obstacle_map(self, agent, t_s: float, tracks: list) -> None: ...
+    def event(self, agent, t_s: float, text: str, level: str = "INFO") -> None: ...
     def close(self) -> None: ...
 
 

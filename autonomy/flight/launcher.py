@@ -283,7 +283,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             if len(uavs) == 1:
                 i = uavs[0]
                 name = f"agent{i}"
-                cmd = [py, "-m", "autonomy.flight.agent", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
+                cmd = [py, "-m", "autonomy.flight.cli", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
                        "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:
                     cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd")]
