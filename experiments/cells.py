@@ -63,7 +63,7 @@ def _ci95(x: np.ndarray) -> list[float]:
 def _codec(p: dict) -> dict:
     from comms.codec.evaluate import psnr_db, render_eval_images, semantic_transmit, ssim
     from comms.codec.semantic import load_codec
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     codec = load_codec(p["codec"])
     images = render_eval_images(codec.config, int(p["images"]), views=render_views, seed=int(p["seed"]))
@@ -80,7 +80,7 @@ def _codec_pair(p: dict) -> dict:
     the two recipes' seed-mean PSNR carries no view-to-view or noise-to-noise spread."""
     from comms.codec.evaluate import psnr_db, render_eval_images, semantic_transmit
     from comms.codec.semantic import load_codec
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     codecs = {path: load_codec(path) for path in dict.fromkeys([*p["a"], *p["b"]])}
     if len({c.config.n_real for c in codecs.values()}) != 1:
@@ -118,7 +118,7 @@ def _digital_images(images: np.ndarray, p: dict, rng: np.random.Generator):
     from comms.codec.digital import digital_transmit
     from comms.codec.evaluate import fallback_image
     from comms.codec.semantic import CodecConfig
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     cfg = CodecConfig(image_height_px=images.shape[1], image_width_px=images.shape[2])
     return digital_transmit(images, scheme=p["digital_scheme"] if "digital_scheme" in p and p["digital_scheme"]
@@ -129,7 +129,7 @@ def _digital_images(images: np.ndarray, p: dict, rng: np.random.Generator):
 def _digital(p: dict) -> dict:
     from comms.codec.evaluate import psnr_db, render_eval_images, ssim
     from comms.codec.semantic import CodecConfig
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     images = render_eval_images(CodecConfig(), int(p["images"]), views=render_views, seed=int(p["seed"]))
     rng = np.random.default_rng([int(p["seed"]), int(round(float(p["snr_db"]) * 100)) + 20_000])

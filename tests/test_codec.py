@@ -127,7 +127,7 @@ def shipped_ppo_and_views():
     from pathlib import Path
 
     from comms.codec.evaluate import fallback_image, render_eval_images
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     torch.set_num_threads(1)
     codec = load_codec(Path(__file__).resolve().parents[1] / "models" / "codec_ppo.pt")
@@ -235,7 +235,7 @@ def test_ssim_matches_an_independent_scipy_oracle():
 
 
 def test_eval_cli_smoke_writes_table_and_plots(tmp_path):
-    from sitl.codec_views import eval_main
+    from experiments.codec_views import eval_main
 
     c = _codec(1)
     p = tmp_path / "codec_mse.pt"

@@ -36,7 +36,7 @@ def test_round_trip_above_and_failure_below_the_cliff(image):
     # Measured: HEVC 31.37 dB, the mean image 24.79 dB on this view
     from comms.codec.evaluate import fallback_image, psnr_db
     from comms.codec.semantic import CodecConfig
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     psnr = psnr_db(image[None], ok[None])[0]
     mean_psnr = psnr_db(image[None], fallback_image(CodecConfig(), views=render_views)[None])[0]

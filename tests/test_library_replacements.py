@@ -51,7 +51,7 @@ def eval_pairs():
     """The codec evaluation views (shipped codec_ppo's set) and their reconstructions at -5 and 10 dB."""
     from comms.codec.evaluate import render_eval_images, semantic_transmit
     from comms.codec.semantic import load_codec
-    from sitl.codec_views import render_views
+    from experiments.codec_views import render_views
 
     torch.set_num_threads(1)
     codec = load_codec(Path(__file__).resolve().parents[1] / "models" / "codec_ppo.pt")

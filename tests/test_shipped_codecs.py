@@ -10,7 +10,7 @@ import pytest
 
 from comms.codec.semantic import CODEC_KINDS, load_codec
 from comms.codec.evaluate import EVAL_SEED, evaluate_semantic, fallback_image, psnr_db, render_eval_images, ssim
-from sitl.codec_views import render_views
+from experiments.codec_views import render_views
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = sorted(MODELS.glob("codec_*.pt"))

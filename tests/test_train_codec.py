@@ -12,7 +12,7 @@ import torch
 from comms.codec.semantic import CodecConfig, Decoder, load_codec
 from comms.codec.ppo import _exploration_noise, _rollout_reward, ppo_loss, psnr_reward_db
 from comms.codec.train_config import RunConfig, TrainConfig, load_run_config
-from sitl.codec_views import train_main as main
+from experiments.codec_views import train_main as main
 
 
 def _oracle(new_lp, old_lp, adv, v, ret, ent, clip, vf, ec):

@@ -6,7 +6,7 @@ decode) and the ``codec-eval`` CLI that sweeps AWGN and Rayleigh, SNR -5..20 dB,
 (bandwidth ratio, scheme) pair and writes ``results.json``, ``results.csv`` and PNG plots.
 
 The views are handed in (``views``, a :data:`ViewSource`): comms imports no simulator. The
-``codec-eval`` console script is ``sitl.codec_views.eval_main``, which hands in the sitl camera's.
+``codec-eval`` console script is ``experiments.codec_views.eval_main``, which hands in the sitl camera's.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ training chunks are seeded ``[train_seed, 0|1, round]``)."""
 ViewSource = Callable[..., np.ndarray]
 """``views(n, rng, *, width_px, height_px, scenario_names) -> uint8 [n, height_px, width_px, 3]``:
 ``n`` leader views drawn from ``rng`` (a ``np.random.Generator``), the caller's renderer
-(``sitl.codec_views.render_views`` for the CLIs and the shipped codecs)."""
+(``experiments.codec_views.render_views`` for the CLIs and the shipped codecs)."""
 
 
 _PSNR_CAP_MSE = 1e-12

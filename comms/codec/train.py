@@ -23,7 +23,7 @@ receivers.
 
 Data: leader views rendered on the fly by the ``views`` the caller hands in (the CLI's:
 ``sitl.camera.sample_training_views`` from random seeded scenarios, through
-``sitl.codec_views.render_views``; comms imports no simulator) into a ring buffer
+``experiments.codec_views.render_views``; comms imports no simulator) into a ring buffer
 (``pool_size`` images, ``pool_refresh`` new ones per round, each chunk seeded by
 ``(seed, round)``, so a resumed run rebuilds the exact buffer). Nothing is downloaded.
 

@@ -1,6 +1,8 @@
 """The leader views the semantic codec is trained and evaluated on, and the ``codec-train`` /
 ``codec-eval`` entry points that hand them to ``comms.codec`` (which imports no simulator).
 
+It wires ``sitl`` and ``comms`` together, so it lives above both (ARCHITECTURE.md), here.
+
 ``render_views`` is ``comms.codec.evaluate.ViewSource``: ``n`` renders of
 :func:`sitl.camera.sample_training_views` from random seeded scenarios, at the codec's image size.
 """
@@ -11,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .camera import CameraModel, sample_training_views
+from sitl.camera import CameraModel, sample_training_views
 
 __all__ = ["render_views", "train_main", "eval_main"]
 
