@@ -1,14 +1,26 @@
-"""The batched env's fast paths against a frozen copy of the code they replaced (issue 13, item 3).
+"""The batched env's fast paths against a frozen copy of the code they replaced (issues 13 and 26).
 
-``FormationEnv`` reads the reward's shortest-path fields from one :class:`FieldBank` (built once
-per pool world), plans every world's route in one numpy pass (``route_targets_batched``) and
-builds its fields with a rewritten ``geodesic_field``/``segment_blocked``. ``_ReferenceEnv``
-below is the env as it was before (session 6): per-world reward fields, the per-group planner
-``route.route_targets`` with a dict cache, and verbatim copies of the old ``geodesic_field``
-and ``segment_blocked`` (``_ref_*``), swapped into ``route`` while the reference runs. Twin
-envs on the same seeds and actions must give the same observations, rewards, episode ends
-(resets of finished worlds included), states and critic states, on several scenes, swarm
-sizes and obstacle sources.
+``FormationEnv`` reads the reward's and the critic's shortest-path fields from banks built once
+per world (a pool world's once in the pool), plans every world's route in one numpy pass
+(``route_targets_batched``), keeps an actor's field while its map holds every route
+(``FootprintMaps.route_version``), and builds every field due in one call of the compiled kernel
+(``autonomy.policy.field_kernel``). ``_ReferenceEnv`` below is the env as it was before (session
+6): per-world reward fields, the per-group planner ``route.route_targets`` with a dict cache
+and a new field at every new map version, and verbatim copies of the old sparse-graph
+``geodesic_field`` (scipy's dijkstra) and ``segment_blocked`` (``_ref_*``), swapped into
+``route`` while the reference runs. Twin envs on the same seeds and actions must give the same
+states, rewards, episode ends (resets of finished worlds included) and observations, but for
+the route-target block, which is held to a stated tolerance:
+
+- the kernel settles equal-length paths in another order than scipy's heap: the distances are
+  bit for bit the same, the next cell differs on ~0.1 % of cells (a tie), and a route target
+  that follows another of two equal paths points up to a few degrees apart;
+- an actor's field is kept while no disc of its map appeared, went, or moved or resized by
+  more than ROUTE_MOVE_TOL_M (0.1 m): a route target then reads a field up to 0.1 m stale;
+- the critic's (and the 'global' actor's) truth route is planned over the whole arena, built
+  once per world, where the reference planned over a window round the swarm rebuilt as it
+  flew: a different cost map near the window's border, so it is checked against the frozen
+  builder's whole-arena fields instead.
 """
 
 from __future__ import annotations
@@ -24,12 +36,15 @@ from scipy.sparse.csgraph import dijkstra
 from autonomy.policy import route
 from autonomy.policy.env_config import EnvConfig
 from autonomy.policy.formation_env import FormationEnv
-from autonomy.policy.geodesic import _NBR, _NBR_W, FieldBank, GeodesicField, RouteConfig
+from autonomy.policy.geodesic import FieldBank, GeodesicField, RouteConfig
 from autonomy.policy.route import route_targets, route_targets_batched
 from autonomy.policy.world_pool import WorldPool
 from sitl.world import generate_worlds, scenario_by_name
 
 # ---- frozen reference: the code before the batched paths (verbatim but for the names) -------
+
+_NBR = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
+_NBR_W = np.where(np.abs(_NBR).sum(1) == 2, np.sqrt(2.0), 1.0)
 
 def _ref_segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray,
                     inflate_m: float) -> np.ndarray:
@@ -270,6 +285,24 @@ def _windows(scene: str, count: int, seed: int):
         yield sc, w.obstacle_ne_m[i][v], w.obstacle_radius_m[i][v], w.target_ne_m[i], inc
 
 
+def _assert_same_field(a: GeodesicField, b: GeodesicField, *, tie_share: float = 0.03) -> None:
+    """``b`` is ``a`` up to ties: the same window, distances and seeds; where the next cell
+    differs (at most ``tie_share`` of the reached cells) it is a neighbour nearer the target."""
+    assert a.shape == b.shape and np.array_equal(a.origin_ne, b.origin_ne)
+    reached = np.isfinite(a.dist)
+    assert np.array_equal(reached, np.isfinite(b.dist))
+    np.testing.assert_allclose(b.dist[reached], a.dist[reached], rtol=0, atol=1e-9)
+    n = a.dist.size
+    assert np.array_equal(a.pred == n, b.pred == n)
+    diff = np.flatnonzero(a.pred != b.pred)
+    assert len(diff) <= tie_share * max(reached.sum(), 1)
+    w = a.shape[1]
+    nb = b.pred[diff]
+    assert ((nb >= 0) & (nb < n)).all()
+    assert (np.abs(nb // w - diff // w) <= 1).all() and (np.abs(nb % w - diff % w) <= 1).all()
+    assert (b.dist[nb] < b.dist[diff]).all()
+
+
 @pytest.mark.parametrize("scene", ["sparse", "dense", "wall", "cul_de_sac"])
 def test_geodesic_field_is_the_frozen_builder(scene):
     n = 0
@@ -278,8 +311,7 @@ def test_geodesic_field_is_the_frozen_builder(scene):
             cfg = RouteConfig(clearance_weight=cw)
             a = _ref_geodesic_field(c, r, t, inc, sc.arena_north_m, sc.arena_east_m, cfg, window=window)
             b = route.geodesic_field(c, r, t, inc, sc.arena_north_m, sc.arena_east_m, cfg, window=window)
-            assert a.shape == b.shape and np.array_equal(a.origin_ne, b.origin_ne)
-            assert np.array_equal(a.dist, b.dist) and np.array_equal(a.pred, b.pred)
+            _assert_same_field(a, b)
             n += int(np.isfinite(a.dist).sum() > 0)
     assert n > 0
 
@@ -325,7 +357,7 @@ def test_route_targets_batched_is_route_targets(scene, reference, grouped):
     w = generate_worlds(sc, b, rng, n_uavs=n)
     p = np.stack([np.array([0.0, 0.0]) + rng.uniform(-1.5, 1.5, (n, 2)) for _ in range(b)])
     cfg = RouteConfig(margin_m=0.5)  # tight windows: the swarm leaves them
-    cache, bank = {}, FieldBank(b if grouped else b * n, cfg.resolution_m)
+    cache, cache_old, bank = {}, {}, FieldBank(b if grouped else b * n, cfg.resolution_m)
     s1, s2 = {}, {}
     drift = rng.uniform(-1.0, 1.0, (b, 1, 2)) * np.array([0.3, 0.9]) + np.array([1.3, 0.0])
     for t in range(16):  # the swarms wander out of their windows (a rebuild within a version)
@@ -339,13 +371,33 @@ def test_route_targets_batched_is_route_targets(scene, reference, grouped):
         versions = np.full(b, t // 8) if grouped else None  # a new map every 8 steps
         kw = dict(arena_north=sc.arena_north_m, arena_east=sc.arena_east_m, cfg=cfg, groups=groups,
                   versions=versions, reference_ne=ref)
-        with _frozen_route():
-            a = route_targets(p.reshape(-1, 2), tgt, ctr, rad, val, cache=cache if grouped else None, stats=s1, **kw)
+        a = route_targets(p.reshape(-1, 2), tgt, ctr, rad, val, cache=cache if grouped else None, stats=s1, **kw)
         c = route_targets_batched(p.reshape(-1, 2), tgt, ctr, rad, val, bank=bank, stats=s2, **kw)
         np.testing.assert_allclose(c, a, rtol=0, atol=1e-9)
+        with _frozen_route():
+            old = route_targets(p.reshape(-1, 2), tgt, ctr, rad, val, cache=cache_old if grouped else None, **kw)
+        _assert_route_close(c, old, p.reshape(-1, 2), tgt)
     assert s1 == s2 and s1["blocked"] > 0
     if scene == "sparse":  # more builds than map versions: some came from a swarm leaving its window
         assert s1["fields"] > 2 * b
+
+
+def _route_angles(new: np.ndarray, old: np.ndarray, own: np.ndarray) -> np.ndarray:
+    u, v = new - own, old - own
+    cos = (u * v).sum(-1) / np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _assert_route_close(new: np.ndarray, old: np.ndarray, own: np.ndarray, tgt: np.ndarray) -> None:
+    """Route targets of the kernel's fields against the frozen planner's: the same where the
+    straight line is clear; otherwise the same remaining length within 0.05 m and direction
+    within 1 degree for at least 95 % of them (the others followed the other of two equal paths)."""
+    clear = np.all(old == tgt, axis=-1)
+    np.testing.assert_array_equal(new[clear], old[clear])
+    if (~clear).any():
+        ang = _route_angles(new[~clear], old[~clear], own[~clear])
+        dl = np.abs(np.linalg.norm(new[~clear] - own[~clear], axis=-1) - np.linalg.norm(old[~clear] - own[~clear], axis=-1))
+        assert ((ang <= 1.0) & (dl <= 0.05)).mean() >= 0.95, (np.percentile(ang, [50, 95, 100]), dl.max())
 
 
 # ---- the env, step by step ------------------------------------------------------------------
@@ -363,30 +415,49 @@ def _twins(pool_size: int = 0, **kw):
             _ReferenceEnv(cfg, np.random.default_rng(0), pool=pool_ref))
 
 
+_TARGET = slice(2, 5)  # the observation's target block: direction (2), clipped distance (1)
+
+
+def _assert_obs_close(o_new: np.ndarray, o_ref: np.ndarray, what: str, close: list | None) -> None:
+    """Every column but the target block equal; the target block's agents collected in
+    ``close`` (within 1 degree and 0.05 m of the reference's) or, with ``close`` None, not compared."""
+    keep = np.ones(o_new.shape[-1], bool)
+    keep[_TARGET] = False
+    np.testing.assert_allclose(o_new[..., keep], o_ref[..., keep], rtol=0, atol=1e-6, err_msg=what)
+    if close is not None:
+        cos = (o_new[..., 2:4] * o_ref[..., 2:4]).sum(-1)
+        ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        dl = np.abs(o_new[..., 4] - o_ref[..., 4]) * 6.0  # ObservationConfig.target_distance_clip_m
+        close.append(((ang <= 1.0) & (dl <= 0.05)).ravel())
+
+
 def _run_twins(new, ref, steps: int, *, scale: float = 1.5, critic_every: int = 3) -> dict:
-    np.testing.assert_array_equal(new.reset(), ref.reset())
+    # the 'global' actor plans on the truth as the critic does: the whole arena, not the reference's window
+    close = None if new.cfg.obstacle_source == "global" else []
+    _assert_obs_close(new.reset(), ref.reset(), "obs at reset", close)
     if critic_every == 1:  # as training reads it: on every observation, the reset's included
-        np.testing.assert_allclose(new.global_state(), ref.global_state(), rtol=0, atol=1e-6, err_msg="critic at reset")
+        _assert_obs_close(new.global_state(), ref.global_state(), "critic at reset", None)
     rng = np.random.default_rng(1)
     ends = {"done": 0, "steps": 0}
     for i in range(steps):
         a = rng.uniform(-scale, scale, (new.b, new.n, 2))
         rn, rr = new.step(a), ref.step(a)
-        np.testing.assert_allclose(rn.obs, rr.obs, rtol=0, atol=1e-6, err_msg=f"obs at step {i}")
+        _assert_obs_close(rn.obs, rr.obs, f"obs at step {i}", close)
         for k in _KEYS:
             np.testing.assert_allclose(getattr(rn, k), getattr(rr, k), rtol=0, atol=1e-9, err_msg=f"{k} at step {i}")
         np.testing.assert_array_equal(new.state.pos_ned_m, ref.state.pos_ned_m)
         np.testing.assert_array_equal(new.max_steps_w, ref.max_steps_w)
         np.testing.assert_allclose(new._phi, ref._phi, rtol=0, atol=1e-9)
         if i % critic_every == 0:
-            np.testing.assert_allclose(new.global_state(), ref.global_state(), rtol=0, atol=1e-6, err_msg=f"critic at step {i}")
+            _assert_obs_close(new.global_state(), ref.global_state(), f"critic at step {i}", None)
         ends["done"] += int(rn.done.sum())
         ends["steps"] += 1
-    if new.cfg.obstacle_source != "global":
-        assert new.route_stats == ref.route_stats
-    else:  # the 'truth' critic re-uses the 'global' actor's fields and answers: no more work than the reference's
-        for k in ("queries", "blocked", "fields"):
-            assert new.route_stats.get(k, 0) <= ref.route_stats.get(k, 0)
+    if close:
+        share = np.concatenate(close).mean()
+        assert share >= 0.97, f"only {share:.3f} of the route targets within tolerance"
+    if new.cfg.obstacle_source in ("footprint", "local"):  # the same queries, no more fields
+        assert new.route_stats["queries"] == ref.route_stats["queries"]
+        assert new.route_stats.get("fields", 0) <= ref.route_stats.get("fields", 0)
     return ends
 
 
@@ -419,8 +490,8 @@ def test_env_options_equal_reference(kw):
 
 def test_global_actor_and_truth_critic_share_their_fields():
     """The 'global' source plans on the truth, as the critic's state does: with the critic read
-    on every step the env builds the fields of the actor alone, and the observations are the
-    actor-only run's, bit for bit."""
+    on every step the env builds no field for either but each world's truth field, and the
+    observations are the actor-only run's, bit for bit."""
     cfg = EnvConfig(world_pool_size=0, n_uavs=8, batch_size=6, scenario="wall", obstacle_source="global", max_steps=20)
     a, c = FormationEnv(cfg, np.random.default_rng(5)), FormationEnv(cfg, np.random.default_rng(5))
     np.testing.assert_array_equal(a.reset(), c.reset())
@@ -431,21 +502,53 @@ def test_global_actor_and_truth_critic_share_their_fields():
         ra, rc = a.step(act), c.step(act)
         np.testing.assert_array_equal(ra.obs, rc.obs)
         c.global_state()
-    assert a.route_stats["fields"] > 0
-    assert c.route_stats["fields"] == a.route_stats["fields"]
-    assert c.route_stats["queries"] == a.route_stats["queries"]  # the critic re-uses the actor's answer
+    assert a.route_stats["truth_fields"] > 0 and "fields" not in a.route_stats
+    assert c.route_stats == a.route_stats  # the critic re-uses the actor's answer
+
+
+@pytest.mark.parametrize("scene,pool", [("dense", 0), ("wall", 4), ("sparse", 4)])
+def test_critic_truth_route_is_the_planner_on_the_frozen_whole_arena_fields(scene, pool):
+    """The critic's truth route: the one planner on each world's whole-arena field, the same
+    (up to ties) as on the frozen builder's field of that world."""
+    new, _ = _twins(pool, n_uavs=8, batch_size=6, scenario=scene, obstacle_source="local", max_steps=30)
+    new.reset()
+    rng = np.random.default_rng(4)
+    bank = FieldBank(new.b, new.cfg.route.resolution_m)
+    sc = new.scenario
+    for step in range(12):
+        new.step(rng.uniform(-1.5, 1.5, (new.b, new.n, 2)))
+        state = new.global_state()
+        for w in range(new.b):
+            v = new.obstacle_valid[w]
+            bank.put(w, _ref_geodesic_field(new.obstacle_ne_m[w][v], new.obstacle_radius_m[w][v], new.target_ne_m[w],
+                                            np.zeros((0, 2)), sc.arena_north_m, sc.arena_east_m, new.cfg.route,
+                                            window=False))
+        b, n = new.b, new.n
+        p = new.state.pos_ned_m[..., :2]
+        ctr, rad, val = new.visible_obstacles("truth")
+        tgt = np.broadcast_to(new.target_ne_m[:, None], (b, n, 2)).reshape(-1, 2)
+        with _frozen_route():
+            old = route_targets_batched(p.reshape(-1, 2), tgt, ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
+                                        val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
+                                        cfg=new.cfg.route, bank=bank, groups=np.repeat(np.arange(b), n), build=False,
+                                        reference_ne=np.broadcast_to(p.mean(1, keepdims=True), p.shape).reshape(-1, 2))
+        ours = new.route_targets("truth", ctr, rad, val).reshape(-1, 2)
+        _assert_route_close(ours, old, p.reshape(-1, 2), tgt)
+        # built per world, never per step: the reward's and the critic's of each episode so far at most
+        assert new.route_stats["truth_fields"] <= 2 * int(new._episode.sum())
 
 
 def test_pool_builds_each_reward_field_once():
     new, ref = _twins(4, n_uavs=4, batch_size=8, scenario="dense", max_steps=10)
     _run_twins(new, ref, 15, critic_every=1)
-    (bank, built), = new.pool._true_banks.values()
-    assert built.all() and bank.filled.sum() == 4
     route_cfg = replace(new.cfg.route, clearance_weight=0.0)
+    (bank, built), = [v for k, v in new.pool._true_banks.items() if k[0] == route_cfg]
+    assert built.all() and bank.filled.sum() == 4
+    # the reward's four and the critic's four (the route's clearance cost), each once
+    assert new.route_stats["truth_fields"] == 8
     p = new.pool
     for i in range(4):
         v = p.obstacle_valid[i]
         f = _ref_geodesic_field(p.obstacle_ne_m[i][v], p.obstacle_radius_m[i][v], p.target_ne_m[i], np.zeros((0, 2)),
                                 new.scenario.arena_north_m, new.scenario.arena_east_m, route_cfg, window=False)
-        g = bank.field(i)
-        assert np.array_equal(f.dist, g.dist) and np.array_equal(f.pred, g.pred)
+        _assert_same_field(f, bank.field(i))

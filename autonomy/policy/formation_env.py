@@ -28,7 +28,7 @@ from sitl.world import World, generate_worlds, start_positions
 
 from .env_config import EnvConfig, EnvConfigError, RewardConfig
 from .formation_geometry import assigned_template_distance, formation_error, template_radius_m
-from .geodesic import FieldBank, geodesic_field
+from .geodesic import FieldBank
 from .map_source import FootprintMaps, perception_rates
 from .observation import build_observation
 from .route import route_targets_batched
@@ -97,6 +97,7 @@ class FormationEnv:
         # the reward's true shortest-path field of each world: a row of _true_bank (-1: none)
         self._true_bank = FieldBank(0 if pool is not None else b, cfg.route.resolution_m)
         self._true_row = np.full(b, -1, np.int64)
+        self._pool_idx = np.full(b, -1, np.int64)
         self._route_banks: dict = {}
         self._truth_route_memo = None  # (inputs, route targets) of the last truth-planned call
         self._episode = np.zeros(b, np.int64)
@@ -123,6 +124,8 @@ class FormationEnv:
         if idx.size == 0:
             return
         (t, o, r, v), pool_idx = self._draw_worlds(idx.size)
+        if pool_idx is not None:
+            self._pool_idx[idx] = pool_idx
         self.target_ne_m[idx], self.obstacle_ne_m[idx], self.obstacle_radius_m[idx], self.obstacle_valid[idx] = t, o, r, v
         j = self.cfg.start_jitter_m
         ne = self._home[None] + (self.rng.uniform(-j, j, (idx.size, self.n, 2)) if j > 0 else 0.0)
@@ -144,15 +147,16 @@ class FormationEnv:
             # (whole arena) depends on the world alone: a pool world's is built once
             route = replace(cfg.route, clearance_weight=0.0)
             if self.pool is not None:
-                self._true_bank, self._true_row[idx] = self.pool.true_fields(pool_idx, sc, route)
+                self._true_bank, self._true_row[idx] = self.pool.true_fields(pool_idx, sc, route, self.route_stats)
             else:
-                for w in idx:
-                    val = self.obstacle_valid[w]
-                    if val.any():
-                        self._true_bank.put(int(w), geodesic_field(self.obstacle_ne_m[w][val], self.obstacle_radius_m[w][val],
-                                                                   self.target_ne_m[w], np.zeros((0, 2)), sc.arena_north_m,
-                                                                   sc.arena_east_m, route, window=False))
-                    self._true_row[w] = w if val.any() else -1
+                has = idx[self.obstacle_valid[idx].any(-1)]
+                none = np.zeros((len(has), 2))
+                self._true_bank.build(has, self.obstacle_ne_m[has], self.obstacle_radius_m[has], self.obstacle_valid[has],
+                                      self.target_ne_m[has], none, none, sc.arena_north_m, sc.arena_east_m, route,
+                                      window=False)
+                self.route_stats["truth_fields"] = self.route_stats.get("truth_fields", 0) + len(has)
+                self._true_row[idx] = -1
+                self._true_row[has] = has
             if cfg.route_time_scale:
                 start = self.state.pos_ned_m[idx, :, :2].mean(1)
                 straight = np.linalg.norm(self.target_ne_m[idx] - start, axis=-1)
@@ -257,20 +261,22 @@ class FormationEnv:
             ctr, rad, val = self.visible_obstacles("truth")
         if source == "footprint":  # the route is planned on the broadcast map (one field per world)
             ctr, rad, val = self.visible_obstacles("footprint_map")
-        if shared:  # one field per world, kept while the map (version) holds
+        if shared:  # one field per world
             groups = np.repeat(np.arange(b), n)
-            if source == "footprint":
-                versions = self.maps.version * 1000003 + self._episode
-            else:
-                versions = self._episode.copy()
+        if source == "footprint":  # kept while the map holds every route (FootprintMaps.route_version)
+            versions = self.maps.route_version * 1000003 + self._episode
+        elif shared:  # the truth: the whole arena's field of each world, built once per world
+            versions = self._episode.copy()
         else:  # each UAV its own map: a field per query, never kept
             groups, versions = None, None
-        # 'global' plans on the truth, as the critic's 'truth' observation does: one bank serves
-        # both (the same obstacles, targets, queries and versions give the same fields)
+        # 'global' plans on the truth, as the critic's 'truth' observation does: one bank serves both
         key = "truth" if source == "global" else source
-        bank = self._route_banks.get(key)
-        if bank is None:
-            bank = self._route_banks[key] = FieldBank(b if shared else b * n, self.cfg.route.resolution_m)
+        if key == "truth":
+            bank = self._truth_route_bank()
+        else:
+            bank = self._route_banks.get(key)
+            if bank is None:
+                bank = self._route_banks[key] = FieldBank(b if shared else b * n, self.cfg.route.resolution_m)
         if key == "truth":  # the critic asks right after the actor: the answer of the same inputs
             inputs = (p, versions, self.target_ne_m, self.obstacle_ne_m, self.obstacle_radius_m, self.obstacle_valid)
             memo = self._truth_route_memo
@@ -282,11 +288,35 @@ class FormationEnv:
         out = route_targets_batched(p.reshape(-1, 2), tgt.reshape(-1, 2), ctr.reshape(b * n, -1, 2), rad.reshape(b * n, -1),
                                     val.reshape(b * n, -1), arena_north=sc.arena_north_m, arena_east=sc.arena_east_m,
                                     cfg=self.cfg.route, bank=bank, groups=groups, stats=self.route_stats,
-                                    versions=versions, reference_ne=ref)
+                                    versions=versions, reference_ne=ref, build=key != "truth")
         out = out.reshape(b, n, 2)
         if key == "truth":
             self._truth_route_memo = (tuple(np.array(a, copy=True) for a in inputs), out.copy())
         return out
+
+    def _truth_route_bank(self) -> FieldBank:
+        """The planner's fields on the truth (the critic's state, the 'global' actor): one per
+        world over the whole arena, built when the world is new (a pool world's once, in the
+        pool), never per step; every world due in one kernel call."""
+        b = self.b
+        bank = self._route_banks.get("truth")
+        if bank is None:
+            bank = self._route_banks["truth"] = FieldBank(b, self.cfg.route.resolution_m)
+        due = np.flatnonzero(bank.version != self._episode)
+        if len(due):
+            sc = self.scenario
+            if self.pool is not None:
+                src, rows = self.pool.true_fields(self._pool_idx[due], sc, self.cfg.route, self.route_stats)
+                bank.copy_rows(due, src, rows)
+            else:
+                has = due[self.obstacle_valid[due].any(-1)]
+                none = np.zeros((len(has), 2))
+                bank.build(has, self.obstacle_ne_m[has], self.obstacle_radius_m[has], self.obstacle_valid[has],
+                           self.target_ne_m[has], none, none, sc.arena_north_m, sc.arena_east_m, self.cfg.route,
+                           window=False)
+                self.route_stats["truth_fields"] = self.route_stats.get("truth_fields", 0) + len(has)
+            bank.version[due] = self._episode[due]
+        return bank
 
     def observe(self, source: str | None = None, planner: bool | None = None) -> np.ndarray:
         p = self.state.pos_ned_m[..., :2]

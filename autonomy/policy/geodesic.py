@@ -9,14 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from .field_kernel import NO_PATH, build_fields
 
-__all__ = ["RouteConfig", "segment_blocked", "GeodesicField", "geodesic_field", "FieldBank"]
+__all__ = ["RouteConfig", "segment_blocked", "GeodesicField", "geodesic_field", "field_windows", "FieldBank"]
 
-_SQRT2 = float(np.sqrt(2.0))
-_NBR = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
-_NBR_W = np.where(np.abs(_NBR).sum(1) == 2, _SQRT2, 1.0)
 _BOX5 = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3), indexing="ij"), -1).reshape(-1, 2)
 
 
@@ -33,6 +29,13 @@ class RouteConfig:
     """The waypoint lies this far along the path (fewer grid zig-zags, an earlier turn)."""
     margin_m: float = 2.0
     """The planning window extends this far beyond the known discs and the UAVs."""
+    window_slack_m: float = 0.0
+    """And this much more round the UAVs (and the swarm's reference point): a field is kept
+    until a UAV leaves its window, so the slack is how far a swarm flies on one field. 0 (the
+    windows the shipped policies were trained on): a border cell is seeded with its straight
+    distance to the target at no clearance cost, so a larger window is a different cost map
+    near the border (2 m moved a third of the route targets by more than 1 degree, 1 % by
+    more than 60, on dense swarms at their start), not only fewer rebuilds."""
     clearance_m: float = 1.0
     """Soft band beyond the inflated discs where a step costs more (a cost map): routes keep
     off the surfaces where they can, where the policy's avoidance part pushes away (it acts
@@ -50,7 +53,7 @@ class RouteConfig:
         for n in ("resolution_m", "lookahead_m", "margin_m"):
             if not (np.isfinite(getattr(self, n)) and getattr(self, n) > 0):
                 raise ValueError(f"RouteConfig.{n} must be a finite positive number, got {getattr(self, n)!r}")
-        for n in ("inflate_m", "clearance_m", "clearance_weight"):
+        for n in ("inflate_m", "clearance_m", "clearance_weight", "window_slack_m"):
             if not (np.isfinite(getattr(self, n)) and getattr(self, n) >= 0):
                 raise ValueError(f"RouteConfig.{n} must be a finite number >= 0, got {getattr(self, n)!r}")
 
@@ -112,107 +115,55 @@ class GeodesicField:
         return best, cell
 
 
+def field_windows(centres: np.ndarray, radii: np.ndarray, valid: np.ndarray, include_lo: np.ndarray,
+                  include_hi: np.ndarray, arena_north: tuple[float, float], arena_east: tuple[float, float],
+                  cfg: RouteConfig, *, window: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid windows of F fields: (origin [F, 2], shape [F, 2], seeding edges [F, 4]).
+
+    Field f covers its valid discs ``centres [F, K, 2]``/``radii [F, K]`` grown by
+    ``inflate_m + margin_m``, the box ``include_lo``/``include_hi [F, 2]`` of its points
+    (the querying UAVs and the reference) grown by ``margin_m + window_slack_m``, and a further
+    ``margin_m``, clipped to the arena (whose edges block); ``window=False``: the whole arena.
+    An edge (north low, north high, east low, east high) short of the arena's seeds."""
+    res, infl = cfg.resolution_m, cfg.inflate_m
+    f = len(include_lo)
+    a_lo = np.array([arena_north[0], arena_east[0]], np.float64) + infl
+    a_hi = np.array([arena_north[1], arena_east[1]], np.float64) - infl
+    if window:
+        grow = cfg.window_slack_m
+        lo = np.asarray(include_lo, np.float64) - grow
+        hi = np.asarray(include_hi, np.float64) + grow
+        if centres.shape[1]:
+            r = (radii + infl + cfg.margin_m)[..., None]
+            v = valid[..., None]
+            lo = np.minimum(lo, np.where(v, centres - r, np.inf).min(1))
+            hi = np.maximum(hi, np.where(v, centres + r, -np.inf).max(1))
+        lo = np.maximum(lo - cfg.margin_m, a_lo)
+        hi = np.minimum(hi + cfg.margin_m, a_hi)
+    else:
+        lo, hi = np.broadcast_to(a_lo, (f, 2)).copy(), np.broadcast_to(a_hi, (f, 2)).copy()
+    shape = np.maximum(np.floor((hi - lo) / res).astype(np.int64) + 1, 2)
+    edges = np.concatenate((lo > a_lo + 1e-9, hi < a_hi - 1e-9), axis=1)[:, [0, 2, 1, 3]]
+    return lo, shape, edges
+
+
 def geodesic_field(centres: np.ndarray, radii: np.ndarray, target_ne: np.ndarray, include_ne: np.ndarray,
                    arena_north: tuple[float, float], arena_east: tuple[float, float], cfg: RouteConfig,
                    *, window: bool = True) -> GeodesicField:
-    """Shortest-path distances to ``target_ne`` round the discs ``centres [K, 2]``/``radii [K]``.
+    """Shortest-path distances to ``target_ne`` round the discs ``centres [K, 2]``/``radii [K]``
+    (:mod:`autonomy.policy.field_kernel` computes them).
 
-    The grid covers the discs, the points ``include_ne [M, 2]`` and ``margin_m`` (or the whole
-    arena with ``window=False``), clipped to the arena (whose edges block)."""
-    res, infl = cfg.resolution_m, cfg.inflate_m
-    target_ne = np.asarray(target_ne, np.float64)
-    a_lo = np.array([arena_north[0], arena_east[0]]) + infl
-    a_hi = np.array([arena_north[1], arena_east[1]]) - infl
-    if window:
-        pts = [np.asarray(include_ne, np.float64).reshape(-1, 2)]
-        if len(centres):
-            r = (radii + infl + cfg.margin_m)[:, None]
-            pts += [centres - r, centres + r]
-        allp = np.concatenate(pts)
-        lo = np.maximum(allp.min(0) - cfg.margin_m, a_lo)
-        hi = np.minimum(allp.max(0) + cfg.margin_m, a_hi)
-    else:
-        lo, hi = a_lo, a_hi
-    shape = (max(int(np.floor((hi[0] - lo[0]) / res)) + 1, 2), max(int(np.floor((hi[1] - lo[1]) / res)) + 1, 2))
-    h, w = shape
-    n = h * w
-    cn = lo[0] + res * np.arange(h, dtype=np.float64)      # cell centres: north of each row,
-    ce = lo[1] + res * np.arange(w, dtype=np.float64)      # east of each column
-    free2 = np.ones((h, w), bool)
-    cost2 = np.ones((h, w))
-    if len(centres):
-        dn = cn[:, None, None] - centres[None, None, :, 0]
-        de = ce[None, :, None] - centres[None, None, :, 1]
-        d2 = dn * dn + de * de                                # [H, W, K]
-        rr = radii + infl
-        free2 = ~(d2 < rr ** 2).any(-1)
-        if cfg.clearance_m > 0 and cfg.clearance_weight > 0:
-            gap = (np.sqrt(d2) - rr).min(-1)  # beyond the inflated surface
-            cost2 = cost2 + cfg.clearance_weight * np.clip(1.0 - gap / cfg.clearance_m, 0.0, 1.0)
-    free = free2.reshape(-1)
-    # 8-connected edges between free cells; a diagonal needs both side cells free (no corner
-    # cutting). Built straight into CSR: a cell's neighbours in _NBR order are in ascending
-    # index order, so the rows come out sorted, as scipy would sort them
-    fp = np.zeros((h + 2, w + 2), bool)
-    fp[1:-1, 1:-1] = free2
-    cp = np.ones((h + 2, w + 2))
-    cp[1:-1, 1:-1] = cost2
-    ok = np.empty((h, w, 8), bool)
-    wt8 = np.empty((h, w, 8))
-    for k, ((di, dj), wgt) in enumerate(zip(_NBR, _NBR_W)):
-        o = free2 & fp[1 + di:h + 1 + di, 1 + dj:w + 1 + dj]
-        if di and dj:
-            o &= fp[1 + di:h + 1 + di, 1:w + 1] & fp[1:h + 1, 1 + dj:w + 1 + dj]
-        ok[..., k] = o
-        wt8[..., k] = wgt * res * 0.5 * (cost2 + cp[1 + di:h + 1 + di, 1 + dj:w + 1 + dj])
-    offs = _NBR[:, 0] * w + _NBR[:, 1]
-    okf = ok.reshape(n, 8)
-    src_dst = (np.arange(n)[:, None] + offs[None]).reshape(-1)[okf.reshape(-1)]
-    grid_wt = wt8.reshape(n, 8)[okf]
-    counts = okf.sum(1)
-    # the seed node S = h*w: edges S -> seed cells. The target cell (cost: the hop to it) and,
-    # when the window does not reach the arena edge, border cells that see the target straight
-    seeds, seed_cost = [], []
-    tij = np.rint((target_ne - lo) / res).astype(int)
-    if 0 <= tij[0] < h and 0 <= tij[1] < w and free[tij[0] * w + tij[1]]:
-        t_cell = tij[0] * w + tij[1]
-        seeds.append(np.array([t_cell]))
-        seed_cost.append(np.array([np.linalg.norm(np.array([cn[tij[0]], ce[tij[1]]]) - target_ne)]))
-    border = np.zeros((h, w), bool)
-    if lo[0] > a_lo[0] + 1e-9:
-        border[0] = True
-    if hi[0] < a_hi[0] - 1e-9:
-        border[-1] = True
-    if lo[1] > a_lo[1] + 1e-9:
-        border[:, 0] = True
-    if hi[1] < a_hi[1] - 1e-9:
-        border[:, -1] = True
-    bcells = np.flatnonzero(border.ravel() & free)
-    if len(bcells):
-        bp = np.stack((cn[bcells // w], ce[bcells % w]), -1)
-        if len(centres):
-            blocked = segment_blocked(bp, np.broadcast_to(target_ne, bp.shape), np.broadcast_to(centres, (len(bp),) + centres.shape),
-                                      np.broadcast_to(radii, (len(bp), len(radii))), np.ones((len(bp), len(radii)), bool), infl)
-            bcells, bp = bcells[~blocked], bp[~blocked]
-        seeds.append(bcells)
-        seed_cost.append(np.linalg.norm(bp - target_ne, axis=-1))
-    if seeds:  # S's row: sorted cells, a cell seeded twice gets the sum (as scipy sums duplicates)
-        s_all = np.concatenate(seeds)
-        s_cells, s_inv = np.unique(s_all, return_inverse=True)
-        s_wt = np.bincount(s_inv, weights=np.concatenate(seed_cost) + 1e-9)  # csgraph drops explicit zeros
-    else:
-        s_cells, s_wt = np.zeros(0, np.int64), np.zeros(0)
-    indptr = np.zeros(n + 2, np.int64)
-    np.cumsum(counts, out=indptr[1:n + 1])
-    indptr[n + 1] = indptr[n] + len(s_cells)
-    # grid edges go both ways, so distances from S along S -> seed -> ... are distances to the
-    # target, and pred[i] (i's predecessor on the path from S) is i's next cell towards it
-    g = csr_matrix((np.concatenate((grid_wt, s_wt)), np.concatenate((src_dst, s_cells)).astype(np.int32),
-                    indptr.astype(np.int32)), shape=(n + 1, n + 1))
-    dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
-    return GeodesicField(origin_ne=lo, res=res, shape=shape, dist=dist[:n], pred=pred[:n],
-                         target_ne=target_ne)
-
+    The grid covers the discs, the points ``include_ne [M, 2]`` and a margin
+    (:func:`field_windows`; the whole arena with ``window=False``), clipped to the arena."""
+    bank = FieldBank(1, cfg.resolution_m)
+    inc = np.asarray(include_ne, np.float64).reshape(-1, 2)
+    c = np.asarray(centres, np.float64).reshape(1, -1, 2)
+    r = np.asarray(radii, np.float64).reshape(1, -1)
+    lo = inc.min(0, initial=np.inf, keepdims=True) if len(inc) else np.full((1, 2), np.inf)
+    hi = inc.max(0, initial=-np.inf, keepdims=True) if len(inc) else np.full((1, 2), -np.inf)
+    bank.build(np.zeros(1, np.int64), c, r, np.ones(r.shape, bool), np.asarray(target_ne, np.float64)[None], lo, hi,
+               arena_north, arena_east, cfg, window=window)
+    return bank.field(0)
 
 
 class FieldBank:
@@ -233,7 +184,7 @@ class FieldBank:
         self.version = np.full(rows, self._NONE, np.int64)
         self.filled = np.zeros(rows, bool)
         self.dist = np.full((rows, max(int(cells), 1)), np.inf)
-        self.pred = np.full((rows, max(int(cells), 1)), -9999, np.int32)
+        self.pred = np.full((rows, max(int(cells), 1)), NO_PATH, np.int32)
 
     @property
     def rows(self) -> int:
@@ -243,16 +194,55 @@ class FieldBank:
         if abs(field.res - self.res) > 1e-12:
             raise ValueError(f"FieldBank: field resolution {field.res} differs from the bank's {self.res}")
         n = field.shape[0] * field.shape[1]
-        if n > self.dist.shape[1]:  # grow the padding (rare: a larger window than any before)
-            cap = max(n, int(self.dist.shape[1] * 1.5))
-            dist = np.full((self.rows, cap), np.inf)
-            pred = np.full((self.rows, cap), -9999, np.int32)
-            dist[:, :self.dist.shape[1]], pred[:, :self.pred.shape[1]] = self.dist, self.pred
-            self.dist, self.pred = dist, pred
+        self._reserve(n)
         self.origin[row], self.shape[row], self.target[row] = field.origin_ne, field.shape, field.target_ne
         self.dist[row, :n], self.pred[row, :n] = field.dist, field.pred
         self.version[row] = self._NONE if version is None else version
         self.filled[row] = True
+
+    def _reserve(self, cells: int) -> None:
+        if cells > self.dist.shape[1]:  # grow the padding (rare: a larger window than any before)
+            cap = max(cells, int(self.dist.shape[1] * 1.5))
+            dist = np.full((self.rows, cap), np.inf)
+            pred = np.full((self.rows, cap), NO_PATH, np.int32)
+            dist[:, :self.dist.shape[1]], pred[:, :self.pred.shape[1]] = self.dist, self.pred
+            self.dist, self.pred = dist, pred
+
+    def build(self, rows: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray, target_ne: np.ndarray,
+              include_lo: np.ndarray, include_hi: np.ndarray, arena_north: tuple[float, float],
+              arena_east: tuple[float, float], cfg: RouteConfig, *, window: bool = True,
+              versions: np.ndarray | None = None) -> None:
+        """Build F fields in one kernel call: field f (target ``target_ne[f]``, the discs
+        ``centres[f]``/``radii[f]`` where ``valid[f]``, the points' box ``include_lo[f]``..
+        ``include_hi[f]``; :func:`field_windows`) into row ``rows[f]``, its version ``versions[f]``."""
+        rows = np.asarray(rows, np.int64)
+        if not len(rows):
+            return
+        if abs(cfg.resolution_m - self.res) > 1e-12:
+            raise ValueError(f"FieldBank: route resolution {cfg.resolution_m} differs from the bank's {self.res}")
+        lo, shape, edges = field_windows(centres, radii, valid, include_lo, include_hi, arena_north, arena_east, cfg,
+                                         window=window)
+        self._reserve(int(shape.prod(1).max()))
+        build_fields(lo, shape, target_ne, centres, radii, valid, rows, edges, cfg.resolution_m, cfg.inflate_m,
+                     cfg.clearance_m, cfg.clearance_weight, self.dist, self.pred)
+        self.origin[rows], self.shape[rows], self.target[rows] = lo, shape, target_ne
+        self.version[rows] = self._NONE if versions is None else versions
+        self.filled[rows] = True
+
+    def copy_rows(self, rows: np.ndarray, src: "FieldBank", src_rows: np.ndarray) -> None:
+        """Rows ``rows`` become ``src``'s rows ``src_rows`` (-1: left as they are, unread: a
+        world without obstacles); versions are the caller's to set."""
+        keep = np.asarray(src_rows) >= 0
+        rows, src_rows = np.asarray(rows)[keep], np.asarray(src_rows)[keep]
+        if not len(rows):
+            return
+        if abs(src.res - self.res) > 1e-12:
+            raise ValueError(f"FieldBank: source resolution {src.res} differs from the bank's {self.res}")
+        width = int(src.shape[src_rows].prod(1).max())
+        self._reserve(width)
+        self.dist[rows, :width], self.pred[rows, :width] = src.dist[src_rows, :width], src.pred[src_rows, :width]
+        self.origin[rows], self.shape[rows], self.target[rows] = src.origin[src_rows], src.shape[src_rows], src.target[src_rows]
+        self.filled[rows] = True
 
     def field(self, row: int) -> GeodesicField:
         """Row ``row`` as a :class:`GeodesicField` (a copy)."""

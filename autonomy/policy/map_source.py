@@ -37,6 +37,16 @@ if TYPE_CHECKING:  # the map (filterpy, scipy: ~0.6 s) loads with the first Foot
     # FALLBACK_S reaches swarm-agent's config without it
     from ..perception.obstacle_map import ObstacleMapConfig
 
+ROUTE_MOVE_TOL_M = 0.1
+"""A map's :attr:`FootprintMaps.route_version` moves when a confirmed disc appears or goes, or
+one has moved or changed radius by more than this since the version last moved. 0.1 m is a
+fifth of the planner's 0.5 m cell: a disc's inflated edge that shifts by d re-labels only
+cells whose centres lie within d of it, so the route the stale field gives is within ~d of
+the fresh one, below the map's own error (the codec's detections scatter by ~0.1 m, and the
+Kalman tracks still jitter by centimetres frame to frame, which would otherwise force a new
+field at every frame). The query side always reads the map as it is now: a route target is
+checked against the current discs (line of sight), only the distance field may be stale."""
+
 FALLBACK_S = 3.0
 """Seconds without an image reaching the map (in flight: a decoded payload) after which a follower
 flies its policy's fallback: policy-eval's rule and swarm-agent's --fallback default."""
@@ -125,6 +135,8 @@ class FootprintMaps:
     capture steps and delivers frames after the latency); ``arrays()`` gives the confirmed
     tracks as fixed-size arrays; ``covered`` [B, K] marks true obstacles whose centre has
     been inside a captured footprint (nothing else can ever be in a map but false positives).
+    ``version`` [B] moves with every change of a map (a frame delivered, a reset);
+    ``route_version`` [B] only with a change that can move a route (:data:`ROUTE_MOVE_TOL_M`).
     """
 
     def __init__(self, batch: int, k_true: int, rates: PerceptionRates, rng: np.random.Generator, *,
@@ -145,10 +157,14 @@ class FootprintMaps:
         self.maps = [self._new_map() for _ in range(batch)]
         self.covered = np.zeros((batch, k_true), bool)
         self.version = np.zeros(batch, np.int64)
+        self.route_version = np.zeros(batch, np.int64)
         self._pending: list[list[tuple[int, tuple | None, np.ndarray, float]]] = [[] for _ in range(batch)]
         self._ctr = np.zeros((batch, k_max, 2))
         self._rad = np.zeros((batch, k_max))
         self._val = np.zeros((batch, k_max), bool)
+        # each world's confirmed discs when its route_version last moved
+        self._route_ctr = [np.zeros((0, 2))] * batch
+        self._route_rad = [np.zeros(0)] * batch
         self.frames = 0
         self.lost_frames = 0
         self.last_delivery = np.zeros(batch, np.int64)
@@ -162,6 +178,8 @@ class FootprintMaps:
             self.covered[w] = False
             self._val[w] = False
             self.version[w] += 1
+            self.route_version[w] += 1
+            self._route_ctr[w], self._route_rad[w] = np.zeros((0, 2)), np.zeros(0)
             self.last_delivery[w] = 0
 
     def _corners(self, c: np.ndarray) -> np.ndarray:
@@ -209,6 +227,23 @@ class FootprintMaps:
                     self.last_delivery[w] = s
                 self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
                 self.version[w] += 1
+                self._note_route_change(w)
+
+    def _note_route_change(self, w: int) -> None:
+        """Move world ``w``'s route_version if its discs now differ from those of the last move
+        by a disc more or less, or one moved or resized beyond :data:`ROUTE_MOVE_TOL_M`."""
+        v = self._val[w]
+        c, r = self._ctr[w][v], self._rad[w][v]
+        c0, r0 = self._route_ctr[w], self._route_rad[w]
+        same = len(c) == len(c0)
+        if same and len(c):
+            d = c[:, None] - c0[None]
+            j = (d * d).sum(-1).argmin(1)  # each disc's nearest disc of the last move
+            same = (len(np.unique(j)) == len(j) and bool((((c - c0[j]) ** 2).sum(-1) <= ROUTE_MOVE_TOL_M ** 2).all())
+                    and bool((np.abs(r - r0[j]) <= ROUTE_MOVE_TOL_M).all()))
+        if not same:
+            self.route_version[w] += 1
+            self._route_ctr[w], self._route_rad[w] = c, r
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Confirmed tracks of every world: centres [B, k_max, 2], radii [B, k_max], valid [B, k_max]."""

@@ -321,13 +321,15 @@ def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np
                           valid: np.ndarray, *, arena_north: tuple[float, float], arena_east: tuple[float, float],
                           cfg: RouteConfig, bank: FieldBank, groups: np.ndarray | None = None,
                           versions: np.ndarray | None = None, stats: dict | None = None,
-                          reference_ne: np.ndarray | None = None) -> np.ndarray:
+                          reference_ne: np.ndarray | None = None, build: bool = True) -> np.ndarray:
     """:func:`route_targets`, the same results, with every group's waypoint search in one
     numpy pass (the batched training environment's call). ``bank`` (a :class:`FieldBank` with
     a row per group id, kept by the caller) is the cache: a group's field is re-used while its
     ``versions`` entry is unchanged and its queries (and reference) stay inside the window;
     ``versions`` None: every field is built afresh. ``groups`` None: each query its own group.
-    Only fields that must be (re)built are made one by one (:func:`geodesic_field`)."""
+    Only fields that must be (re)built are made, all in one kernel call (:meth:`FieldBank.build`).
+    ``build=False``: the caller keeps the bank (a row per group holding that group's field,
+    e.g. the whole arena's), and nothing is checked or built."""
     own, tgt, out, blocked = _blocked_queries(own_ne, target_ne, centres, radii, valid, cfg, stats)
     if blocked is None:
         return out
@@ -343,7 +345,9 @@ def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np
     # cache: the group's field is good while its version holds and the window holds its queries
     lo = np.minimum.reduceat(own[q], first, axis=0)
     hi = np.maximum.reduceat(own[q], first, axis=0)
-    if versions is not None:
+    if not build:
+        good = np.ones(len(ug), bool)
+    elif versions is not None:
         vg = np.asarray(versions)[ug]
         good = bank.filled[ug] & (bank.version[ug] == vg)
         good &= bank.contains(ug, lo, hi)
@@ -351,15 +355,16 @@ def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np
             good &= bank.contains(ug, ref, ref)
     else:
         good = np.zeros(len(ug), bool)
-    for i in np.flatnonzero(~good):
-        g, a = ug[i], r0[i]
-        keep = valid[a]
-        qs = q[first[i]:(first[i + 1] if i + 1 < len(first) else len(q))]
-        inc = own[qs] if ref is None else np.concatenate((own[qs], ref[i][None]))
-        field = geodesic_field(centres[a][keep], radii[a][keep], tgt[a], inc, arena_north, arena_east, cfg)
+    due = np.flatnonzero(~good)
+    if len(due):  # every field due in one kernel call
+        a = r0[due]
+        blo, bhi = lo[due], hi[due]
+        if ref is not None:
+            blo, bhi = np.minimum(blo, ref[due]), np.maximum(bhi, ref[due])
+        bank.build(ug[due], centres[a], radii[a], valid[a], tgt[a], blo, bhi, arena_north, arena_east, cfg,
+                   versions=None if versions is None else vg[due])
         if stats is not None:
-            stats["fields"] = stats.get("fields", 0) + 1
-        bank.put(int(g), field, None if versions is None else int(vg[i]))
+            stats["fields"] = stats.get("fields", 0) + len(due)
     rows = gq                                      # bank row of each query
     cq, rq, vq = centres[r0[inv]], radii[r0[inv]], valid[r0[inv]]
     pq = own[q]

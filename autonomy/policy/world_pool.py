@@ -1,5 +1,5 @@
-"""The world pool: worlds of one scenario drawn once and sampled on reset, with the reward's
-true shortest-path field of each pool world, built once (:class:`WorldPool`).
+"""The world pool: worlds of one scenario drawn once and sampled on reset, with the true
+shortest-path fields of each pool world (the reward's, the critic's), built once (:class:`WorldPool`).
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import numpy as np
 
 from sitl.world import ScenarioConfig, generate_worlds
 
-from .route import FieldBank, RouteConfig, geodesic_field
+from .geodesic import FieldBank, RouteConfig
 
 __all__ = ["WorldPool"]
 
@@ -31,19 +31,23 @@ class WorldPool:
         i = self.draw_index(count, rng)
         return self.target_ne_m[i], self.obstacle_ne_m[i], self.obstacle_radius_m[i], self.obstacle_valid[i]
 
-    def true_fields(self, idx: np.ndarray, scenario: ScenarioConfig, route: RouteConfig) -> tuple[FieldBank, np.ndarray]:
-        """The reward's shortest-path fields of pool worlds ``idx`` (whole arena, no clearance
-        cost: they depend on the world alone), built once per pool world and route config.
-        Returns the bank and each world's row in it (-1: no obstacle, no field)."""
+    def true_fields(self, idx: np.ndarray, scenario: ScenarioConfig, route: RouteConfig,
+                    stats: dict | None = None) -> tuple[FieldBank, np.ndarray]:
+        """The shortest-path fields of pool worlds ``idx`` round their true obstacles, over the
+        whole arena (they depend on the world alone: the reward's without clearance cost, the
+        critic's with the route config's), built once per pool world and route config, those
+        due in one kernel call (``stats["truth_fields"]`` counts them). Returns the bank and
+        each world's row in it (-1: no obstacle, no field)."""
         key = (route, tuple(scenario.arena_north_m), tuple(scenario.arena_east_m))
         if key not in self._true_banks:
             self._true_banks[key] = (FieldBank(len(self.target_ne_m), route.resolution_m), np.zeros(len(self.target_ne_m), bool))
         bank, built = self._true_banks[key]
-        for i in np.unique(idx[~built[idx]]):
-            v = self.obstacle_valid[i]
-            if v.any():
-                bank.put(int(i), geodesic_field(self.obstacle_ne_m[i][v], self.obstacle_radius_m[i][v], self.target_ne_m[i],
-                                                np.zeros((0, 2)), scenario.arena_north_m, scenario.arena_east_m, route,
-                                                window=False))
-            built[i] = True
+        due = np.unique(np.asarray(idx)[~built[idx]])
+        due = due[self.obstacle_valid[due].any(-1)]
+        none = np.zeros((len(due), 2))
+        bank.build(due, self.obstacle_ne_m[due], self.obstacle_radius_m[due], self.obstacle_valid[due],
+                   self.target_ne_m[due], none, none, scenario.arena_north_m, scenario.arena_east_m, route, window=False)
+        if stats is not None:
+            stats["truth_fields"] = stats.get("truth_fields", 0) + len(due)
+        built[idx] = True
         return bank, np.where(bank.filled[idx], idx, -1)
