@@ -191,11 +191,18 @@ def print_control_steps(run: Path, n: int, end_s: float | None) -> dict:
 
 
 def _cpu_line(s: dict) -> str:
-    """The agent processes' CPU (take-off and assembly included) over the control steps they ran."""
+    """The agent processes' CPU per UAV and control step, three ways: the whole process (start-up,
+    take-off and assembly included) over the steps; the processes' CPU from their first control
+    step to their last (radio, MAVLink, perception, the steps) over the steps; the control
+    step's own (its share of the host's batched pass), median over UAVs of each UAV's median."""
     cpu, steps = s.get("agent_cpu_s_total"), s.get("agent_steps")
     if not cpu or not steps:
         return "agent CPU: not reported"
-    return f"agent CPU {cpu:.1f} s over {steps} control steps: {1000.0 * cpu / steps:.2f} ms per UAV and step"
+    fly, own = s.get("agent_cpu_ms_per_step_flying"), s.get("step_cpu_ms_median")
+    return (f"agent CPU {cpu:.1f} s over {steps} control steps: {1000.0 * cpu / steps:.2f} ms per UAV and step "
+            f"(whole process); flying {'-' if fly is None else f'{fly:.2f}'} ms per UAV-step (all the "
+            f"processes' work between their first and last step); the control step itself "
+            f"{'-' if own is None else f'{own:.2f}'} ms CPU per UAV-step median")
 
 
 def main() -> None:

@@ -91,6 +91,11 @@ class AgentStats:
     control_first_s: float | None = None
     control_last_s: float | None = None
     """Autopilot time of the first and last policy step (the span the control steps were due in)."""
+    step_cpu_ms: list = field(default_factory=list)
+    """CPU of each control step (its share of the host's batched pass: the pass's thread CPU over its UAVs)."""
+    process_cpu_first_s: float | None = None
+    process_cpu_last_s: float | None = None
+    """The process's CPU time at the first and last control step (what flying cost it, all threads)."""
 
 
 class Agent(ControlStep, MissionPhases):
@@ -126,7 +131,9 @@ class Agent(ControlStep, MissionPhases):
         self.planner = bool(env.get("planner", True))
         self.route_cfg = dataclass_from_mapping(RouteConfig, env.get("route", {}), f"{cfg.policy_path} env.route", AgentError)
         self.route_reference = env.get("route_reference", EnvConfig.route_reference)
-        self._route_cache: dict = {}
+        from ..policy.geodesic import FieldBank
+        self.route_bank, self.route_row = FieldBank(1, self.route_cfg.resolution_m), 0
+        """The planner's field cache: this UAV's row of a bank (an agent host shares one among its UAVs)."""
         self.use_payload = cfg.scheme in ("semantic", "digital")
         self.codec = self.models.codec(cfg.codec_path) if cfg.scheme == "semantic" else None
         self.digital = None
@@ -150,6 +157,9 @@ class Agent(ControlStep, MissionPhases):
         self.next_image_s = 0.0
         self.vel_cmd = np.zeros(2)
         self.stop_requested = False
+        self.stepper = None
+        """In an agent host: the host's batcher of control steps (``stepper((agent, link, t_s))``
+        runs this step in one pass with the others of its tick); None: :meth:`control` alone."""
         self.ground_z = 0.0
         """Local z of the ground (the take-off point; on a take-over, home's z when known)."""
         self.in_control = False
@@ -360,7 +370,10 @@ class Agent(ControlStep, MissionPhases):
                 t_step = time.monotonic()
                 if cfg.role == "leader":
                     self.leader_step(ap, radio, camera, t)
-                record = self.control(ap, t)
+                if self.stats.process_cpu_first_s is None:
+                    self.stats.process_cpu_first_s = time.process_time()
+                record = self.control(ap, t) if self.stepper is None else self.stepper((self, ap, t))
+                self.stats.process_cpu_last_s = time.process_time()
                 step_ms = 1000.0 * (time.monotonic() - t_step)
                 self.stats.step_ms.append(step_ms)
                 self.stats.deadline_misses += step_ms > 1000.0 * POLICY_DT_S
@@ -397,6 +410,8 @@ class Agent(ControlStep, MissionPhases):
             steps = summary.pop("step_ms")
             summary["step_ms_median"] = float(np.median(steps)) if steps else None
             summary["step_ms_p99"] = float(np.percentile(steps, 99)) if steps else None
+            cpu = summary.pop("step_cpu_ms")
+            summary["step_cpu_ms_median"] = float(np.median(cpu)) if cpu else None
             summary.update(missed_steps(self.stats, steps))
             summary.update(_memory_mb())
             summary["radio"] = asdict(radio.stats)

@@ -7,6 +7,8 @@ agent's ``cfg``, ``policy``, ``map``, ``stats`` and neighbours).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from ..policy.observation import build_observation
@@ -15,7 +17,7 @@ from .config import ACCEL_ONLY, ACCEL_XY_POS_Z, ALT_ACCEL_MAX, ALT_KD, ALT_KP, A
 from .safety import shield_acceleration
 from .sensing import discs_from_ranges, ranges_from_obstacle_distance
 
-__all__ = ["ControlStep", "PX4_ALT_LEAD", "PX4_ALT_LEAD_MAX_M"]
+__all__ = ["ControlStep", "control_batch", "share_route_bank", "PX4_ALT_LEAD", "PX4_ALT_LEAD_MAX_M"]
 
 # PX4 takes each axis of SET_POSITION_TARGET_LOCAL_NED on its own: the altitude from z, its
 # position controller asking for a vertical velocity of MPC_Z_P (1/s by default) times the
@@ -73,16 +75,6 @@ class ControlStep:
         self._local_memo = (prox, key, discs)
         return discs
 
-    def _act(self, obs: np.ndarray, policy=None):
-        """One actor pass of ``policy`` (default the agent's): the formation and avoidance parts,
-        the acceleration action, and (for a 'velocity' policy) the desired velocity it stands for."""
-        policy = policy or self.policy
-        # through the process's models: in an agent host one pass serves all its UAVs' steps
-        f, a, accel, v_des = self.models.act_parts(policy, obs)
-        cfg = policy.cfg
-        scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
-        return f[None] * scale, a[None] * scale, accel, v_des
-
     def _velocity_command(self, vel: np.ndarray, accel: np.ndarray, v_des, policy_accel: np.ndarray,
                           policy=None) -> np.ndarray:
         """The velocity setpoint. A 'velocity' policy: its desired velocity (after the action's
@@ -125,48 +117,73 @@ class ControlStep:
         """The point the policy's target block takes: the mission target, or with the planner
         the route target round the obstacles this UAV knows (autonomy.policy.route, as in training):
         with ``route_reference`` 'centroid' on the swarm's path, from the centroid of this UAV
-        and the neighbours ``nb_pos`` it hears."""
-        target = np.asarray(self.cfg.target_ne_m, np.float64)
+        and the neighbours ``nb_pos`` it hears. (One UAV's; :func:`control_batch` asks for a
+        tick's UAVs in one call.)"""
+        q = self._route_query(pos, ob_ne, ob_r, nb_pos, planner)
+        if q is None:
+            return np.asarray(self.cfg.target_ne_m, np.float64)
+        return _route_targets([q])[0]
+
+    def _route_query(self, pos, ob_ne, ob_r, nb_pos, planner) -> tuple | None:
+        """This UAV's planner query (position, target, known discs, reference, map version,
+        arena, route config, field bank and row), or None when it flies straight at the target (no planner, no discs)."""
         if not (self.planner if planner is None else planner) or len(ob_r) == 0:
-            return target
-        from ..policy.route import route_targets
+            return None
+        target = np.asarray(self.cfg.target_ne_m, np.float64)
         g = self.cfg.geofence_ne_m or (-1e3, 1e3, -1e3, 1e3)
         ref = None
         if self.route_reference == "centroid":
             swarm = pos[None] if nb_pos is None or not len(nb_pos) else np.concatenate((pos[None], nb_pos))
-            ref = swarm.mean(0)[None]
+            ref = swarm.mean(0)
         # the map changes at the camera rate, the plan is re-used in between (same known discs)
-        version = np.array([hash((ob_ne.tobytes(), ob_r.tobytes())) % (1 << 62)])
-        return route_targets(pos[None], target[None], ob_ne[None], ob_r[None], np.ones((1, len(ob_r)), bool),
-                             arena_north=(g[0], g[1]), arena_east=(g[2], g[3]), cfg=self.route_cfg,
-                             groups=np.zeros(1, np.int64), cache=self._route_cache, versions=version,
-                             reference_ne=ref)[0]
+        version = hash((ob_ne.tobytes(), ob_r.tobytes())) % (1 << 62)
+        return (pos, target, ob_ne, ob_r, ref, version, ((g[0], g[1]), (g[2], g[3])), self.route_cfg,
+                self.route_bank, self.route_row)
 
     def control(self, ap: AutopilotLink, t_s: float) -> dict:
-        pos, vel = ap.pos[:2], ap.vel[:2]
-        live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
-        nb_pos = np.array([nb.pos_at(t_s) for nb in live]).reshape(-1, 2)
-        nb_vel = np.array([nb.vel for nb in live]).reshape(-1, 2)
-        ob_ne, ob_r, source = self.obstacles(ap, t_s)
-        policy, planner = self.flying_policy(t_s)
-        route_t = self.route_target(pos, ob_ne, ob_r, nb_pos, planner)  # planned on the broadcast map (or local discs)
-        if source == "map":
-            # the observation rows add the proximity sensor's discs that the map lacks, as in
-            # training (formation_env's footprint source): outside the leader's footprint a
-            # follower is not blind
-            loc_ne, loc_r = self._local_discs(ap)
+        """This UAV's control step (a batch of one of :func:`control_batch`)."""
+        out = control_batch([(self, ap, t_s)])[0]
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def _begin(self, ap: AutopilotLink, t_s: float) -> "_Step":
+        """The step's inputs: position, the neighbours heard within 1 s (dead-reckoned), the
+        obstacle list, the policy flying it and its planner query."""
+        st = _Step(self, ap, t_s)
+        st.pos, st.vel = ap.pos[:2], ap.vel[:2]
+        st.live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
+        st.nb_pos = np.array([nb.pos_at(t_s) for nb in st.live]).reshape(-1, 2)
+        st.nb_vel = np.array([nb.vel for nb in st.live]).reshape(-1, 2)
+        st.ob_ne, st.ob_r, st.source = self.obstacles(ap, t_s)
+        st.policy, planner = self.flying_policy(t_s)
+        # planned on the broadcast map (or local discs)
+        st.route_q = self._route_query(st.pos, st.ob_ne, st.ob_r, st.nb_pos, planner)
+        st.route_t = np.asarray(self.cfg.target_ne_m, np.float64)
+        return st
+
+    def _observation_discs(self, st: "_Step") -> tuple[np.ndarray, np.ndarray]:
+        """The obstacle rows of the observation: on the map, plus the proximity sensor's discs
+        that the map lacks, as in training (formation_env's footprint source): outside the
+        leader's footprint a follower is not blind."""
+        ob_ne, ob_r = st.ob_ne, st.ob_r
+        if st.source == "map":
+            loc_ne, loc_r = self._local_discs(st.ap)
             if len(loc_r):
                 new = np.ones(len(loc_r), bool) if not len(ob_r) else \
                     (np.linalg.norm(loc_ne[:, None] - ob_ne[None], axis=-1) >= 0.5).all(1)
                 ob_ne, ob_r = np.concatenate((ob_ne, loc_ne[new])), np.concatenate((ob_r, loc_r[new]))
-        obs = build_observation(pos, vel, nb_pos, nb_vel, np.ones(len(live), bool), route_t,
-                                ob_ne, ob_r, np.ones(len(ob_r), bool), self.cfg.n_uavs, self.obs_cfg)
-        form, avoid, policy_accel, v_des = self._act(obs, policy)
+        return ob_ne, ob_r
+
+    def _finish(self, st: "_Step") -> dict:
+        """The shield on the policy's acceleration, the setpoint sent, the step's record."""
+        ap, pos, vel, policy = st.ap, st.pos, st.vel, st.policy
+        form, avoid, policy_accel, v_des = st.parts
         # the shield sees what the policy saw plus the proximity sensor, which is always there
         loc_ne, loc_r = self._local_discs(ap)
-        accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
-                                           obstacle_ne=np.concatenate((ob_ne, loc_ne)),
-                                           obstacle_radius_m=np.concatenate((ob_r, loc_r)),
+        accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=st.nb_pos, neighbour_vel_ne=st.nb_vel,
+                                           obstacle_ne=np.concatenate((st.obs_ne, loc_ne)),
+                                           obstacle_radius_m=np.concatenate((st.obs_r, loc_r)),
                                            fence_ne_m=self.cfg.geofence_ne_m, cfg=self.shield)
         self.stats.shield_steps += acted > 0
         z_target = self.ground_z - self.cfg.altitude_m  # local NED: the estimator's origin need not be the ground
@@ -187,9 +204,189 @@ class ControlStep:
             else:
                 ap.setpoint(VEL_ONLY, vel=(self.vel_cmd[0], self.vel_cmd[1], float(np.clip(ALT_KV * z_err, -0.5, 0.5))))
         self.stats.steps += 1
-        return {"t_s": round(t_s, 3), "pos_ned_m": np.round(ap.pos, 3).tolist(), "vel_ned_m_s": np.round(ap.vel, 3).tolist(),
+        return {"t_s": round(st.t_s, 3), "pos_ned_m": np.round(ap.pos, 3).tolist(),
+                "vel_ned_m_s": np.round(ap.vel, 3).tolist(),
                 "accel_cmd": np.round(accel, 3).tolist(), "policy_accel": np.round(policy_accel, 3).tolist(),
                 "shield": int(acted), "formation_part": np.round(form[0], 3).tolist(),
-                "avoidance_part": np.round(avoid[0], 3).tolist(), "neighbours": len(live), "obstacles": len(ob_r),
-                "route_target": np.round(route_t, 2).tolist(),
-                "source": source, **({"obs": np.round(obs, 3).tolist()} if self.cfg.log_observation else {})}
+                "avoidance_part": np.round(avoid[0], 3).tolist(), "neighbours": len(st.live), "obstacles": len(st.obs_r),
+                "route_target": np.round(st.route_t, 2).tolist(),
+                "source": st.source, **({"obs": np.round(st.obs, 3).tolist()} if self.cfg.log_observation else {})}
+
+
+class _Step:
+    """One UAV's control step in flight through :func:`control_batch`'s stages."""
+
+    __slots__ = ("agent", "ap", "t_s", "pos", "vel", "live", "nb_pos", "nb_vel", "ob_ne", "ob_r", "source",
+                 "policy", "route_q", "route_t", "obs_ne", "obs_r", "obs", "parts")
+
+    def __init__(self, agent, ap, t_s: float) -> None:
+        self.agent, self.ap, self.t_s = agent, ap, t_s
+
+
+def _pad(rows: list[np.ndarray], width: int, tail: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of different lengths ``[k_i, *tail]`` -> ``[B, width, *tail]`` (zeros past each row's
+    end) and the valid mask ``[B, width]``."""
+    out = np.zeros((len(rows), width) + tail)
+    valid = np.zeros((len(rows), width), bool)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+        valid[i, :len(r)] = True
+    return out, valid
+
+
+def _route_targets(queries: list[tuple]) -> np.ndarray:
+    """Route targets [M, 2] of the planner queries (:meth:`ControlStep._route_query`): one
+    ``route_targets_batched`` call per field bank, arena and route config (one for a host's
+    UAVs), each UAV's map its own group, its field cached in its own row of the bank. That
+    planner gives :func:`autonomy.policy.route.route_targets`' answers (one map at a time),
+    every query's on its own (``tests/test_control_batch.py`` checks both)."""
+    from ..policy.route import route_targets_batched
+    out = np.zeros((len(queries), 2))
+    by_kind: dict = {}
+    for i, q in enumerate(queries):
+        # RouteConfig is frozen (equal configs batch); centroid and own-position routes apart
+        by_kind.setdefault((q[6], q[7], id(q[8]), q[4] is None), []).append(i)
+    for idx in by_kind.values():
+        qs = [queries[i] for i in idx]
+        k = max(len(q[3]) for q in qs)
+        centres, valid = _pad([q[2] for q in qs], k, (2,))
+        radii, _ = _pad([q[3] for q in qs], k)
+        (arena_n, arena_e), cfg, bank = qs[0][6], qs[0][7], qs[0][8]
+        rows = np.array([q[9] for q in qs])
+        versions = np.zeros(bank.rows, np.int64)
+        versions[rows] = [q[5] for q in qs]
+        out[idx] = route_targets_batched(np.array([q[0] for q in qs]), np.array([q[1] for q in qs]), centres, radii,
+                                         valid, arena_north=arena_n, arena_east=arena_e, cfg=cfg, bank=bank,
+                                         groups=rows, versions=versions,
+                                         reference_ne=None if qs[0][4] is None else np.array([q[4] for q in qs]))
+    return out
+
+
+def share_route_bank(agents: list) -> None:
+    """Give ``agents`` (one host's) one planner field bank, a row each, so that
+    :func:`control_batch` plans for all of them in one call; agents whose route resolution
+    differs from the first's keep their own."""
+    from ..policy.geodesic import FieldBank
+    if not agents:
+        return
+    res = agents[0].route_cfg.resolution_m
+    same = [a for a in agents if a.route_cfg.resolution_m == res]
+    bank = FieldBank(len(same), res)
+    for row, a in enumerate(same):
+        a.route_bank, a.route_row = bank, row
+
+
+def _rowwise(fn, rows: list, one) -> list:
+    """``fn(rows)`` -> a result per row; if it raises, ``one(row)`` for each row, so that a
+    row's error (its exception as its result) fails that row only."""
+    try:
+        return fn(rows)
+    except Exception:  # noqa: BLE001 - find the row at fault
+        if len(rows) == 1:
+            raise
+    out = []
+    for r in rows:
+        try:
+            out.append(one(r))
+        except Exception as e:  # noqa: BLE001
+            out.append(e)
+    return out
+
+
+def control_batch(items: list[tuple]) -> list:
+    """The control steps of several UAVs of one process, ``(agent, autopilot link, t_s)`` each,
+    in one pass: per UAV its inputs (neighbours, the map predicted to its time, local sensing),
+    then for all at once the planner (one call), the observation (one ``build_observation``
+    over the padded rows) and the actor (one pass per policy), then per UAV the shield and
+    its setpoint. Returns each UAV's step record, or the exception its step raised (one UAV's
+    bad input fails its own step only). Each stage computes every row on its own, so a UAV's
+    step is the one it takes alone (``tests/test_control_batch.py``)."""
+    cpu0 = time.thread_time()
+    out: list = [None] * len(items)
+    steps: list[tuple[int, _Step]] = []
+    for i, (agent, ap, t_s) in enumerate(items):
+        try:
+            steps.append((i, agent._begin(ap, t_s)))
+        except Exception as e:  # noqa: BLE001 - this UAV's step only
+            out[i] = e
+
+    def fail(bad: list[tuple[int, BaseException]]) -> None:
+        nonlocal steps
+        gone = {i for i, _ in bad}
+        for i, e in bad:
+            out[i] = e
+        steps = [(i, st) for i, st in steps if i not in gone]
+
+    # the planner: one call over every UAV that plans this tick
+    planning = [(i, st) for i, st in steps if st.route_q is not None]
+    if planning:
+        res = _rowwise(lambda rows: list(_route_targets([st.route_q for _, st in rows])),
+                       planning, lambda row: _route_targets([row[1].route_q])[0])
+        fail([(i, r) for (i, _), r in zip(planning, res) if isinstance(r, BaseException)])
+        for (i, st), r in zip(planning, res):
+            if not isinstance(r, BaseException):
+                st.route_t = r
+    # the observation, one call per observation layout (one for a host)
+    bad = []
+    for i, st in steps:
+        try:
+            st.obs_ne, st.obs_r = st.agent._observation_discs(st)
+        except Exception as e:  # noqa: BLE001
+            bad.append((i, e))
+    fail(bad)
+    by_cfg: dict = {}
+    for row in steps:
+        by_cfg.setdefault(id(row[1].agent.obs_cfg), []).append(row)
+    bad = []
+    for rows in by_cfg.values():
+        res = _rowwise(_observations, rows, lambda row: _observations([row])[0])
+        for (i, st), r in zip(rows, res):
+            if isinstance(r, BaseException):
+                bad.append((i, r))
+            else:
+                st.obs = r
+    fail(bad)
+    # the actor: one pass per policy flying this tick (the agents' own, their fallback)
+    by_policy: dict = {}
+    for row in steps:
+        by_policy.setdefault(id(row[1].policy), []).append(row)
+    bad = []
+    for rows in by_policy.values():
+        st0 = rows[0][1]
+        policy = st0.policy
+        res = st0.agent.models.act_rows(policy, [st.obs for _, st in rows])
+        cfg = policy.cfg
+        scale = cfg.max_accel_m_s2 if cfg.action == "accel" else cfg.observation.max_speed_m_s
+        for (i, st), r in zip(rows, res):
+            if isinstance(r, BaseException):
+                bad.append((i, r))
+            else:
+                f, a, accel, v_des = r
+                st.parts = (f[None] * scale, a[None] * scale, accel, v_des)
+    fail(bad)
+    for i, st in steps:
+        try:
+            out[i] = st.agent._finish(st)
+        except Exception as e:  # noqa: BLE001
+            out[i] = e
+    share_ms = 1000.0 * (time.thread_time() - cpu0) / len(items)
+    for agent, _, _ in items:
+        agent.stats.step_cpu_ms.append(share_ms)
+    return out
+
+
+def _observations(rows: list[tuple[int, _Step]]) -> list[np.ndarray]:
+    """``build_observation`` over the rows at once: neighbours and obstacles padded to the
+    longest row (padding rows invalid, which the function ignores)."""
+    sts = [st for _, st in rows]
+    a = sts[0].agent
+    m = max(len(st.nb_pos) for st in sts)
+    k = max(len(st.obs_r) for st in sts)
+    nb_pos, nb_valid = _pad([st.nb_pos for st in sts], m, (2,))
+    nb_vel, _ = _pad([st.nb_vel for st in sts], m, (2,))
+    ob_ne, ob_valid = _pad([st.obs_ne for st in sts], k, (2,))
+    ob_r, _ = _pad([st.obs_r for st in sts], k)
+    obs = build_observation(np.array([st.pos for st in sts]), np.array([st.vel for st in sts]), nb_pos, nb_vel,
+                            nb_valid, np.array([st.route_t for st in sts]), ob_ne, ob_r, ob_valid,
+                            np.array([st.agent.cfg.n_uavs for st in sts]), a.obs_cfg)
+    return list(obs)

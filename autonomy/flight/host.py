@@ -6,8 +6,9 @@ and failsafe behaviour — and runs the same :class:`~autonomy.flight.agent.Agen
 of its own. What the host adds is sharing: the models are loaded once (a per-UAV process
 spends most of its ~350 MB on torch and the weights), and the calls that batch run once for
 the UAVs that make them in the same moment (:mod:`autonomy.flight.models`): the followers'
-decodes of one broadcast image, the detector on those reconstructions, one actor pass for
-the control steps of one telemetry tick.
+decodes of one broadcast image, the detector on those reconstructions; and the control steps
+of one telemetry tick run as one pass (:func:`autonomy.flight.control.control_batch`: one
+planner call, one observation call and one actor pass for all of them).
 
 Killing the host looks to its vehicles like killing those agents: their links go silent and
 their failsafes act. SIGINT/SIGTERM stop every agent the way they stop one (each lands the
@@ -33,7 +34,8 @@ from comms.dataclass_config import cli_from_dataclass
 from .agent import Agent, AgentError
 from .cli import construct, rerun_hooks
 from .config import AgentConfig
-from .models import Models
+from .control import control_batch, share_route_bank
+from .models import MicroBatcher, Models
 
 __all__ = ["AgentHost", "HostCli", "main", "parse_args", "parse_uavs"]
 
@@ -85,6 +87,14 @@ class AgentHost:
             raise ValueError(f"two agents of one host with the same system id: {ids}")
         self.models = models or Models(window_s=window_s if len(cfgs) > 1 else 0.0, expected=self._expected)
         self.agents = [Agent(c, hooks=(hooks[i] if hooks else None), models=self.models) for i, c in enumerate(cfgs)]
+        self.steps: MicroBatcher | None = None
+        if len(self.agents) > 1:
+            # the control steps of one telemetry tick run as one pass (control_batch): the
+            # planner, the observation and the actor once for all; the map fields in one bank
+            share_route_bank(self.agents)
+            self.steps = MicroBatcher(control_batch, window_s=window_s, expected=lambda: self._expected("step"))
+            for a in self.agents:
+                a.stepper = self.steps
         self.codes: dict[int, int] = {}
         self._flying: set[int] = set()
         self._lock = threading.Lock()
@@ -194,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         return host.run()
     finally:
         stats = host.models.batch_stats()
+        if host.steps is not None:
+            stats["control step"] = {"calls": host.steps.calls, "batches": host.steps.rounds}
         if stats:
             print("swarm-host: batched calls " + ", ".join(f"{k} {v['calls']} in {v['batches']} batches"
                                                           for k, v in stats.items()), flush=True)

@@ -113,6 +113,8 @@ class Models:
         self._lock = threading.Lock()
         self._loaded: dict[tuple[str, str], object] = {}
         self._batchers: dict[tuple, MicroBatcher] = {}
+        self._direct: dict[str, dict] = {}
+        """Calls batched by the caller (act_rows): calls and batches, as a batcher counts them."""
 
     # -- loading (once per path) -----------------------------------------------------------
 
@@ -150,6 +152,10 @@ class Models:
         """Per batched call: calls made and batches run (their ratio is the mean batch size)."""
         out: dict[str, dict] = {}
         with self._lock:
+            for k, c in self._direct.items():
+                d = out.setdefault(k, {"calls": 0, "batches": 0})
+                d["calls"] += c["calls"]
+                d["batches"] += c["batches"]
             for k, b in self._batchers.items():
                 d = out.setdefault(k[0], {"calls": 0, "batches": 0})
                 d["calls"] += b.calls
@@ -166,6 +172,16 @@ class Models:
         if self.window_s <= 0:
             return _act_rows(policy, [obs])[0]
         return self._batcher(("act", id(policy)), "act", lambda rows: _act_rows(policy, rows))(obs)
+
+    def act_rows(self, policy, rows: list[np.ndarray]) -> list:
+        """:meth:`act_parts` of several observations in one actor pass, at once (the caller,
+        :func:`autonomy.flight.control.control_batch`, batched them): a result per row, or the
+        exception its row raised (one bad row fails only its own)."""
+        with self._lock:
+            c = self._direct.setdefault("act", {"calls": 0, "batches": 0})
+            c["calls"] += len(rows)
+            c["batches"] += 1
+        return _act_rows(policy, rows, isolate=True)
 
     def decode(self, codec, values: np.ndarray, receiver: int, erased: np.ndarray) -> np.ndarray:
         """One payload's received values [n_real] and erasure mask -> the image [H, W, 3]."""
@@ -184,15 +200,19 @@ class Models:
                              lambda rows: detector.detect_batch(np.stack(rows)))(a)
 
 
-def _act_rows(policy, rows: list[np.ndarray]) -> list:
+def _act_rows(policy, rows: list[np.ndarray], *, isolate: bool = False) -> list:
+    """The actor on the rows at once; a bad row raises (alone) or, among others, becomes its
+    own result's exception (``isolate``: a bad single row too)."""
     import torch
 
     from ..policy.observation import ObservationError
     actor = policy.actor
     try:
         o = policy.check(np.stack(rows))
-    except (ObservationError, ValueError):
+    except (ObservationError, ValueError) as e:
         if len(rows) == 1:
+            if isolate:
+                return [e]
             raise
         # someone's row is bad: each caller gets its own result or its own error
         out = []

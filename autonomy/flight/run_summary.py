@@ -185,13 +185,24 @@ def _realtime_figures(agent_summaries: dict, n_uavs: int) -> dict:
     uss = [x for x in uss.values() if x is not None]
     cpu = {s.get("pid", name): s.get("cpu_s") for name, s in agent_summaries.items()}
     cpu = [x for x in cpu.values() if x is not None]
+    # flying: each process's CPU from its first control step to its last, over the steps its UAVs ran
+    spans: dict = {}
+    for name, s in agent_summaries.items():
+        a, b = s.get("process_cpu_first_s"), s.get("process_cpu_last_s")
+        if a is None or b is None:
+            continue
+        lo, hi, n = spans.get(s.get("pid", name), (a, b, 0))
+        spans[s.get("pid", name)] = (min(lo, a), max(hi, b), n + s.get("steps", 0))
+    fly_cpu, fly_steps = sum(hi - lo for lo, hi, _ in spans.values()), sum(n for *_, n in spans.values())
     return {"missed_step_fraction": max(fr) if fr else None,
             "missed_step_fraction_mean": round(float(np.mean(fr)), 4) if fr else None,
             "missed_steps": sum(s.get("missed_steps", 0) for s in agent_summaries.values()),
             "expected_steps": sum(s.get("expected_steps", 0) for s in agent_summaries.values()),
             "rss_mb_per_uav": round(sum(uss) / n_uavs, 1) if uss and n_uavs else None,
             "agent_memory_mb_total": round(sum(uss), 1) if uss else None,
-            "agent_cpu_s_total": round(sum(cpu), 1) if cpu else None}
+            "agent_cpu_s_total": round(sum(cpu), 1) if cpu else None,
+            "agent_cpu_ms_per_step_flying": round(1000.0 * fly_cpu / fly_steps, 3) if fly_steps else None,
+            "step_cpu_ms_median": _median([s.get("step_cpu_ms_median") for s in agent_summaries.values()])}
 
 
 def _median(xs):
