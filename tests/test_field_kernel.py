@@ -79,3 +79,32 @@ def test_field_bank_build_is_geodesic_field():
         assert np.array_equal(b.dist, g.dist) and np.array_equal(b.pred, g.pred)
         assert bank.version[row] == f and b.contains(pts[f])
     assert not bank.filled[[4, 5]].any()
+
+
+def test_compiled_segment_test_is_the_numpy_one():
+    from autonomy.policy.field_kernel import segments_blocked
+    from autonomy.policy.geodesic import segment_blocked
+
+    rng = np.random.default_rng(8)
+    p0, p1 = rng.uniform(-5, 5, (800, 2)), rng.uniform(-5, 5, (800, 2))
+    p1[:30] = p0[:30]  # zero-length segments
+    c, r = rng.uniform(-5, 5, (800, 9, 2)), rng.uniform(0.2, 1.5, (800, 9))
+    v = rng.random((800, 9)) < 0.7
+    numpy_path = segment_blocked(p0[None], p1[None], c[None], r[None], v[None], 0.45)[0]  # leading axis: numpy
+    assert np.array_equal(segments_blocked(p0, p1, c, r, v, 0.45), numpy_path)
+    assert np.array_equal(segment_blocked(p0, p1, c, r, v, 0.45), numpy_path) and 0 < numpy_path.sum() < 800
+
+
+def test_compiled_distance_look_up_is_the_numpy_one():
+    cfg = RouteConfig()
+    lo, shape, tgt, c, r, v, edges = _specs("dense", 6, 9, cfg)
+    bank = FieldBank(6, cfg.resolution_m)
+    pts = np.random.default_rng(1).uniform([-2.0, -4.0], [17.0, 4.0], (6, 3, 2))
+    bank.build(np.arange(6), c, r, v, tgt, pts.min(1), pts.max(1), (-4.0, 24.0), (-12.0, 12.0), cfg)
+    rng = np.random.default_rng(2)
+    rows = rng.integers(0, 6, 3000)
+    p = rng.uniform([-8.0, -16.0], [28.0, 16.0], (3000, 2))  # inside, across the edges and outside every window
+    d0, c0 = bank.distance_at(rows, p, compiled=False)
+    d1, c1 = bank.distance_at(rows, p)
+    assert np.array_equal(d0, d1) and np.array_equal(c0, c1)
+    assert np.isfinite(d0).any() and (c0 == -1).any()

@@ -34,7 +34,7 @@ try:  # numba compiles the kernel; without it the reference runs (same results, 
 except ImportError:  # pragma: no cover - numba is a locked dependency
     njit = None
 
-__all__ = ["build_fields", "build_fields_reference", "NO_PATH", "COMPILED"]
+__all__ = ["build_fields", "build_fields_reference", "segments_blocked", "distances_at", "NO_PATH", "COMPILED"]
 
 NO_PATH = -9999
 _SQRT2 = math.sqrt(2.0)
@@ -267,7 +267,48 @@ def _pop(hk, hv, size):
         i = m
 
 
+def _segments_kernel(p0, p1, centres, radii, valid, infl, out):
+    for m in range(p0.shape[0]):
+        a0, a1 = p0[m, 0], p0[m, 1]
+        d0, d1 = p1[m, 0] - a0, p1[m, 1] - a1
+        L2 = max(d0 * d0 + d1 * d1, 1e-12)
+        hit = False
+        for k in range(centres.shape[1]):
+            if not valid[m, k]:
+                continue
+            c0, c1 = centres[m, k, 0], centres[m, k, 1]
+            t = min(max(((c0 - a0) * d0 + (c1 - a1) * d1) / L2, 0.0), 1.0)
+            g0, g1 = c0 - (a0 + t * d0), c1 - (a1 + t * d1)
+            rr = radii[m, k] + infl
+            if g0 * g0 + g1 * g1 < rr * rr:
+                hit = True
+                break
+        out[m] = hit
+
+
+def _distance_kernel(dist, origin, shape, rows, p, res, out_d, out_c):
+    for m in range(p.shape[0]):
+        r = rows[m]
+        h, w = shape[r, 0], shape[r, 1]
+        o0, o1 = origin[r, 0], origin[r, 1]
+        ci, cj = int(np.rint((p[m, 0] - o0) / res)), int(np.rint((p[m, 1] - o1) / res))
+        best, cell = np.inf, -1
+        for di in range(-2, 3):
+            i = ci + di
+            for dj in range(-2, 3):
+                j = cj + dj
+                if i < 0 or i >= h or j < 0 or j >= w:
+                    continue
+                e0, e1 = p[m, 0] - (o0 + res * i), p[m, 1] - (o1 + res * j)
+                v = dist[r, i * w + j] + math.sqrt(e0 * e0 + e1 * e1)
+                if v < best:
+                    best, cell = v, i * w + j
+        out_d[m], out_c[m] = best, cell
+
+
 if njit is not None:
+    _distance_kernel = njit(cache=True)(_distance_kernel)
+    _segments_kernel = njit(cache=True)(_segments_kernel)
     _less = njit(cache=True, inline="always")(_less)
     _push = njit(cache=True)(_push)
     _pop = njit(cache=True)(_pop)
@@ -293,3 +334,26 @@ def build_fields(origin: np.ndarray, shape: np.ndarray, target: np.ndarray, cent
             np.ascontiguousarray(radii, np.float64).reshape(f, k), np.ascontiguousarray(valid, np.bool_).reshape(f, k),
             np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(edges, np.bool_).reshape(f, 4),
             float(res), float(infl), float(clear_m), float(clear_w), dist_out, pred_out)
+
+
+def segments_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray,
+                     inflate_m: float) -> np.ndarray:
+    """Whether each segment ``p0[m] -> p1[m]`` (``[M, 2]``) passes within ``radius + inflate_m``
+    of a valid disc of its own ``centres [M, K, 2]``/``radii [M, K]``/``valid [M, K]``: ``[M]``
+    bool, compiled. Its reference is :func:`autonomy.policy.geodesic.segment_blocked` (any
+    leading shape, numpy), which calls this for the planner's [M, K] queries; the same arithmetic."""
+    out = np.empty(len(p0), np.bool_)
+    _segments_kernel(p0, p1, centres, radii, valid, float(inflate_m), out)
+    return out
+
+
+def distances_at(dist: np.ndarray, origin: np.ndarray, shape: np.ndarray, rows: np.ndarray, p: np.ndarray,
+                 res: float) -> tuple[np.ndarray, np.ndarray]:
+    """(remaining path length [M], the cell it leaves from [M], -1: none) of points ``p [M, 2]``
+    on bank rows ``rows [M]`` (a :class:`autonomy.policy.geodesic.FieldBank`'s arrays): the best
+    of the 5 x 5 cells round each point by cell distance + straight hop, the first in row-major
+    order on a tie; compiled. Its reference is ``FieldBank.distance_at``'s numpy path."""
+    out_d, out_c = np.empty(len(p)), np.empty(len(p), np.int64)
+    _distance_kernel(dist, origin, shape, np.asarray(rows, np.int64), np.ascontiguousarray(p, np.float64), float(res),
+                     out_d, out_c)
+    return out_d, out_c

@@ -102,6 +102,12 @@ class FormationEnv:
         self._truth_route_memo = None  # (inputs, route targets) of the last truth-planned call
         self._episode = np.zeros(b, np.int64)
         self.route_stats: dict = {}
+        if pool is not None:  # the truth fields of every pool world, built once now (not during steps)
+            everyone = np.arange(len(pool.target_ne_m))
+            if cfg.geodesic_reward or cfg.route_time_scale:
+                pool.true_fields(everyone, self.scenario, replace(cfg.route, clearance_weight=0.0), self.route_stats)
+            if cfg.planner:
+                pool.true_fields(everyone, self.scenario, cfg.route, self.route_stats)
         self.maps = None
         if cfg.obstacle_source == "footprint":
             from sitl.camera import CameraModel
@@ -213,7 +219,10 @@ class FormationEnv:
             # follower the swarm has carried outside the leader's footprint is not blind. A local
             # disc already in the map (a track within 0.5 m) is left to the map's row.
             c, r, v = self.maps.arrays()
-            km = c.shape[1]
+            # a map lists its tracks first: the columns past the longest list hold nothing
+            used = np.flatnonzero(v.any(0))
+            km = int(used[-1]) + 1 if len(used) else 1  # (one empty column: the planner still counts its queries)
+            c, r, v = c[:, :km], r[:, :km], v[:, :km]
             mc, mr, mv = (np.broadcast_to(c[:, None], (b, n, km, 2)), np.broadcast_to(r[:, None], (b, n, km)),
                           np.broadcast_to(v[:, None], (b, n, km)))
             if source == "footprint_map" or k == 0:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from .field_kernel import NO_PATH, build_fields
+from .field_kernel import COMPILED, NO_PATH, build_fields, distances_at, segments_blocked
 
 __all__ = ["RouteConfig", "segment_blocked", "GeodesicField", "geodesic_field", "field_windows", "FieldBank"]
 
@@ -62,9 +62,18 @@ def segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: 
                     inflate_m: float) -> np.ndarray:
     """Whether the segment ``p0 -> p1`` ``[..., 2]`` passes within ``radius + inflate_m`` of a
     valid disc ``centres [..., K, 2]``; ``[...]`` bool."""
+    p0, p1, centres = np.asarray(p0, np.float64), np.asarray(p1, np.float64), np.asarray(centres, np.float64)
+    if COMPILED and p0.ndim == 2 and centres.ndim == 3 and p0.shape[0] * centres.shape[1] >= 64:
+        # the planner's queries: the compiled loop (field_kernel.segments_blocked)
+        radii, valid = np.asarray(radii), np.asarray(valid)
+        (m,), k = np.broadcast_shapes(p0.shape[:-1], p1.shape[:-1], centres.shape[:-2], radii.shape[:-1],
+                                      valid.shape[:-1]), centres.shape[1]
+        centres = np.broadcast_to(centres, (m, k, 2))
+        return segments_blocked(np.broadcast_to(p0, (m, 2)), np.broadcast_to(p1, (m, 2)), centres,
+                                np.broadcast_to(np.asarray(radii, np.float64), (m, k)),
+                                np.broadcast_to(np.asarray(valid, bool), (m, k)), inflate_m)
     # north and east apart: the same arithmetic as on [..., 2] rows (a sum of two is one add),
     # without the strided trailing axis
-    p0, p1, centres = np.asarray(p0), np.asarray(p1), np.asarray(centres)
     d0, d1 = p1[..., 0] - p0[..., 0], p1[..., 1] - p0[..., 1]
     L2 = np.maximum(d0 * d0 + d1 * d1, 1e-12)[..., None]
     a0, a1 = p0[..., 0, None], p0[..., 1, None]
@@ -262,8 +271,12 @@ class FieldBank:
         w = self.shape[rows, 1]
         return self.origin[rows] + self.res * np.stack((idx // w, idx % w), -1)
 
-    def distance_at(self, rows: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`GeodesicField.distance_at` for points ``p [M, 2]``, each on row ``rows [M]``."""
+    def distance_at(self, rows: np.ndarray, p: np.ndarray, *, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`GeodesicField.distance_at` for points ``p [M, 2]``, each on row ``rows [M]``
+        (compiled: :func:`autonomy.policy.field_kernel.distances_at`; ``compiled=False``: this
+        numpy reference)."""
+        if compiled and COMPILED:
+            return distances_at(self.dist, self.origin, self.shape, rows, p, self.res)
         # north and east apart (the same arithmetic as GeodesicField.distance_at)
         res = self.res
         o0, o1 = self.origin[rows, 0][:, None], self.origin[rows, 1][:, None]
