@@ -47,6 +47,8 @@ Kalman tracks still jitter by centimetres frame to frame, which would otherwise 
 field at every frame). The query side always reads the map as it is now: a route target is
 checked against the current discs (line of sight), only the distance field may be stale."""
 
+_NEVER = np.iinfo(np.int64).max
+
 FALLBACK_S = 3.0
 """Seconds without an image reaching the map (in flight: a decoded payload) after which a follower
 flies its policy's fallback: policy-eval's rule and swarm-agent's --fallback default."""
@@ -159,6 +161,7 @@ class FootprintMaps:
         self.version = np.zeros(batch, np.int64)
         self.route_version = np.zeros(batch, np.int64)
         self._pending: list[list[tuple[int, tuple | None, np.ndarray, float]]] = [[] for _ in range(batch)]
+        self._next_due = np.full(batch, _NEVER, np.int64)  # each world's earliest pending delivery step
         self._ctr = np.zeros((batch, k_max, 2))
         self._rad = np.zeros((batch, k_max))
         self._val = np.zeros((batch, k_max), bool)
@@ -175,6 +178,7 @@ class FootprintMaps:
         for w in np.asarray(idx).reshape(-1):
             self.maps[w] = self._new_map()
             self._pending[w] = []
+            self._next_due[w] = _NEVER
             self.covered[w] = False
             self._val[w] = False
             self.version[w] += 1
@@ -193,9 +197,11 @@ class FootprintMaps:
         ``steps`` [B] is each world's step count (its episode clock), ``leader_ne`` [B, 2]."""
         r = self.rates
         R = np.diag([r.position_std_m ** 2, r.position_std_m ** 2, r.radius_std_m ** 2]) + np.eye(3) * 1e-6
-        for w in range(self.b):
-            if active is not None and not active[w]:
-                continue
+        steps = np.asarray(steps)
+        due = (steps % self.period == 0) | (self._next_due <= steps)  # a capture or a delivery: the rest wait
+        if active is not None:
+            due &= active
+        for w in np.flatnonzero(due):
             s = int(steps[w])
             if s % self.period == 0:
                 c = leader_ne[w]
@@ -228,6 +234,7 @@ class FootprintMaps:
                 self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
                 self.version[w] += 1
                 self._note_route_change(w)
+            self._next_due[w] = self._pending[w][0][0] if self._pending[w] else _NEVER
 
     def _note_route_change(self, w: int) -> None:
         """Move world ``w``'s route_version if its discs now differ from those of the last move

@@ -265,33 +265,33 @@ _COMPILED_FROM = 64
 
 def _observation_rows(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob_pos, ob_rad, ob_valid, n, consts,
                       m_rows, k_rows, out):
-    """:func:`build_observation`'s numbers for flat rows ``[L, ...]`` into ``out [L, obs_dim]``
+    """:func:`build_observation`'s numbers for rows ``[A, I, ...]`` into ``out [A, I, obs_dim]``
     (zeros), float32 where the numpy path is float32 and float64 where it is: the velocity
     rows' difference is float64 (own velocity rounded to float32 first), then rounded."""
     max_speed, clip_t, n_scale, obs_d2, inv_d, inv_v, clip_o, rad_scale = consts
     big = np.float32(np.inf)
     zero = np.float32(0.0)
-    r_nb, r_ob = nb_pos.shape[1], ob_pos.shape[1]
+    r_nb, r_ob = nb_pos.shape[2], ob_pos.shape[2]
     key_nb = np.empty(r_nb, np.float32)
     key_ob = np.empty(r_ob, np.float32)
     s_nb = 6
     s_ob = 6 + 5 * m_rows
-    for i in range(own_pos.shape[0]):
-        out[i, 0] = own_vel[i, 0] / max_speed
-        out[i, 1] = own_vel[i, 1] / max_speed
-        t0, t1 = target[i, 0] - own_pos[i, 0], target[i, 1] - own_pos[i, 1]
+    for a, i in np.ndindex(own_pos.shape[0], own_pos.shape[1]):
+        out[a, i, 0] = own_vel[a, i, 0] / max_speed
+        out[a, i, 1] = own_vel[a, i, 1] / max_speed
+        t0, t1 = target[a, i, 0] - own_pos[a, i, 0], target[a, i, 1] - own_pos[a, i, 1]
         dt = math.sqrt(t0 ** 2 + t1 ** 2)
-        out[i, 2] = t0 / max(dt, 1e-6)
-        out[i, 3] = t1 / max(dt, 1e-6)
-        out[i, 4] = min(dt, clip_t) / clip_t
-        out[i, 5] = n[i] / n_scale
-        p0, p1 = np.float64(np.float32(own_pos[i, 0])), np.float64(np.float32(own_pos[i, 1]))
-        v0, v1 = np.float64(np.float32(own_vel[i, 0])), np.float64(np.float32(own_vel[i, 1]))
+        out[a, i, 2] = t0 / max(dt, 1e-6)
+        out[a, i, 3] = t1 / max(dt, 1e-6)
+        out[a, i, 4] = min(dt, clip_t) / clip_t
+        out[a, i, 5] = n[a, i] / n_scale
+        p0, p1 = np.float64(np.float32(own_pos[a, i, 0])), np.float64(np.float32(own_pos[a, i, 1]))
+        v0, v1 = np.float64(np.float32(own_vel[a, i, 0])), np.float64(np.float32(own_vel[a, i, 1]))
         if m_rows > 0 and r_nb > 0:
             for j in range(r_nb):
                 key_nb[j] = big
-                if nb_valid[i, j]:
-                    rn, re = np.float32(nb_pos[i, j, 0] - p0), np.float32(nb_pos[i, j, 1] - p1)
+                if nb_valid[a, i, j]:
+                    rn, re = np.float32(nb_pos[a, i, j, 0] - p0), np.float32(nb_pos[a, i, j, 1] - p1)
                     d2 = rn * rn + re * re
                     if d2 <= obs_d2:
                         key_nb[j] = d2
@@ -303,20 +303,20 @@ def _observation_rows(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob_pos
                 if jb < 0:
                     break
                 key_nb[jb] = big
-                rn, re = np.float32(nb_pos[i, jb, 0] - p0), np.float32(nb_pos[i, jb, 1] - p1)
+                rn, re = np.float32(nb_pos[a, i, jb, 0] - p0), np.float32(nb_pos[a, i, jb, 1] - p1)
                 c = s_nb + 5 * t
-                out[i, c] = rn * inv_d
-                out[i, c + 1] = re * inv_d
-                out[i, c + 2] = (nb_vel[i, jb, 0] - v0) * np.float64(inv_v)
-                out[i, c + 3] = (nb_vel[i, jb, 1] - v1) * np.float64(inv_v)
-                out[i, c + 4] = 1.0
+                out[a, i, c] = rn * inv_d
+                out[a, i, c + 1] = re * inv_d
+                out[a, i, c + 2] = (nb_vel[a, i, jb, 0] - v0) * np.float64(inv_v)
+                out[a, i, c + 3] = (nb_vel[a, i, jb, 1] - v1) * np.float64(inv_v)
+                out[a, i, c + 4] = 1.0
         if k_rows > 0 and r_ob > 0:
             for j in range(r_ob):
                 key_ob[j] = big
-                if ob_valid[i, j]:
-                    rn, re = np.float32(ob_pos[i, j, 0] - p0), np.float32(ob_pos[i, j, 1] - p1)
+                if ob_valid[a, i, j]:
+                    rn, re = np.float32(ob_pos[a, i, j, 0] - p0), np.float32(ob_pos[a, i, j, 1] - p1)
                     dc = np.float32(math.sqrt(np.float64(rn * rn + re * re)))
-                    key_ob[j] = dc - np.float32(ob_rad[i, j])
+                    key_ob[j] = dc - np.float32(ob_rad[a, i, j])
             for t in range(min(k_rows, r_ob)):
                 best, jb = big, -1
                 for j in range(r_ob):
@@ -326,16 +326,16 @@ def _observation_rows(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob_pos
                     break
                 surf = key_ob[jb]
                 key_ob[jb] = big
-                rn, re = np.float32(ob_pos[i, jb, 0] - p0), np.float32(ob_pos[i, jb, 1] - p1)
+                rn, re = np.float32(ob_pos[a, i, jb, 0] - p0), np.float32(ob_pos[a, i, jb, 1] - p1)
                 dc = np.float32(math.sqrt(np.float64(rn * rn + re * re)))
                 inv = np.float32(1.0) / max(dc, np.float32(1e-6))
-                rad = np.float32(ob_rad[i, jb])
+                rad = np.float32(ob_rad[a, i, jb])
                 c = s_ob + 5 * t
-                out[i, c] = rn * inv
-                out[i, c + 1] = re * inv
-                out[i, c + 2] = min(max(surf, zero), clip_o) / clip_o
-                out[i, c + 3] = rad / rad_scale
-                out[i, c + 4] = 1.0
+                out[a, i, c] = rn * inv
+                out[a, i, c + 1] = re * inv
+                out[a, i, c + 2] = min(max(surf, zero), clip_o) / clip_o
+                out[a, i, c + 3] = rad / rad_scale
+                out[a, i, c + 4] = 1.0
 
 
 _COMPILED = njit is not None
@@ -351,10 +351,15 @@ def _observation_compiled(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob
     consts = (float(cfg.max_speed_m_s), float(cfg.target_distance_clip_m), float(cfg.n_uavs_scale),
               f32(cfg.observation_distance_m ** 2), f32(1.0 / cfg.observation_distance_m), f32(0.5 / cfg.max_speed_m_s),
               f32(cfg.obstacle_distance_clip_m), f32(cfg.obstacle_radius_scale_m))
+    # two leading axes as they come (the env's [B, N] broadcast views, never copied); others folded
+    two = lead if len(lead) == 2 else (1, size)
+
+    def fold(x, trailing):
+        return x if len(lead) == 2 else x.reshape(two + trailing)
+
     rnb, rob = nb_pos.shape[-2], ob_pos.shape[-2]
-    _observation_rows(own_pos.reshape(size, 2), own_vel.reshape(size, 2), target.reshape(size, 2),
-                      nb_pos.reshape(size, rnb, 2), nb_vel.reshape(size, rnb, 2), nb_valid.reshape(size, rnb),
-                      ob_pos.reshape(size, rob, 2), ob_rad.reshape(size, rob), ob_valid.reshape(size, rob),
-                      np.broadcast_to(np.asarray(n, np.float64), lead).reshape(size), consts,
-                      lay.max_neighbours, lay.max_obstacles, out)
+    _observation_rows(fold(own_pos, (2,)), fold(own_vel, (2,)), fold(target, (2,)), fold(nb_pos, (rnb, 2)),
+                      fold(nb_vel, (rnb, 2)), fold(nb_valid, (rnb,)), fold(ob_pos, (rob, 2)), fold(ob_rad, (rob,)),
+                      fold(ob_valid, (rob,)), fold(np.broadcast_to(np.asarray(n, np.float64), lead), ()), consts,
+                      lay.max_neighbours, lay.max_obstacles, out.reshape(two + (lay.obs_dim,)))
     return out.reshape(lead + (lay.obs_dim,))

@@ -1,0 +1,80 @@
+"""FootprintMaps.capture visits only the worlds with a capture or a delivery due: against the
+loop over every world it replaced (frozen below), the same maps, versions, route versions and
+random draws, step by step, with resets and frozen worlds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from autonomy.policy.map_source import FootprintMaps, perception_rates
+from sitl.world import generate_worlds, scenario_by_name
+
+
+def _frozen_capture(self, steps, leader_ne, ctr, rad, valid, active=None):
+    r = self.rates
+    R = np.diag([r.position_std_m ** 2, r.position_std_m ** 2, r.radius_std_m ** 2]) + np.eye(3) * 1e-6
+    for w in range(self.b):
+        if active is not None and not active[w]:
+            continue
+        s = int(steps[w])
+        if s % self.period == 0:
+            c = leader_ne[w]
+            inside = valid[w] & (np.abs(ctr[w, :, 0] - c[0]) <= self.half) & (np.abs(ctr[w, :, 1] - c[1]) <= self.half)
+            self.covered[w] |= inside
+            self.frames += 1
+            if self.rng.random() < r.image_loss:
+                self.lost_frames += 1
+                self._pending[w].append((s + self.latency, None, c.copy(), s * self.dt))
+            else:
+                det = inside & (self.rng.random(self.k_true) < r.recall)
+                m = int(det.sum())
+                ne = ctr[w, det] + r.position_std_m * self.rng.standard_normal((m, 2))
+                rr = np.maximum(rad[w, det] + r.radius_std_m * self.rng.standard_normal(m), 0.05)
+                nfp = int(self.rng.poisson(r.false_positives_per_image))
+                if nfp:
+                    fp = c + self.rng.uniform(-self.half, self.half, (nfp, 2))
+                    ne = np.concatenate((ne, fp))
+                    rr = np.concatenate((rr, self.rng.uniform(*self.radius_range, nfp)))
+                self._pending[w].append((s + self.latency, (ne, rr, np.ones(len(rr))), c.copy(), s * self.dt))
+        while self._pending[w] and self._pending[w][0][0] <= s:
+            _, obs, c, t_cap = self._pending[w].pop(0)
+            mp = self.maps[w]
+            t = max(t_cap, mp.time_s or 0.0)
+            if obs is None:
+                mp.predict(t)
+            else:
+                mp.update(obs, t, R, footprint_ne_m=self._corners(c))
+                self.last_delivery[w] = s
+            self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
+            self.version[w] += 1
+            self._note_route_change(w)
+
+
+def test_capture_of_the_due_worlds_is_the_loop_over_every_world():
+    sc = scenario_by_name("dense")
+    b = 12
+    w = generate_worlds(sc, b, np.random.default_rng(0), n_uavs=8)
+    kw = dict(half_width_m=5.0, dt_s=0.1, radius_range_m=sc.obstacle_radius_m)
+    rates = perception_rates("digital", "rayleigh", 10.0)  # a third of the images lost
+    new = FootprintMaps(b, w.obstacle_ne_m.shape[1], rates, np.random.default_rng(3), **kw)
+    old = FootprintMaps(b, w.obstacle_ne_m.shape[1], rates, np.random.default_rng(3), **kw)
+    rng = np.random.default_rng(4)
+    steps = rng.integers(0, 3, b)  # worlds out of phase
+    leader = np.zeros((b, 2))
+    for t in range(60):
+        active = rng.random(b) < 0.9
+        steps = steps + active
+        leader = leader + rng.uniform(-0.2, 0.5, (b, 2)) * np.array([1.0, 0.3])
+        new.capture(steps, leader, w.obstacle_ne_m, w.obstacle_radius_m, w.obstacle_valid, active=active)
+        _frozen_capture(old, steps, leader, w.obstacle_ne_m, w.obstacle_radius_m, w.obstacle_valid, active=active)
+        for a, c in zip(new.arrays(), old.arrays()):
+            np.testing.assert_array_equal(a, c)
+        for name in ("version", "route_version", "covered", "last_delivery"):
+            np.testing.assert_array_equal(getattr(new, name), getattr(old, name))
+        assert (new.frames, new.lost_frames) == (old.frames, old.lost_frames)
+        if t % 17 == 16:
+            idx = rng.choice(b, 3, replace=False)
+            new.reset(idx), old.reset(idx)
+            steps[idx] = 0
+    assert new.frames > 100 and new.lost_frames > 0 and new._val.any()
+    assert new.rng.random() == old.rng.random()
