@@ -21,10 +21,13 @@ pipq() {  # pip, quiet; its whole output (less the local index's "is ignored" no
     fi
     rm -f "$log"
 }
-stamp=.venv/.installed-$(cat pyproject.toml requirements.lock | sha1sum | cut -c1-12)
+stamp=.venv/.installed-$(cat pyproject.toml requirements.lock scripts/mavproxy.lock | sha1sum | cut -c1-12)
 if [ ! -f "$stamp" ]; then
     pipq install -q --require-hashes -r requirements.lock
     pipq install -q --no-deps -e .
+    # MAVProxy beside the environment, not in it (why: scripts/mavproxy.lock)
+    rm -rf .venv/mavproxy
+    pipq install -q --no-deps --require-hashes --target .venv/mavproxy -r scripts/mavproxy.lock
     .venv/bin/python -c "import sitl, torch, pymavlink, cv2, filterpy, rerun, mpe2, pytest"
     pipq check
     rm -f .venv/.installed-*
