@@ -12,32 +12,21 @@ behaviour so that both can change without touching each other.
   (0/1) and ``SYSID_MYGCS`` (default 255). ArduPilot 4.7 renamed them ``MAV_GCS_SYSID``
   (with ``MAV_GCS_SYSID_HI`` for a range) and bit 0 of ``MAV_OPTIONS``. PX4 has no such
   option: its protection is signing (``comms.radio.signing``).
-- **Non-finite command parameters**: +-inf is never a valid parameter, and NaN only where
-  the MAVLink spec gives it a meaning ("use the default", e.g. NAV_TAKEOFF's altitude).
-  Commands with a non-finite parameter they read as a number are refused with
-  MAV_RESULT_DENIED ("supported, but invalid parameters") before they run.
+- **Non-finite command parameters** are read parameter by parameter as the autopilots read
+  them (:mod:`sitl.command_params`): ignored where the command does not use them, given
+  MAVLink's meaning where NaN has one, refused with MAV_RESULT_DENIED otherwise.
 - **A forced disarm never bricks the vehicle**: a vehicle disarmed in the air falls; once
   it is on the ground it is landed again, so it can be re-armed.
 """
 
 from __future__ import annotations
 
-import math
-
 from pymavlink.dialects.v20 import common as M
 
-__all__ = ["RADIO_MSG_IDS", "sender_allowed", "command_params_refusal", "settle_disarmed"]
+__all__ = ["RADIO_MSG_IDS", "sender_allowed", "settle_disarmed"]
 
 MAV_MSG_ID_RADIO = 166  # ardupilotmega dialect; not in common
 RADIO_MSG_IDS = frozenset({MAV_MSG_ID_RADIO, M.MAVLINK_MSG_ID_RADIO_STATUS})
-
-# command -> indices (0-based) of parameters it reads as numbers, where NaN is not "default"
-_NUMERIC_PARAMS = {
-    M.MAV_CMD_COMPONENT_ARM_DISARM: (0, 1),
-    M.MAV_CMD_DO_SET_MODE: (0, 1, 2),
-    M.MAV_CMD_SET_MESSAGE_INTERVAL: (0, 1),
-    M.MAV_CMD_REQUEST_MESSAGE: (0,),
-}
 
 
 def sender_allowed(*, own_sysid: int, enforce: bool, gcs_sysid: int, msg) -> bool:
@@ -47,16 +36,6 @@ def sender_allowed(*, own_sysid: int, enforce: bool, gcs_sysid: int, msg) -> boo
     if not enforce or sysid == own_sysid or sysid == gcs_sysid:
         return True
     return msg.get_msgId() in RADIO_MSG_IDS
-
-
-def command_params_refusal(cmd: int, params: list[float]) -> int | None:
-    """MAV_RESULT_DENIED for a command with an infinite parameter, or a NaN where the
-    command needs a number; None if the parameters may go to the handler."""
-    if any(math.isinf(p) for p in params):
-        return M.MAV_RESULT_DENIED
-    if any(math.isnan(params[i]) for i in _NUMERIC_PARAMS.get(cmd, ())):
-        return M.MAV_RESULT_DENIED
-    return None
 
 
 def settle_disarmed(vehicle, pos_down_m: float) -> None:

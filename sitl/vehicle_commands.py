@@ -10,7 +10,7 @@ from dataclasses import replace
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .authorise import command_params_refusal
+from .command_params import command_int_params, read_params
 from .flavours import (_AIRFRAME_FIELDS, DEFAULT_INTERVALS_S, GUIDED, LAND, NEEDS_POSITION, PX4_TAKEOFF_REACH_M, RTL,
                        STREAM_GROUPS, TAKEOFF, _px4, stream_param_names)
 from .vehicle_types import Kinematics, global_to_ned
@@ -72,11 +72,12 @@ class CommandsMixin:
     def _on_command(self, msg, t_sim_s: float, kin: Kinematics) -> None:
         self.counters.commands += 1
         if msg.get_type() == "COMMAND_INT":
-            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]  # x, y: deg E7
+            p = command_int_params(msg)
         else:
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         before = len(self.pending)
-        refusal = command_params_refusal(int(msg.command), [float(x) for x in p])
+        # the handler sees only the parameters the command uses, NaN read as MAVLink means it
+        refusal, p = read_params(int(msg.command), self.flavour.name, [float(x) for x in p])
         result = refusal if refusal is not None else self._command(int(msg.command), p, t_sim_s, kin)
         self._ack(msg, msg.command, result)
         # the ACK goes first, then whatever the command produced (the requested message)
@@ -109,7 +110,7 @@ class CommandsMixin:
                 return R.MAV_RESULT_ACCEPTED
             return R.MAV_RESULT_DENIED
         if cmd == R.MAV_CMD_NAV_TAKEOFF:
-            return self._takeoff(p[6], kin, lat_deg=p[4], lon_deg=p[5])
+            return self._takeoff(p[6], kin, lat_deg=p[4], lon_deg=p[5], yaw_deg=p[3])
         if cmd == R.MAV_CMD_NAV_LAND:
             if not self.armed:
                 return R.MAV_RESULT_DENIED
@@ -122,18 +123,10 @@ class CommandsMixin:
             self._set_mode(RTL, kin)
             return R.MAV_RESULT_ACCEPTED
         if cmd == R.MAV_CMD_DO_SET_MODE:
-            if self.flavour.name == "px4":
-                if not (math.isfinite(p[1]) and math.isfinite(p[2])):
-                    return R.MAV_RESULT_DENIED
-                custom = _px4(int(p[1]), int(p[2]))
-            else:
-                if not math.isfinite(p[1]):
-                    return R.MAV_RESULT_DENIED
-                custom = int(p[1])
+            # the gate passed only finite main / sub modes (command_params.COMMANDS)
+            custom = _px4(int(p[1]), int(p[2])) if self.flavour.name == "px4" else int(p[1])
             return self._request_mode(custom, t_sim_s, kin)
         if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return R.MAV_RESULT_DENIED
             msg_id, interval_us = int(p[0]), p[1]
             if msg_id not in DEFAULT_INTERVALS_S:
                 return R.MAV_RESULT_UNSUPPORTED
@@ -152,8 +145,6 @@ class CommandsMixin:
         if cmd in (R.MAV_CMD_REQUEST_MESSAGE, R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, R.MAV_CMD_GET_HOME_POSITION):
             msg_id = {R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: R.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                       R.MAV_CMD_GET_HOME_POSITION: R.MAVLINK_MSG_ID_HOME_POSITION}.get(cmd, p[0])
-            if not math.isfinite(msg_id):
-                return R.MAV_RESULT_DENIED
             msg = self._message(int(msg_id), t_sim_s, kin)
             if msg is None:
                 # known but not available yet (no position estimate, no home): FAILED
@@ -163,7 +154,7 @@ class CommandsMixin:
         return R.MAV_RESULT_UNSUPPORTED
 
     def _takeoff(self, alt_param: float, kin: Kinematics, *, lat_deg: float = math.nan,
-                 lon_deg: float = math.nan) -> int:
+                 lon_deg: float = math.nan, yaw_deg: float = math.nan) -> int:
         R = M
         px4 = self.flavour.name == "px4"
         if not self.armed:
@@ -180,7 +171,9 @@ class CommandsMixin:
         if not px4 and self.mode != GUIDED:
             return R.MAV_RESULT_FAILED  # ArduCopter takes off from GUIDED
         self.hold_ned_m = kin.pos_ned_m.copy()
-        self.hold_yaw_rad = kin.yaw_rad
+        # PX4 turns to a finite param4 yaw on the way up (NaN: keeps its heading); the
+        # gate hands ArduPilot's handler NaN there, as ArduCopter ignores it
+        self.hold_yaw_rad = math.radians(yaw_deg) if math.isfinite(yaw_deg) else kin.yaw_rad
         self.takeoff_abort = False
         if px4 and math.isfinite(lat_deg) and math.isfinite(lon_deg):
             # PX4 reads param5/param6 literally: a take-off towards that latitude/longitude

@@ -170,12 +170,14 @@ def test_ardupilot_sysid_enforce_obeys_only_the_gcs_and_its_own_companions():
         assert stop(p) == 0
 
 
-def test_acks_go_only_to_the_link_the_command_came_from_and_nan_params_are_denied():
+def test_acks_go_only_to_the_link_the_command_came_from_and_non_finite_used_params_are_denied():
     p, base = start_sitl(1)
     try:
         a, b = Gcs(base), Gcs(base)
         assert a.connect() is not None and b.connect() is not None
-        ack = a.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, float("nan"))
+        # NaN where the command reads a number with no NaN meaning (arm/disarm), and inf in a
+        # used parameter (the force value), are refused; sitl.command_params has the rules
+        ack = a.command(M.MAV_CMD_COMPONENT_ARM_DISARM, float("nan"), 0)
         assert ack is not None and ack.result == M.MAV_RESULT_DENIED
         assert a.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, float("inf")).result == M.MAV_RESULT_DENIED
         assert a.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
