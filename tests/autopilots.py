@@ -68,6 +68,7 @@ class Autopilot:
 
     def __init__(self, flavour: str, proc: subprocess.Popen, companion: str, gcs: str, sysid: int, uav: int):
         self.flavour, self.proc, self.companion, self.sysid, self.uav = flavour, proc, companion, sysid, uav
+        self.client_port: int | None = None  # a third link for a ground-station client (ArduPilot: SERIAL1)
         self.gcs = mavutil.mavlink_connection(gcs, source_system=250, source_component=190)
         self.announce = gcs.startswith("udpout:")  # the autopilot answers a GCS once it has heard one
         self.seen: list[tuple[float, int, bool]] = []  # (wall time, custom_mode, armed) of every heartbeat
@@ -129,7 +130,9 @@ def start_ardupilot(run_dir: Path, speedup: float | None = None) -> Autopilot:
            "--serial2", f"udpclient:127.0.0.1:{port + 2}"]
     proc = subprocess.Popen(cmd, cwd=run_dir, stdout=open(run_dir / "autopilot.log", "w"), stderr=subprocess.STDOUT)
     # the companion computer on SERIAL2 (TELEM2), stock stream rates, as the README says
-    return Autopilot("ardupilot", proc, f"udpin:127.0.0.1:{port + 2}", f"udpin:127.0.0.1:{port}", sysid=1, uav=0)
+    ap = Autopilot("ardupilot", proc, f"udpin:127.0.0.1:{port + 2}", f"udpin:127.0.0.1:{port}", sysid=1, uav=0)
+    ap.client_port = port + 1
+    return ap
 
 
 _px4_instance = random.randint(0, 2)
