@@ -30,9 +30,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from .field_kernel import COMPILED
 from .geodesic import FieldBank, GeodesicField, RouteConfig, geodesic_field, segment_blocked
+from .route_kernel import on_path_rows, waypoints_rows
 
 __all__ = ["route_targets", "route_targets_batched"]
+
+_COMPILED_QUERIES = COMPILED
+"""route_targets_batched's waypoint and swarm-path searches compiled (autonomy.policy.route_kernel);
+False: the numpy passes _waypoints_rows and _on_path_rows, their reference."""
 
 
 def _waypoints(field: GeodesicField, p: np.ndarray, cfg: RouteConfig, centres: np.ndarray,
@@ -366,11 +372,22 @@ def route_targets_batched(own_ne: np.ndarray, target_ne: np.ndarray, centres: np
         if stats is not None:
             stats["fields"] = stats.get("fields", 0) + len(due)
     rows = gq                                      # bank row of each query
-    cq, rq, vq = centres[r0[inv]], radii[r0[inv]], valid[r0[inv]]
+    src = r0[inv]                                  # the query whose discs it plans round: its group's first
     pq = own[q]
-    wp, length = _waypoints_rows(bank, rows, pq, cfg, cq, rq, vq)
+    if _COMPILED_QUERIES:  # route_kernel: the same numbers as the numpy passes below
+        c64, r64, v = np.asarray(centres, np.float64), np.asarray(radii, np.float64), np.asarray(valid, bool)
+        steps = max(int(round(cfg.lookahead_m / cfg.resolution_m)), 1)
+        dist, cell = bank.distance_at(rows, pq)
+        wp, length = waypoints_rows(bank, rows, pq, dist, cell, c64, r64, v, src, cfg.resolution_m, cfg.inflate_m, steps)
+        if ref is not None:
+            pw, pl, seen = on_path_rows(bank, ug, ref, first, pq, c64, r64, v, src, cfg.resolution_m, cfg.inflate_m,
+                                        cfg.lookahead_m, steps)
+    else:
+        cq, rq, vq = centres[src], radii[src], valid[src]
+        wp, length = _waypoints_rows(bank, rows, pq, cfg, cq, rq, vq)
+        if ref is not None:
+            pw, pl, seen = _on_path_rows(bank, ug, ref, inv, pq, cfg, cq, rq, vq)
     if ref is not None:
-        pw, pl, seen = _on_path_rows(bank, ug, ref, inv, pq, cfg, cq, rq, vq)
         a, b = wp - pq, pw - pq
         cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-9)
         use = seen & (cos < cfg.swarm_path_cos)
