@@ -164,3 +164,47 @@ def test_flying_command_is_the_policy_desired_velocity_with_its_separation_layer
     da = np.array([0.5, 0.2])
     np.testing.assert_allclose(ControlStep._velocity_command(step, vel, accel + da, v_des, accel),
                                clipped(v_des + da / float(policy.actor.loop_gain)), atol=1e-9)
+
+
+def test_batched_shield_is_the_one_uav_shield_row_by_row():
+    """shield_accelerations (an agent host's tick at once) against shield_acceleration per UAV,
+    on seeded crowds: padded rows, geofence on some UAVs, nothing near for others (which pass
+    unclipped, as alone). Bit-identical."""
+    from autonomy.flight.safety import shield_accelerations
+    rng = np.random.default_rng(26)
+    changed = 0
+    for _ in range(150):
+        rows = []
+        for _ in range(int(rng.integers(1, 9))):
+            m, k = int(rng.integers(0, 8)), int(rng.integers(0, 6))
+            pos = rng.uniform(-2, 2, 2)
+            rows.append((rng.normal(0, 2.0, 2), pos, rng.normal(0, 0.7, 2), pos + rng.uniform(-1.5, 1.5, (m, 2)),
+                         rng.normal(0, 0.7, (m, 2)), pos + rng.uniform(-2.5, 2.5, (k, 2)), rng.uniform(0.3, 1.0, k),
+                         (-3.0, 3.0, -3.0, 3.0) if rng.random() < 0.5 else None))
+
+        def pad(xs, tail=()):
+            w = max(len(x) for x in xs)
+            out, ok = np.zeros((len(xs), w) + tail), np.zeros((len(xs), w), bool)
+            for i, x in enumerate(xs):
+                out[i, :len(x)], ok[i, :len(x)] = x, True
+            return out, ok
+        nb, nb_ok = pad([r[3] for r in rows], (2,))
+        nb_vel, _ = pad([r[4] for r in rows], (2,))
+        ob, ob_ok = pad([r[5] for r in rows], (2,))
+        ob_r, _ = pad([r[6] for r in rows])
+        a, n = shield_accelerations(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                                    np.array([r[2] for r in rows]), neighbour_ne=nb, neighbour_vel_ne=nb_vel,
+                                    neighbour_valid=nb_ok, obstacle_ne=ob, obstacle_radius_m=ob_r, obstacle_valid=ob_ok,
+                                    fence_ne_m=[r[7] for r in rows])
+        for i, r in enumerate(rows):
+            want, k = shield_acceleration(r[0], r[1], r[2], neighbour_ne=r[3], neighbour_vel_ne=r[4],
+                                          obstacle_ne=r[5], obstacle_radius_m=r[6], fence_ne_m=r[7])
+            np.testing.assert_array_equal(a[i], want)
+            assert n[i] == k
+            changed += k > 0
+    assert changed > 100  # the shield acted on many of them: the comparison is not of pass-throughs
+    off = shield_accelerations(np.ones((2, 2)) * 9, np.zeros((2, 2)), np.zeros((2, 2)), neighbour_ne=np.zeros((2, 0, 2)),
+                               neighbour_vel_ne=np.zeros((2, 0, 2)), neighbour_valid=np.zeros((2, 0), bool),
+                               obstacle_ne=np.zeros((2, 0, 2)), obstacle_radius_m=np.zeros((2, 0)),
+                               obstacle_valid=np.zeros((2, 0), bool), fence_ne_m=[None, None], cfg=ShieldConfig(enabled=False))
+    np.testing.assert_array_equal(off[0], np.ones((2, 2)) * 9)

@@ -134,6 +134,8 @@ class Agent(ControlStep, MissionPhases):
         from ..policy.geodesic import FieldBank
         self.route_bank, self.route_row = FieldBank(1, self.route_cfg.resolution_m), 0
         """The planner's field cache: this UAV's row of a bank (an agent host shares one among its UAVs)."""
+        if self.planner or self.fallback_planner:
+            _warm_planner(self.route_cfg)
         self.use_payload = cfg.scheme in ("semantic", "digital")
         self.codec = self.models.codec(cfg.codec_path) if cfg.scheme == "semantic" else None
         self.digital = None
@@ -426,6 +428,18 @@ class Agent(ControlStep, MissionPhases):
             ap.close()
             self.hooks.close()
         return code
+
+
+def _warm_planner(cfg) -> None:
+    """One throwaway planner query, so that loading (or compiling) the planner's kernels happens
+    before the mission: on a first control step it took 0.4-0.6 s here with numba's cache warm,
+    and a vehicle without setpoints for 1 s brakes (PX4 and our sitl: setpoint timeout)."""
+    from ..policy.geodesic import FieldBank
+    from ..policy.route import route_targets_batched
+    route_targets_batched(np.array([[0.0, 0.0]]), np.array([[8.0, 0.0]]), np.array([[[4.0, 0.0]]]), np.array([[1.0]]),
+                          np.ones((1, 1), bool), arena_north=(-4.0, 12.0), arena_east=(-8.0, 8.0), cfg=cfg,
+                          bank=FieldBank(1, cfg.resolution_m), groups=np.zeros(1, np.int64), versions=np.array([1]),
+                          reference_ne=np.array([[0.0, 0.0]]))
 
 
 def missed_steps(stats: AgentStats, step_ms: list[float], dt_s: float = POLICY_DT_S) -> dict:

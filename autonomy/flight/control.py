@@ -14,7 +14,7 @@ import numpy as np
 from ..policy.observation import build_observation
 from .autopilot import AutopilotLink
 from .config import ACCEL_ONLY, ACCEL_XY_POS_Z, ALT_ACCEL_MAX, ALT_KD, ALT_KP, ALT_KV, POLICY_DT_S, VEL_ONLY, VEL_XY_POS_Z
-from .safety import shield_acceleration
+from .safety import shield_accelerations
 from .sensing import discs_from_ranges, ranges_from_obstacle_distance
 
 __all__ = ["ControlStep", "control_batch", "share_route_bank", "PX4_ALT_LEAD", "PX4_ALT_LEAD_MAX_M"]
@@ -175,16 +175,16 @@ class ControlStep:
                 ob_ne, ob_r = np.concatenate((ob_ne, loc_ne[new])), np.concatenate((ob_r, loc_r[new]))
         return ob_ne, ob_r
 
-    def _finish(self, st: "_Step") -> dict:
-        """The shield on the policy's acceleration, the setpoint sent, the step's record."""
-        ap, pos, vel, policy = st.ap, st.pos, st.vel, st.policy
+    def _shield_discs(self, st: "_Step") -> tuple[np.ndarray, np.ndarray]:
+        """What the shield keeps clear of: what the policy saw plus the proximity sensor, which
+        is always there."""
+        loc_ne, loc_r = self._local_discs(st.ap)
+        return np.concatenate((st.obs_ne, loc_ne)), np.concatenate((st.obs_r, loc_r))
+
+    def _finish(self, st: "_Step", accel: np.ndarray, acted: int) -> dict:
+        """The setpoint of the shielded acceleration, sent, and the step's record."""
+        ap, vel, policy = st.ap, st.vel, st.policy
         form, avoid, policy_accel, v_des = st.parts
-        # the shield sees what the policy saw plus the proximity sensor, which is always there
-        loc_ne, loc_r = self._local_discs(ap)
-        accel, acted = shield_acceleration(policy_accel, pos, vel, neighbour_ne=st.nb_pos, neighbour_vel_ne=st.nb_vel,
-                                           obstacle_ne=np.concatenate((st.obs_ne, loc_ne)),
-                                           obstacle_radius_m=np.concatenate((st.obs_r, loc_r)),
-                                           fence_ne_m=self.cfg.geofence_ne_m, cfg=self.shield)
         self.stats.shield_steps += acted > 0
         z_target = self.ground_z - self.cfg.altitude_m  # local NED: the estimator's origin need not be the ground
         z_err = z_target - float(ap.pos[2])  # > 0 means too high
@@ -297,9 +297,9 @@ def control_batch(items: list[tuple]) -> list:
     """The control steps of several UAVs of one process, ``(agent, autopilot link, t_s)`` each,
     in one pass: per UAV its inputs (neighbours, the map predicted to its time, local sensing),
     then for all at once the planner (one call), the observation (one ``build_observation``
-    over the padded rows) and the actor (one pass per policy), then per UAV the shield and
-    its setpoint. Returns each UAV's step record, or the exception its step raised (one UAV's
-    bad input fails its own step only). Each stage computes every row on its own, so a UAV's
+    over the padded rows), the actor (one pass per policy) and the shield (one
+    ``shield_accelerations``), then per UAV its setpoint. Returns each UAV's step record, or
+    the exception its step raised (one UAV's bad input fails its own step only). Each stage computes every row on its own, so a UAV's
     step is the one it takes alone (``tests/test_control_batch.py``)."""
     cpu0 = time.thread_time()
     out: list = [None] * len(items)
@@ -364,15 +364,47 @@ def control_batch(items: list[tuple]) -> list:
                 f, a, accel, v_des = r
                 st.parts = (f[None] * scale, a[None] * scale, accel, v_des)
     fail(bad)
+    # the shield, one call per shield config (one for a host)
+    by_shield: dict = {}
+    for row in steps:
+        by_shield.setdefault(row[1].agent.shield, []).append(row)
+    bad, shielded = [], {}
+    for cfg, rows in by_shield.items():
+        res = _rowwise(lambda rs, _c=cfg: _shield(rs, _c), rows, lambda row, _c=cfg: _shield([row], _c)[0])
+        for (i, st), r in zip(rows, res):
+            if isinstance(r, BaseException):
+                bad.append((i, r))
+            else:
+                shielded[i] = r
+    fail(bad)
     for i, st in steps:
         try:
-            out[i] = st.agent._finish(st)
+            out[i] = st.agent._finish(st, *shielded[i])
         except Exception as e:  # noqa: BLE001
             out[i] = e
     share_ms = 1000.0 * (time.thread_time() - cpu0) / len(items)
     for agent, _, _ in items:
         agent.stats.step_cpu_ms.append(share_ms)
     return out
+
+
+def _shield(rows: list[tuple[int, _Step]], cfg) -> list[tuple[np.ndarray, int]]:
+    """``shield_accelerations`` over the rows at once: (shielded acceleration, contacts that
+    changed it) per row; each row's is what ``shield_acceleration`` gives it alone."""
+    sts = [st for _, st in rows]
+    discs = [st.agent._shield_discs(st) for st in sts]
+    m = max(len(st.nb_pos) for st in sts)
+    k = max(len(r) for _, r in discs)
+    nb_pos, nb_valid = _pad([st.nb_pos for st in sts], m, (2,))
+    nb_vel, _ = _pad([st.nb_vel for st in sts], m, (2,))
+    ob_ne, ob_valid = _pad([d[0] for d in discs], k, (2,))
+    ob_r, _ = _pad([d[1] for d in discs], k)
+    accel, acted = shield_accelerations(np.array([st.parts[2] for st in sts]), np.array([st.pos for st in sts]),
+                                        np.array([st.vel for st in sts]), neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
+                                        neighbour_valid=nb_valid, obstacle_ne=ob_ne, obstacle_radius_m=ob_r,
+                                        obstacle_valid=ob_valid, fence_ne_m=[st.agent.cfg.geofence_ne_m for st in sts],
+                                        cfg=cfg)
+    return [(accel[j], int(acted[j])) for j in range(len(sts))]
 
 
 def _observations(rows: list[tuple[int, _Step]]) -> list[np.ndarray]:

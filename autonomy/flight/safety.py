@@ -12,6 +12,8 @@ intersection by cyclic projection, the least change that satisfies them all, so 
 from one contact is never a push into another (the shield before session 8 summed one edit
 and one push per contact, and a UAV squeezed between neighbours was pushed into them). Pure:
 arrays in, arrays out; the agent counts the steps on which it changed the command.
+:func:`shield_accelerations` is the same filter over a batch of UAVs (an agent host's tick),
+:func:`shield_acceleration` the one-UAV reference it is tested against.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 from sitl.dynamics import DEFAULT_AIRFRAME
 
-__all__ = ["ShieldConfig", "shield_acceleration"]
+__all__ = ["ShieldConfig", "shield_acceleration", "shield_accelerations"]
 
 
 @dataclass(frozen=True)
@@ -103,3 +105,66 @@ def shield_acceleration(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.nda
     if n > cfg.max_accel_m_s2:
         a *= cfg.max_accel_m_s2 / n
     return a, int(changed.sum())
+
+
+def shield_accelerations(accel_ne: np.ndarray, pos_ne: np.ndarray, vel_ne: np.ndarray, *,
+                         neighbour_ne: np.ndarray, neighbour_vel_ne: np.ndarray, neighbour_valid: np.ndarray,
+                         obstacle_ne: np.ndarray, obstacle_radius_m: np.ndarray, obstacle_valid: np.ndarray,
+                         fence_ne_m: list, cfg: ShieldConfig = ShieldConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`shield_acceleration` for B UAVs at once: (accelerations [B, 2], contacts that
+    changed each [B]). ``neighbour_* [B, M, ...]`` and ``obstacle_* [B, K, ...]`` are padded,
+    rows past a UAV's own marked invalid; ``fence_ne_m`` one entry per UAV (a 4-tuple or None).
+
+    Each UAV's near contacts keep the reference's order (neighbours, obstacles, walls) and are
+    projected on in the same sequence, so each row is the reference's answer up to the
+    rounding of a two-term dot product (tests/test_safety.py)."""
+    a = np.array(accel_ne, np.float64).reshape(-1, 2)
+    b = len(a)
+    if not cfg.enabled or b == 0:
+        return a, np.zeros(b, np.int64)
+    pos, vel = np.asarray(pos_ne, np.float64), np.asarray(vel_ne, np.float64)
+    nb, nb_vel = np.asarray(neighbour_ne, np.float64), np.asarray(neighbour_vel_ne, np.float64)
+    ob, ob_r = np.asarray(obstacle_ne, np.float64), np.asarray(obstacle_radius_m, np.float64)
+    nb_ok, ob_ok = np.asarray(neighbour_valid, bool), np.asarray(obstacle_valid, bool)
+    # the geofence's four walls, each a contact at the nearest point of the wall (radius 0)
+    walls = np.zeros((b, 4, 2))
+    wall_ok = np.zeros((b, 4), bool)
+    for i, g in enumerate(fence_ne_m):
+        if g is not None:
+            n0, n1, e0, e1 = g
+            walls[i] = [[n0, pos[i, 1]], [n1, pos[i, 1]], [pos[i, 0], e0], [pos[i, 0], e1]]
+            wall_ok[i] = True
+    rel_n = nb - pos[:, None]
+    rel_o = np.concatenate((ob, walls), 1) - pos[:, None]
+    dist_n = np.sqrt((rel_n * rel_n).sum(-1))  # np.linalg.norm's arithmetic
+    dist_o = np.sqrt((rel_o * rel_o).sum(-1))
+    gap = np.concatenate((dist_n - cfg.neighbour_margin_m,
+                          dist_o - np.concatenate((ob_r, np.zeros((b, 4))), 1) - cfg.obstacle_margin_m), 1)
+    near = np.concatenate((nb_ok, ob_ok, wall_ok), 1) & (gap < cfg.warning_m)
+    counts = near.sum(1)
+    c = int(counts.max())
+    if c == 0:
+        return a, np.zeros(b, np.int64)
+    # each UAV's near contacts packed to the front, in order; slots past its own never bind
+    order = np.argsort(~near, axis=1, kind="stable")[:, :c]
+    used = np.take_along_axis(near, order, 1)
+    rel = np.take_along_axis(np.concatenate((rel_n, rel_o), 1), order[..., None], 1)
+    other = np.take_along_axis(np.concatenate((nb_vel, np.zeros_like(rel_o)), 1), order[..., None], 1)
+    g = np.take_along_axis(gap, order, 1)
+    u = rel / np.maximum(np.sqrt((rel * rel).sum(-1)), 1e-6)[..., None]
+    w = vel[:, None] - other
+    bound = (cfg.closing_gain_per_s * (g - cfg.safety_m) - (w[..., 0] * u[..., 0] + w[..., 1] * u[..., 1])) \
+        / cfg.period_s
+    bound = np.where(used, bound, np.inf)
+    changed = np.zeros((b, c), bool)
+    for _ in range(cfg.rounds):
+        for k in range(c):
+            excess = a[:, 0] * u[:, k, 0] + a[:, 1] * u[:, k, 1] - bound[:, k]
+            hit = excess > 1e-9
+            if hit.any():
+                a -= np.where(hit, excess, 0.0)[:, None] * u[:, k]
+                changed[:, k] |= hit
+    n = np.sqrt((a * a).sum(-1))
+    over = (n > cfg.max_accel_m_s2) & (counts > 0)  # a UAV with nothing near passes unclipped, as in the reference
+    a[over] *= (cfg.max_accel_m_s2 / n[over])[:, None]
+    return a, changed.sum(1)
