@@ -62,11 +62,10 @@ _VEL_XY_POS_Z = 0b1101_1100_0011  # PX4: north/east velocity, altitude from z, n
 def _swarm_client(ports: list[int], seconds: float, *, altitude_m: float = 5.0) -> dict:
     """One process flying every vehicle: non-blocking sockets under one epoll selector.
 
-    Telemetry is not decoded (one frame per datagram: the message id and LOCAL_POSITION_NED's
-    time_boot_ms are read from the raw MAVLink 2 frame), so the client stays light beside the
-    simulator on a shared CPU."""
+    Telemetry is not decoded (the frames of a datagram are walked, and the message id and
+    LOCAL_POSITION_NED's time_boot_ms read from the raw MAVLink 2 frame), so the client stays
+    light beside the simulator on a shared CPU."""
     import selectors
-    import struct
 
     from pymavlink.dialects.v20 import common as M
     n = len(ports)
@@ -115,14 +114,18 @@ def _swarm_client(ports: list[int], seconds: float, *, altitude_m: float = 5.0) 
                 except OSError:
                     break
                 got += 1
-                if len(data) >= 14 and data[0] == 0xFD and (data[7] | data[8] << 8 | data[9] << 16) == _LPN:
-                    lpn[i] += 1
-                    ms = struct.unpack_from("<I", data, 10)[0]
-                    k = 0.3 * (i % 7 - 3)
-                    send(i, mavs[i].set_position_target_local_ned_encode(ms, i + 1, 1, M.MAV_FRAME_LOCAL_NED,
-                                                                        _VEL_XY_POS_Z, 0, 0, -altitude_m,
-                                                                        0.2 * k, 0.2, 0, 0, 0, 0, 0, 0))
-                    answered += 1
+                j = 0
+                while j + 12 <= len(data) and data[j] == 0xFD:  # a datagram holds whole frames back to back
+                    plen = data[j + 1]
+                    if (data[j + 7] | data[j + 8] << 8 | data[j + 9] << 16) == _LPN:
+                        lpn[i] += 1
+                        ms = int.from_bytes(data[j + 10:j + 10 + min(plen, 4)], "little")
+                        k = 0.3 * (i % 7 - 3)
+                        send(i, mavs[i].set_position_target_local_ned_encode(ms, i + 1, 1, M.MAV_FRAME_LOCAL_NED,
+                                                                            _VEL_XY_POS_Z, 0, 0, -altitude_m,
+                                                                            0.2 * k, 0.2, 0, 0, 0, 0, 0, 0))
+                        answered += 1
+                    j += 12 + plen + (13 if data[j + 2] & 1 else 0)
     for s in socks:
         s.close()
     return {"client_received": got, "client_answers": answered, "client_lpn_min": min(lpn), "client_lpn_max": max(lpn)}
@@ -139,8 +142,13 @@ def _wait_ready(sim: subprocess.Popen) -> None:
             raise SystemExit(f"bench_sitl: the simulator exited (code {sim.wait()}) before it was ready")
 
 
+PATHS = {"fast": [], "reference": ["--no-fast-mavlink", "--datagram-bytes", "0"]}
+"""sitl flags of each MAVLink path: sitl.fastmav's (struct decoding of setpoints and heartbeats, a
+link's frames packed into datagrams) and the reference (pymavlink, one frame per datagram)."""
+
+
 def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physics_hz: float = 50.0,
-                   base_port: int | None = None, profile: str = "") -> dict:
+                   base_port: int | None = None, profile: str = "", path: str = "fast") -> dict:
     base = base_port or free_port_block(n)
     with tempfile.TemporaryDirectory() as d:
         summ = Path(d) / "s.json"
@@ -153,14 +161,15 @@ def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physic
                                       "--camera-hz", "0",
                                       # PX4 streams its telemetry unasked (a stock ArduPilot would not)
                                       "--flavour", "px4", "--estimator-delay", "0",
-                                      "--duration", str(seconds + 1.5), "--summary", str(summ)],
+                                      "--duration", str(seconds + 1.5), "--summary", str(summ), *PATHS[path]],
                                stdout=subprocess.PIPE, text=True)
         _wait_ready(sim)
         c = _swarm_client([base + i for i in range(n)], seconds + 1.0)
         sim.wait(timeout=120)
         s = json.loads(summ.read_text())
     cs = s["control_steps"]
-    return {"n": n, "late_pct": 100.0 * s["late_ticks"] / max(s["ticks"], 1), "ticks": s["ticks"],
+    return {"n": n, "path": path, "load_1min": round(os.getloadavg()[0], 2), "frames_out": s["frames_out"],
+            "late_pct": 100.0 * s["late_ticks"] / max(s["ticks"], 1), "ticks": s["ticks"],
             "ticks_per_s": s["ticks"] / max(s["wall_s"], 1e-9),
             "late_telemetry_pct": 100.0 * s["late_telemetry_ticks"] / max(s["telemetry_ticks"], 1),
             "telemetry_ticks": s["telemetry_ticks"], "tick_p99_ms": s["tick_lateness"]["p99_ms"],
@@ -204,15 +213,16 @@ def bench_lockstep(n: int = 8) -> dict:
             "all_armed": overlap}
 
 
-def print_realtime(r: dict) -> None:
-    print(f"N={r['n']:4d}: late physics ticks {r['late_pct']:5.2f} % of {r['ticks']} ({r['ticks_per_s']:.1f} ticks/s, "
-          f"lateness p99 {r['tick_p99_ms']} ms, max {r['tick_max_ms']} ms); late telemetry ticks "
+def print_realtime(r: dict, *, flush: bool = False) -> None:
+    print(f"N={r['n']:4d} {r['path']} (load {r['load_1min']}): late physics ticks {r['late_pct']:5.2f} % of "
+          f"{r['ticks']} ({r['ticks_per_s']:.1f} ticks/s, lateness p99 {r['tick_p99_ms']} ms, max {r['tick_max_ms']} ms); "
+          f"late telemetry ticks "
           f"{r['late_telemetry_pct']:5.2f} % of {r['telemetry_ticks']} (p99 {r['telemetry_p99_ms']} ms); "
-          f"sitl CPU {r['cpu_pct']:.0f} %")
+          f"sitl CPU {r['cpu_pct']:.0f} %; {r['frames_out']} frames in {r['datagrams_out']} datagrams")
     print(f"        {r['airborne']}/{r['n']} in OFFBOARD at the end; client answered {r['client_answers']} telemetry "
           f"(per vehicle {r['client_lpn_min']}..{r['client_lpn_max']}); telemetry->setpoint at the sitl p50 "
           f"{r['answer_p50_ms']} ms, p99 {r['answer_p99_ms']} ms, on time {r['answers_on_time_pct']:.1f} %  "
-          f"{'ok' if r['late_pct'] <= 1.0 and r['late_telemetry_pct'] <= 1.0 else 'over 1 %'}")
+          f"{'ok' if r['late_pct'] <= 1.0 and r['late_telemetry_pct'] <= 1.0 else 'over 1 %'}", flush=flush)
 
 
 def main() -> None:
@@ -226,6 +236,10 @@ def main() -> None:
     ap.add_argument("--base-port", type=int, default=None, help="section 2: first UDP port (default: a free block)")
     ap.add_argument("--profile", default="", help="section 2: write the simulator's cProfile stats here")
     ap.add_argument("--only", type=int, choices=(1, 2, 3), action="append", help="run only these sections")
+    ap.add_argument("--path", choices=sorted(PATHS), action="append",
+                    help="section 2: sitl's MAVLink path (repeat to compare them in one run, alternating; "
+                    "default fast)")
+    ap.add_argument("--repeat", type=int, default=1, help="section 2: runs of each path per N (alternating)")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     only = set(a.only or (1, 2, 3))
@@ -239,10 +253,14 @@ def main() -> None:
               "one client flying them all ==")
         best, sweep = 0, a.n or ([8] if a.quick else [16, 64, 128, 250])
         for n in sweep:
-            r = bench_realtime(n, a.seconds or (3.0 if a.quick else 10.0), telemetry_hz=a.telemetry_hz,
-                               physics_hz=a.physics_hz, base_port=a.base_port, profile=a.profile)
-            print_realtime(r)
-            ok = r["late_pct"] <= 1.0 and r["late_telemetry_pct"] <= 1.0
+            ok = True
+            for _ in range(a.repeat):
+                for path in a.path or ["fast"]:
+                    r = bench_realtime(n, a.seconds or (3.0 if a.quick else 10.0), telemetry_hz=a.telemetry_hz,
+                                       physics_hz=a.physics_hz, base_port=a.base_port, profile=a.profile, path=path)
+                    print_realtime(r, flush=True)
+                    if path == (a.path or ["fast"])[-1]:
+                        ok = ok and r["late_pct"] <= 1.0 and r["late_telemetry_pct"] <= 1.0
             best = n if ok else best
             if not ok and not a.n:
                 break

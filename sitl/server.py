@@ -46,6 +46,7 @@ from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, load_key
 
 from .camera import CameraModel
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
+from .fastmav import FastParser, FastSigner
 from .flavours import DEFAULT_INTERVALS_S, FLAVOURS, NEEDS_POSITION
 from .server_links import LinksMixin, _Peer
 from .server_sensors import SensorsMixin
@@ -122,6 +123,12 @@ class ServerConfig:
     """ArduPilot flavour: SYSID_ENFORCE = 1 at boot (obey only gcs_sysid and the vehicle's own id)."""
     gcs_sysid: int = 255
     """ArduPilot flavour: SYSID_MYGCS at boot."""
+    fast_mavlink: bool = True
+    """Decode inbound setpoints and heartbeats with sitl.fastmav's struct path and sign with its
+    signer (the same messages and bytes as pymavlink's); False: pymavlink for every frame."""
+    datagram_bytes: int = 1400
+    """Pack the frames a vehicle sends at once into UDP datagrams of at most this many bytes
+    (as PX4 and ArduPilot do); 0: one frame per datagram."""
 
     def __post_init__(self) -> None:
         for name in ("speedup", "physics_hz", "lockstep_period_s", "lockstep_timeout_s", "telemetry_hz", "camera_hz",
@@ -136,6 +143,8 @@ class ServerConfig:
             raise ValueError("signing_key must be 32 bytes")
         if self.sysid_enforce and self.flavour != "ardupilot":
             raise ValueError("GCS system-id enforcement is an ArduPilot option; PX4 relies on signing")
+        if not 0 <= self.datagram_bytes <= 65507:
+            raise ValueError(f"datagram_bytes must be in 0..65507 (a UDP payload), got {self.datagram_bytes}")
         if not 1 <= self.gcs_sysid <= 255:
             raise ValueError(f"gcs_sysid must be in 1..255, got {self.gcs_sysid}")
         if not 1 <= self.n_vehicles <= 250:
@@ -192,10 +201,12 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
                 v.stream_phase_s = float(self.phase_s[i])
                 v.next_heartbeat_wall_s += float(self.phase_s[i])
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
-        self.parser = new_parser()  # reset for every datagram: frames never span two
+        # reset for every datagram: frames never span two
+        self.parser = FastParser() if cfg.fast_mavlink else new_parser()
         self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
         # frames are signed at the socket, in the order they leave (comms.radio.signing.FrameSigner)
-        self.signers = [FrameSigner(cfg.signing_key, LINK_AUTOPILOT, resequence=True) if cfg.signing_key else None
+        signer = FastSigner if cfg.fast_mavlink else FrameSigner
+        self.signers = [signer(cfg.signing_key, LINK_AUTOPILOT, resequence=True) if cfg.signing_key else None
                         for _ in self.vehicles]
         # per vehicle: frames refused by signing or authorisation, peers refused, ...
         self.security: list[Counter] = [Counter() for _ in self.vehicles]
@@ -261,17 +272,23 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
     # ---- simulation -----------------------------------------------------------------------
 
     def physics_step(self, dt: float) -> None:
-        rows: list[ControlRow] = []
         now = time.monotonic()
-        for i, v in enumerate(self.vehicles):
-            rows.append(v.control(self.t_sim_s, now, self.kin(i)))
-        cmd = Command(np.array([[r.mode for r in rows]]), np.array([[r.pos_ned_m for r in rows]]),
-                      np.array([[r.vel_ned_m_s for r in rows]]), np.array([[r.accel_ned_m_s2 for r in rows]]),
-                      np.array([[r.yaw_rad for r in rows]]))
+        s, t = self.state, self.t_sim_s
+        pos, vel, acc, yaw = s.pos_ned_m[0], s.vel_ned_m_s[0], s.accel_ned_m_s2[0], s.yaw_rad[0].tolist()
+        rows: list[ControlRow] = [v.control(t, now, Kinematics(pos[i], vel[i], acc[i], yaw[i]))
+                                  for i, v in enumerate(self.vehicles)]
+        n = len(rows)
+        cmd = Command(np.array([[r.mode for r in rows]]), np.concatenate([r.pos_ned_m for r in rows]).reshape(1, n, 3),
+                      np.concatenate([r.vel_ned_m_s for r in rows]).reshape(1, n, 3),
+                      np.concatenate([r.accel_ned_m_s2 for r in rows]).reshape(1, n, 3),
+                      np.array([[r.yaw_rad for r in rows]], np.float64))
         # vehicles share the airframe unless a parameter changed it: step each group in one batch
-        groups: dict = {}
-        for i, v in enumerate(self.vehicles):
-            groups.setdefault(v.airframe, []).append(i)
+        af0 = self.vehicles[0].airframe
+        groups: dict = {af0: None}
+        if any(v.airframe is not af0 for v in self.vehicles):
+            groups = {}
+            for i, v in enumerate(self.vehicles):
+                groups.setdefault(v.airframe, []).append(i)
         if len(groups) == 1:
             self.state = step(self.state, cmd, self.vehicles[0].airframe, dt, wind=self.wind, rng=self.rng)
         else:
@@ -310,8 +327,9 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
         self.collided_prev = hit
 
     def emit_telemetry(self) -> None:
-        """Every vehicle's due output (what ``MavVehicle.periodic`` gives each), the streamed
-        messages encoded per message type for all vehicles due at once."""
+        """Every vehicle's due output (what ``MavVehicle.periodic`` gives each, then its proximity
+        sensor's), the streamed messages encoded per message type for all vehicles due at once, and
+        each vehicle's sent together (sitl.fastmav.datagrams)."""
         now = time.monotonic()
         t = self.t_sim_s
         vs = self.vehicles
@@ -341,6 +359,7 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
                         msg = vs[i]._message(msg_id, t, self.kin(i))
                         if msg is not None:
                             outs[i].append(vs[i]._pack(msg))
+        self._proximity(outs)
         lpn = {i for i in due.get(_LPN_ID, ()) if vs[i].estimator_ready}
         self.lpn_sent = len(lpn)
         for i, out in enumerate(outs):
@@ -349,7 +368,6 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
                 if i in lpn:  # a control step is due from the moment its telemetry left
                     self._control_due(i, time.monotonic())
         self._camera(now)
-        self._proximity(now)
 
     # ---- clocks ---------------------------------------------------------------------------
 

@@ -14,6 +14,7 @@ from comms.radio.datagram import parse_datagram
 from comms.radio.signing import verified_messages
 
 from .authorise import sender_allowed
+from .fastmav import datagrams
 
 __all__ = ["LinksMixin"]
 
@@ -36,7 +37,8 @@ class _Peer:
 class LinksMixin:
     """Sending and receiving on :class:`sitl.server.SimServer`'s sockets, whose state it uses."""
 
-    def _send(self, i: int, bufs: list[bytes], now_wall_s: float) -> None:
+    def _send(self, i: int, bufs: list[bytes], now_wall_s: float, *, pack: bool = True) -> None:
+        """``bufs`` to every live peer of vehicle ``i``; ``pack``: several frames to a datagram."""
         if not bufs:
             return
         peers = self.peers[i]
@@ -44,19 +46,26 @@ class LinksMixin:
             del peers[addr]
         if not peers:
             return
-        bufs = self._signed(i, bufs)  # once, in sending order: every peer gets the same stream
+        wire = self._wire(i, bufs, pack=pack)  # once, in sending order: every peer gets the same stream
         for addr in list(peers):
-            self._send_to(i, bufs, addr, signed=True)
+            self._sendto(i, wire, addr)
 
-    def _signed(self, i: int, bufs: list[bytes]) -> list[bytes]:
+    def _wire(self, i: int, bufs: list[bytes], *, pack: bool = True) -> list[bytes]:
+        """``bufs`` as they leave: each frame signed (in this order), then packed into datagrams."""
         signer = self.signers[i]
-        return bufs if signer is None else [signer.sign(b) for b in bufs]
+        if signer is not None:
+            bufs = [signer.sign(b) for b in bufs]
+        self.stats.frames_out += len(bufs)
+        return datagrams(bufs, self.cfg.datagram_bytes) if pack else bufs
 
-    def _send_to(self, i: int, bufs: list[bytes], addr, *, signed: bool = False) -> None:
-        if not signed:
-            bufs = self._signed(i, bufs)
+    def _send_to(self, i: int, bufs: list[bytes], addr) -> None:
+        """``bufs`` to one peer only (the replies to its request)."""
+        if bufs:
+            self._sendto(i, self._wire(i, bufs), addr)
+
+    def _sendto(self, i: int, wire: list[bytes], addr) -> None:
         sock = self.socks[i]
-        for b in bufs:
+        for b in wire:
             try:
                 sock.sendto(b, addr)
                 self.stats.datagrams_out += 1

@@ -12,7 +12,8 @@ from .camera import CameraPose, png_with_pose, render_camera
 from .telemetry_batch import obstacle_distance_frames
 from .vehicle import MavVehicle
 
-__all__ = ["SensorsMixin", "proximity_ranges", "PROXIMITY_SECTOR_DEG", "PROXIMITY_SECTORS", "ENCAPSULATED_DATA_BYTES"]
+__all__ = ["SensorsMixin", "proximity_ranges", "proximity_ranges_near",
+           "PROXIMITY_SECTOR_DEG", "PROXIMITY_SECTORS", "ENCAPSULATED_DATA_BYTES"]
 
 ENCAPSULATED_DATA_BYTES = 253
 
@@ -39,10 +40,40 @@ def proximity_ranges(pos_ne_m: np.ndarray, obstacle_ne_m: np.ndarray, obstacle_r
     return np.where(r <= max_range_m, r, np.inf)
 
 
+_RAYS = np.stack((np.cos(np.deg2rad(np.arange(PROXIMITY_SECTORS) * PROXIMITY_SECTOR_DEG)),
+                  np.sin(np.deg2rad(np.arange(PROXIMITY_SECTORS) * PROXIMITY_SECTOR_DEG))), axis=-1)  # [S, 2]
+
+
+def proximity_ranges_near(pos_ne_m: np.ndarray, obstacle_ne_m: np.ndarray, obstacle_radius_m: np.ndarray,
+                          max_range_m: float) -> np.ndarray:
+    """:func:`proximity_ranges`, the same values, with rays cast only against the discs that come
+    within ``max_range_m`` of a vehicle (a farther disc's every hit is beyond the range: inf)."""
+    n = len(pos_ne_m)
+    out = np.full((n, PROXIMITY_SECTORS), np.inf)
+    if len(obstacle_ne_m) == 0 or n == 0:
+        return out
+    rel = obstacle_ne_m[None, :, :] - pos_ne_m[:, None, :]                  # [N, K, 2]
+    gap = np.sqrt((rel ** 2).sum(-1)) - obstacle_radius_m[None, :]          # to the disc's edge
+    vi, ki = np.nonzero(gap <= max_range_m + 1e-6)  # margin: rounding never drops a hit in range
+    if len(vi) == 0:
+        return out
+    relp = rel[vi, ki][:, None, :]                                          # [P, 1, 2]: the same sums as
+    proj = np.einsum("nkc,sc->nks", relp, _RAYS)                            # proximity_ranges' own
+    perp2 = (relp ** 2).sum(-1)[..., None] - proj ** 2
+    r2 = obstacle_radius_m[ki][:, None, None] ** 2
+    half = np.sqrt(np.maximum(r2 - perp2, 0.0))
+    t = np.where(perp2 <= r2, proj - half, np.inf)
+    t = np.where(t < 0, np.where(proj + half > 0, 0.0, np.inf), t)[:, 0]  # [P, S]
+    np.minimum.at(out, vi, t)
+    return np.where(out <= max_range_m, out, np.inf)
+
+
 class SensorsMixin:
     """Proximity and camera output of :class:`sitl.server.SimServer`, whose state it uses."""
 
-    def _proximity(self, now_wall_s: float) -> None:
+    def _proximity(self, outs: list[list[bytes]]) -> None:
+        """Append each due, airborne, connected vehicle's OBSTACLE_DISTANCE to its ``outs`` row
+        (sent with the rest of that tick's telemetry, in one datagram)."""
         if self.cfg.proximity_range_m <= 0:
             return
         due = self.t_sim_s + 1e-9 >= self.next_proximity_s
@@ -53,7 +84,7 @@ class SensorsMixin:
         if not rows:
             return
         obs, rad = self.world.obstacles(0)
-        r = proximity_ranges(self.state.pos_ned_m[0, rows, :2], obs, rad, self.cfg.proximity_range_m)
+        r = proximity_ranges_near(self.state.pos_ned_m[0, rows, :2], obs, rad, self.cfg.proximity_range_m)
         max_cm = int(round(self.cfg.proximity_range_m * 100))
         cm = np.clip(np.where(np.isfinite(r), np.round(r * 100), max_cm + 1), 0, max_cm + 1).astype(np.int64)
         frames = obstacle_distance_frames([self.vehicles[i] for i in rows], self.t_sim_s, cm,
@@ -62,7 +93,7 @@ class SensorsMixin:
                                           increment_f_deg=float(PROXIMITY_SECTOR_DEG), angle_offset_deg=0.0,
                                           frame=mavlink.MAV_FRAME_LOCAL_NED)
         for i, f in zip(rows, frames):
-            self._send(i, [f], now_wall_s)
+            outs[i].append(f)
 
     def _camera(self, now_wall_s: float) -> None:
         ci = self.cfg.camera_vehicle
@@ -77,7 +108,9 @@ class SensorsMixin:
         obs, rad = self.world.obstacles(0)
         img = render_camera(self.camera, pose, obs, rad, uav_ne_m=others, arena=self.scenario,
                             texture_seed=self.cfg.seed, rng=self.rng)
-        self._send(ci, self.image_messages(self.vehicles[ci], png_with_pose(img, pose, self.t_sim_s)), now_wall_s)
+        # one frame per datagram: 2 images a second to one vehicle, not worth packing
+        self._send(ci, self.image_messages(self.vehicles[ci], png_with_pose(img, pose, self.t_sim_s)), now_wall_s,
+                   pack=False)
         self.stats.camera_frames += 1
 
     @staticmethod

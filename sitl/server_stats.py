@@ -74,6 +74,8 @@ class Stats:
     lockstep_stalls: int = 0
     datagrams_in: int = 0
     datagrams_out: int = 0
+    frames_out: int = 0
+    """MAVLink frames sent (several share a datagram: ServerConfig.datagram_bytes)."""
     bad_datagrams: int = 0
     camera_frames: int = 0
     collisions_obstacle: int = 0

@@ -47,7 +47,8 @@ def _other(rng):
     """A message the fast path leaves to pymavlink."""
     k = rng.integers(3)
     if k == 0:
-        return M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, *(_f32(rng) for _ in range(6)))
+        return M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1,
+                                              *(_f32(rng) for _ in range(6)))
     if k == 1:
         return M.MAVLink_param_request_list_message(int(rng.integers(256)), 1)
     return M.MAVLink_statustext_message(6, b"hello"[: rng.integers(6)])
@@ -143,7 +144,8 @@ def test_fast_parser_behind_the_signed_link_checks_gives_the_same_messages_and_r
     fast, ref = FastParser(), new_parser()
     sent: list[bytes] = []
     for k in range(1500):
-        frames = [_frame(rng, signed=bool(rng.integers(5)), fast_only=k % 3 != 0) for _ in range(int(rng.integers(1, 4)))]
+        frames = [_frame(rng, signed=bool(rng.integers(5)), fast_only=k % 3 != 0)
+                  for _ in range(int(rng.integers(1, 4)))]
         if sent and k % 7 == 0:
             frames.append(sent[int(rng.integers(len(sent)))])      # a replay
         buf = b"".join(frames)

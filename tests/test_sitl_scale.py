@@ -190,3 +190,18 @@ def test_control_steps_matched_by_echoed_time_boot_ms():
         assert srv.answer_latency.n == 2
     finally:
         srv.close()
+
+
+def test_proximity_near_discs_only_equals_the_full_ray_cast():
+    """The server's ray cast skips discs beyond the sensor's range: the same ranges, bit for bit,
+    as proximity_ranges over every disc (vehicles on range edges and inside discs included)."""
+    from sitl.server_sensors import proximity_ranges, proximity_ranges_near
+    rng = np.random.default_rng(0)
+    for k in range(1500):
+        n, m = int(rng.integers(0, 40)), int(rng.integers(0, 20))
+        pos, obs, rad = rng.uniform(-10, 10, (n, 2)), rng.uniform(-10, 10, (m, 2)), rng.uniform(0.1, 2.0, m)
+        if k % 3 == 0 and n and m:
+            j, ang = rng.integers(m, size=n), rng.uniform(0, 2 * np.pi, n)
+            dist = rad[j] + rng.choice([0.0, 3.0, -0.05, 3.0 + 1e-9, 3.0 - 1e-9], n)
+            pos = obs[j] + np.stack([np.cos(ang), np.sin(ang)], -1) * dist[:, None]
+        assert np.array_equal(proximity_ranges_near(pos, obs, rad, 3.0), proximity_ranges(pos, obs, rad, 3.0)), k
