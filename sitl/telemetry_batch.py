@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from .fastmav import crc16
 from .flavours import _PREARM, _SENSORS
 from .vehicle_types import EARTH_RADIUS_M
 
@@ -75,13 +76,11 @@ class FrameBatch:
         buf[:, 9] = self.msg_id >> 16
         buf[:, 10:] = pl
         raw = buf.tobytes()
-        extra, crc = self.crc_extra, mavlink.x25crc
+        extra = self.crc_extra
         out = []
         for r, n in enumerate(plen.tolist()):
             f = raw[r * width:r * width + 10 + n]
-            c = crc(f[1:])
-            c.accumulate(extra)
-            out.append(f + c.crc.to_bytes(2, "little"))
+            out.append(f + crc16(extra, crc16(f[1:])).to_bytes(2, "little"))
         return out
 
 

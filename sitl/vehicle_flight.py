@@ -167,7 +167,7 @@ class FlightMixin:
         else:
             kind, vec = None, None
         yaw = None if mask & 1024 else float(msg.yaw)
-        if (vec is not None and not np.all(np.isfinite(vec))) or (yaw is not None and not math.isfinite(yaw)):
+        if (vec is not None and not all(map(math.isfinite, vec))) or (yaw is not None and not math.isfinite(yaw)):
             self.counters.bad_setpoints += 1
             return
         if kind is not None or yaw is not None:
