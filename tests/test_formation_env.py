@@ -175,3 +175,24 @@ def test_assigned_template_distance_is_the_optimal_assignment():
         assert got[b].sum() == pytest.approx(best)
     skipped = assigned_template_distance(p, tgt, 0.8, np.array([True, False, True]))
     assert np.isinf(skipped[1]).all() and np.allclose(skipped[[0, 2]], got[[0, 2]])
+
+
+def test_critic_state_reuses_the_steps_formation_error_only_for_the_same_positions():
+    env = FormationEnv(EnvConfig(n_uavs=6, batch_size=8, scenario="dense", max_steps=12, world_pool_size=0),
+                       np.random.default_rng(2))
+    env.reset()
+    rng = np.random.default_rng(3)
+    resets = 0
+    for _ in range(30):
+        r = env.step(rng.uniform(-2, 2, (env.b, env.n, 2)))
+        resets += int(r.done.sum())
+        memo = env.global_state()
+        env._formation_now = None
+        np.testing.assert_array_equal(memo, env.global_state())
+    env.step(np.zeros((env.b, env.n, 2)))
+    env.state.pos_ned_m[0, 1, :2] += 0.3  # moved by hand: the step's figures no longer hold
+    assert env._formation_now is not None
+    moved = env.global_state()
+    env._formation_now = None
+    np.testing.assert_array_equal(moved, env.global_state())
+    assert resets > 0

@@ -100,6 +100,7 @@ class FormationEnv:
         self._pool_idx = np.full(b, -1, np.int64)
         self._route_banks: dict = {}
         self._truth_route_memo = None  # (inputs, route targets) of the last truth-planned call
+        self._formation_now = None  # (positions [B, N, 2], formation error [B], own [B, N]) the last step left
         self._episode = np.zeros(b, np.int64)
         self.route_stats: dict = {}
         if pool is not None:  # the truth fields of every pool world, built once now (not during steps)
@@ -200,6 +201,7 @@ class FormationEnv:
     def reset(self) -> np.ndarray:
         """Reset every world; returns the observation ``[B, N, obs_dim]``."""
         self._phi = np.zeros((self.b, self.n))
+        self._formation_now = None
         self._reset_idx(np.arange(self.b))
         return self.observe()
 
@@ -349,7 +351,11 @@ class FormationEnv:
         to_cen = np.clip((cen - p) / self.obs_cfg.observation_distance_m, -1, 1)
         rel_t = self.target_ne_m[:, None] - cen
         dist_t = np.linalg.norm(rel_t, axis=-1)
-        h, own = formation_error(p, self.cfg.formation_spacing_m)
+        memo = self._formation_now  # the step's, while the positions are the ones it left
+        if memo is not None and np.array_equal(memo[0], p):
+            h, own = memo[1], memo[2]
+        else:
+            h, own = formation_error(p, self.cfg.formation_spacing_m)
         clip = self.obs_cfg.target_distance_clip_m
         extra = np.concatenate((
             to_cen,
@@ -444,8 +450,13 @@ class FormationEnv:
         result = StepResult(None, reward, done, success, collision, timeout & ~success & ~(collision & cfg.end_on_collision),
                             self.steps.copy(), h, centroid_dist)
         if cfg.autoreset:
-            self._reset_idx(np.flatnonzero(done))
+            ended = np.flatnonzero(done)
+            self._reset_idx(ended)
+            if len(ended):  # the critic's formation features of the new episodes' starts
+                h, own = h.copy(), own.copy()
+                h[ended], own[ended] = formation_error(self.state.pos_ned_m[ended, :, :2], cfg.formation_spacing_m)
         else:
             self.finished |= done
+        self._formation_now = (self.state.pos_ned_m[..., :2].copy(), h, own)
         result.obs = self.observe()
         return result

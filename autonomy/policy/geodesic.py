@@ -1,6 +1,7 @@
 """The route planner's grid: :class:`RouteConfig`, the segment-vs-disc test, and the geodesic
 fields (shortest-path distances to a target over a grid window round the known discs) with
-:class:`FieldBank`, many fields in padded arrays for the batched planner. The queries that
+:class:`FieldBank`, many fields in padded arrays for the batched planner, built many at a time
+by the compiled kernel of :mod:`autonomy.policy.field_kernel`. The queries that
 read them (route targets, single and batched) are :mod:`autonomy.policy.route`.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from .field_kernel import COMPILED, NO_PATH, build_fields, distances_at, segments_blocked
 
 __all__ = ["RouteConfig", "segment_blocked", "GeodesicField", "geodesic_field", "field_windows", "FieldBank"]
@@ -31,11 +33,10 @@ class RouteConfig:
     """The planning window extends this far beyond the known discs and the UAVs."""
     window_slack_m: float = 0.0
     """And this much more round the UAVs (and the swarm's reference point): a field is kept
-    until a UAV leaves its window, so the slack is how far a swarm flies on one field. 0 (the
-    windows the shipped policies were trained on): a border cell is seeded with its straight
-    distance to the target at no clearance cost, so a larger window is a different cost map
-    near the border (2 m moved a third of the route targets by more than 1 degree, 1 % by
-    more than 60, on dense swarms at their start), not only fewer rebuilds."""
+    until a UAV leaves its window, so the slack is how far a swarm flies on one field. 0: the
+    windows the shipped policies were trained on. A border cell is seeded with its straight
+    distance to the target at no clearance cost, so a larger window also changes the routes
+    near its border, not only how often a field is rebuilt."""
     clearance_m: float = 1.0
     """Soft band beyond the inflated discs where a step costs more (a cost map): routes keep
     off the surfaces where they can, where the policy's avoidance part pushes away (it acts
@@ -61,7 +62,9 @@ class RouteConfig:
 def segment_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii: np.ndarray, valid: np.ndarray,
                     inflate_m: float) -> np.ndarray:
     """Whether the segment ``p0 -> p1`` ``[..., 2]`` passes within ``radius + inflate_m`` of a
-    valid disc ``centres [..., K, 2]``; ``[...]`` bool."""
+    valid disc ``centres [..., K, 2]``; ``[...]`` bool. The planner's ``[M, K]`` queries run the
+    compiled :func:`autonomy.policy.field_kernel.segments_blocked`; this numpy body is its
+    reference (and serves every other shape)."""
     p0, p1, centres = np.asarray(p0, np.float64), np.asarray(p1, np.float64), np.asarray(centres, np.float64)
     if COMPILED and p0.ndim == 2 and centres.ndim == 3 and p0.shape[0] * centres.shape[1] >= 64:
         # the planner's queries: the compiled loop (field_kernel.segments_blocked)
