@@ -8,7 +8,11 @@ shield, setpoint) run ``--steps`` times over a moving swarm. No simulator, radio
 traffic: the autopilot link is a stand-in that records the setpoints. Process CPU
 (``time.process_time``) over the steps, divided by the UAV-steps, is the figure.
 
-    .venv/bin/python bench/bench_agent_step.py [--uavs 8] [--steps 200] [--profile]
+    .venv/bin/python bench/bench_agent_step.py [--uavs 7] [--steps 200] [--profile]
+
+It steps twin swarms through the same ticks, each UAV's step on its own and one batched pass
+per tick (:func:`autonomy.flight.control.control_batch`, the agent host's), in alternating
+blocks, and prints both figures and their ratio.
 """
 
 from __future__ import annotations
@@ -59,21 +63,26 @@ def flying_swarm(k: int, n_uavs: int = 8, seed: int = 0):
     from autonomy.flight.config import AgentConfig
     from autonomy.flight.control import share_route_bank
     from autonomy.flight.models import Models
+
+    models = Models()
+    agents = [Agent(AgentConfig(uav_index=i, n_uavs=n_uavs, geofence_ne_m=(-4.0, 24.0, -12.0, 12.0)), models=models)
+              for i in range(1, k + 1)]
+    share_route_bank(agents)  # as the agent host does
+    return (agents, *prime(agents, n_uavs, seed))
+
+
+def prime(agents, n_uavs: int = 8, seed: int = 0):
+    """Put ``agents`` mid-mission on the ``sparse`` scene: (their links, the swarm's state)."""
     from sitl.camera import CameraPose
     from sitl.world import generate_worlds, scenario_by_name, start_positions
 
     rng = np.random.default_rng(seed)
     scen = scenario_by_name("sparse")
     ob_ne, ob_r = generate_worlds(scen, 1, rng, n_uavs=n_uavs).obstacles(0)
-    models = Models()
-    agents, links = [], []
-    for i in range(1, k + 1):
-        a = Agent(AgentConfig(uav_index=i, n_uavs=n_uavs, geofence_ne_m=(-4.0, 24.0, -12.0, 12.0)), models=models)
-        agents.append(a)
-    share_route_bank(agents)  # as the agent host does
     pos = start_positions(scen, n_uavs) + [4.0, 0.0]  # on the way, with obstacles in sensor range
     vel = rng.normal(0.0, 0.3, (n_uavs, 2)) + [0.6, 0.0]
-    for j, a in enumerate(agents):
+    links = []
+    for a in agents:
         i = a.cfg.uav_index
         links.append(StandInLink((*pos[i], -5.0), (*vel[i], 0.0)))
         # a map with the scene's obstacles, confirmed (three frames), as a broadcast would build it
@@ -84,7 +93,7 @@ def flying_swarm(k: int, n_uavs: int = 8, seed: int = 0):
             a.map.predict(0.1 * f)
             a.map.update((noisy, ob_r, np.ones(len(ob_r))), 0.1 * f, cov)
         a.last_payload_s = 0.3
-    return agents, links, (pos, vel, ob_ne, ob_r)
+    return links, (pos, vel, ob_ne, ob_r)
 
 
 def advance(agents, links, state, t_s: float, rng) -> None:
@@ -123,27 +132,35 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--uavs", type=int, default=7, help="followers stepped (one host's; the swarm is N = 8)")
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--profile", action="store_true", help="cProfile the steps and print the top functions")
-    ap.add_argument("--one-at-a-time", action="store_true",
-                    help="each UAV's step on its own (the per-UAV path) instead of one batched pass")
+    ap.add_argument("--profile", action="store_true", help="cProfile the batched steps and print the top functions")
     a = ap.parse_args()
     import torch
 
     from autonomy.flight.control import control_batch
     torch.set_num_threads(1)
-    agents, links, state = flying_swarm(a.uavs)
-    run(agents, links, state, 5)  # warm-up: first calls import and fill caches
+    batched = lambda ags, lks, t: control_batch([(ag, link, t) for ag, link in zip(ags, lks)])  # noqa: E731
+    # twin swarms through the same ticks: each UAV's step on its own (the per-UAV path) and one
+    # pass per tick, in alternating blocks so that a busy machine slows both alike
+    one, both = flying_swarm(a.uavs), flying_swarm(a.uavs)
+    run(*one, 5)  # warm-up: first calls import and fill caches
+    run(*both, 5, step=batched)
     prof = cProfile.Profile() if a.profile else None
+    cpu = {"one at a time": 0.0, "one pass per tick": 0.0}
+    block = max(a.steps // 4, 1)
+    for b in range(0, a.steps, block):
+        t0 = 2.0 + 0.1 * b
+        cpu["one at a time"] += run(*one, block, t0_s=t0, seed=b)[0]
+        if prof:
+            prof.enable()
+        cpu["one pass per tick"] += run(*both, block, t0_s=t0, seed=b, step=batched)[0]
+        if prof:
+            prof.disable()
     if prof:
-        prof.enable()
-    step = None if a.one_at_a_time else \
-        (lambda ags, lks, t: control_batch([(ag, ap, t) for ag, ap in zip(ags, lks)]))
-    cpu, _ = run(agents, links, state, a.steps, t0_s=2.0, step=step)
-    if prof:
-        prof.disable()
         pstats.Stats(prof).sort_stats("cumulative").print_stats(45)
-    how = "one at a time" if a.one_at_a_time else "one batched pass per tick"
-    print(f"{a.uavs} UAVs x {a.steps} steps, {how}: {1000.0 * cpu / (a.uavs * a.steps):.3f} ms CPU per UAV-step")
+    n = a.uavs * block * len(range(0, a.steps, block))
+    for k, v in cpu.items():
+        print(f"{a.uavs} UAVs x {n // a.uavs} steps, {k}: {1000.0 * v / n:.3f} ms CPU per UAV-step")
+    print(f"ratio {cpu['one at a time'] / cpu['one pass per tick']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -119,3 +119,34 @@ def test_one_uavs_bad_input_fails_its_own_step_only():
 
 def test_route_targets_of_no_queries_and_of_one():
     assert _route_targets([]).shape == (0, 2)
+
+
+def test_agent_host_steps_its_uavs_of_one_tick_in_one_batch():
+    """The host wires its agents to one batcher of control steps and one planner field bank
+    (a row each); steps arriving from the agents' threads in one tick run as one pass and each
+    thread gets its own record, the one its agent's step alone gives."""
+    import threading
+
+    from autonomy.flight.config import AgentConfig
+    from autonomy.flight.host import AgentHost
+
+    cfgs = [AgentConfig(uav_index=i, n_uavs=8, geofence_ne_m=(-4.0, 24.0, -12.0, 12.0)) for i in (1, 2, 3)]
+    host = AgentHost(cfgs, window_s=5.0)
+    assert host.steps is not None and all(a.stepper is host.steps for a in host.agents)
+    assert len({id(a.route_bank) for a in host.agents}) == 1 and sorted(a.route_row for a in host.agents) == [0, 1, 2]
+    links, state = B.prime(host.agents, seed=8)
+    twins, links2, state2 = B.flying_swarm(3, seed=8)  # the same UAVs in the same state, stepping alone
+    B.advance(host.agents, links, state, 1.0, np.random.default_rng(9))
+    B.advance(twins, links2, state2, 1.0, np.random.default_rng(9))
+    got = [None] * 3
+
+    def one(i):
+        got[i] = host.steps((host.agents[i], links[i], 1.0))
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert host.steps.rounds == 1 and host.steps.calls == 3
+    alone = [a.control(ap, 1.0) for a, ap in zip(twins, links2)]
+    assert got == alone
