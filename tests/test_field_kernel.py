@@ -108,3 +108,16 @@ def test_compiled_distance_look_up_is_the_numpy_one():
     d1, c1 = bank.distance_at(rows, p)
     assert np.array_equal(d0, d1) and np.array_equal(c0, c1)
     assert np.isfinite(d0).any() and (c0 == -1).any()
+
+
+def test_numba_loads_on_first_use_not_on_import():
+    """A process that never plans (a launcher, a config check, the flying agent's observation)
+    does not pay numba's import (~0.7 s, ~65 MB)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import autonomy.policy.env_config, autonomy.policy.observation, autonomy.policy.route, "
+            "autonomy.policy.world_pool; print('numba' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "False"

@@ -25,16 +25,16 @@ Ties between equal-length paths go to the cell settled first, the heap ordered b
 from __future__ import annotations
 
 import heapq
+import importlib.util
 import math
 
 import numpy as np
 
-try:  # numba compiles the kernel; without it the reference runs (same results, ~100x slower)
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a locked dependency
-    njit = None
+COMPILED = importlib.util.find_spec("numba") is not None
+"""numba compiles the kernels (a locked dependency); without it the references run (~100x slower)."""
 
-__all__ = ["build_fields", "build_fields_reference", "segments_blocked", "distances_at", "NO_PATH", "COMPILED"]
+__all__ = ["build_fields", "build_fields_reference", "segments_blocked", "distances_at", "compile_kernels", "NO_PATH",
+           "COMPILED"]
 
 NO_PATH = -9999
 _SQRT2 = math.sqrt(2.0)
@@ -306,16 +306,25 @@ def _distance_kernel(dist, origin, shape, rows, p, res, out_d, out_c):
         out_d[m], out_c[m] = best, cell
 
 
-if njit is not None:
+_compiled = False
+
+
+def compile_kernels() -> None:
+    """Wrap the kernels with numba (``cache=True``: compiled once per machine, loaded after) on
+    their first use, not at import: numba costs ~0.7 s and ~65 MB, which a process that never
+    plans (a launcher, a config check) should not pay."""
+    global _compiled, _distance_kernel, _segments_kernel, _less, _push, _pop, _kernel
+    if _compiled:
+        return
+    from numba import njit
+
     _distance_kernel = njit(cache=True)(_distance_kernel)
     _segments_kernel = njit(cache=True)(_segments_kernel)
     _less = njit(cache=True, inline="always")(_less)
     _push = njit(cache=True)(_push)
     _pop = njit(cache=True)(_pop)
     _kernel = njit(cache=True)(_kernel)
-    COMPILED = True
-else:  # pragma: no cover
-    COMPILED = False
+    _compiled = True
 
 
 def build_fields(origin: np.ndarray, shape: np.ndarray, target: np.ndarray, centres: np.ndarray, radii: np.ndarray,
@@ -329,6 +338,7 @@ def build_fields(origin: np.ndarray, shape: np.ndarray, target: np.ndarray, cent
         return build_fields_reference(origin, shape, target, centres, radii, valid, rows, edges, res, infl,
                                       clear_m, clear_w, dist_out, pred_out)
     k = centres.shape[1] if centres.ndim == 3 else 0
+    compile_kernels()
     _kernel(np.ascontiguousarray(origin, np.float64), np.ascontiguousarray(shape, np.int64),
             np.ascontiguousarray(target, np.float64), np.ascontiguousarray(centres, np.float64).reshape(f, k, 2),
             np.ascontiguousarray(radii, np.float64).reshape(f, k), np.ascontiguousarray(valid, np.bool_).reshape(f, k),
@@ -343,6 +353,7 @@ def segments_blocked(p0: np.ndarray, p1: np.ndarray, centres: np.ndarray, radii:
     bool, compiled. Its reference is :func:`autonomy.policy.geodesic.segment_blocked` (any
     leading shape, numpy), which calls this for the planner's [M, K] queries; the same arithmetic."""
     out = np.empty(len(p0), np.bool_)
+    compile_kernels()
     _segments_kernel(p0, p1, centres, radii, valid, float(inflate_m), out)
     return out
 
@@ -354,6 +365,7 @@ def distances_at(dist: np.ndarray, origin: np.ndarray, shape: np.ndarray, rows: 
     of the 5 x 5 cells round each point by cell distance + straight hop, the first in row-major
     order on a tie; compiled. Its reference is ``FieldBank.distance_at``'s numpy path."""
     out_d, out_c = np.empty(len(p)), np.empty(len(p), np.int64)
+    compile_kernels()
     _distance_kernel(dist, origin, shape, np.asarray(rows, np.int64), np.ascontiguousarray(p, np.float64), float(res),
                      out_d, out_c)
     return out_d, out_c

@@ -24,6 +24,7 @@ this function only keeps the ``max_obstacles`` nearest valid ones.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass, fields
 
@@ -31,11 +32,6 @@ import numpy as np
 
 from comms.dataclass_config import dataclass_from_mapping
 from sitl.dynamics import DEFAULT_AIRFRAME
-
-try:
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a locked dependency
-    njit = None
 
 __all__ = [
     "ObservationConfig",
@@ -338,9 +334,18 @@ def _observation_rows(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob_pos
                 out[a, i, c + 4] = 1.0
 
 
-_COMPILED = njit is not None
-if _COMPILED:
-    _observation_rows = njit(cache=True)(_observation_rows)
+_COMPILED = importlib.util.find_spec("numba") is not None
+_compiled = False
+
+
+def _compile() -> None:
+    """numba on first use (the flying agent, one UAV a call, never needs it; ~0.7 s, ~65 MB)."""
+    global _compiled, _observation_rows
+    if not _compiled:
+        from numba import njit
+
+        _observation_rows = njit(cache=True)(_observation_rows)
+        _compiled = True
 
 
 def _observation_compiled(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob_pos, ob_rad, ob_valid, n, cfg,
@@ -358,6 +363,7 @@ def _observation_compiled(own_pos, own_vel, target, nb_pos, nb_vel, nb_valid, ob
         return x if len(lead) == 2 else x.reshape(two + trailing)
 
     rnb, rob = nb_pos.shape[-2], ob_pos.shape[-2]
+    _compile()
     _observation_rows(fold(own_pos, (2,)), fold(own_vel, (2,)), fold(target, (2,)), fold(nb_pos, (rnb, 2)),
                       fold(nb_vel, (rnb, 2)), fold(nb_valid, (rnb,)), fold(ob_pos, (rob, 2)), fold(ob_rad, (rob,)),
                       fold(ob_valid, (rob,)), fold(np.broadcast_to(np.asarray(n, np.float64), lead), ()), consts,

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .field_kernel import COMPILED, njit
+from .field_kernel import compile_kernels
 
 __all__ = ["waypoints_rows", "on_path_rows"]
 
@@ -150,10 +150,21 @@ def _on_path_kernel(bdist, pred, origin, shape, target, grows, ref, d_ref, c_ref
             wp[i, 0], wp[i, 1], out_len[i], found[i] = w0, w1, ln, fnd
 
 
-if COMPILED:
+_compiled = False
+
+
+def _compile() -> None:
+    """numba on first use, as :func:`autonomy.policy.field_kernel.compile_kernels`."""
+    global _compiled, _blocked, _waypoints_kernel, _on_path_kernel
+    if _compiled:
+        return
+    from numba import njit
+
+    compile_kernels()
     _blocked = njit(cache=True, inline="always")(_blocked)
     _waypoints_kernel = njit(cache=True)(_waypoints_kernel)
     _on_path_kernel = njit(cache=True)(_on_path_kernel)
+    _compiled = True
 
 
 def waypoints_rows(bank, rows: np.ndarray, p: np.ndarray, dist: np.ndarray, cell: np.ndarray, centres: np.ndarray,
@@ -162,6 +173,7 @@ def waypoints_rows(bank, rows: np.ndarray, p: np.ndarray, dist: np.ndarray, cell
     """(waypoint [Q, 2], remaining length [Q]) of queries ``p`` on bank rows ``rows``, from their
     look-up ``dist``/``cell``; query i knows the discs of row ``src[i]`` of ``centres``/``radii``/``valid``."""
     wp, out_d = np.empty((len(p), 2)), np.empty(len(p))
+    _compile()
     _waypoints_kernel(bank.pred, bank.origin, bank.shape, bank.target, np.asarray(rows, np.int64),
                       np.ascontiguousarray(p, np.float64), dist, cell, centres, radii, valid,
                       np.asarray(src, np.int64), float(res), float(infl), int(steps), wp, out_d)
@@ -176,6 +188,7 @@ def on_path_rows(bank, grows: np.ndarray, ref: np.ndarray, first: np.ndarray, p:
     d_ref, c_ref = bank.distance_at(grows, ref)
     m = len(p)
     wp, out_len, found = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_)
+    _compile()
     _on_path_kernel(bank.dist, bank.pred, bank.origin, bank.shape, bank.target, np.asarray(grows, np.int64),
                     np.ascontiguousarray(ref, np.float64), d_ref, c_ref, np.asarray(first, np.int64),
                     np.ascontiguousarray(p, np.float64), centres, radii, valid, np.asarray(src, np.int64), float(res),
