@@ -12,7 +12,7 @@ NaN). The autopilots read it so, parameter by parameter:
   meaning: ARM_DISARM's force field NaN is "not forced" (PX4 and ArduPilot both compare it
   with 21196); NAV_TAKEOFF's altitude NaN is the take-off altitude parameter (PX4's
   MIS_TAKEOFF_ALT), and on PX4 its yaw NaN the current heading and its latitude/longitude
-  NaN "here";
+  NaN "here" (a finite PX4 altitude is AMSL, as its navigator reads it);
 - a non-finite value in a used parameter with no NaN meaning is refused with
   MAV_RESULT_DENIED before the handler runs, and so is +-inf anywhere it is used.
 
@@ -75,7 +75,8 @@ COMMANDS: dict[int, CommandSpec] = {
         Param(5, "latitude (deg)", "here (with param6)", nan_keep=True, flavours=("px4",)),
         Param(6, "longitude (deg)", "here (with param5)", nan_keep=True, flavours=("px4",)),
         Param(7, "altitude above home (m)", "TKOFF_ALT", nan_keep=True, flavours=("ardupilot",)),
-        Param(7, "altitude above home (m)", "MIS_TAKEOFF_ALT", nan_keep=True, flavours=("px4",)),
+        Param(7, "altitude AMSL (m; below the vehicle: stays, 'Already higher than takeoff altitude')",
+              "MIS_TAKEOFF_ALT above home", nan_keep=True, flavours=("px4",)),
     ), "ArduCopter takes off from GUIDED only; PX4 switches to TAKEOFF itself"),
     M.MAV_CMD_NAV_LAND: CommandSpec("NAV_LAND", (), "lands where it is, as PX4 does ('Landing at current position')"),
     M.MAV_CMD_NAV_RETURN_TO_LAUNCH: CommandSpec("NAV_RETURN_TO_LAUNCH"),

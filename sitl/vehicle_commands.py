@@ -159,7 +159,17 @@ class CommandsMixin:
         px4 = self.flavour.name == "px4"
         if not self.armed:
             return R.MAV_RESULT_DENIED
-        alt = self.cfg.takeoff_alt_m if math.isnan(alt_param) else alt_param
+        below = False  # PX4: a finite altitude (AMSL) below the vehicle
+        if math.isnan(alt_param):
+            alt = self.cfg.takeoff_alt_m  # the take-off altitude parameter, above home
+        elif px4:
+            # PX4's navigator reads param7 as AMSL (COMMAND_INT's frame too) and never goes
+            # down: below the vehicle it says so and stays (the real SIH does the same)
+            alt = alt_param - self.cfg.home_alt_m
+            below = alt < -float(kin.pos_ned_m[2]) + 0.1
+            alt = max(alt, 0.5)
+        else:
+            alt = alt_param
         if not (math.isfinite(alt) and 0.5 <= alt <= 100.0):
             return R.MAV_RESULT_DENIED
         if self.takeoff_target_m is not None:
@@ -175,7 +185,11 @@ class CommandsMixin:
         # gate hands ArduPilot's handler NaN there, as ArduCopter ignores it
         self.hold_yaw_rad = math.radians(yaw_deg) if math.isfinite(yaw_deg) else kin.yaw_rad
         self.takeoff_abort = False
-        if px4 and math.isfinite(lat_deg) and math.isfinite(lon_deg):
+        if below:
+            self._statustext(M.MAV_SEVERITY_CRITICAL, "Already higher than takeoff altitude")
+            self.takeoff_abort = True  # done at once, then disarmed on the ground (auto preflight disarm)
+            alt = max(-float(kin.pos_ned_m[2]), 0.0)
+        elif px4 and math.isfinite(lat_deg) and math.isfinite(lon_deg):
             # PX4 reads param5/param6 literally: a take-off towards that latitude/longitude
             # (only NaN means "here")
             ne = global_to_ned(self.cfg, lat_deg, lon_deg)

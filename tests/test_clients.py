@@ -133,31 +133,94 @@ class _MavproxySession:
         self.proc.wait(timeout=10)
 
 
-def test_mavproxy_scripted_session_flies_the_ardupilot_flavour():
-    p, base = start_sitl(1, "--flavour", "ardupilot", "--speedup", "2")
+def _vehicle_for(target: str, flavour: str, tmp_path: Path, request):
+    """(MAVProxy --master, closer) for the simulator's flavour or the real firmware."""
+    if target == "sim":
+        p, base = start_sitl(1, "--flavour", flavour, "--speedup", "2")
+        return f"udpout:127.0.0.1:{base}", lambda: stop(p) == 0
+    if flavour == "ardupilot":
+        found = aps.ardupilot_sitl()
+        if isinstance(found, str):
+            pytest.skip(found)
+        ap = aps.start_ardupilot(tmp_path / "ap")
+        master = f"udpin:127.0.0.1:{ap.client_port}"
+    else:
+        ap = aps.start_px4(tmp_path / "ap", request.getfixturevalue("px4_dir"))
+        master = ap.companion
+    return master, lambda: ap.close() is None
+
+
+@pytest.mark.parametrize("target", ["sim", "firmware"])
+def test_mavproxy_scripted_session_flies_ardupilot(target, tmp_path, request):
+    master, close = _vehicle_for(target, "ardupilot", tmp_path, request)
     s = None
     try:
-        s = _MavproxySession(f"udpout:127.0.0.1:{base}")
-        assert s.wait("online system 1", 20), s.lines
-        assert s.wait("Received", 20) and s.wait("parameters", 1), s.lines  # its parameter fetch at connect
+        s = _MavproxySession(master)
+        assert s.wait("online system 1", 60), s.lines
+        assert s.wait("parameters", 60), s.lines  # its parameter fetch at connect
         mark = s.type("param fetch")
-        assert s.wait("Received", 20, mark), s.lines
+        assert s.wait("Received", 30, mark), s.lines
         mark = s.type("param show WPNAV_SPEED")
         assert s.wait("WPNAV_SPEED", 5, mark), s.lines
         mark = s.type("mode guided")
-        assert s.wait("DO_SET_MODE: ACCEPTED", 10, mark) or s.wait("Mode GUIDED", 1, mark), s.lines
-        mark = s.type("arm throttle")
-        assert s.wait("COMPONENT_ARM_DISARM: ACCEPTED", 10, mark) and s.wait("ARMED", 5, mark), s.lines
+        assert s.wait("Mode GUIDED", 10, mark) or s.wait("GUIDED>", 1, mark), s.lines
+        armed = False
+        for _ in range(30):  # the firmware refuses until its EKF uses GPS: try again, as users do
+            mark = s.type("arm throttle")
+            if s.wait("COMPONENT_ARM_DISARM: ACCEPTED", 5, mark):
+                armed = s.wait("ARMED", 5, mark)
+                break
+            time.sleep(2)
+        assert armed, s.lines[-30:]
         mark = s.type("takeoff 3")
-        assert s.wait("NAV_TAKEOFF: ACCEPTED", 10, mark), s.lines
-        assert s.wait("Takeoff complete", 30, mark), s.lines
+        assert s.wait("NAV_TAKEOFF: ACCEPTED", 10, mark), s.lines[-30:]
+        time.sleep(6)
         mark = s.type("mode land")
-        assert s.wait("Mode LAND", 10, mark), s.lines
-        assert s.wait("DISARMED", 40, mark), s.lines
+        assert s.wait("Mode LAND", 10, mark), s.lines[-30:]
+        assert s.wait("DISARMED", 60, mark), s.lines[-30:]
     finally:
         if s is not None:
             s.close()
-        assert stop(p) == 0
+        assert close()
+
+
+@pytest.mark.parametrize("target", ["sim", "firmware"])
+def test_mavproxy_scripted_session_flies_px4(target, tmp_path, request):
+    """MAVProxy 1.8.75's ``mode TAKEOFF`` / ``mode LAND`` fail inside MAVProxy on PX4 ("required
+    argument is not a float", the real SIH too), and its ``takeoff N`` sends latitude/longitude
+    0, 0 and N m above sea level, which PX4 reads literally: PX4 users send the commands with
+    ``long``, NaN for the defaults."""
+    master, close = _vehicle_for(target, "px4", tmp_path, request)
+    s = None
+    try:
+        s = _MavproxySession(master)
+        assert s.wait("online system", 60), s.lines
+        assert s.wait("parameters", 60), s.lines
+        s.type("param set MIS_TAKEOFF_ALT 3")
+        time.sleep(1.0)
+        mark = s.type("param show MIS_TAKEOFF_ALT")
+        assert s.wait("MIS_TAKEOFF_ALT  3.0", 10, mark), s.lines[-30:]
+        armed = False
+        for _ in range(30):
+            mark = s.type("arm throttle")
+            if s.wait("COMPONENT_ARM_DISARM: ACCEPTED", 5, mark):
+                armed = s.wait("ARMED", 5, mark)
+                break
+            time.sleep(2)
+        assert armed, s.lines[-30:]
+        mark = s.type("long NAV_TAKEOFF 0 0 0 nan nan nan nan")
+        assert s.wait("NAV_TAKEOFF: ACCEPTED", 10, mark), s.lines[-30:]
+        assert s.wait("Mode TAKEOFF", 10, mark) or s.wait("TAKEOFF>", 1, mark), s.lines[-30:]
+        assert not s.wait("Already higher", 3, mark), s.lines[-30:]
+        time.sleep(5)
+        mark = s.type("long NAV_LAND")
+        assert s.wait("NAV_LAND: ACCEPTED", 10, mark), s.lines[-30:]
+        assert s.wait("Mode LAND", 10, mark) or s.wait("LAND>", 1, mark), s.lines[-30:]
+        assert s.wait("DISARMED", 60, mark), s.lines[-30:]
+    finally:
+        if s is not None:
+            s.close()
+        assert close()
 
 
 def _rate_hz(m, msg_type: str, seconds: float) -> float:

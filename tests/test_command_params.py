@@ -21,7 +21,7 @@ from sitl.vehicle_types import Kinematics, VehicleConfig
 ROOT = Path(__file__).resolve().parents[1]
 NAN, INF = math.nan, math.inf
 FLAVOURS = ("ardupilot", "px4")
-HOVER = np.array([0.0, 0.0, -5.0])
+HOME_AMSL_M = VehicleConfig(sysid=1).home_alt_m
 
 
 def _kin(pos=(0.0, 0.0, 0.0), yaw=0.3) -> Kinematics:
@@ -71,7 +71,8 @@ def _state(v: MavVehicle) -> tuple:
 # a valid call of each command per flavour, and the state it is valid in
 VALID = {
     M.MAV_CMD_COMPONENT_ARM_DISARM: ("ground", {"ardupilot": [1, 0, 0, 0, 0, 0, 0], "px4": [1, 0, 0, 0, 0, 0, 0]}),
-    M.MAV_CMD_NAV_TAKEOFF: ("armed", {"ardupilot": [0, 0, 0, 0, 0, 0, 3.0], "px4": [0, 0, 0, 0, NAN, NAN, 3.0]}),
+    M.MAV_CMD_NAV_TAKEOFF: ("armed", {"ardupilot": [0, 0, 0, 0, 0, 0, 3.0],
+                                      "px4": [0, 0, 0, 0, NAN, NAN, HOME_AMSL_M + 3.0]}),  # PX4: AMSL
     M.MAV_CMD_NAV_LAND: ("air", {f: [0, 0, 0, 0, 0, 0, 0] for f in FLAVOURS}),
     M.MAV_CMD_NAV_RETURN_TO_LAUNCH: ("air", {f: [0, 0, 0, 0, 0, 0, 0] for f in FLAVOURS}),
     M.MAV_CMD_DO_SET_MODE: ("air", {"ardupilot": [1, 9, 0, 0, 0, 0, 0], "px4": [1, 4, 6, 0, 0, 0, 0]}),  # LAND
@@ -174,11 +175,11 @@ def test_px4_takeoff_turns_to_a_finite_yaw_and_ardupilot_ignores_it():
 def test_command_int_unset_coordinates_mean_here_and_real_ones_are_read():
     v = _vehicle("px4", "armed")
     kin = _kin((0.5, -0.5, 0.0))
-    assert _ack(v, M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, NAN, INT32_MAX, INT32_MAX, 3.0], kin=kin,
+    assert _ack(v, M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, NAN, INT32_MAX, INT32_MAX, HOME_AMSL_M + 3.0], kin=kin,
                 command_int=True) == M.MAV_RESULT_ACCEPTED
     assert not v.takeoff_abort and tuple(v.hold_ned_m[:2]) == (0.5, -0.5)
     far = _vehicle("px4", "armed")  # latitude/longitude 0, 0: PX4 reads them literally, a take-off towards there
-    assert _ack(far, M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, NAN, 0, 0, 3.0], kin=kin, command_int=True) == \
+    assert _ack(far, M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, NAN, 0, 0, HOME_AMSL_M + 3.0], kin=kin, command_int=True) == \
         M.MAV_RESULT_ACCEPTED
     assert far.takeoff_abort
 
@@ -194,3 +195,19 @@ def test_the_docs_table_is_the_code_table():
     assert block is not None, "docs/sitl.md lost its command-params block"
     assert block.group(1).strip() == markdown_table().strip(), \
         "docs/sitl.md's command table differs from sitl.command_params: paste markdown_table()'s output"
+
+
+def test_px4_reads_a_finite_takeoff_altitude_as_amsl_and_never_goes_down():
+    v = _vehicle("px4", "armed")
+    assert _ack(v, M.MAV_CMD_NAV_TAKEOFF, [NAN, NAN, NAN, NAN, NAN, NAN, HOME_AMSL_M + 4.0]) == M.MAV_RESULT_ACCEPTED
+    assert v.takeoff_target_m == pytest.approx(4.0) and not v.takeoff_abort
+    # 3 m "above home" sent as PX4 reads it, 3 m above sea level: below the vehicle, so it
+    # says so and stays (MAVProxy's `long NAV_TAKEOFF ... 3` on the real SIH does the same)
+    low = _vehicle("px4", "armed")
+    msg = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, NAN, NAN, NAN, NAN, NAN, NAN, 3.0)
+    msg._header = M.MAVLink_header(msg.id, srcSystem=255, srcComponent=190)
+    parser = M.MAVLink(None, 255, 190)
+    got = [m for b in low.handle(msg, low.t_now_s, 0.0, _kin()) for m in parser.parse_buffer(b) or []]
+    assert [m.result for m in got if m.get_type() == "COMMAND_ACK"] == [M.MAV_RESULT_ACCEPTED]
+    assert "Already higher than takeoff altitude" in [m.text for m in got if m.get_type() == "STATUSTEXT"]
+    assert low.takeoff_abort and low.takeoff_target_m == 0.0
