@@ -90,8 +90,9 @@ def _swarm_client(ports: list[int], seconds: float, *, altitude_m: float = 5.0) 
     t0 = time.monotonic()
     # (time after start, action): arm, take off, then OFFBOARD (PX4 needs the setpoint stream first)
     plan = [(0.3, lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)),
+            # altitude NaN: MIS_TAKEOFF_ALT above home (PX4 reads a finite one as AMSL)
             (0.6, lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, float("nan"),
-                                                     float("nan"), float("nan"), altitude_m)),
+                                                     float("nan"), float("nan"), float("nan"))),
             (min(5.0, 0.5 * seconds), lambda i, m: m.command_long_encode(i + 1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0,
                                                                          0, 0, 0, 0))]
     next_hb, end = t0, t0 + seconds
@@ -180,22 +181,27 @@ def bench_realtime(n: int, seconds: float, *, telemetry_hz: float = 10.0, physic
             "answers_on_time_pct": 100.0 * cs["on_time"] / max(cs["on_time"] + cs["late"] + cs["skipped"], 1), **c}
 
 
-def bench_lockstep(n: int = 8) -> dict:
+def bench_lockstep(n: int = 8, *, path: str = "fast") -> dict:
     base = free_port_block(n)
     with tempfile.TemporaryDirectory() as d:
-        truth = Path(d) / "truth.jsonl"
+        truth, summ = Path(d) / "truth.jsonl", Path(d) / "s.json"
         sim = subprocess.Popen([sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--quiet",
                                 "--clock", "lockstep", "--camera-hz", "0", "--truth-log", str(truth),
-                                "--estimator-delay", "1"],
+                                "--estimator-delay", "1", "--summary", str(summ), *PATHS[path]],
                                stdout=subprocess.PIPE, text=True)
         _wait_ready(sim)
         ctl = [subprocess.Popen([sys.executable, "-m", "sitl.scripted", "--port", str(base + i), "--sysid", str(i + 1),
                                  "--waypoints", "4,0;4,4;0,4;0,0"], stdout=subprocess.DEVNULL)
                for i in range(n)]
+        cpu = []  # (wall, sitl's CPU s) while the controllers fly: its own share of the lockstep pace
+        while any(c.poll() is None for c in ctl) and len(cpu) < 3000:
+            cpu.append((time.monotonic(), _cpu_s(sim.pid)))
+            time.sleep(0.1)
         codes = [c.wait(timeout=300) for c in ctl]
         sim.terminate()
         sim.wait(timeout=20)
         rows = [json.loads(line) for line in truth.read_text().splitlines() if line.strip()]
+        s = json.loads(summ.read_text())
     if any(codes):
         raise RuntimeError(f"scripted controllers failed (exit codes {codes}); their reasons are on stderr above")
     # the window with all N in the air; lockstep waits only for the controllers already live,
@@ -209,8 +215,24 @@ def bench_lockstep(n: int = 8) -> dict:
         raise RuntimeError(f"no vehicle was armed in the {len(rows)} truth rows of the lockstep run")
     t_sim = armed[-1]["t_s"] - armed[0]["t_s"]
     wall = armed[-1]["wall_s"] - armed[0]["wall_s"]
-    return {"n": n, "sim_s": round(t_sim, 2), "wall_s": round(wall, 2), "sim_s_per_wall_s": round(t_sim / wall, 2),
-            "all_armed": overlap}
+    # sitl's own share: its CPU in the same window (truth wall_s and ours are both CLOCK_MONOTONIC)
+    inside = [c for w, c in cpu if armed[0]["wall_s"] <= w <= armed[-1]["wall_s"] and c is not None]
+    sitl_cpu_s = inside[-1] - inside[0] if len(inside) >= 2 else float("nan")
+    return {"n": n, "path": path, "sim_s": round(t_sim, 2), "wall_s": round(wall, 2),
+            "sim_s_per_wall_s": round(t_sim / wall, 2), "all_armed": overlap,
+            "sitl_cpu_pct": round(100.0 * sitl_cpu_s / wall, 1),
+            "sitl_cpu_ms_per_step": round(1e3 * sitl_cpu_s / (t_sim / 0.1), 2),
+            "sitl_cpu_s_run": s["cpu_s"], "load_1min": round(os.getloadavg()[0], 2)}
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (Linux /proc; None elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def print_realtime(r: dict, *, flush: bool = False) -> None:
@@ -237,9 +259,9 @@ def main() -> None:
     ap.add_argument("--profile", default="", help="section 2: write the simulator's cProfile stats here")
     ap.add_argument("--only", type=int, choices=(1, 2, 3), action="append", help="run only these sections")
     ap.add_argument("--path", choices=sorted(PATHS), action="append",
-                    help="section 2: sitl's MAVLink path (repeat to compare them in one run, alternating; "
+                    help="sections 2 and 3: sitl's MAVLink path (repeat to compare them in one run, alternating; "
                     "default fast)")
-    ap.add_argument("--repeat", type=int, default=1, help="section 2: runs of each path per N (alternating)")
+    ap.add_argument("--repeat", type=int, default=1, help="sections 2 and 3: runs of each path (alternating)")
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     only = set(a.only or (1, 2, 3))
@@ -267,11 +289,14 @@ def main() -> None:
         print(f"largest N with <= 1 % late physics and telemetry ticks: {best}")
     if 3 in only:
         print("== 3. lockstep, N = 8 scripted pymavlink controllers (one process each) ==")
-        r = bench_lockstep(8)
-        print(f"{r['sim_s']} simulated s in {r['wall_s']} wall s while "
-              + ("all armed" if r["all_armed"] else "any armed (the flights did not overlap: fewer than N controllers "
-                 "in the loop at a time, so this overstates the N-vehicle pace)")
-              + f": {r['sim_s_per_wall_s']} x real time")
+        for _ in range(a.repeat):
+            for path in a.path or ["fast"]:
+                r = bench_lockstep(8, path=path)
+                print(f"{path} (load {r['load_1min']}): {r['sim_s']} simulated s in {r['wall_s']} wall s while "
+                      + ("all armed" if r["all_armed"] else "any armed (the flights did not overlap: fewer than N "
+                         "controllers in the loop at a time, so this overstates the N-vehicle pace)")
+                      + f": {r['sim_s_per_wall_s']} x real time; sitl in that window: {r['sitl_cpu_pct']} % of a core, "
+                        f"{r['sitl_cpu_ms_per_step']} ms CPU per 0.1 s step", flush=True)
 
 
 if __name__ == "__main__":
