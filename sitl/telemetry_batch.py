@@ -4,6 +4,7 @@ GPS and status messages, and the proximity sensor's OBSTACLE_DISTANCE)."""
 
 from __future__ import annotations
 
+import struct
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -46,7 +47,8 @@ def _payload_dtype(msg_cls) -> np.dtype:
 class FrameBatch:
     """MAVLink 2 framing of one message type for many senders at once, byte for byte what
     pymavlink's ``msg.pack(mav)`` gives (unsigned; trailing zeros of the payload stripped): the
-    header and payload are laid out with numpy for all rows, the CRC (C, pymavlink's) per row."""
+    payloads are laid out with numpy for all rows, then each frame is one header ``struct`` and one
+    CRC call (C, pymavlink's), which beats whole-array framing from a handful of rows to hundreds."""
 
     def __init__(self, msg_cls) -> None:
         self.msg_id = int(msg_cls.id)
@@ -57,31 +59,21 @@ class FrameBatch:
     def empty(self, k: int) -> np.ndarray:
         return np.zeros(k, self.dtype)
 
-    def frames(self, payload: np.ndarray, seq: np.ndarray, sysid: np.ndarray, compid: int = 1) -> list[bytes]:
-        k, size = len(payload), self.size
-        if k == 0:
-            return []
-        pl = payload.view(np.uint8).reshape(k, size)
-        nz = pl != 0
-        plen = np.where(nz.any(1), size - np.argmax(nz[:, ::-1], axis=1), 1)
-        width = 10 + size
-        buf = np.zeros((k, width), np.uint8)
-        buf[:, 0] = 0xFD
-        buf[:, 1] = plen
-        buf[:, 4] = seq
-        buf[:, 5] = sysid
-        buf[:, 6] = compid
-        buf[:, 7] = self.msg_id & 0xFF
-        buf[:, 8] = (self.msg_id >> 8) & 0xFF
-        buf[:, 9] = self.msg_id >> 16
-        buf[:, 10:] = pl
-        raw = buf.tobytes()
-        extra = self.crc_extra
+    def frames(self, payload: np.ndarray, seq, sysid, compid: int = 1) -> list[bytes]:
+        size, extra, hdr = self.size, self.crc_extra, _HEADER.pack
+        raw = payload.tobytes()
+        lo, hi = self.msg_id & 0xFFFF, self.msg_id >> 16
         out = []
-        for r, n in enumerate(plen.tolist()):
-            f = raw[r * width:r * width + 10 + n]
+        for r, (sq, sid) in enumerate(zip(np.asarray(seq).tolist(), np.asarray(sysid).tolist())):
+            pl = raw[r * size:(r + 1) * size].rstrip(b"\0") or b"\0"  # MAVLink 2 keeps at least one byte
+            f = hdr(0xFD, len(pl), 0, 0, sq, sid, compid, lo, hi) + pl
             out.append(f + crc16(extra, crc16(f[1:])).to_bytes(2, "little"))
         return out
+
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+"""MAVLink 2 header: magic, payload length, incompat and compat flags, seq, system, component,
+message id (24 bits, little-endian)."""
 
 
 _G = 9.80665
@@ -162,11 +154,10 @@ def telemetry_frames(msg_id: int, vs: list["MavVehicle"], t_sim_s: float, pos: n
 
 
 def _framed(fb: FrameBatch, pl: np.ndarray, vs: list["MavVehicle"]) -> list[bytes]:
-    seq = np.array([v.mav.seq for v in vs], np.uint8)
-    sysid = np.array([v.cfg.sysid for v in vs], np.uint8)
+    seq = [v.mav.seq for v in vs]
     for v in vs:
         v.mav.seq = (v.mav.seq + 1) % 256
-    return fb.frames(pl, seq, sysid)
+    return fb.frames(pl, seq, [v.cfg.sysid for v in vs])
 
 
 def obstacle_distance_frames(vs: list["MavVehicle"], t_sim_s: float, distances_cm: np.ndarray, *, sensor_type: int,
