@@ -3,9 +3,10 @@
 Seven followers of an N = 8 swarm fly seeded, moving states (neighbours, a broadcast map,
 proximity readings; bench/bench_agent_step.py builds them) through the same ticks twice, on
 twin agents: once each UAV's step on its own, once one pass per tick. The planner's route
-targets and the observations are bit-identical (and the shield, tests/test_safety.py); the actor runs one float32 pass over the
-batch instead of one per row, so its outputs (and what the setpoints carry) agree within
-1e-5 m/s^2 and every logged record (rounded to mm) is the same. The planner's batched call
+targets and the observations are bit-identical (the shield too: tests/test_safety.py); the
+actor runs one float32 pass over the batch instead of one per row, so its outputs (and what
+the setpoints carry) agree within 1e-5 m/s^2 (6.6e-7 measured) and every logged record
+(rounded to mm) is the same. The planner's batched call
 also answers as the plain one-map-at-a-time ``route_targets`` does.
 """
 

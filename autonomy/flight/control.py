@@ -2,7 +2,9 @@
 observation the policy was trained with, the policy's action, the shield, and the setpoint.
 
 :class:`ControlStep` is a part of :class:`autonomy.flight.agent.Agent` (a mixin: it uses the
-agent's ``cfg``, ``policy``, ``map``, ``stats`` and neighbours).
+agent's ``cfg``, ``policy``, ``map``, ``stats`` and neighbours): each UAV's own stages.
+:func:`control_batch` runs the steps of several UAVs (an agent host's tick) as one pass, the
+planner, observation, actor and shield once for all; a lone agent's step is a batch of one.
 """
 
 from __future__ import annotations
@@ -126,7 +128,8 @@ class ControlStep:
 
     def _route_query(self, pos, ob_ne, ob_r, nb_pos, planner) -> tuple | None:
         """This UAV's planner query (position, target, known discs, reference, map version,
-        arena, route config, field bank and row), or None when it flies straight at the target (no planner, no discs)."""
+        arena, route config, field bank and row), or None when it flies straight at the target
+        (no planner, or no discs)."""
         if not (self.planner if planner is None else planner) or len(ob_r) == 0:
             return None
         target = np.asarray(self.cfg.target_ne_m, np.float64)
@@ -299,8 +302,9 @@ def control_batch(items: list[tuple]) -> list:
     then for all at once the planner (one call), the observation (one ``build_observation``
     over the padded rows), the actor (one pass per policy) and the shield (one
     ``shield_accelerations``), then per UAV its setpoint. Returns each UAV's step record, or
-    the exception its step raised (one UAV's bad input fails its own step only). Each stage computes every row on its own, so a UAV's
-    step is the one it takes alone (``tests/test_control_batch.py``)."""
+    the exception its step raised (one UAV's bad input fails its own step only). Each stage
+    computes every row on its own, so a UAV's step is the one it takes alone (up to the actor's
+    float32 rounding over a batch: ``tests/test_control_batch.py``)."""
     cpu0 = time.thread_time()
     out: list = [None] * len(items)
     steps: list[tuple[int, _Step]] = []

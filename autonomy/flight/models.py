@@ -4,8 +4,9 @@ One ``swarm-agent`` flies one UAV and calls its models directly. An agent host
 (:mod:`autonomy.flight.host`) flies K UAVs in one process: they share one copy of each
 model (a policy, the codec and the detector cost ~300 MB of torch per process, most of a
 per-UAV process's memory) and the calls that batch are batched across them — K followers
-decoding the same broadcast image, the detector on those K reconstructions, one actor pass
-for the K control steps of one telemetry tick.
+decoding the same broadcast image, the detector on those K reconstructions; the K control
+steps of one telemetry tick are batched whole by the host (the same batcher over
+:func:`autonomy.flight.control.control_batch`), which makes one actor pass (:meth:`Models.act_rows`).
 
 Batching is by :class:`MicroBatcher`: the first caller of a round waits up to a short window
 for the others (or until as many calls as there are agents that may call are queued), runs
@@ -222,7 +223,7 @@ def _act_rows(policy, rows: list[np.ndarray], *, isolate: bool = False) -> list:
             except (ObservationError, ValueError) as e:
                 out.append(e)
         return out
-    with torch.no_grad():
+    with torch.inference_mode():  # no autograd bookkeeping at all: ~20 % off a 7-row pass here, same numbers
         f, a = actor.parts(o)
         accel, v_des = actor.accel_and_velocity(f + a, o)
     f, a, accel = (x.numpy().astype(np.float64) for x in (f, a, accel))
