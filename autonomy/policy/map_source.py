@@ -12,9 +12,11 @@ the knowledge a follower has in flight, not the world's truth.
   footprint. A whole image is lost with the scheme's image-loss probability (the digital
   baseline below its cliff; 0 for the semantic codecs, which always decode something).
 - The detections reach the followers ``latency_s`` later and go through the flying agent's
-  own :class:`autonomy.perception.obstacle_map.ObstacleMap` (Kalman tracks, gating, M-of-N birth, aging
-  by in-view misses, lost frames predicted): the same code, one map per world, since every
-  follower decodes the same broadcast.
+  obstacle map (Kalman tracks, gating, M-of-N birth, aging by in-view misses, lost frames
+  predicted), one map per world since every follower decodes the same broadcast: every
+  world's frames of a step in one pass of
+  :class:`autonomy.perception.obstacle_map_batched.BatchedObstacleMaps`, whose twin test holds
+  it to :class:`autonomy.perception.obstacle_map.ObstacleMap` (the same tracks, states within 1e-9).
 
 Numbers come from ``models/perception_error.json`` (``perception-eval``: the shipped detector
 behind each codec, per channel and SNR; linear in SNR between rows, clamped outside) and, for
@@ -152,11 +154,11 @@ class FootprintMaps:
         self.latency = max(int(round(latency_s / dt_s)), 0)
         self.radius_range = radius_range_m
         self.k_max = k_max
-        from ..perception.obstacle_map import ObstacleMap, ObstacleMapConfig
+        from ..perception.obstacle_map import ObstacleMapConfig
+        from ..perception.obstacle_map_batched import BatchedObstacleMaps
 
         self.map_config = map_config or ObstacleMapConfig()
-        self._new_map = lambda: ObstacleMap(self.map_config)
-        self.maps = [self._new_map() for _ in range(batch)]
+        self.maps = BatchedObstacleMaps(batch, self.map_config)
         self.covered = np.zeros((batch, k_true), bool)
         self.version = np.zeros(batch, np.int64)
         self.route_version = np.zeros(batch, np.int64)
@@ -175,8 +177,9 @@ class FootprintMaps:
         start counts as one, the grace a flying follower has before its first payload)."""
 
     def reset(self, idx: np.ndarray) -> None:
-        for w in np.asarray(idx).reshape(-1):
-            self.maps[w] = self._new_map()
+        idx = np.asarray(idx, np.int64).reshape(-1)
+        self.maps.reset(idx)
+        for w in idx:
             self._pending[w] = []
             self._next_due[w] = _NEVER
             self.covered[w] = False
@@ -222,19 +225,31 @@ class FootprintMaps:
                         ne = np.concatenate((ne, fp))
                         rr = np.concatenate((rr, self.rng.uniform(*self.radius_range, nfp)))
                     self._pending[w].append((s + self.latency, (ne, rr, np.ones(len(rr))), c.copy(), s * self.dt))
-            while self._pending[w] and self._pending[w][0][0] <= s:
-                _, obs, c, t_cap = self._pending[w].pop(0)
-                mp = self.maps[w]
-                t = max(t_cap, mp.time_s or 0.0)
-                if obs is None:
-                    mp.predict(t)
-                else:
-                    mp.update(obs, t, R, footprint_ne_m=self._corners(c))
-                    self.last_delivery[w] = s
-                self._ctr[w], self._rad[w], self._val[w] = mp.as_arrays(self.k_max)
-                self.version[w] += 1
+        # the frames due, folded into every world's map in one pass: round j takes each world's
+        # j-th frame (almost always one), so a world sees its frames in order
+        rounds: list[list[tuple[int, tuple | None, np.ndarray, float]]] = []
+        for w in np.flatnonzero(due):
+            s, q, j = int(steps[w]), self._pending[w], 0
+            while q and q[0][0] <= s:
+                _, obs, c, t_cap = q.pop(0)
+                if j == len(rounds):
+                    rounds.append([])
+                rounds[j].append((int(w), obs, c, t_cap))
+                j += 1
+            self._next_due[w] = q[0][0] if q else _NEVER
+        for frames in rounds:
+            worlds = np.array([f[0] for f in frames], np.int64)
+            t_cap = np.array([f[3] for f in frames])
+            # a lost frame predicts to its capture time (never back); a received one may be late
+            t_map = np.nan_to_num(self.maps.t_map[worlds], nan=0.0)
+            self.maps.fold(worlds, np.maximum(t_cap, t_map), [f[1] for f in frames], R,
+                           np.stack([self._corners(f[2]) for f in frames]))
+            self.maps.write_arrays(worlds, self._ctr, self._rad, self._val)
+            got = np.array([f[1] is not None for f in frames])
+            self.last_delivery[worlds[got]] = steps[worlds[got]]
+            self.version[worlds] += 1
+            for w in worlds:
                 self._note_route_change(w)
-            self._next_due[w] = self._pending[w][0][0] if self._pending[w] else _NEVER
 
     def _note_route_change(self, w: int) -> None:
         """Move world ``w``'s route_version if its discs now differ from those of the last move
