@@ -145,7 +145,6 @@ class FastSigner(FrameSigner):
     def __init__(self, key: bytes, link_id: int, **kw) -> None:
         super().__init__(key, link_id, **kw)
         self._key_hash = hashlib.sha256(self.key)
-        self._link = bytes([self.link_id])
 
     def sign(self, frame: bytes) -> bytes:
         extra = _CRC_EXTRA.get(frame[7] | (frame[8] << 8) | (frame[9] << 16)) if len(frame) >= 12 else None
