@@ -465,14 +465,23 @@ class BatchedObstacleMaps:
         for f, z in enumerate(kept):
             if z is not None:
                 z_all[f, :len(z)] = z
+        self.fold_packed(worlds, t_s, np.array([z is not None for z in kept], np.bool_), z_all, m, R, footprints)
+
+    def fold_packed(self, worlds: np.ndarray, t_s: np.ndarray, has_obs: np.ndarray, z: np.ndarray, m: np.ndarray, R,
+                    footprints: np.ndarray | None = None) -> None:
+        """:meth:`fold` with the observations packed: frame ``f``'s z = (n, e, r) rows are
+        ``z[f, :m[f]]`` (every one kept: no score filter), ``has_obs[f]`` False for a lost frame."""
+        c = self.config
+        worlds = np.asarray(worlds, np.int64).reshape(-1)
+        F = len(worlds)
         R_all = np.asarray(R, np.float64)
         R_all = np.ascontiguousarray(np.broadcast_to(R_all, (F, 3, 3)) if R_all.shape == (3, 3) else R_all)
         if R_all.shape != (F, 3, 3):
             raise ValueError(f"fold: R must be [3, 3] or [{F}, 3, 3] for z = (n, e, r); got {np.shape(R)}")
         has_fp = footprints is not None
         fp = np.zeros((F, 4, 2)) if footprints is None else np.ascontiguousarray(footprints, np.float64).reshape(F, 4, 2)
-        has_obs = np.array([z is not None for z in kept], np.bool_)
-        _fold(worlds, t_s, has_obs, z_all, m, R_all, fp, np.full(F, has_fp, np.bool_),
+        _fold(worlds, np.asarray(t_s, np.float64), np.asarray(has_obs, np.bool_), np.ascontiguousarray(z, np.float64),
+              np.asarray(m, np.int64), R_all, fp, np.full(F, has_fp, np.bool_),
               self.x, self.P, self.tt, self.ids, self.hist, self.hlen, self.miss, self.conf, self.n, self.next_id,
               self.t_map, self.late_frames, c.motion_model == "drift", c.position_random_walk_m2_s,
               c.radius_random_walk_m2_s, c.drift_accel_std_m_s2 ** 2, c.initial_velocity_std_m_s ** 2, c.gate_chi2,

@@ -204,48 +204,62 @@ class FootprintMaps:
         due = (steps % self.period == 0) | (self._next_due <= steps)  # a capture or a delivery: the rest wait
         if active is not None:
             due &= active
-        for w in np.flatnonzero(due):
+        cap = due & (steps % self.period == 0)
+        cw = np.flatnonzero(cap)
+        if len(cw):  # what each image covers, for all at once; the draws below stay per world, in order
+            c_all = leader_ne[cw]
+            inside_all = valid[cw] & (np.abs(ctr[cw] - c_all[:, None]) <= self.half).all(-1)
+            self.covered[cw] |= inside_all
+            self.frames += len(cw)
+        lo_fp, hi_fp = self.radius_range
+        for i, w in enumerate(cw):
             s = int(steps[w])
-            if s % self.period == 0:
-                c = leader_ne[w]
-                inside = valid[w] & (np.abs(ctr[w, :, 0] - c[0]) <= self.half) & (np.abs(ctr[w, :, 1] - c[1]) <= self.half)
-                self.covered[w] |= inside
-                self.frames += 1
-                if self.rng.random() < r.image_loss:
-                    self.lost_frames += 1
-                    self._pending[w].append((s + self.latency, None, c.copy(), s * self.dt))
-                else:
-                    det = inside & (self.rng.random(self.k_true) < r.recall)
-                    m = int(det.sum())
-                    ne = ctr[w, det] + r.position_std_m * self.rng.standard_normal((m, 2))
-                    rr = np.maximum(rad[w, det] + r.radius_std_m * self.rng.standard_normal(m), 0.05)
-                    nfp = int(self.rng.poisson(r.false_positives_per_image))
-                    if nfp:
-                        fp = c + self.rng.uniform(-self.half, self.half, (nfp, 2))
-                        ne = np.concatenate((ne, fp))
-                        rr = np.concatenate((rr, self.rng.uniform(*self.radius_range, nfp)))
-                    self._pending[w].append((s + self.latency, (ne, rr, np.ones(len(rr))), c.copy(), s * self.dt))
+            c = c_all[i]
+            if self.rng.random() < r.image_loss:
+                self.lost_frames += 1
+                self._pending[w].append((s + self.latency, None, c, s * self.dt))
+                continue
+            det = inside_all[i] & (self.rng.random(self.k_true) < r.recall)
+            m = int(det.sum())
+            g = self.rng.standard_normal(3 * m)  # the stream of standard_normal((m, 2)), then (m,)
+            nfp = int(self.rng.poisson(r.false_positives_per_image))
+            z = np.empty((m + nfp, 3))
+            z[:m, :2] = ctr[w, det] + r.position_std_m * g[:2 * m].reshape(m, 2)
+            z[:m, 2] = np.maximum(rad[w, det] + r.radius_std_m * g[2 * m:], 0.05)
+            if nfp:
+                z[m:, :2] = c + self.rng.uniform(-self.half, self.half, (nfp, 2))
+                z[m:, 2] = self.rng.uniform(lo_fp, hi_fp, nfp)
+            if self.map_config.min_score > 1.0:
+                z = z[:0]  # the simulated detector's score is 1: a map that wants more keeps none
+            self._pending[w].append((s + self.latency, z, c, s * self.dt))
         # the frames due, folded into every world's map in one pass: round j takes each world's
         # j-th frame (almost always one), so a world sees its frames in order
-        rounds: list[list[tuple[int, tuple | None, np.ndarray, float]]] = []
+        rounds: list[list[tuple[int, np.ndarray | None, np.ndarray, float]]] = []
         for w in np.flatnonzero(due):
             s, q, j = int(steps[w]), self._pending[w], 0
             while q and q[0][0] <= s:
-                _, obs, c, t_cap = q.pop(0)
+                _, z, c, t_cap = q.pop(0)
                 if j == len(rounds):
                     rounds.append([])
-                rounds[j].append((int(w), obs, c, t_cap))
+                rounds[j].append((int(w), z, c, t_cap))
                 j += 1
             self._next_due[w] = q[0][0] if q else _NEVER
+        h = self.half
         for frames in rounds:
             worlds = np.array([f[0] for f in frames], np.int64)
             t_cap = np.array([f[3] for f in frames])
+            got = np.array([f[1] is not None for f in frames])
+            m = np.array([0 if f[1] is None else len(f[1]) for f in frames], np.int64)
+            z = np.zeros((len(frames), max(int(m.max()), 1), 3))
+            for i, f in enumerate(frames):
+                if m[i]:
+                    z[i, :m[i]] = f[1]
+            c = np.array([f[2] for f in frames])
+            corners = c[:, None, :] + np.array([[h, -h], [h, h], [-h, h], [-h, -h]])  # as _corners
             # a lost frame predicts to its capture time (never back); a received one may be late
             t_map = np.nan_to_num(self.maps.t_map[worlds], nan=0.0)
-            self.maps.fold(worlds, np.maximum(t_cap, t_map), [f[1] for f in frames], R,
-                           np.stack([self._corners(f[2]) for f in frames]))
+            self.maps.fold_packed(worlds, np.maximum(t_cap, t_map), got, z, m, R, corners)
             self.maps.write_arrays(worlds, self._ctr, self._rad, self._val)
-            got = np.array([f[1] is not None for f in frames])
             self.last_delivery[worlds[got]] = steps[worlds[got]]
             self.version[worlds] += 1
             for w in worlds:
