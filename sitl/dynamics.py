@@ -59,6 +59,7 @@ __all__ = [
     "update_yaw",
     "step",
     "detect_collisions",
+    "detect_collisions_reference",
 ]
 
 MODE_IDLE, MODE_POSITION, MODE_VELOCITY, MODE_ACCEL = 0, 1, 2, 3
@@ -304,7 +305,92 @@ def detect_collisions(pos_ne_m: np.ndarray, world: World, *, safety_distance_m: 
 
     ``active`` [B, N] masks vehicles that exist (e.g. on the ground, or padding in a
     mixed-size batch); inactive vehicles collide with nothing.
+
+    Big batches (``_COMPILED_MIN_PAIRS`` vehicle pairs and more) go through a compiled loop
+    (numba, loaded on first use) that computes what :func:`detect_collisions_reference` does,
+    bit for bit; small ones (a SITL tick) stay in numpy and never load numba.
     """
+    full = np.asarray(pos_ne_m)
+    b, n = full.shape[0], full.shape[1]
+    if b * n * n < _COMPILED_MIN_PAIRS or full.dtype != np.float64 or not _numba_available():
+        return detect_collisions_reference(full, world, safety_distance_m=safety_distance_m,
+                                           body_radius_m=body_radius_m, active=active)
+    act = np.ones((b, n), bool) if active is None else np.ascontiguousarray(active, bool)
+    cfg = world.config
+    hit_obs, hit_uav, out = np.empty((b, n), bool), np.empty((b, n), bool), np.empty((b, n), bool)
+    sep = np.empty(b)
+    _compiled_collisions()(np.ascontiguousarray(full), np.ascontiguousarray(world.obstacle_ne_m, np.float64),
+                           np.ascontiguousarray(world.obstacle_radius_m, np.float64),
+                           np.ascontiguousarray(world.obstacle_valid, bool), act, float(body_radius_m),
+                           float(safety_distance_m ** 2), float(cfg.arena_north_m[0]), float(cfg.arena_north_m[1]),
+                           float(cfg.arena_east_m[0]), float(cfg.arena_east_m[1]), hit_obs, hit_uav, out, sep)
+    return Collisions(hit_obs, hit_uav, out, sep)
+
+
+_COMPILED_MIN_PAIRS = 1 << 14
+
+
+def _collisions_loop(pos, obs_ne, obs_r, obs_valid, active, body_r, safety2, n_lo, n_hi, e_lo, e_hi,
+                     hit_obs, hit_uav, out, sep):
+    """The reference's sums in the same order, per vehicle: obstacles, then the nearest other vehicle."""
+    b, n, dim = pos.shape
+    k = obs_ne.shape[1]
+    for w in range(b):
+        best = np.inf
+        for i in range(n):
+            pn, pe = pos[w, i, 0], pos[w, i, 1]
+            hit = False
+            for j in range(k):
+                if obs_valid[w, j]:
+                    dn, de = pn - obs_ne[w, j, 0], pe - obs_ne[w, j, 1]
+                    reach = obs_r[w, j] + body_r
+                    if dn * dn + de * de < reach * reach:
+                        hit = True
+                        break
+            d2_min = np.inf
+            if active[w, i]:
+                for j in range(n):
+                    if j != i and active[w, j]:
+                        dn, de = pn - pos[w, j, 0], pe - pos[w, j, 1]
+                        d2 = dn * dn + de * de
+                        if dim == 3:
+                            dd = pos[w, i, 2] - pos[w, j, 2]
+                            d2 = d2 + dd * dd
+                        if d2 < d2_min or d2 != d2:  # NaN wins, as in numpy's min
+                            d2_min = d2
+            a = active[w, i]
+            hit_obs[w, i] = hit and a
+            hit_uav[w, i] = d2_min < safety2 and a
+            out[w, i] = (pn < n_lo or pn > n_hi or pe < e_lo or pe > e_hi) and a
+            if d2_min < best or d2_min != d2_min:
+                best = d2_min
+        sep[w] = np.sqrt(best)
+
+
+_collisions_jit = None
+
+
+def _numba_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
+
+
+def _compiled_collisions():
+    """:func:`_collisions_loop` compiled (``cache=True``) on first use: numba (~0.7 s, ~65 MB) loads
+    only in a process that checks big batches."""
+    global _collisions_jit
+    if _collisions_jit is None:
+        from numba import njit
+
+        _collisions_jit = njit(cache=True)(_collisions_loop)
+    return _collisions_jit
+
+
+def detect_collisions_reference(pos_ne_m: np.ndarray, world: World, *, safety_distance_m: float = 0.2,
+                      body_radius_m: float = 0.1, active: np.ndarray | None = None) -> Collisions:
+    """:func:`detect_collisions` in array operations over [B, N, K] and [B, N, N]: the reference
+    its compiled loop is tested against."""
     full = np.asarray(pos_ne_m)
     p = full[..., :2]
     b, n, _ = p.shape
