@@ -245,3 +245,74 @@ def test_datagrams_keep_every_frame_in_order_within_the_size():
             assert bad == 0
             assert len(d) <= limit or len(msgs) == 1
         assert sum(len(parse_datagram(new_parser(), d)[0]) for d in out) == len(frames)
+
+
+def test_server_fast_and_reference_paths_act_alike_on_a_signed_link():
+    """Two simulators, one on the fast path and one on pymavlink's, fed the same signed datagrams
+    (genuine setpoints, heartbeats and commands, forgeries, replays, unsigned frames, garbage):
+    the same refusals, vehicle state and replies (frames compared unsigned: the signing clocks differ)."""
+    from comms.radio.signing import LINK_STATION, sign_outgoing
+    from sitl.server import ServerConfig, SimServer
+    from tests.mav_client import free_port_block
+
+    n, key = 2, KEY
+    base = free_port_block(2 * n)
+    cfg = dict(n_vehicles=n, flavour="px4", estimator_delay_s=0.0, camera_hz=0.0, clock="lockstep", signing_key=key)
+    fast = SimServer(ServerConfig(base_port=base, fast_mavlink=True, **cfg))
+    ref = SimServer(ServerConfig(base_port=base + n, fast_mavlink=False, datagram_bytes=0, **cfg))
+    sent = {id(fast): [], id(ref): []}
+    for srv in (fast, ref):
+        srv._sendto = lambda i, wire, addr, out=sent[id(srv)]: out.extend((i, w) for w in wire)
+    try:
+        rng = np.random.default_rng(9)
+        gcs = sign_outgoing(M.MAVLink(None, srcSystem=255, srcComponent=190), key, LINK_STATION)
+        forger = sign_outgoing(M.MAVLink(None, srcSystem=255, srcComponent=190), bytes(32 * [7]), LINK_STATION)
+        plain = M.MAVLink(None, srcSystem=255, srcComponent=190)
+        history: list[bytes] = []
+        addr = ("127.0.0.1", 9)
+        for k in range(400):
+            i = int(rng.integers(n))
+            j = rng.integers(10)
+            if j < 4:
+                m = M.MAVLink_set_position_target_local_ned_message(int(rng.integers(2 ** 32)), i + 1, 1, 1, 0x0DC7,
+                                                                     0, 0, -5, *rng.normal(0, 1, 3), 0, 0, 0, 0, 0)
+            elif j < 6:
+                m = M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+            else:
+                c = [(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), (M.MAV_CMD_NAV_TAKEOFF, 0), (M.MAV_CMD_DO_SET_MODE, 1)][j % 3]
+                m = M.MAVLink_command_long_message(i + 1, 1, c[0], 0, c[1], 6, 0, 0, 0, 0, float("nan"))
+            mav = [gcs, gcs, gcs, forger, plain][rng.integers(5)]
+            frame = m.pack(mav)
+            data = frame if k % 9 else history[int(rng.integers(len(history)))] if history else frame
+            if k % 13 == 5:
+                data = _corrupt(rng, data)
+            history.append(frame)
+            for srv in (fast, ref):
+                srv._datagram(i, data, addr)
+                if k % 10 == 9:
+                    srv.physics_step(0.1)
+                    srv.emit_telemetry()
+        assert [dict(c) for c in fast.security] == [dict(c) for c in ref.security]
+        assert sum(fast.security[0].values()) > 50 and any(c["bad_signature"] for c in fast.security)
+        for a, b in zip(fast.vehicles, ref.vehicles):
+            assert (a.mode, a.armed, a.landed_state, vars(a.counters)) == \
+                (b.mode, b.armed, b.landed_state, vars(b.counters))
+        assert np.array_equal(fast.state.pos_ned_m, ref.state.pos_ned_m)
+
+        def content(out):  # (vehicle, message type, fields) of every frame, signature and seq aside
+            rows = []
+            for i, d in out:
+                for msg in parse_datagram(new_parser(), d)[0]:
+                    fields = {k: v for k, v in msg.to_dict().items() if k not in ("time_unix_usec",)}
+                    rows.append((i, msg.get_type(), _key(sorted(fields.items(), key=str))))
+            return rows
+        got, want = content(sent[id(fast)]), content(sent[id(ref)])
+        assert len(got) == len(want) > 100
+        assert [r[:2] for r in got] == [r[:2] for r in want]
+        same = sum(a == b for a, b in zip(got, want))
+        assert same == len(want), [(a, b) for a, b in zip(got, want) if a != b][:3]
+        assert fast.stats.frames_out == ref.stats.frames_out == len(sent[id(ref)]) > len(sent[id(fast)])
+        assert fast.parser.fast_frames > 100
+    finally:
+        fast.close()
+        ref.close()
