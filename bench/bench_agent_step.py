@@ -133,7 +133,10 @@ def main() -> None:
     ap.add_argument("--uavs", type=int, default=7, help="followers stepped (one host's; the swarm is N = 8)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--profile", action="store_true", help="cProfile the batched steps and print the top functions")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 3 followers, 8 steps")
     a = ap.parse_args()
+    if a.quick:
+        a.uavs, a.steps = 3, 8
     import torch
 
     from autonomy.flight.control import control_batch
