@@ -33,3 +33,20 @@ def test_compiled_collisions_are_the_reference(b, n, dim):
                 np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
             np.testing.assert_array_equal(got.min_separation_m, ref.min_separation_m)
             assert got.obstacle.any() and got.uav.any() and got.bounds.any()
+
+
+@pytest.mark.parametrize("lead, n", [((128,), 64), ((4, 300), 8), ((), 160)])
+def test_compiled_nearest_template_is_the_reference(lead, n):
+    from autonomy.policy import formation_geometry as fg
+
+    rng = np.random.default_rng(n)
+    p = rng.uniform(-5, 5, lead + (n, 2))
+    t = fg.template_ne_m(n, 0.8)
+    anchored = t + rng.uniform(-5, 5, lead + (1, 2))  # a template laid on each world's target
+    p.reshape(-1, n, 2)[0, 1] = np.nan  # a NaN wins in numpy's min: so in the loop
+    for tt in (t, anchored):
+        got, ref = fg._nearest_template(p, tt), fg._nearest_template_reference(p, tt)
+        for a, b in zip(got, ref):
+            assert a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+    assert int(np.prod(lead)) * n * n >= fg._COMPILED_MIN_PAIRS  # the compiled path ran

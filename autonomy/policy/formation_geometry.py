@@ -38,11 +38,77 @@ def template_radius_m(n_uavs: int, spacing_m: float) -> float:
 
 
 def _nearest_template(pos_ne_m: np.ndarray, template_ne_m_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Squared distances [..., N uav, N template] reduced both ways: (per UAV, per template point)."""
+    """Squared distances [..., N uav, N template] reduced both ways: (per UAV, per template point).
+
+    Big batches (``_COMPILED_MIN_PAIRS`` pairs and more) run the compiled loop
+    :func:`_nearest_loop` (numba, loaded on first use); it gives what
+    :func:`_nearest_template_reference` gives, bit for bit."""
+    p, t = np.asarray(pos_ne_m), np.asarray(template_ne_m_)
+    lead = np.broadcast_shapes(p.shape[:-2], t.shape[:-2])
+    n, m = p.shape[-2], t.shape[-2]
+    if (int(np.prod(lead)) * n * m < _COMPILED_MIN_PAIRS or p.dtype != np.float64 or t.dtype != np.float64
+            or not _numba_available()):
+        return _nearest_template_reference(p, t)
+    # a side without the batch axes (the bare template) is passed once, not copied per world
+    pf = p.reshape(1, n, 2) if p.ndim == 2 else np.ascontiguousarray(np.broadcast_to(p, lead + (n, 2))).reshape(-1, n, 2)
+    tf = t.reshape(1, m, 2) if t.ndim == 2 else np.ascontiguousarray(np.broadcast_to(t, lead + (m, 2))).reshape(-1, m, 2)
+    rows = int(np.prod(lead))
+    per_uav, per_point = np.empty((rows, n)), np.empty((rows, m))
+    _compiled_nearest()(np.ascontiguousarray(pf), np.ascontiguousarray(tf), per_uav, per_point)
+    return per_uav.reshape(lead + (n,)), per_point.reshape(lead + (m,))
+
+
+def _nearest_template_reference(pos_ne_m: np.ndarray, template_ne_m_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_nearest_template` in array operations over [..., N, N]: the reference of the loop."""
     dn = pos_ne_m[..., :, None, 0] - template_ne_m_[..., None, :, 0]
     de = pos_ne_m[..., :, None, 1] - template_ne_m_[..., None, :, 1]
     d2 = dn * dn + de * de
     return d2.min(-1), d2.min(-2)
+
+
+_COMPILED_MIN_PAIRS = 1 << 14
+
+
+def _nearest_loop(p, t, per_uav, per_point):
+    """Row r: per_uav[r, i] = min_j |p_i - t_j|^2, per_point[r, j] = min_i (the reference's sums;
+    a NaN wins, as in numpy's min). ``p`` or ``t`` with one row serves every row."""
+    rows, n = per_uav.shape
+    m = per_point.shape[1]
+    for r in range(rows):
+        rp = r if p.shape[0] > 1 else 0
+        rt = r if t.shape[0] > 1 else 0
+        for j in range(m):
+            per_point[r, j] = np.inf
+        for i in range(n):
+            best = np.inf
+            for j in range(m):
+                dn = p[rp, i, 0] - t[rt, j, 0]
+                de = p[rp, i, 1] - t[rt, j, 1]
+                d2 = dn * dn + de * de
+                if d2 < best or d2 != d2:
+                    best = d2
+                if d2 < per_point[r, j] or d2 != d2:
+                    per_point[r, j] = d2
+            per_uav[r, i] = best
+
+
+_nearest_jit = None
+
+
+def _numba_available() -> bool:
+    from .field_kernel import COMPILED
+
+    return COMPILED
+
+
+def _compiled_nearest():
+    """:func:`_nearest_loop` compiled (``cache=True``) on first use, not at import."""
+    global _nearest_jit
+    if _nearest_jit is None:
+        from numba import njit
+
+        _nearest_jit = njit(cache=True)(_nearest_loop)
+    return _nearest_jit
 
 
 def formation_error(pos_ne_m: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
