@@ -88,3 +88,22 @@ def test_capture_of_the_due_worlds_is_the_loop_over_every_world(latency_s):
             steps[idx] = 0
     assert new.frames > 100 and new.lost_frames > 0 and new._val.any()
     assert new.rng.random() == old.rng.random()
+
+
+@pytest.mark.parametrize("image_loss, fp_rate", [(0.0, 0.4), (0.3, 2.5), (0.0, 12.0)])
+def test_compiled_detection_draws_are_the_plain_ones(image_loss, fp_rate):
+    from autonomy.policy import map_source as ms
+
+    rng = np.random.default_rng(7)
+    c_n, k = 40, 9
+    inside = rng.random((c_n, k)) < 0.6
+    ctr, rad = rng.uniform(-10, 10, (c_n, k, 2)), rng.uniform(0.0, 0.9, (c_n, k))  # some radii clip at 0.05
+    centre = rng.uniform(-10, 10, (c_n, 2))
+    args = (inside, ctr, rad, image_loss, 0.8, 0.1, 0.3, fp_rate, 5.0, centre, 0.45, 0.9)
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    got = ms._draw(a, *args)
+    ref = ms._draw_detections(b, *args)
+    for x, y in zip(got, ref):
+        np.testing.assert_array_equal(x, y)
+    assert a.random() == b.random()  # the stream advanced alike
+    assert len(got[0]) > 0 and (got[0][:, 2] == 0.05).any()

@@ -132,6 +132,72 @@ def perception_rates(scheme: str, channel: str = "awgn", snr_db: float = 10.0, *
                            radius_std_m=max(_interp(sel, snr_db, "radius_error_std_m"), 0.0))
 
 
+def _draw_detections(rng, inside, ctr, rad, image_loss, recall, pos_std, rad_std, fp_rate, half, centre, fp_lo, fp_hi):
+    """The detections of C images, drawn from ``rng`` image by image in the order the per-image
+    code drew them (loss, recall, the (m, 2) and (m,) noise, the false-positive count, their
+    positions, their radii), so the stream and the values are the same. ``inside`` [C, K]: true
+    discs in each footprint, ``ctr`` [C, K, 2] / ``rad`` [C, K] the world's discs, ``centre``
+    [C, 2] the footprint centres. Returns (z [sum m, 3] of (n, e, r) rows, offsets [C + 1], lost [C])."""
+    c_n, k = inside.shape
+    z = np.empty((max(c_n * (k + 4), 16), 3))
+    off = np.zeros(c_n + 1, np.int64)
+    lost = np.zeros(c_n, np.bool_)
+    used = 0
+    for i in range(c_n):
+        off[i] = used
+        if rng.random() < image_loss:
+            lost[i] = True
+            continue
+        u = rng.random(k)
+        m = 0
+        for j in range(k):
+            if inside[i, j] and u[j] < recall:
+                m += 1
+        g = rng.standard_normal(3 * m)
+        nfp = rng.poisson(fp_rate)
+        if used + m + nfp > len(z):
+            grown = np.empty((2 * len(z) + m + nfp, 3))
+            grown[:used] = z[:used]
+            z = grown
+        q = 0
+        for j in range(k):
+            if inside[i, j] and u[j] < recall:
+                z[used + q, 0] = ctr[i, j, 0] + pos_std * g[2 * q]
+                z[used + q, 1] = ctr[i, j, 1] + pos_std * g[2 * q + 1]
+                r = rad[i, j] + rad_std * g[2 * m + q]
+                z[used + q, 2] = r if r >= 0.05 or r != r else 0.05  # np.maximum(r, 0.05)
+                q += 1
+        if nfp:
+            fp = rng.uniform(-half, half, (nfp, 2))
+            fr = rng.uniform(fp_lo, fp_hi, nfp)
+            for q in range(nfp):
+                z[used + m + q, 0] = centre[i, 0] + fp[q, 0]
+                z[used + m + q, 1] = centre[i, 1] + fp[q, 1]
+                z[used + m + q, 2] = fr[q]
+        used += m + nfp
+    off[c_n] = used
+    return z[:used], off, lost
+
+
+_draw_compiled = None
+
+
+def _draw(*args):
+    """:func:`_draw_detections`, compiled by numba (``cache=True``; numba draws from a NumPy
+    Generator with NumPy's algorithms) on first use; the plain function without numba."""
+    global _draw_compiled
+    if _draw_compiled is None:
+        from .field_kernel import COMPILED
+
+        if COMPILED:
+            from numba import njit
+
+            _draw_compiled = njit(cache=True)(_draw_detections)
+        else:
+            _draw_compiled = _draw_detections
+    return _draw_compiled(*args)
+
+
 class FootprintMaps:
     """B worlds' broadcast maps, fed by the leader's footprint at the camera rate.
 
@@ -211,27 +277,19 @@ class FootprintMaps:
             inside_all = valid[cw] & (np.abs(ctr[cw] - c_all[:, None]) <= self.half).all(-1)
             self.covered[cw] |= inside_all
             self.frames += len(cw)
-        lo_fp, hi_fp = self.radius_range
-        for i, w in enumerate(cw):
-            s = int(steps[w])
-            c = c_all[i]
-            if self.rng.random() < r.image_loss:
-                self.lost_frames += 1
-                self._pending[w].append((s + self.latency, None, c, s * self.dt))
-                continue
-            det = inside_all[i] & (self.rng.random(self.k_true) < r.recall)
-            m = int(det.sum())
-            g = self.rng.standard_normal(3 * m)  # the stream of standard_normal((m, 2)), then (m,)
-            nfp = int(self.rng.poisson(r.false_positives_per_image))
-            z = np.empty((m + nfp, 3))
-            z[:m, :2] = ctr[w, det] + r.position_std_m * g[:2 * m].reshape(m, 2)
-            z[:m, 2] = np.maximum(rad[w, det] + r.radius_std_m * g[2 * m:], 0.05)
-            if nfp:
-                z[m:, :2] = c + self.rng.uniform(-self.half, self.half, (nfp, 2))
-                z[m:, 2] = self.rng.uniform(lo_fp, hi_fp, nfp)
+        if len(cw):
+            lo_fp, hi_fp = self.radius_range
+            z, off, lost = _draw(self.rng, inside_all, np.ascontiguousarray(ctr[cw], np.float64),
+                                 np.ascontiguousarray(rad[cw], np.float64), float(r.image_loss), float(r.recall),
+                                 float(r.position_std_m), float(r.radius_std_m), float(r.false_positives_per_image),
+                                 self.half, np.ascontiguousarray(c_all, np.float64), float(lo_fp), float(hi_fp))
+            self.lost_frames += int(lost.sum())
             if self.map_config.min_score > 1.0:
-                z = z[:0]  # the simulated detector's score is 1: a map that wants more keeps none
-            self._pending[w].append((s + self.latency, z, c, s * self.dt))
+                off[:] = 0  # the simulated detector's score is 1: a map that wants more keeps none
+            for i, w in enumerate(cw):
+                s = int(steps[w])
+                self._pending[w].append((s + self.latency, None if lost[i] else z[off[i]:off[i + 1]], c_all[i],
+                                         s * self.dt))
         # the frames due, folded into every world's map in one pass: round j takes each world's
         # j-th frame (almost always one), so a world sees its frames in order
         rounds: list[list[tuple[int, np.ndarray | None, np.ndarray, float]]] = []
