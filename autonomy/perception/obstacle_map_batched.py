@@ -474,10 +474,11 @@ class BatchedObstacleMaps:
         c = self.config
         worlds = np.asarray(worlds, np.int64).reshape(-1)
         F = len(worlds)
-        R_all = np.asarray(R, np.float64)
-        R_all = np.ascontiguousarray(np.broadcast_to(R_all, (F, 3, 3)) if R_all.shape == (3, 3) else R_all)
-        if R_all.shape != (F, 3, 3):
-            raise ValueError(f"fold: R must be [3, 3] or [{F}, 3, 3] for z = (n, e, r); got {np.shape(R)}")
+        R = np.asarray(R, np.float64)
+        if R.shape not in ((3, 3), (F, 3, 3)):
+            raise ValueError(f"fold: R must be [3, 3] or [{F}, 3, 3] for z = (n, e, r); got {R.shape}")
+        R_all = np.empty((F, 3, 3))  # a fresh writable array: one compiled signature
+        R_all[:] = R
         has_fp = footprints is not None
         fp = np.zeros((F, 4, 2)) if footprints is None else np.ascontiguousarray(footprints, np.float64).reshape(F, 4, 2)
         _fold(worlds, np.asarray(t_s, np.float64), np.asarray(has_obs, np.bool_), np.ascontiguousarray(z, np.float64),

@@ -198,6 +198,19 @@ def _draw(*args):
     return _draw_compiled(*args)
 
 
+def _warm_up(map_config) -> None:
+    """Load the compiled kernels now (~0.1 s from numba's cache) rather than in the first
+    step that captures, on scratch state: the env's generator and maps are not touched."""
+    from ..perception.obstacle_map_batched import BatchedObstacleMaps
+
+    _draw(np.random.default_rng(0), np.ones((1, 1), bool), np.zeros((1, 1, 2)), np.ones((1, 1)), 0.0, 1.0, 0.1, 0.1,
+          0.0, 5.0, np.zeros((1, 2)), 0.45, 0.9)
+    scratch = BatchedObstacleMaps(1, map_config)
+    scratch.fold_packed(np.zeros(1, np.int64), np.zeros(1), np.ones(1, bool), np.zeros((1, 1, 3)) + 0.5,
+                        np.ones(1, np.int64), np.eye(3) * 0.01, np.zeros((1, 4, 2)))
+    scratch.write_arrays(np.zeros(1, np.int64), np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1), bool))
+
+
 class FootprintMaps:
     """B worlds' broadcast maps, fed by the leader's footprint at the camera rate.
 
@@ -225,6 +238,7 @@ class FootprintMaps:
 
         self.map_config = map_config or ObstacleMapConfig()
         self.maps = BatchedObstacleMaps(batch, self.map_config)
+        _warm_up(self.map_config)
         self.covered = np.zeros((batch, k_true), bool)
         self.version = np.zeros(batch, np.int64)
         self.route_version = np.zeros(batch, np.int64)
