@@ -198,6 +198,58 @@ def _draw(*args):
     return _draw_compiled(*args)
 
 
+def _route_change_loop(worlds, ctr, rad, val, route_ctr, route_rad, route_n, route_version, tol):
+    """:meth:`FootprintMaps._note_route_change` for each of ``worlds``, in loops: the valid discs
+    against those of the last move (nearest of the last move for each, first on a tie)."""
+    k_max = ctr.shape[1]
+    c = np.empty((k_max, 2))
+    r = np.empty(k_max)
+    taken = np.zeros(k_max, np.bool_)
+    for w in worlds:
+        n = 0
+        for i in range(k_max):
+            if val[w, i]:
+                c[n, 0], c[n, 1], r[n] = ctr[w, i, 0], ctr[w, i, 1], rad[w, i]
+                n += 1
+        n0 = route_n[w]
+        same = n == n0
+        if same and n:
+            taken[:n0] = False
+            for i in range(n):
+                best, j = np.inf, 0
+                for q in range(n0):
+                    dn, de = c[i, 0] - route_ctr[w, q, 0], c[i, 1] - route_ctr[w, q, 1]
+                    d2 = dn * dn + de * de
+                    if d2 < best:
+                        best, j = d2, q
+                if taken[j] or not best <= tol * tol or not abs(r[i] - route_rad[w, j]) <= tol:
+                    same = False
+                    break
+                taken[j] = True
+        if not same:
+            route_version[w] += 1
+            for i in range(n):
+                route_ctr[w, i, 0], route_ctr[w, i, 1], route_rad[w, i] = c[i, 0], c[i, 1], r[i]
+            route_n[w] = n
+
+
+_route_compiled = None
+
+
+def _route_changes():
+    """:func:`_route_change_loop`, compiled (``cache=True``) on first use; plain without numba."""
+    global _route_compiled
+    if _route_compiled is None:
+        from .field_kernel import COMPILED
+
+        _route_compiled = _route_change_loop
+        if COMPILED:
+            from numba import njit
+
+            _route_compiled = njit(cache=True)(_route_change_loop)
+    return _route_compiled
+
+
 def _warm_up(map_config) -> None:
     """Load the compiled kernels now (~0.1 s from numba's cache) rather than in the first
     step that captures, on scratch state: the env's generator and maps are not touched."""
@@ -209,6 +261,8 @@ def _warm_up(map_config) -> None:
     scratch.fold_packed(np.zeros(1, np.int64), np.zeros(1), np.ones(1, bool), np.zeros((1, 1, 3)) + 0.5,
                         np.ones(1, np.int64), np.eye(3) * 0.01, np.zeros((1, 4, 2)))
     scratch.write_arrays(np.zeros(1, np.int64), np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1), bool))
+    _route_changes()(np.zeros(1, np.int64), np.zeros((1, 1, 2)), np.zeros((1, 1)), np.ones((1, 1), bool),
+                     np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros(1, np.int64), np.zeros(1, np.int64), 0.1)
 
 
 class FootprintMaps:
@@ -248,8 +302,9 @@ class FootprintMaps:
         self._rad = np.zeros((batch, k_max))
         self._val = np.zeros((batch, k_max), bool)
         # each world's confirmed discs when its route_version last moved
-        self._route_ctr = [np.zeros((0, 2))] * batch
-        self._route_rad = [np.zeros(0)] * batch
+        self._route_ctr = np.zeros((batch, k_max, 2))
+        self._route_rad = np.zeros((batch, k_max))
+        self._route_n = np.zeros(batch, np.int64)
         self.frames = 0
         self.lost_frames = 0
         self.last_delivery = np.zeros(batch, np.int64)
@@ -266,7 +321,7 @@ class FootprintMaps:
             self._val[w] = False
             self.version[w] += 1
             self.route_version[w] += 1
-            self._route_ctr[w], self._route_rad[w] = np.zeros((0, 2)), np.zeros(0)
+            self._route_n[w] = 0
             self.last_delivery[w] = 0
 
     def _corners(self, c: np.ndarray) -> np.ndarray:
@@ -334,15 +389,18 @@ class FootprintMaps:
             self.maps.write_arrays(worlds, self._ctr, self._rad, self._val)
             self.last_delivery[worlds[got]] = steps[worlds[got]]
             self.version[worlds] += 1
-            for w in worlds:
-                self._note_route_change(w)
+            _route_changes()(worlds, self._ctr, self._rad, self._val, self._route_ctr, self._route_rad, self._route_n,
+                             self.route_version, ROUTE_MOVE_TOL_M)
 
     def _note_route_change(self, w: int) -> None:
         """Move world ``w``'s route_version if its discs now differ from those of the last move
-        by a disc more or less, or one moved or resized beyond :data:`ROUTE_MOVE_TOL_M`."""
+        by a disc more or less, or one moved or resized beyond :data:`ROUTE_MOVE_TOL_M`: the
+        readable form of :func:`_route_change_loop`, which capture runs (the twin test holds
+        the two together)."""
         v = self._val[w]
         c, r = self._ctr[w][v], self._rad[w][v]
-        c0, r0 = self._route_ctr[w], self._route_rad[w]
+        n0 = self._route_n[w]
+        c0, r0 = self._route_ctr[w, :n0], self._route_rad[w, :n0]
         same = len(c) == len(c0)
         if same and len(c):
             d = c[:, None] - c0[None]
@@ -351,7 +409,7 @@ class FootprintMaps:
                     and bool((np.abs(r - r0[j]) <= ROUTE_MOVE_TOL_M).all()))
         if not same:
             self.route_version[w] += 1
-            self._route_ctr[w], self._route_rad[w] = c, r
+            self._route_ctr[w, :len(c)], self._route_rad[w, :len(c)], self._route_n[w] = c, r, len(c)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Confirmed tracks of every world: centres [B, k_max, 2], radii [B, k_max], valid [B, k_max]."""
