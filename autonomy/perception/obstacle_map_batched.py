@@ -410,6 +410,9 @@ class BatchedObstacleMaps:
 
     def __init__(self, batch: int, config: ObstacleMapConfig | None = None, *, compiled: bool = True):
         self.config = c = config or ObstacleMapConfig()
+        if c.birth_window > 62:
+            raise ValueError(f"batched obstacle maps keep the hit history in 64 bits: birth_window must be <= 62, "
+                             f"got {c.birth_window}")
         self.b = int(batch)
         if compiled:
             compile_kernels()
