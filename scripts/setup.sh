@@ -33,3 +33,6 @@ if [ ! -f "$stamp" ]; then
     rm -f .venv/.installed-*
     touch "$stamp"
 fi
+# numba's kernels into its on-disk cache (~30 s on a fresh checkout, ~2 s once cached), so no
+# flight or test pays the compile at take-off
+.venv/bin/python scripts/warm_kernels.py

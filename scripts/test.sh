@@ -3,4 +3,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/python -m pytest "$@"
+# both cores (pytest-xdist): each test file on one worker, so a file's module fixtures (a
+# trained policy, an extracted PX4) are built once; PYTEST_WORKERS=0 runs in one process
+exec .venv/bin/python -m pytest -n "${PYTEST_WORKERS:-auto}" --dist loadfile "$@"

@@ -228,7 +228,9 @@ def test_policy_steps_at_its_own_period_when_positions_stream_faster(tmp_path):
 
     from pymavlink.dialects.v20 import common as M
 
-    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "2", "--estimator-delay", "3")
+    # real time: the test counts policy steps per simulated second, and an agent sharing the
+    # cores with other test workers fell behind at 2x (10 steps in 4 s instead of ~40)
+    p, base = start_sitl(1, "--flavour", "px4", "--speedup", "1", "--estimator-delay", "3")
     ap = _SitlAutopilot(p, base, "px4")
     try:
         agent, out = aps.start_agent(ap, tmp_path, target=(12.0, 0.0), tag="fast")
