@@ -58,14 +58,6 @@ def test_mavsdk_flies_the_simulator(flavour):
         assert stop(p) == 0
 
 
-@pytest.fixture(scope="module")
-def px4_dir(tmp_path_factory):
-    found = aps.px4_sitl(tmp_path_factory.mktemp("px4sitl"))
-    if isinstance(found, str):
-        pytest.skip(found)
-    return found
-
-
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_mavsdk_flies_the_real_firmware(flavour, tmp_path, request):
     if flavour == "ardupilot":
@@ -128,6 +120,16 @@ class _MavproxySession:
         self.proc.stdin.flush()
         return mark
 
+    def arm(self, tries: int = 30) -> bool:
+        """``arm throttle`` until ACCEPTED: the firmware refuses until its EKF uses GPS, and
+        users type it again."""
+        for _ in range(tries):
+            mark = self.type("arm throttle")
+            if self.wait("COMPONENT_ARM_DISARM: ACCEPTED", 5, mark):
+                return self.wait("ARMED", 5, mark)
+            time.sleep(2)
+        return False
+
     def close(self) -> None:
         self.proc.kill()
         self.proc.wait(timeout=10)
@@ -164,14 +166,7 @@ def test_mavproxy_scripted_session_flies_ardupilot(target, tmp_path, request):
         assert s.wait("WPNAV_SPEED", 5, mark), s.lines
         mark = s.type("mode guided")
         assert s.wait("Mode GUIDED", 10, mark) or s.wait("GUIDED>", 1, mark), s.lines
-        armed = False
-        for _ in range(30):  # the firmware refuses until its EKF uses GPS: try again, as users do
-            mark = s.type("arm throttle")
-            if s.wait("COMPONENT_ARM_DISARM: ACCEPTED", 5, mark):
-                armed = s.wait("ARMED", 5, mark)
-                break
-            time.sleep(2)
-        assert armed, s.lines[-30:]
+        assert s.arm(), s.lines[-30:]
         mark = s.type("takeoff 3")
         assert s.wait("NAV_TAKEOFF: ACCEPTED", 10, mark), s.lines[-30:]
         time.sleep(6)
@@ -200,14 +195,7 @@ def test_mavproxy_scripted_session_flies_px4(target, tmp_path, request):
         time.sleep(1.0)
         mark = s.type("param show MIS_TAKEOFF_ALT")
         assert s.wait("MIS_TAKEOFF_ALT  3.0", 10, mark), s.lines[-30:]
-        armed = False
-        for _ in range(30):
-            mark = s.type("arm throttle")
-            if s.wait("COMPONENT_ARM_DISARM: ACCEPTED", 5, mark):
-                armed = s.wait("ARMED", 5, mark)
-                break
-            time.sleep(2)
-        assert armed, s.lines[-30:]
+        assert s.arm(), s.lines[-30:]
         mark = s.type("long NAV_TAKEOFF 0 0 0 nan nan nan nan")
         assert s.wait("NAV_TAKEOFF: ACCEPTED", 10, mark), s.lines[-30:]
         assert s.wait("Mode TAKEOFF", 10, mark) or s.wait("TAKEOFF>", 1, mark), s.lines[-30:]

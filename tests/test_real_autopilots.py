@@ -27,14 +27,6 @@ def _ardupilot_or_skip():
         pytest.skip(found)
 
 
-@pytest.fixture(scope="module")
-def px4_dir(tmp_path_factory):
-    found = aps.px4_sitl(tmp_path_factory.mktemp("px4sitl"))
-    if isinstance(found, str):
-        pytest.skip(found)
-    return found
-
-
 def _start(flavour: str, run_dir: Path, px4_dir=None) -> aps.Autopilot:
     if flavour == "ardupilot":
         _ardupilot_or_skip()
