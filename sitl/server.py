@@ -175,6 +175,10 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
         starts = np.zeros((1, cfg.n_vehicles, 3))
         starts[0, :, :2] = start_positions(self.scenario, cfg.n_vehicles)
         self.state = initial_state(starts)
+        # a swarm big enough for the compiled collision loop loads it now, not at the first
+        # tick with vehicles in the air (numba's import and cache load stalled that tick by
+        # 0.6-0.9 s at N = 250: 9-17 % of the bench's physics ticks late)
+        detect_collisions(self.state.pos_ned_m, self.world, active=np.zeros((1, cfg.n_vehicles), bool))
         self.wind = WindConfig(gust_std_m_s=cfg.wind_gust_std_m_s)
         self.camera = CameraModel()
         self.t_sim_s = 0.0
