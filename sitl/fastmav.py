@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from comms.radio.signing import IFLAG_SIGNED, SIGNATURE_BYTES, FrameSigner, mavlink_timestamp
 
-__all__ = ["FAST_MSG_IDS", "FastParser", "FastSigner", "crc16", "datagrams", "decode_frames"]
+__all__ = ["FAST_MSG_IDS", "FastParser", "FastSigner", "crc16", "decode_frames"]
 
 FAST_MSG_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED})
 """Inbound messages the fast path decodes; the rest go to pymavlink."""
@@ -166,17 +166,3 @@ class FastSigner(FrameSigner):
 _CRC_TS = struct.Struct("<HBIH")
 
 
-def datagrams(frames: list[bytes], max_bytes: int) -> list[bytes]:
-    """``frames`` in order, joined into datagrams of at most ``max_bytes`` (a frame longer than
-    that goes alone); ``max_bytes`` <= 0: one datagram per frame, as pymavlink sends them."""
-    if max_bytes <= 0 or len(frames) < 2:
-        return frames
-    out, cur, size = [], [], 0
-    for f in frames:
-        if cur and size + len(f) > max_bytes:
-            out.append(b"".join(cur))
-            cur, size = [], 0
-        cur.append(f)
-        size += len(f)
-    out.append(b"".join(cur))
-    return out

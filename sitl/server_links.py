@@ -10,11 +10,10 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from comms.radio.datagram import parse_datagram
+from comms.radio.datagram import pack_datagrams, parse_datagram
 from comms.radio.signing import verified_messages
 
 from .authorise import sender_allowed
-from .fastmav import datagrams
 
 __all__ = ["LinksMixin"]
 
@@ -56,7 +55,7 @@ class LinksMixin:
         if signer is not None:
             bufs = [signer.sign(b) for b in bufs]
         self.stats.frames_out += len(bufs)
-        return datagrams(bufs, self.cfg.datagram_bytes) if pack else bufs
+        return pack_datagrams(bufs, self.cfg.datagram_bytes) if pack else bufs
 
     def _send_to(self, i: int, bufs: list[bytes], addr) -> None:
         """``bufs`` to one peer only (the replies to its request)."""

@@ -116,27 +116,26 @@ def test_an_unused_parameter_changes_nothing(cmd, flavour, index, junk):
     assert _state(b) == _state(a)
 
 
-@pytest.mark.parametrize("cmd,flavour,index", list(_cases("no-nan")))
-def test_nan_in_a_used_parameter_without_a_meaning_is_denied_and_changes_nothing(cmd, flavour, index):
+def _assert_denied_and_unchanged(cmd: int, flavour: str, index: int, value: float) -> None:
+    """The command's valid call with ``value`` in parameter ``index``: DENIED, the vehicle as it was."""
     state, calls = VALID[cmd]
     v = _vehicle(flavour, state)
     before = _state(v)
     p = list(calls[flavour])
-    p[index - 1] = NAN
+    p[index - 1] = value
     assert _ack(v, cmd, p) == M.MAV_RESULT_DENIED
     assert _state(v) == before
+
+
+@pytest.mark.parametrize("cmd,flavour,index", list(_cases("no-nan")))
+def test_nan_in_a_used_parameter_without_a_meaning_is_denied_and_changes_nothing(cmd, flavour, index):
+    _assert_denied_and_unchanged(cmd, flavour, index, NAN)
 
 
 @pytest.mark.parametrize("cmd,flavour,index", list(_cases("used")))
 @pytest.mark.parametrize("inf", [INF, -INF])
 def test_infinity_in_a_used_parameter_is_denied(cmd, flavour, index, inf):
-    state, calls = VALID[cmd]
-    v = _vehicle(flavour, state)
-    before = _state(v)
-    p = list(calls[flavour])
-    p[index - 1] = inf
-    assert _ack(v, cmd, p) == M.MAV_RESULT_DENIED
-    assert _state(v) == before
+    _assert_denied_and_unchanged(cmd, flavour, index, inf)
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.datagram import new_parser, pack_datagrams, parse_datagram
 from comms.radio.signing import FrameSigner, Verifier, mavlink_timestamp, verified_messages
-from sitl.fastmav import FAST_MSG_IDS, FastParser, FastSigner, crc16, datagrams, decode_frames
+from sitl.fastmav import FAST_MSG_IDS, FastParser, FastSigner, crc16, decode_frames
 
 KEY = bytes(range(1, 33))
 _F32 = struct.Struct("<f")
@@ -231,12 +231,12 @@ def test_fast_signer_gives_pymavlinks_own_signed_frames():
         assert s.sign(msg.pack(plain)) == want
 
 
-def test_datagrams_keep_every_frame_in_order_within_the_size():
+def test_packed_datagrams_keep_every_frame_in_order_within_the_size():
     rng = np.random.default_rng(2)
     for _ in range(200):
         frames = _sitl_frames(rng, int(rng.integers(0, 12)))
         limit = int(rng.choice([0, 100, 300, 1400]))
-        out = datagrams(frames, limit)
+        out = pack_datagrams(frames, limit)
         assert b"".join(out) == b"".join(frames)
         if limit <= 0:
             assert out == frames

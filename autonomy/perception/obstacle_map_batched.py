@@ -132,6 +132,16 @@ def _inv3(S, out):
             out[i, j] = a[i, 3 + j]
 
 
+def _matmul(a, b, out):
+    """out = a @ b, summed in index order (the same rounding every call)."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            s = 0.0
+            for k in range(a.shape[1]):
+                s += a[i, k] * b[k, j]
+            out[i, j] = s
+
+
 def _kf_update(x, P, z, R, sel, d):
     """Kalman update of one track (x [d], P [d, d] in place) with z [3] = H x + noise(R),
     H selecting the state entries ``sel``; P in Joseph form, as filterpy computes it."""
@@ -145,13 +155,8 @@ def _kf_update(x, P, z, R, sel, d):
             S[k, l] = PHT[sel[k], l] + R[k, l]
     SI = np.empty((3, 3))
     _inv3(S, SI)
-    K = np.zeros((d, 3))
-    for i in range(d):
-        for l in range(3):
-            s = 0.0
-            for k in range(3):
-                s += PHT[i, k] * SI[k, l]
-            K[i, l] = s
+    K = np.empty((d, 3))
+    _matmul(PHT, SI, K)
     y = np.empty(3)
     for k in range(3):
         y[k] = z[k] - x[sel[k]]
@@ -165,20 +170,10 @@ def _kf_update(x, P, z, R, sel, d):
         IKH[i, i] = 1.0
         for k in range(3):
             IKH[i, sel[k]] -= K[i, k]
-    A = np.zeros((d, d))
-    for i in range(d):
-        for j in range(d):
-            s = 0.0
-            for k in range(d):
-                s += IKH[i, k] * P[k, j]
-            A[i, j] = s
-    KR = np.zeros((d, 3))
-    for i in range(d):
-        for l in range(3):
-            s = 0.0
-            for k in range(3):
-                s += K[i, k] * R[k, l]
-            KR[i, l] = s
+    A = np.empty((d, d))
+    _matmul(IKH, P, A)
+    KR = np.empty((d, 3))
+    _matmul(K, R, KR)
     for i in range(d):
         for j in range(d):
             s = 0.0
@@ -377,7 +372,7 @@ _compiled = False
 def compile_kernels() -> None:
     """Wrap the kernel with numba (``cache=True``) on first use, not at import (numba costs
     ~0.7 s and ~65 MB to load); a no-op without numba or once done."""
-    global _compiled, _popcount, _assign, _inv3, _kf_update, _predict_world, _in_footprint, _alive, _step_life
+    global _compiled, _popcount, _assign, _inv3, _matmul, _kf_update, _predict_world, _in_footprint, _alive, _step_life
     global _move_track, _fold, _write_arrays
     if _compiled or not COMPILED:
         return
@@ -386,6 +381,7 @@ def compile_kernels() -> None:
     _popcount = njit(cache=True)(_popcount)
     _assign = njit(cache=True)(_assign)
     _inv3 = njit(cache=True)(_inv3)
+    _matmul = njit(cache=True)(_matmul)
     _kf_update = njit(cache=True)(_kf_update)
     _predict_world = njit(cache=True)(_predict_world)
     _in_footprint = njit(cache=True)(_in_footprint)

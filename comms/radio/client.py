@@ -34,7 +34,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.radio.datagram import new_parser, parse_datagram
+from comms.radio.datagram import new_parser, pack_datagrams, parse_datagram
 from comms.radio.framing import encode_payload_frames
 from comms.radio.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
 from comms.radio.reassembly import ReassemblyConfig, Reassembler, ReceivedPayload
@@ -253,19 +253,6 @@ class RadioProtocol:
         return self.reassembler.poll(now_s)
 
 
-def _coalesce(frames: list[bytes], limit: int) -> list[bytes]:
-    out, buf, size = [], [], 0
-    for f in frames:
-        if buf and size + len(f) > limit:
-            out.append(b"".join(buf))
-            buf, size = [], 0
-        buf.append(f)
-        size += len(f)
-    if buf:
-        out.append(b"".join(buf))
-    return out
-
-
 class RadioLink:
     """An agent's connection to the shim: one UDP socket, events out of :meth:`poll`.
 
@@ -308,7 +295,7 @@ class RadioLink:
         return self._sock.getsockname()
 
     def _send_frames(self, frames: list[bytes]) -> int:
-        for datagram in _coalesce(frames, self.config.max_datagram_bytes):
+        for datagram in pack_datagrams(frames, self.config.max_datagram_bytes):
             try:
                 self._sock.send(datagram)
                 self.protocol.stats.bytes_out += len(datagram)

@@ -1,4 +1,5 @@
-"""Parsing MAVLink per datagram: a frame never spans two datagrams.
+"""MAVLink per datagram: a frame never spans two datagrams, in parsing and in packing
+(:func:`pack_datagrams`, several whole frames to a datagram, as the autopilots send them).
 
 Every UDP endpoint of the stack (sitl's vehicles, the shim, the agents' radio) parses each
 datagram on its own: the parser starts empty, and bytes left at the end of a datagram (a
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["new_parser", "parse_datagram"]
+__all__ = ["new_parser", "parse_datagram", "pack_datagrams"]
 
 
 def new_parser() -> mavlink2.MAVLink:
@@ -49,3 +50,19 @@ def parse_datagram(parser: mavlink2.MAVLink, datagram: bytes) -> tuple[list, int
         else:
             good.append(m)
     return good, bad, truncated
+
+
+def pack_datagrams(frames: list[bytes], max_bytes: int) -> list[bytes]:
+    """``frames`` in order, joined into datagrams of at most ``max_bytes`` (a frame longer than
+    that goes alone); ``max_bytes`` <= 0: one datagram per frame, as pymavlink sends them."""
+    if max_bytes <= 0 or len(frames) < 2:
+        return frames
+    out, cur, size = [], [], 0
+    for f in frames:
+        if cur and size + len(f) > max_bytes:
+            out.append(b"".join(cur))
+            cur, size = [], 0
+        cur.append(f)
+        size += len(f)
+    out.append(b"".join(cur))
+    return out
