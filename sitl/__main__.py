@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     print(f"sitl: {cfg.n_vehicles} {cfg.flavour} vehicles, scenario {server.scenario.name!r}, seed {cfg.seed}, "
-          f"clock {cfg.clock}, signing {'on' if key else 'off'}"
+          f"clock {cfg.clock}, signing {('per-vehicle keys' if key.per_vehicle_keys else 'on') if key else 'off'}"
           + (f", SYSID_ENFORCE on (SYSID_MYGCS {cfg.gcs_sysid})" if cfg.sysid_enforce else ""), flush=True)
     for i, port in enumerate(server.ports):
         print(f"sitl: vehicle {i + 1}: udp {cfg.host}:{port}" + ("  (camera)" if i == cfg.camera_vehicle else ""),

@@ -42,7 +42,7 @@ from tyro.conf import arg
 
 from comms.dataclass_config import text_flag
 from comms.radio.datagram import new_parser
-from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Verifier, load_key
+from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Keyring, Verifier, as_keyring, load_keyring
 
 from .camera import CameraModel
 from .dynamics import AIRFRAMES, DEFAULT_AIRFRAME, Command, WindConfig, detect_collisions, initial_state, step
@@ -61,7 +61,7 @@ __all__ = ["ServerConfig", "SimServer", "CLOCKS"]
 CLOCKS = ("realtime", "lockstep")
 
 
-_KEY = text_flag(lambda path: load_key(path) if path else None, lambda v: "", "FILE")
+_KEY = text_flag(lambda path: load_keyring(path) if path else None, lambda v: "", "FILE")
 
 
 @dataclass(frozen=True)
@@ -115,10 +115,11 @@ class ServerConfig:
     """Proximity sensor rate (simulated Hz)."""
     truth_log: str = ""
     """If set, a JSON-lines file of ground truth (one line per physics step batch)."""
-    signing_key: Annotated[bytes | None, _KEY] = field(default=None, repr=False)
+    signing_key: Annotated[Keyring | bytes | None, _KEY] = field(default=None, repr=False)
     """MAVLink 2 signing key FILE (64 hex digits or 32 bytes; /dev/fd/N for an inherited pipe):
     every vehicle signs what it sends and acts only on correctly signed, fresh frames
-    (comms.radio.signing). None: unsigned links, as stock autopilots."""
+    (comms.radio.signing). A keyring file with per-vehicle keys: vehicle i uses its own
+    'autopilot i' key. None: unsigned links, as stock autopilots."""
     sysid_enforce: bool = False
     """ArduPilot flavour: SYSID_ENFORCE = 1 at boot (obey only gcs_sysid and the vehicle's own id)."""
     gcs_sysid: int = 255
@@ -139,8 +140,11 @@ class ServerConfig:
             raise ValueError(f"telemetry_hz must be > 0, got {self.telemetry_hz}")
         if self.camera_hz < 0 or self.proximity_hz <= 0 or self.proximity_range_m < 0 or self.wind_gust_std_m_s < 0:
             raise ValueError("camera_hz, proximity_range_m and wind_gust_std_m_s must be >= 0 and proximity_hz > 0")
-        if self.signing_key is not None and len(self.signing_key) != 32:
-            raise ValueError("signing_key must be 32 bytes")
+        object.__setattr__(self, "signing_key", as_keyring(self.signing_key))  # a run key or a keyring
+        if self.signing_key is not None and self.signing_key.per_vehicle_keys:
+            missing = [i for i in range(self.n_vehicles) if ("autopilot", i) not in self.signing_key.keys]
+            if missing:
+                raise ValueError(f"the keyring holds no autopilot key for vehicles {missing[:8]}")
         if self.sysid_enforce and self.flavour != "ardupilot":
             raise ValueError("GCS system-id enforcement is an ArduPilot option; PX4 relies on signing")
         if not 0 <= self.datagram_bytes <= 65507:
@@ -207,11 +211,12 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
         self.peers: list[dict[tuple, _Peer]] = [{} for _ in self.vehicles]
         # reset for every datagram: frames never span two
         self.parser = FastParser() if cfg.fast_mavlink else new_parser()
-        self.verifiers = [Verifier(cfg.signing_key) if cfg.signing_key else None for _ in self.vehicles]
+        keys = cfg.signing_key  # vehicle i: its own key under per-vehicle keys, else the run's
+        self.verifiers = [Verifier(keys.autopilot(i)) if keys else None for i in range(len(self.vehicles))]
         # frames are signed at the socket, in the order they leave (comms.radio.signing.FrameSigner)
         signer = FastSigner if cfg.fast_mavlink else FrameSigner
-        self.signers = [signer(cfg.signing_key, LINK_AUTOPILOT, resequence=True) if cfg.signing_key else None
-                        for _ in self.vehicles]
+        self.signers = [signer(keys.autopilot(i), LINK_AUTOPILOT, resequence=True) if keys else None
+                        for i in range(len(self.vehicles))]
         # per vehicle: frames refused by signing or authorisation, peers refused, ...
         self.security: list[Counter] = [Counter() for _ in self.vehicles]
         self.companion_seq: list[dict[int, int]] = [{} for _ in self.vehicles]

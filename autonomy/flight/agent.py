@@ -296,7 +296,7 @@ class Agent(ControlStep, MissionPhases):
             # in an agent host the agent runs in a thread: the host's handlers stop every agent
             signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
             signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
-        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.signing_key)
+        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.link_key("autopilot"))
         # the autopilot's warnings and EVENTs (PX4 gives some refusals only as EVENTs) go into the log
         ap.on_notice = lambda text, level: self._event(ap.t_boot_s, text, level)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
@@ -307,7 +307,7 @@ class Agent(ControlStep, MissionPhases):
         # clocks run at the same rate
         radio = self.radio = RadioLink(cfg.radio_host, cfg.radio_port, sysid=cfg.sysid,
                                        config=RadioConfig(state_rate_hz=rate, n_uavs=cfg.n_uavs, leader_sysid=1),
-                                       clock=lambda: ap.t_boot_s, signing_key=cfg.signing_key)
+                                       clock=lambda: ap.t_boot_s, signing_key=cfg.link_key("radio"))
         self.stats.state_rate_hz = rate
         camera = make_camera(cfg.camera) if cfg.role == "leader" else None
         code = 0

@@ -20,7 +20,7 @@ class Children:
         self.logs: dict[str, Path] = {}
         self.log_dir = log_dir
 
-    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False, key: bytes | None = None) -> str | None:
+    def start(self, name: str, cmd: list[str], *, capture_first_line: bool = False, key=None) -> str | None:
         """Start a child; with ``key`` it gets ``--signing-key /dev/fd/N``, N an inherited pipe
         holding the key (module docstring)."""
         path = self.log_dir / f"{name}.log"

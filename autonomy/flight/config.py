@@ -16,7 +16,7 @@ import numpy as np
 from tyro.conf import arg
 
 from comms.dataclass_config import text_flag
-from comms.radio.signing import load_key
+from comms.radio.signing import Keyring, as_keyring, load_keyring
 from sitl.camera import CameraPose
 
 from ..policy.map_source import FALLBACK_S
@@ -62,8 +62,8 @@ def _numbers(text: str, n: int, flag: str, what: str) -> tuple[float, ...]:
     return v
 
 
-def _key_file(path: str) -> bytes | None:
-    return load_key(path) if path else None
+def _key_file(path: str) -> Keyring | None:
+    return load_keyring(path) if path else None
 
 
 _RADIO = text_flag(_host_port, lambda v: "%s:%d" % v, "HOST:PORT")
@@ -149,9 +149,15 @@ class AgentConfig:
     """Write agent_<uav>.jsonl here."""
     log_observation: Annotated[bool, arg(name="log-obs")] = False
     """Also log each step's policy observation vector (for debugging a policy in flight)."""
-    signing_key: Annotated[bytes | None, _KEY] = field(default=None, repr=False)
-    """MAVLink 2 signing key FILE for the autopilot and radio links (64 hex digits or 32 bytes;
-    /dev/fd/N for an inherited pipe); none: unsigned links."""
+    signing_key: Annotated[Keyring | None, _KEY] = field(default=None, repr=False)
+    """MAVLink 2 signing key FILE for the autopilot and radio links (64 hex digits or 32 bytes,
+    or a keyring holding this UAV's own 'autopilot' and 'radio' keys; /dev/fd/N for an
+    inherited pipe); none: unsigned links."""
+
+    def link_key(self, link: str) -> bytes | None:
+        """The key of this UAV's ``link`` ('autopilot' or 'radio'): the run's one key, or its own."""
+        ring = as_keyring(self.signing_key)
+        return None if ring is None else ring.key(link, self.uav_index)
 
     @property
     def radio_host(self) -> str:

@@ -20,7 +20,9 @@ the one in ``--signing-key FILE`` (to let a ground station holding it take over)
 gets the key through its own inherited pipe, named on its command line only as
 ``/dev/fd/N``: not in argv (``ps`` shows that to every user), not in the environment
 (inherited by every grandchild and often dumped into crash reports), never in a log or the
-run folder. ArduPilot vehicles also boot with SYSID_ENFORCE = 1 (SYSID_MYGCS 255).
+run folder. ArduPilot vehicles also boot with SYSID_ENFORCE = 1 (SYSID_MYGCS 255). With
+``--keys per-vehicle`` each UAV's autopilot and radio links get keys of their own, derived from
+that key, and each child holds only its own links' keys (comms.radio.signing, process_keys).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import numpy as np
 from tyro.conf import UseAppendAction, arg
 
 from comms.dataclass_config import cli_from_dataclass
-from comms.radio.signing import KeyError_, load_key, new_key
+from comms.radio.signing import KeyError_, Keyring, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name
 
@@ -53,7 +55,7 @@ ESTIMATOR_DELAY_S = 1.0
 """Simulated s until sitl's vehicles have a position (their realistic 40/5 s would only lengthen runs)."""
 
 
-__all__ = ["LaunchConfig", "launch", "main"]
+__all__ = ["LaunchConfig", "launch", "main", "process_keys"]
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,12 @@ class LaunchConfig:
     one per run, so that a ground station holding it can take over."""
     signing: bool = True
     """Sign every link (--no-signing only to measure what signing costs)."""
+    keys: Literal["run", "per-vehicle"] = "run"
+    """'run': one key signs every link. 'per-vehicle': each UAV's autopilot link and its radio
+    link get keys of their own, derived from the run's key (--signing-key, else a fresh one), and
+    each process holds only the keys of its own links, so a key taken from one companion computer
+    signs for no other UAV. A ground station derives vehicle i's key with
+    'python -m comms.radio.signing derive KEYFILE --uav i'."""
     faults: Annotated[tuple[str, ...], arg(name="kill", metavar="NAME@SECONDS"), UseAppendAction] = ()
     """Fault injection (repeatable), e.g. agent2@15: kill that child 15 simulated s after take-off
     (robustness experiments; a killed child is not reported as a crash). With several UAVs per
@@ -219,6 +227,26 @@ def policy_n_range(policy_path: str) -> tuple[int, int]:
         return PolicyConfig.n_uavs_min, PolicyConfig.n_uavs_max
 
 
+def process_keys(key: bytes | None, mode: str, n_uavs: int):
+    """What each child of a run holds: ``keys('shim')``, ``keys('sitl')``, ``keys([uav, ...])``
+    (an agent or agent host). Under one run key every child holds it; under per-vehicle keys
+    (comms.radio.signing) the shim holds every UAV's radio key, the simulator every autopilot
+    key (it plays all the autopilots), an agent process the two keys of each UAV it flies."""
+    def keys(who):
+        if key is None:
+            return None
+        if mode == "run":
+            return key
+        if who == "shim":
+            return Keyring.per_vehicle(key, range(n_uavs), links=("radio",))
+        if who == "sitl":
+            return Keyring.per_vehicle(key, range(n_uavs), links=("autopilot",))
+        return Keyring.per_vehicle(key, who)
+    if mode not in ("run", "per-vehicle"):
+        raise ValueError(f"keys must be 'run' or 'per-vehicle', got {mode!r}")
+    return keys
+
+
 def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     py = sys.executable
     run = Path(cfg.out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_{cfg.scenario}_n{cfg.n_uavs}_{cfg.scheme}")
@@ -230,6 +258,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     rec_id = str(uuid.uuid4())
     # a fresh key per run (or the given one): only in memory and in the children's pipes
     key = (load_key(cfg.signing_key_file) if cfg.signing_key_file else new_key()) if cfg.signing else None
+    keys = process_keys(key, cfg.keys, cfg.n_uavs)
     (run / "config.json").write_text(json.dumps({**asdict(cfg), "policy": cfg.policy, "recording_id": rec_id,
                                                  "signing": key is not None}, indent=2))
     scen = scenario_by_name(cfg.scenario)
@@ -264,7 +293,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim", "--n-uavs", str(cfg.n_uavs)]
         for kv in cfg.extra_shim:
             shim_cmd += ["--set", kv]
-        first = kids.start("shim", shim_cmd, capture_first_line=True, key=key)
+        first = kids.start("shim", shim_cmd, capture_first_line=True, key=keys("shim"))
         if not first or "listening on" not in first:
             raise RuntimeError(f"the radio shim did not start: {first!r} {kids.tail('shim')}")
         shim_addr = first.strip().rsplit(" ", 1)[-1]
@@ -275,7 +304,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                                         # a short estimator start-up: the agents wait for it, the mission need not
                                         "--estimator-delay", str(ESTIMATOR_DELAY_S)]
                                + (["--sysid-enforce"] if cfg.flavour == "ardupilot" else []),
-                               capture_first_line=True, key=key)
+                               capture_first_line=True, key=keys("sitl"))
         if not sim_first or not sim_first.startswith("sitl:"):
             raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)
@@ -308,7 +337,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             # the arena is the geofence: leaving it counts as a collision (one token with '=': the
             # value starts with '-', which a parser could take for an option)
             cmd += ["--geofence=%g,%g,%g,%g" % (*scen.arena_north_m, *scen.arena_east_m)]
-            kids.start(name, cmd, key=key)
+            kids.start(name, cmd, key=keys(uavs))
             proc_of.update({u: name for u in uavs})
         uavs_of = {name: sorted(u for u, p in proc_of.items() if p == name) for name in set(proc_of.values())}
         # follow the mission

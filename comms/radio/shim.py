@@ -25,7 +25,7 @@ from comms.radio.linkmodel import config_to_mapping
 from comms.radio.shim_config import DEFAULT_PORT, MAX_UDP_BYTES, ShimConfig, load_config
 from comms.radio.shim_core import ShimCore
 from comms.radio.shim_state import Addr
-from comms.radio.signing import KeyError_, load_key
+from comms.radio.signing import KeyError_, load_keyring
 
 __all__ = ["format_stats", "serve", "main"]
 
@@ -60,7 +60,7 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
           duration_s: float | None = None, stats_jsonl: str | None = None,
           on_ready: Callable[[Addr], None] | None = None,
           clock: Callable[[], float] = time.monotonic, clock_mode: str = "wall",
-          signing_key: bytes | None = None) -> dict:
+          signing_key=None) -> dict:
     """Run the shim on a UDP socket until SIGINT/SIGTERM or ``duration_s``; returns stats.
 
     ``clock_mode="sim"`` runs latency, the bandwidth cap and hold times on the simulation
@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stats-jsonl", help="append a statistics record per interval to this file")
     ap.add_argument("--duration-s", type=float, help="exit after this many seconds")
     ap.add_argument("--signing-key", metavar="FILE",
-                    help="MAVLink 2 signing key (64 hex digits or 32 bytes; /dev/fd/N for an inherited pipe): only "
+                    help="MAVLink 2 signing key (64 hex digits or 32 bytes, or a keyring of per-vehicle radio keys; "
+                         "/dev/fd/N for an inherited pipe): only "
                          "correctly signed, fresh frames go on air")
     ap.add_argument("--n-uavs", type=int, help="the run's swarm size: only system ids 1..N register (config n_uavs)")
     ap.add_argument("--clock", choices=("wall", "sim"), default="wall",
@@ -182,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--port must be in 0..65535, got {args.port}")
     try:
         config = load_config(args.config, overrides)
-        key = load_key(args.signing_key) if args.signing_key else None
+        key = load_keyring(args.signing_key) if args.signing_key else None
     except KeyError_ as err:
         print(f"comms-shim: error: {err}", file=sys.stderr)
         return 2
@@ -192,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def ready(addr: Addr) -> None:
         print(f"comms-shim listening on {addr[0]}:{addr[1]}", flush=True)
-        print(f"comms-shim signing {'on' if key else 'off'}", flush=True)
+        print(f"comms-shim signing {('per-vehicle keys' if key.per_vehicle_keys else 'on') if key else 'off'}", flush=True)
         print(f"comms-shim config {json.dumps(config_to_mapping(config))}", flush=True)
 
     try:

@@ -54,7 +54,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from comms.radio.datagram import new_parser, parse_datagram
-from comms.radio.signing import LINK_SHIM, Verifier, sign_outgoing, verified_messages
+from comms.radio.signing import LINK_SHIM, FrameSigner, Keyring, Verifier, as_keyring, sign_outgoing, verified_messages
 
 from comms.radio.framing import (DataFragment, HeaderFragment, build_data_fragment,
                            encapsulated_frame, fragment_symbol_range, parse_fragment)
@@ -75,12 +75,24 @@ _MAX_SPEED_M_S = 1.0e3
 class ShimCore:
     """The shim without sockets: :meth:`ingest` datagrams, :meth:`poll_due` what to send."""
 
-    def __init__(self, config: ShimConfig, *, signing_key: bytes | None = None) -> None:
+    def __init__(self, config: ShimConfig, *, signing_key: bytes | Keyring | None = None) -> None:
+        """``signing_key``: one run key (every frame signed with it; relayed frames keep their
+        sender's signature), or a keyring of per-vehicle ``radio`` keys: a frame from system
+        id s counts only under UAV s - 1's key, and every frame delivered to UAV k is re-signed
+        with UAV k's key (comms.radio.signing), so no UAV can speak as another."""
         from comms.channel import apply_channel_np  # noqa: F401  (fail at start, not mid-run)
 
         self.config = config
-        self._key = signing_key
-        self._verifier = Verifier(signing_key) if signing_key else None
+        ring = as_keyring(signing_key)
+        self._per_vehicle = ring is not None and ring.per_vehicle_keys
+        self._radio_keys = ring.by_sysid("radio") if self._per_vehicle else {}
+        if self._per_vehicle and not self._radio_keys:
+            raise ValueError("the shim's keyring holds no radio key")
+        self._key = None if ring is None or self._per_vehicle else ring.run
+        self._verifier = (Verifier(None, sender_keys=self._radio_keys) if self._per_vehicle
+                          else Verifier(self._key) if self._key else None)
+        self._egress_signers: dict[Addr, FrameSigner] = {}
+        """Per-vehicle keys: each receiver's signer (its own radio key, link id LINK_SHIM)."""
         self._by_sysid: dict[int, Addr] = {}
         self._parser = new_parser()
         self._endpoints: dict[Addr, _Endpoint] = {}
@@ -199,6 +211,8 @@ class ShimCore:
         packer = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=0)
         if self._key:
             sign_outgoing(packer, self._key, LINK_SHIM)
+        if self._per_vehicle:  # re-framed fragments go out unsigned here, signed per receiver at egress
+            self._egress_signers[addr] = FrameSigner(self._radio_keys[sysid], LINK_SHIM)
         ep = _Endpoint(addr=addr, sysid=sysid, last_seen_s=now_s, packer=packer)
         if self.config.bandwidth.medium == "per_sender":
             ep.queue = TxQueue(self.config.bandwidth)
@@ -232,6 +246,7 @@ class ShimCore:
             if self._by_sysid.get(ep.sysid) == a:
                 del self._by_sysid[ep.sysid]
             self._out_links.pop(a, None)
+            self._egress_signers.pop(a, None)
         for a in self._out_links:
             self._out_links[a] = [l for l in self._out_links[a] if l.dst.addr not in gone_set]
         for key in [k for k in self._links if k[0] in gone_set or k[1] in gone_set]:
@@ -443,6 +458,9 @@ class ShimCore:
         for addr, frames in outbox.items():
             if addr not in self._endpoints:
                 continue
+            signer = self._egress_signers.get(addr)
+            if signer is not None:  # per-vehicle keys: the receiver's own key, in delivery order
+                frames = [signer.sign(f, resign=True) for f in frames]
             buf, size = [], 0
             for f in frames:
                 if size + len(f) > limit and buf:
@@ -474,7 +492,7 @@ class ShimCore:
         endpoints = [{"sysid": ep.sysid, "addr": f"{ep.addr[0]}:{ep.addr[1]}",
                       "datagrams": ep.datagrams, "frames": ep.frames, "bytes": ep.bytes,
                       "dropped": dict(ep.dropped)} for ep in self._endpoints.values()]
-        return {"endpoints": endpoints, "links": links, "signing": self._verifier is not None,
+        return {"endpoints": endpoints, "links": links, "signing": self._verifier is not None, "per_vehicle_keys": self._per_vehicle,
                 "signing_counters": self._verifier.counters() if self._verifier else None,
                 "garbage_unknown_source": self.garbage_unknown_source,
                 "garbage_reasons": dict(self.garbage_reasons),

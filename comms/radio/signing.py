@@ -25,9 +25,27 @@ So a forger (no key) cannot move any timestamp, and a replay of a genuine frame 
 because its stream has already passed its timestamp. Streams are created only by correctly
 signed frames, so their table is bounded by the key holders (and capped regardless).
 
-Keys reach processes as files (``--signing-key FILE``): 64 hex digits, or 32 raw bytes.
-``swarm-launch`` hands each child the key through an inherited pipe (``/dev/fd/N``), so the
-key is never on a command line, in the environment, in a log or in the run folder.
+Keys reach processes as files (``--signing-key FILE``): 64 hex digits, or 32 raw bytes, or a
+:class:`Keyring` file (the keys of one process under per-vehicle keys). ``swarm-launch``
+hands each child its keys through an inherited pipe (``/dev/fd/N``), so a key is never on a
+command line, in the environment, in a log or in the run folder.
+
+**Per-vehicle keys** (``swarm-launch --keys per-vehicle``): as real fleets key each vehicle,
+every UAV i gets two keys of its own, derived one-way from the run's master key
+(:func:`derive_key`, HMAC-SHA-256 of a label naming the link and the UAV):
+
+- ``autopilot i``: vehicle i's autopilot link (the simulated vehicle, its agent, and a ground
+  station that takes it over);
+- ``radio i``: UAV i's link with the swarm radio. The shim accepts a frame from system id
+  i + 1 only under ``radio i`` (:class:`Verifier` with ``sender_keys``) and re-signs what it
+  delivers to UAV k with ``radio k`` (:meth:`FrameSigner.sign` with ``resign``).
+
+A process holds only the keys of the links it ends: an agent its UAV's two, an agent host
+those of the UAVs it flies, the simulator every ``autopilot`` key (it plays every autopilot),
+the shim every ``radio`` key. So a key taken from one companion computer signs nothing that
+another vehicle or the shim accepts as another UAV, and the master key (kept by whoever
+launched the run) never leaves the launcher. A station derives vehicle i's key from the
+master: ``python -m comms.radio.signing derive MASTER --uav i``.
 """
 
 from __future__ import annotations
@@ -43,7 +61,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["FrameSigner", "KEY_BYTES", "LINK_AUTOPILOT", "LINK_RADIO", "LINK_SHIM", "LINK_STATION", "KeyError_",
+__all__ = ["FrameSigner", "KEY_BYTES", "Keyring", "derive_key", "load_keyring", "as_keyring", "LINK_AUTOPILOT", "LINK_RADIO", "LINK_SHIM", "LINK_STATION", "KeyError_",
            "new_key", "load_key", "parse_key", "mavlink_timestamp", "sign_outgoing", "Verifier",
            "frame_is_signed", "key_pipe"]
 
@@ -100,11 +118,135 @@ def load_key(path: str | os.PathLike) -> bytes:
     return key
 
 
-def key_pipe(key: bytes) -> int:
-    """A pipe holding ``key`` as hex; returns the read end (inheritable) for a child to
-    open as ``/dev/fd/N``. The write end is closed, so the child reads the key then EOF."""
+LINK_KINDS = ("autopilot", "radio")
+KEYRING_HEADER = "# semanticbc-swarm keyring"
+MAX_KEYRING_BYTES = 1 << 20
+
+
+def derive_key(master: bytes, link: str, uav: int) -> bytes:
+    """UAV ``uav``'s key for ``link`` ('autopilot' or 'radio'), derived one way from
+    ``master``: HMAC-SHA-256(master, 'semanticbc-swarm/<link>/<uav>'). Knowing one derived key
+    tells nothing of the master or of any other UAV's key."""
+    if link not in LINK_KINDS:
+        raise KeyError_(f"a key is derived for one of {LINK_KINDS}, not {link!r}")
+    if len(master) != KEY_BYTES:
+        raise KeyError_(f"a master key is {KEY_BYTES} bytes, got {len(master)}")
+    if not 0 <= int(uav) < 255:
+        raise KeyError_(f"UAV index must be 0..254, got {uav}")
+    return hmac.new(bytes(master), f"semanticbc-swarm/{link}/{int(uav)}".encode(), hashlib.sha256).digest()
+
+
+class Keyring:
+    """The signing keys one process holds: one key for every link (``run``), or per-vehicle
+    keys (module docstring) by link kind and UAV index. Asking for a key the ring lacks is a
+    :class:`KeyError_`, never a silent fall-back to another key."""
+
+    def __init__(self, run: bytes | None = None, keys: dict[tuple[str, int], bytes] | None = None) -> None:
+        if (run is None) == (not keys):
+            raise KeyError_("a keyring holds either one run key or per-vehicle keys")
+        for k in ([run] if run is not None else list(keys.values())):
+            if len(k) != KEY_BYTES:
+                raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(k)}")
+            if k == bytes(KEY_BYTES):
+                raise KeyError_("an all-zero key disables signing in MAVLink")
+        self.run = None if run is None else bytes(run)
+        self.keys = {} if run is not None else {(str(a), int(u)): bytes(k) for (a, u), k in keys.items()}
+
+    @classmethod
+    def per_vehicle(cls, master: bytes, uavs, links=LINK_KINDS) -> "Keyring":
+        """The derived keys of ``links`` for ``uavs`` (what one process of a run holds)."""
+        return cls(keys={(link, u): derive_key(master, link, u) for link in links for u in uavs})
+
+    @property
+    def per_vehicle_keys(self) -> bool:
+        return self.run is None
+
+    def key(self, link: str, uav: int) -> bytes:
+        if self.run is not None:
+            return self.run
+        try:
+            return self.keys[(link, int(uav))]
+        except KeyError:
+            raise KeyError_(f"this keyring holds no {link} key for UAV {uav}") from None
+
+    def autopilot(self, uav: int) -> bytes:
+        return self.key("autopilot", uav)
+
+    def radio(self, uav: int) -> bytes:
+        return self.key("radio", uav)
+
+    def by_sysid(self, link: str) -> dict[int, bytes]:
+        """{system id: key} of ``link``'s per-vehicle keys (UAV i flies system id i + 1)."""
+        return {u + 1: k for (a, u), k in self.keys.items() if a == link}
+
+    def to_bytes(self) -> bytes:
+        if self.run is not None:
+            return self.run.hex().encode()
+        lines = [KEYRING_HEADER] + [f"{a} {u} {k.hex()}" for (a, u), k in sorted(self.keys.items())]
+        return ("\n".join(lines) + "\n").encode()
+
+    @classmethod
+    def parse(cls, data: bytes) -> "Keyring":
+        """A single key (:func:`parse_key`) or a keyring file: lines ``<link> <uav> <64 hex>``
+        under the header line, '#' comments and blank lines ignored."""
+        if not data.lstrip().startswith(b"#"):
+            return cls(run=parse_key(data))
+        try:
+            text = data.decode("ascii")
+        except UnicodeDecodeError:
+            raise KeyError_("a keyring file is ASCII text") from None
+        keys: dict[tuple[str, int], bytes] = {}
+        for n, line in enumerate(text.splitlines(), 1):
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            parts = line.split()
+            if len(parts) != 3 or parts[0] not in LINK_KINDS or not parts[1].isdigit() or int(parts[1]) >= 255:
+                raise KeyError_(f"keyring line {n}: want '<autopilot|radio> <uav 0..254> <64 hex digits>'")
+            if (parts[0], int(parts[1])) in keys:
+                raise KeyError_(f"keyring line {n}: {parts[0]} {parts[1]} given twice")
+            keys[(parts[0], int(parts[1]))] = parse_key(parts[2].encode())
+        if not keys:
+            raise KeyError_("the keyring holds no key")
+        return cls(keys=keys)
+
+    def __repr__(self) -> str:  # never the keys themselves
+        if self.run is not None:
+            return "Keyring(one run key)"
+        return f"Keyring({len(self.keys)} per-vehicle keys)"
+
+
+def as_keyring(key: "bytes | Keyring | None") -> "Keyring | None":
+    """A keyring from a run key (bytes), a keyring, or None."""
+    if key is None or isinstance(key, Keyring):
+        return key
+    return Keyring(run=bytes(key))
+
+
+def load_keyring(path: str | os.PathLike) -> Keyring:
+    """The key or keyring in ``path`` (a file, or ``/dev/fd/N``); one-line errors."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_KEYRING_BYTES + 1)
+    except OSError as e:
+        raise KeyError_(f"cannot read signing key {path}: {e.strerror or e}") from None
+    if len(data) > MAX_KEYRING_BYTES:
+        raise KeyError_(f"signing key {path}: larger than a keyring can be ({MAX_KEYRING_BYTES} bytes)")
+    try:
+        return Keyring.parse(data)
+    except KeyError_ as e:
+        raise KeyError_(f"signing key {path}: {e}") from None
+
+
+def key_pipe(key: "bytes | Keyring") -> int:
+    """A pipe holding ``key`` (hex, or a keyring's text); returns the read end (inheritable)
+    for a child to open as ``/dev/fd/N``. The write end is closed, so the child reads the key
+    then EOF. (A keyring of 250 UAVs is ~40 kB, inside a Linux pipe's 64 kB buffer.)"""
+    data = key.to_bytes() if isinstance(key, Keyring) else key.hex().encode()
+    if len(data) > 65536:
+        raise KeyError_(f"a keyring of {len(data)} bytes does not fit a pipe's buffer")
     r, w = os.pipe()
-    os.write(w, key.hex().encode())
+    os.write(w, data)
     os.close(w)
     os.set_inheritable(r, True)
     return r
@@ -158,8 +300,10 @@ class FrameSigner:
         so receivers' loss counters see no gap where the sender only reordered."""
         self.seq = 0
 
-    def sign(self, frame: bytes) -> bytes:
-        if len(frame) < 12 or frame[0] != 0xFD or frame[2] & IFLAG_SIGNED:
+    def sign(self, frame: bytes, *, resign: bool = False) -> bytes:
+        """``frame`` signed; a signed frame stays as it is unless ``resign`` (its signature
+        is then replaced by ours: the shim re-signs what it relays under per-vehicle keys)."""
+        if len(frame) < 12 or frame[0] != 0xFD or (frame[2] & IFLAG_SIGNED and not resign):
             return frame  # MAVLink 1 cannot be signed; a signed frame stays as it is
         from pymavlink.dialects.v20.common import mavlink_map, x25crc
 
@@ -192,11 +336,18 @@ class Verifier:
     and returns ``None`` if it may be acted on, else the reason it was refused.
     """
 
-    def __init__(self, key: bytes, *, accept_unsigned: frozenset[int] = frozenset(),
-                 clock=time.time) -> None:
-        if len(key) != KEY_BYTES:
-            raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
-        self.key = bytes(key)
+    def __init__(self, key: bytes | None, *, accept_unsigned: frozenset[int] = frozenset(),
+                 clock=time.time, sender_keys: dict[int, bytes] | None = None) -> None:
+        """``key``: the link's one key; or ``sender_keys`` {system id: key}, each sender's own
+        (a frame from a system id without a key is refused, counted ``unknown_sender``)."""
+        if (key is None) == (sender_keys is None):
+            raise KeyError_("a verifier checks against one key or against each sender's key")
+        for k in ([key] if key is not None else list(sender_keys.values())):
+            if len(k) != KEY_BYTES:
+                raise KeyError_(f"a signing key is {KEY_BYTES} bytes, got {len(k)}")
+        self.key = None if key is None else bytes(key)
+        self._sender_hash = None if sender_keys is None else {int(s): hashlib.sha256(bytes(k))
+                                                             for s, k in sender_keys.items()}
         self.accept_unsigned = frozenset(accept_unsigned)
         self._clock = clock
         self.timestamp = mavlink_timestamp(clock())
@@ -212,7 +363,14 @@ class Verifier:
                 return None
             self.refused["unsigned"] += 1
             return "unsigned"
-        h = hashlib.sha256(self.key)
+        if self._sender_hash is None:
+            h = hashlib.sha256(self.key)
+        else:
+            base = self._sender_hash.get(sysid)
+            if base is None:
+                self.refused["unknown_sender"] += 1
+                return "unknown_sender"
+            h = base.copy()
         h.update(memoryview(frame)[:-6])
         if not hmac.compare_digest(h.digest()[:6], bytes(frame[-6:])):
             self.refused["bad_signature"] += 1
@@ -293,3 +451,52 @@ def verified_messages(parser, verifier: Verifier, datagram: bytes) -> tuple[list
         bad += b
         out += msgs
     return out, bad, False
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m comms.radio.signing``: make a master key, or derive one UAV's key from it."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m comms.radio.signing",
+                                 description="MAVLink 2 signing keys of the swarm (module docstring: per-vehicle keys)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    new = sub.add_parser("new", help="write a fresh random master key (64 hex digits, owner-only file)")
+    new.add_argument("out", help="file to write (refused if it exists)")
+    der = sub.add_parser("derive", help="UAV i's own key, derived from the run's master key "
+                                        "(what a ground station needs to take vehicle i over)")
+    der.add_argument("master", help="the master key file given to swarm-launch --signing-key")
+    der.add_argument("--uav", type=int, required=True, help="UAV index (0 = the leader; system id = index + 1)")
+    der.add_argument("--link", choices=LINK_KINDS, default="autopilot",
+                     help="which of its links: autopilot (ground stations) or radio (default: %(default)s)")
+    der.add_argument("-o", "--out", help="write the key here (owner-only file, refused if it exists); "
+                                         "default: print it")
+    a = ap.parse_args(argv)
+
+    def write(path: str, key: bytes) -> None:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError as e:
+            raise KeyError_(f"cannot create {path}: {e.strerror or e}") from None
+        with os.fdopen(fd, "w") as f:
+            f.write(key.hex() + "\n")
+
+    try:
+        if a.cmd == "new":
+            write(a.out, new_key())
+            print(f"wrote a fresh master key to {a.out}")
+            return 0
+        key = derive_key(load_key(a.master), a.link, a.uav)
+        if a.out:
+            write(a.out, key)
+            print(f"wrote UAV {a.uav}'s {a.link} key to {a.out}")
+        else:
+            print(key.hex())
+        return 0
+    except KeyError_ as e:
+        print(f"signing: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
