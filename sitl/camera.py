@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -277,16 +278,28 @@ def png_with_pose(image_rgb: np.ndarray, pose: CameraPose, t_sim_s: float) -> by
     return buf.getvalue()
 
 
+_POSE_KEYS = ("t_s", "north_m", "east_m", "down_m", "yaw_rad")
+
+
 def read_png_pose(png: bytes) -> dict | None:
-    """The ``sitl-pose`` text of a PNG (a ``tEXt`` chunk before the image data), or None."""
+    """The ``sitl-pose`` of a PNG (a ``tEXt`` chunk before the image data): a dict of
+    :data:`_POSE_KEYS` as finite floats, or None (no chunk, or one that is not such a pose)."""
     try:
         with Image.open(io.BytesIO(png), formats=("PNG",)) as im:
             text = im.info.get("sitl-pose")  # the chunks before IDAT, parsed without decoding pixels
-    except (OSError, SyntaxError, ValueError):  # not a PNG, or a broken chunk (Pillow checks CRCs)
-        return None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+        return None  # not a PNG, a broken chunk (Pillow checks CRCs), or a huge declared size
     if not isinstance(text, str):
         return None
     try:
-        return json.loads(text)
-    except ValueError:
+        pose = json.loads(text)
+    except (ValueError, RecursionError):
         return None
+    if not isinstance(pose, dict):
+        return None
+    try:
+        out = {k: float(pose[k]) for k in _POSE_KEYS
+               if isinstance(pose[k], (int, float)) and not isinstance(pose[k], bool)}
+    except (KeyError, OverflowError):
+        return None
+    return out if len(out) == len(_POSE_KEYS) and all(math.isfinite(v) for v in out.values()) else None

@@ -32,6 +32,9 @@ __all__ = [
 ]
 
 LAYOUTS = ("random", "corridor", "cul_de_sac", "lane")
+MAX_EXTENT_M = 1e5
+"""Largest coordinate or length a scenario may give (gap_offset_m aside: it is clipped to the
+zone): beyond it a layout's disc count overflows (issue 31's fuzzing: a 1e12 m corridor)."""
 
 
 class ScenarioError(ValueError):
@@ -110,6 +113,11 @@ class ScenarioConfig:
                 raise ScenarioError(f"scenario {self.name!r}: {n} must be >= 0, got {getattr(self, n)!r}")
         if self.obstacle_radius_m[0] <= 0:
             raise ScenarioError(f"scenario {self.name!r}: obstacle_radius_m must be positive")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name != "gap_offset_m" and not isinstance(v, (str, int)) and not all(
+                    abs(x) <= MAX_EXTENT_M for x in (v if isinstance(v, tuple) else (v,))):
+                raise ScenarioError(f"scenario {self.name!r}: {f.name} beyond {MAX_EXTENT_M:g} m, got {v!r}")
         for n, (lo, hi) in (("start_ne_m", self.start_ne_m), ("target_ne_m", self.target_ne_m)):
             if not (self.arena_north_m[0] < lo < self.arena_north_m[1] and self.arena_east_m[0] < hi < self.arena_east_m[1]):
                 raise ScenarioError(f"scenario {self.name!r}: {n} {(lo, hi)} lies outside the arena")
@@ -125,6 +133,10 @@ class ScenarioConfig:
         except dacite.WrongTypeError as e:  # e.g. a string where a pair was expected
             raise ScenarioError(f"{source}: {e.field_path} must be {getattr(e.field_type, '__name__', e.field_type)}, "
                                 f"got {data[e.field_path]!r}") from None
+        except ScenarioError:
+            raise
+        except (dacite.DaciteError, TypeError, ValueError) as e:  # e.g. a number where a pair was expected
+            raise ScenarioError(f"{source}: {e}") from None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -170,6 +182,8 @@ def load_scenario(path: str | Path) -> ScenarioConfig:
         text = path.read_text()
     except OSError as e:
         raise ScenarioError(f"cannot read scenario file {path}: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"scenario file {path} is not UTF-8 text: {e}") from None
     try:
         data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
@@ -178,7 +192,7 @@ def load_scenario(path: str | Path) -> ScenarioConfig:
         raise ScenarioError(f"scenario file {path}: expected a table of fields at the top level")
     base = data.pop("base", None)
     if base is not None:
-        if base not in SCENARIOS:
+        if not isinstance(base, str) or base not in SCENARIOS:
             raise ScenarioError(f"scenario file {path}: base must be one of {sorted(SCENARIOS)}, got {base!r}")
         data = {**SCENARIOS[base].to_dict(), "name": path.stem, **data}
     data.setdefault("name", path.stem)
@@ -302,6 +316,8 @@ def _corridor(config: ScenarioConfig, rng: np.random.Generator) -> list:
         k = int(np.ceil((hi - lo) / pitch)) + 1 if hi > lo else 1
         for row in rows:
             for e in np.linspace(lo, hi, k):
+                if len(placed) == config.n_obstacles:
+                    return placed  # the world keeps the first n_obstacles
                 placed.append((np.array([row, e]), r))
     return placed
 
@@ -320,6 +336,8 @@ def _cul_de_sac(config: ScenarioConfig, rng: np.random.Generator) -> list:
     placed = []
     # evenly spaced so the corners close: touching discs with no gap a UAV could slip through
     for e in np.linspace(centre_e - half, centre_e + half, int(np.ceil(2 * half / pitch)) + 1):
+        if len(placed) == config.n_obstacles:
+            return placed  # the world keeps the first n_obstacles
         placed.append((np.array([bottom_n, e]), r))
     k = max(int(np.ceil(depth / pitch)), 1)
     for n in np.linspace(bottom_n, bottom_n - depth, k + 1)[1:]:

@@ -168,6 +168,9 @@ class PayloadHeader:
         if not all(math.isfinite(v) for v in floats):
             raise PayloadError("bad_header", "pose and footprint must be finite")
         n = data_fragment_count(self.symbol_count, self.bits_per_symbol)
+        if n > 0xFFFF:  # the header's n_fragments and a fragment's index are u16 on the wire
+            raise PayloadError("bad_header", f"{self.symbol_count} symbols at {self.bits_per_symbol} bits "
+                               f"need {n} fragments, more than the 65535 a header can announce")
         if self.n_fragments == -1:
             object.__setattr__(self, "n_fragments", n)
         elif self.n_fragments != n:

@@ -83,10 +83,14 @@ def load_config(path: str | os.PathLike | None = None,
             import tomllib
 
             data = tomllib.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"shim config {path}: expected a table of keys at the top level")
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")
         for part in parents:
             node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"shim config override {dotted}: {part} is not a table")
         node[leaf] = value
     return config_from_mapping(ShimConfig, data, "shim")
