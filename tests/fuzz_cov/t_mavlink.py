@@ -115,7 +115,8 @@ def fuzz_signing(data: bytes) -> None:
         for m in msgs:
             acc.add(m, "verified_messages")
         n_out += len(msgs)
-    check(v.accepted == n_out, f"{v.accepted} frames accepted (timestamps moved) but {n_out} delivered")
+    # (an accepted frame pymavlink cannot decode, e.g. PX4's EVENT 410, is dropped after the check)
+    check(n_out <= v.accepted, f"{v.accepted} frames accepted but {n_out} delivered")
     check(len(v.streams) <= 4096, "stream table beyond MAX_STREAMS")
     # the Verifier alone on every whole frame, against the model
     if not raw:

@@ -296,8 +296,11 @@ def fuzz_radio_client(data: bytes) -> None:
             check(all(math.isfinite(x) and abs(x) <= cfg.max_position_m for x in s.pos_ned_m)
                   and all(math.isfinite(x) and abs(x) <= cfg.max_speed_m_s for x in s.vel_ned_m_s),
                   f"state out of bounds: {s}")
+        elif not isinstance(ev, ReceivedPayload):  # another per-neighbour event of the client's
+            sid = getattr(ev, "sysid", None)
+            check(sid is not None and 1 <= sid <= cfg.n_uavs and sid != proto.sysid, f"event {ev!r}")
         else:
-            check(isinstance(ev, ReceivedPayload) and ev.source_sysid == cfg.leader_sysid,
+            check(ev.source_sysid == cfg.leader_sysid,
                   f"payload from {getattr(ev, 'source_sysid', ev)}")
             sent.check_delivered(ev, "radio client")
     if signed and data[0] % 2:

@@ -1,0 +1,101 @@
+"""CI side of the coverage-guided fuzzing (issue 31; bench/fuzz_cov.py runs the long version):
+every harness of tests/fuzz_cov over its seed corpus plus a fixed number of deterministic
+mutations of it, failing on any crash or invariant failure; one libFuzzer (atheris) run for a
+fixed number of executions; and one regression test per crash found, its input in
+tests/fuzz_cov/crashes/<target>/. Inputs named OPEN_* are bugs in files this work may not
+change: strict xfails until they are fixed (then they pass and the xfail must go)."""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("atheris")
+
+from tests.fuzz_cov import CORPUS_DIR, CRASH_DIR, TARGETS, target  # noqa: E402
+from tests.fuzz_cov.common import KnownOpen  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+MUTATIONS = 150  # per target: about 40 s for all twelve on this machine
+
+
+def _mutate(rnd: random.Random, data: bytes, seeds: list[bytes]) -> bytes:
+    b = bytearray(data)
+    for _ in range(rnd.randint(1, 4)):
+        op = rnd.randrange(5)
+        if op == 0 and b:
+            b[rnd.randrange(len(b))] ^= 1 << rnd.randrange(8)
+        elif op == 1 and b:
+            del b[rnd.randrange(len(b)):]
+        elif op == 2:
+            b[rnd.randrange(len(b) + 1):0] = bytes(rnd.randrange(256) for _ in range(rnd.randint(1, 8)))
+        elif op == 3 and seeds:
+            other = rnd.choice(seeds)
+            cut = rnd.randrange(len(b) + 1)
+            b = b[:cut] + other[rnd.randrange(len(other) + 1):]
+        elif b:
+            i = rnd.randrange(len(b))
+            b[i] = rnd.choice((0, 1, 0x7F, 0x80, 0xFF, 0xFD))
+    return bytes(b)
+
+
+@pytest.mark.parametrize("name", list(TARGETS))
+def test_harness_holds_over_corpus_and_mutations(name):
+    fn = target(name)
+    seeds = [p.read_bytes() for p in sorted((CORPUS_DIR / name).glob("*"))]
+    assert seeds, f"no seed corpus for {name} (scripts/record_fuzz_corpus.py)"
+    rnd = random.Random(31)
+    inputs = seeds + [_mutate(rnd, rnd.choice(seeds), seeds) for _ in range(MUTATIONS)]
+    inputs += [bytes([k]) + bytes(rnd.randrange(256) for _ in range(rnd.randrange(300))) for k in range(8)]
+    for data in inputs:
+        try:
+            fn(data)
+        except KnownOpen:
+            pass  # its own strict xfail below
+
+
+def test_libfuzzer_run_for_fixed_executions(tmp_path):
+    """bench/fuzz_cov.py under atheris for 300 executions of one target: no crash, coverage seen."""
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "fuzz_cov.py"), "--target", "payload", "--runs", "300",
+                        "--seconds", "120", "--corpus", str(tmp_path / "c"), "--artifacts", str(tmp_path / "a")],
+                       capture_output=True, text=True, timeout=240, cwd=ROOT)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert r.returncode == 0 and out["crashes"] == 0, r.stdout[-3000:]
+    assert out["executions"] >= 300 and out["cov"] and out["cov"] > 50, out
+
+
+def _crashes(open_: bool):
+    return [pytest.param(p, id=f"{p.parent.name}/{p.name}") for p in sorted(CRASH_DIR.rglob("*"))
+            if p.is_file() and p.name.startswith("OPEN_") == open_]
+
+
+@pytest.mark.parametrize("path", _crashes(False))
+def test_crash_found_and_fixed(path):
+    target(path.parent.name)(path.read_bytes())
+
+
+_OPEN = {
+    "OPEN_drain_unchecked": "autonomy/flight/autopilot.py AutopilotLink.recv: messages drained after a "
+                            "LOCAL_POSITION_NED skip the Verifier and autopilot_message_ok",
+    "OPEN_camera_empty_frame": "autonomy/flight/camera.py MavlinkCamera.feed: cv2.imdecode raises on a "
+                               "frame of 0 bytes",
+}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p.values[0], id=p.id, marks=pytest.mark.xfail(
+    strict=True, raises=KnownOpen, reason=_OPEN.get(p.values[0].name, "open"))) for p in _crashes(True)])
+def test_open_bug_in_a_file_of_another_change(path):
+    target(path.parent.name)(path.read_bytes())
+
+
+def test_payload_header_refuses_more_fragments_than_u16():
+    from comms.radio.payload import Footprint, LeaderPose, PayloadError, PayloadHeader
+    with pytest.raises(PayloadError, match="65535"):  # was: accepted, then pack_header raised struct.error
+        PayloadHeader(image_id=1, capture_time_us=0, pose=LeaderPose(0, 0, 0, 0),
+                      footprint=Footprint(((0, 0), (0, 1), (1, 1), (1, 0))), scheme=0,
+                      symbol_count=1 << 24, bits_per_symbol=16, scale=1.0)
