@@ -82,6 +82,8 @@ def test_crash_found_and_fixed(path):
 _OPEN = {
     "OPEN_drain_unchecked": "autonomy/flight/autopilot.py AutopilotLink.recv: messages drained after a "
                             "LOCAL_POSITION_NED skip the Verifier and autopilot_message_ok",
+    "OPEN_replay_after_drain": "autonomy/flight/autopilot.py AutopilotLink.recv: a frame drained unchecked "
+                               "never reaches the Verifier's stream table, so its replay is accepted later",
     "OPEN_camera_empty_frame": "autonomy/flight/camera.py MavlinkCamera.feed: cv2.imdecode raises on a "
                                "frame of 0 bytes",
 }

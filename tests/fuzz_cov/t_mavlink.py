@@ -228,10 +228,11 @@ def fuzz_autopilot(data: bytes) -> None:
     link.m.recv = lambda n=None: queue.popleft() if queue else b""  # the datagrams, in place of recvfrom
     link.m.select = lambda timeout: bool(queue)
     acc = _Accepted(frames, data[0] % 2 == 0)
+    drained = False  # a message read by recv's drain loop (unchecked) was returned before
     try:
         for _ in range(len(dgs) + 2):
             out = link.recv(0.0002)
-            seen_lpn = False
+            seen_lpn = drained
             for m in out:
                 try:
                     check(m.get_srcSystem() == 1, f"message from system {m.get_srcSystem()} returned")
@@ -242,6 +243,7 @@ def fuzz_autopilot(data: bytes) -> None:
                     if seen_lpn:  # read by recv's drain loop after a LOCAL_POSITION_NED, unchecked
                         raise KnownOpen("autopilot-drain-unchecked", str(e)) from None
                     raise
+                drained = drained or seen_lpn
                 seen_lpn = seen_lpn or m.get_type() == "LOCAL_POSITION_NED"
             if not queue:
                 break
