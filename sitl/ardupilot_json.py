@@ -171,7 +171,7 @@ class BackendStats:
     bad_magic: int = 0
     duplicates: int = 0
     stalls: int = 0
-    """Steps taken without a firmware that was live (silent past the stall timeout)."""
+    """Times a live firmware was waited out (silent past the stall timeout; once per silence)."""
     resets: list = field(default_factory=list)
     """Vehicles reset because their firmware restarted (frame_count fell)."""
     lost: list = field(default_factory=list)
@@ -199,6 +199,7 @@ class JsonBackend:
         self.t_offset = np.zeros(n)            # world time at which vehicle i's firmware clock was 0
         self.pwm = np.zeros((n, 32))
         self.pending = np.zeros(n, bool)       # sent its packet for the coming step
+        self.stalled = np.zeros(n, bool)       # waited out (silent past the stall timeout), not yet back
         self.connected = np.zeros(n, bool)     # heard, not lost
         self.last_heard = np.full(n, -math.inf)
         self.frame_count = np.full(n, -1, np.int64)
@@ -299,6 +300,7 @@ class JsonBackend:
             self.addr[i] = addr
             self.last_heard[i] = now
             self.pending[i] = True
+            self.stalled[i] = False
 
     def _reset_vehicle(self, i: int) -> None:
         fresh = initial_rigid_state(self.starts[i:i + 1], self.yaw0)
@@ -335,8 +337,10 @@ class JsonBackend:
         """Advance the world one physics step and answer every firmware that asked for it."""
         rates = self.frame_rate[self.pending]
         dt = 1.0 / float(np.clip(rates.max() if rates.size else 400.0, 50.0, 4000.0))
-        if (self.connected & ~self.pending).any():
-            self.stats.stalls += 1
+        skipped = self.connected & ~self.pending & ~self.stalled
+        if skipped.any():  # live firmwares waited out: counted once each until they send again
+            self.stats.stalls += int(skipped.sum())
+            self.stalled |= skipped
         self.state = rigid_step_fast(self.state, self.pwm, self.params, dt, active=self.connected)
         self.t_s += dt
         self.stats.steps += 1
