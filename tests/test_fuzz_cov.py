@@ -2,8 +2,7 @@
 every harness of tests/fuzz_cov over its seed corpus plus a fixed number of deterministic
 mutations of it, failing on any crash or invariant failure; one libFuzzer (atheris) run for a
 fixed number of executions; and one regression test per crash found, its input in
-tests/fuzz_cov/crashes/<target>/. Inputs named OPEN_* are bugs in files this work may not
-change: strict xfails until they are fixed (then they pass and the xfail must go)."""
+tests/fuzz_cov/crashes/<target>/ (all fixed: a failing input fails the suite)."""
 
 from __future__ import annotations
 
@@ -18,7 +17,6 @@ import pytest
 pytest.importorskip("atheris")
 
 from tests.fuzz_cov import CORPUS_DIR, CRASH_DIR, TARGETS, target  # noqa: E402
-from tests.fuzz_cov.common import KnownOpen  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MUTATIONS = 150  # per target: about 40 s for all twelve on this machine
@@ -53,10 +51,7 @@ def test_harness_holds_over_corpus_and_mutations(name):
     inputs = seeds + [_mutate(rnd, rnd.choice(seeds), seeds) for _ in range(MUTATIONS)]
     inputs += [bytes([k]) + bytes(rnd.randrange(256) for _ in range(rnd.randrange(300))) for k in range(8)]
     for data in inputs:
-        try:
-            fn(data)
-        except KnownOpen:
-            pass  # its own strict xfail below
+        fn(data)
 
 
 def test_libfuzzer_run_for_fixed_executions(tmp_path):
@@ -69,29 +64,12 @@ def test_libfuzzer_run_for_fixed_executions(tmp_path):
     assert out["executions"] >= 300 and out["cov"] and out["cov"] > 50, out
 
 
-def _crashes(open_: bool):
-    return [pytest.param(p, id=f"{p.parent.name}/{p.name}") for p in sorted(CRASH_DIR.rglob("*"))
-            if p.is_file() and p.name.startswith("OPEN_") == open_]
+def _crashes():
+    return [pytest.param(p, id=f"{p.parent.name}/{p.name}") for p in sorted(CRASH_DIR.rglob("*")) if p.is_file()]
 
 
-@pytest.mark.parametrize("path", _crashes(False))
+@pytest.mark.parametrize("path", _crashes())
 def test_crash_found_and_fixed(path):
-    target(path.parent.name)(path.read_bytes())
-
-
-_OPEN = {
-    "OPEN_drain_unchecked": "autonomy/flight/autopilot.py AutopilotLink.recv: messages drained after a "
-                            "LOCAL_POSITION_NED skip the Verifier and autopilot_message_ok",
-    "OPEN_replay_after_drain": "autonomy/flight/autopilot.py AutopilotLink.recv: a frame drained unchecked "
-                               "never reaches the Verifier's stream table, so its replay is accepted later",
-    "OPEN_camera_empty_frame": "autonomy/flight/camera.py MavlinkCamera.feed: cv2.imdecode raises on a "
-                               "frame of 0 bytes",
-}
-
-
-@pytest.mark.parametrize("path", [pytest.param(p.values[0], id=p.id, marks=pytest.mark.xfail(
-    strict=True, raises=KnownOpen, reason=_OPEN.get(p.values[0].name, "open"))) for p in _crashes(True)])
-def test_open_bug_in_a_file_of_another_change(path):
     target(path.parent.name)(path.read_bytes())
 
 

@@ -49,6 +49,9 @@ class MavlinkCamera:
             if len(self.parts) == self.expect.packets:
                 data = b"".join(self.parts[k] for k in range(self.expect.packets) if k in self.parts)[: self.expect.size]
                 self.expect, self.parts = None, {}
+                if not data or _png_too_large(data):
+                    self.dropped += 1  # nothing to decode (cv2 raises), or a size to allocate before reading
+                    return
                 img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
                 if img is None:
                     self.dropped += 1
@@ -61,6 +64,18 @@ class MavlinkCamera:
     def take(self) -> Frame | None:
         f, self.latest = self.latest, None
         return f
+
+
+MAX_FRAME_PIXELS = 4096 * 4096
+
+
+def _png_too_large(data: bytes) -> bool:
+    """A PNG whose header declares more than :data:`MAX_FRAME_PIXELS`: cv2 would allocate it
+    before reading the data (a few hundred bytes on the link could ask for gigabytes)."""
+    if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        return w * h > MAX_FRAME_PIXELS
+    return False
 
 
 def _to_size(rgb: np.ndarray, size: int) -> np.ndarray:

@@ -6,9 +6,8 @@ in process (no sockets where the parser has none of its own), and checks the par
 invariants: only the documented error types, bounded state, nothing delivered that was not
 sent whole (and, on signed links, nothing accepted that the test key did not sign).
 A broken invariant raises :class:`tests.fuzz_cov.common.InvariantError`; any other exception
-that escapes is a crash. A failure that matches a bug already reported against a file this
-work may not change raises :class:`tests.fuzz_cov.common.KnownOpen` (its regression test is
-a strict xfail in ``tests/test_fuzz_cov.py``).
+that escapes is a crash. (:class:`tests.fuzz_cov.common.KnownOpen` marks a failure whose fix
+is known but not yet made, so that a long bench run counts it and goes on; none is open now.)
 
 Targets are looked up by name (:data:`TARGETS`) and imported on demand, so that
 ``bench/fuzz_cov.py`` can import them inside ``atheris.instrument_imports()``. Seed corpora

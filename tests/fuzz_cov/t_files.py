@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 
-from .common import InvariantError, KnownOpen, check
+from .common import InvariantError, check
 
 _TMP = tempfile.mkdtemp(prefix="fuzz_cov_", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
 POSE_KEYS = ("t_s", "north_m", "east_m", "down_m", "yaw_rad")
@@ -103,14 +103,8 @@ def fuzz_png_pose(data: bytes) -> None:
     order = list(range(len(parts)))
     if data[0] & 8:
         order.reverse()
-    import cv2
-    for k in order:
-        try:
-            cam.feed(M.MAVLink_encapsulated_data_message(k, parts[k].ljust(253, b"\0")))
-        except cv2.error as e:
-            if not png:  # a handshake announcing 0 bytes: cv2.imdecode(empty) raises
-                raise KnownOpen("camera-empty-frame", str(e).strip()) from None
-            raise
+    for k in order:  # a handshake announcing 0 bytes included (cv2.imdecode raised on it)
+        cam.feed(M.MAVLink_encapsulated_data_message(k, parts[k].ljust(253, b"\0")))
     f = cam.take()
     if f is not None:
         check(f.image_rgb.shape == (64, 64, 3) and f.image_rgb.dtype == np.uint8, "frame of another shape")

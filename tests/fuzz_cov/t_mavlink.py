@@ -15,7 +15,7 @@ from comms.radio.datagram import new_parser, parse_datagram
 from comms.radio.signing import NEW_STREAM_WINDOW, Verifier, mavlink_timestamp, verified_messages
 from sitl.fastmav import FastParser
 
-from .common import TEST_KEY, T0_UNIX_S, Frames, InvariantError, KnownOpen, check, clock, datagrams_of
+from .common import TEST_KEY, T0_UNIX_S, Frames, InvariantError, check, clock, datagrams_of
 
 _FAST, _REF = FastParser(), new_parser()
 
@@ -228,27 +228,16 @@ def fuzz_autopilot(data: bytes) -> None:
     link.m.recv = lambda n=None: queue.popleft() if queue else b""  # the datagrams, in place of recvfrom
     link.m.select = lambda timeout: bool(queue)
     acc = _Accepted(frames, data[0] % 2 == 0)
-    drained = False  # a message read by recv's drain loop (unchecked) was returned before
     try:
         for _ in range(len(dgs) + 2):
-            out = link.recv(0.0002)
-            seen_lpn = drained
-            for m in out:
-                try:
-                    check(m.get_srcSystem() == 1, f"message from system {m.get_srcSystem()} returned")
-                    check(autopilot_message_ok(m), f"non-finite or unbounded fields returned: {m}")
-                    if signed:
-                        acc.add(m, "autopilot link")
-                except InvariantError as e:
-                    if seen_lpn:  # read by recv's drain loop after a LOCAL_POSITION_NED, unchecked
-                        raise KnownOpen("autopilot-drain-unchecked", str(e)) from None
-                    raise
-                drained = drained or seen_lpn
-                seen_lpn = seen_lpn or m.get_type() == "LOCAL_POSITION_NED"
+            for m in link.recv(0.0002):  # the drain after a LOCAL_POSITION_NED included
+                check(m.get_srcSystem() == 1, f"message from system {m.get_srcSystem()} returned")
+                check(autopilot_message_ok(m), f"non-finite or unbounded fields returned: {m}")
+                if signed:
+                    acc.add(m, "autopilot link")
             if not queue:
                 break
         check(len(link.events) <= 100, "events list unbounded")
-        if len(link.texts) > 100:
-            raise KnownOpen("autopilot-texts-unbounded", f"{len(link.texts)} texts kept")
+        check(len(link.texts) <= 100, f"{len(link.texts)} texts kept")
     finally:
         link.close()
