@@ -205,6 +205,24 @@ class AutopilotLink:
     def heartbeat(self) -> None:
         self.m.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
 
+    def _accept(self, msg) -> bool:
+        """Whether ``msg`` is the autopilot's and may be acted on: from its system, correctly
+        signed (on a signed link), fields finite and bounded; refusals counted. EVENTs (PX4's
+        refusals) go to :meth:`_event_frame` once accepted, and are not returned."""
+        if msg.get_type() == "UNKNOWN_410":
+            self._event_frame(msg)  # checks its own sender and signature
+            return False
+        if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
+            return False
+        reason = self.verifier.check(msg) if self.verifier is not None else None
+        if reason is None and not autopilot_message_ok(msg):
+            reason = "bad_field"
+        if reason is not None:
+            self.refused[reason] = self.refused.get(reason, 0) + 1
+            return False
+        self._track(msg)
+        return True
+
     def recv(self, timeout_s: float) -> list:
         """Messages from the autopilot (its component 1) within ``timeout_s``; keeps state."""
         now = time.monotonic()
@@ -218,29 +236,16 @@ class AutopilotLink:
             msg = self.m.recv_match(blocking=True, timeout=max(end - time.monotonic(), 0.0))
             if msg is None:
                 break
-            if msg.get_type() == "UNKNOWN_410":
-                self._event_frame(msg)
-                continue
-            if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
-                continue
-            reason = self.verifier.check(msg) if self.verifier is not None else None
-            if reason is None and not autopilot_message_ok(msg):
-                reason = "bad_field"
-            if reason is not None:
-                self.refused[reason] = self.refused.get(reason, 0) + 1
-                continue
-            self._track(msg)
-            out.append(msg)
-            if msg.get_type() == "LOCAL_POSITION_NED":
+            if self._accept(msg):
+                out.append(msg)
+            if msg.get_type() == "LOCAL_POSITION_NED" and out and out[-1] is msg:
                 # a control step is due, on the newest state: what queued up behind this one
                 # (the agent fell behind: a loaded CPU, an autopilot faster than real time) is
                 # read now, or every later step would act on stale positions (seen diverge in
-                # altitude against ArduCopter SITL at --speedup 5 on a loaded machine)
+                # altitude against ArduCopter SITL at --speedup 5 on a loaded machine); through
+                # the same checks (a drain that skipped them acted on unsigned frames: fuzz_cov)
                 while (more := self.m.recv_match(blocking=False)) is not None:
-                    if more.get_type() == "UNKNOWN_410":
-                        self._event_frame(more)
-                    elif more.get_type() != "BAD_DATA" and more.get_srcSystem() == self.target:
-                        self._track(more)
+                    if self._accept(more):
                         out.append(more)
                 break
             if time.monotonic() >= end:
@@ -263,6 +268,7 @@ class AutopilotLink:
         del self.events[:-100]
         text = ev.describe()
         self.texts.append(text)
+        del self.texts[:-100]
         if ev.level <= 4:
             self._notice(text, "WARN")
 
@@ -348,6 +354,23 @@ class AutopilotLink:
             return self.landed_state in (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF,
                                          M.MAV_LANDED_STATE_LANDING)
         return self.pos is not None and self.pos[2] < -1.0
+
+    _ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+                         7: "CIRCLE", 9: "LAND", 16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS", 21: "SMART_RTL"}
+    _PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+    _PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW_TARGET",
+                 9: "PRECLAND"}
+
+    def mode_name(self) -> str:
+        """The vehicle's flight mode by name (ArduCopter's numbers; PX4's main and AUTO sub mode)."""
+        m = self.custom_mode
+        if m is None:
+            return "unknown"
+        if self.flavour == "ardupilot":
+            return self._ARDUCOPTER_MODES.get(m, f"mode {m}")
+        main, sub = (m >> 16) & 0xFF, (m >> 24) & 0xFF
+        name = self._PX4_MAIN.get(main, f"main mode {main}")
+        return f"AUTO.{self._PX4_AUTO.get(sub, sub)}" if main == 4 else name
 
     def in_offboard_mode(self) -> bool:
         if self.flavour == "ardupilot":
