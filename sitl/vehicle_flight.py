@@ -39,6 +39,8 @@ class FlightMixin:
             return
         self.mode = mode
         self.braking = False
+        if mode == LAND:  # both stacks land where the mode found the vehicle, not at an older hold point
+            self.hold_ned_m = kin.pos_ned_m.copy()
         if mode in (HOLD, BRAKE) or (mode == GUIDED and self.setpoint is None):
             self.hold_ned_m = kin.pos_ned_m.copy()
             self.hold_yaw_rad = kin.yaw_rad

@@ -120,9 +120,13 @@ def test_arm_takeoff_move_land_disarm(sim):
     hb = g.wait("HEARTBEAT")
     assert hb.custom_mode == (4 if flavour == "ardupilot" else 6 << 16) or "Setpoint timeout: brake and hold" in g.texts
     assert g.command(M.MAV_CMD_NAV_LAND).result == 0
+    at_land = g.wait("LOCAL_POSITION_NED")
     assert g.command(M.MAV_CMD_NAV_LAND).result == 0
     assert g.wait("HEARTBEAT", lambda m: not m.base_mode & 128, timeout_s=10) is not None
     assert g.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_ON_GROUND) is not None
+    down = g.wait("LOCAL_POSITION_NED")
+    # both stacks land where LAND found the vehicle (once it has braked), not where it took off
+    assert math.hypot(down.x - at_land.x, down.y - at_land.y) < 0.5, (down, at_land)
     assert g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == 0
     assert "Landed, disarmed" in g.texts
     g.close()
