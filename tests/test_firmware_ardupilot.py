@@ -380,13 +380,16 @@ def test_real_arducopter_hovers_moves_and_loiters_over_our_physics(tmp_path):
         assert pump(30, lambda: _last_truth(swarm.truth_log)["pos_ned_m"][0][2] < -4.7), texts[-10:]
         pump(3)
         start = np.array(_last_truth(swarm.truth_log)["pos_ned_m"][0])
+        swarm_start = np.zeros(3)  # vehicle 0 of one starts at the world's origin, its home
         m.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0b110111111000, 5.0, 0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
 
         def arrived() -> bool:
             t = _last_truth(swarm.truth_log)
             return (abs(t["pos_ned_m"][0][0] - start[0] - 5.0) < 0.25 and np.linalg.norm(t["vel_ned_m_s"][0]) < 0.15)
         assert pump(30, arrived), (_last_truth(swarm.truth_log), texts[-10:])
+        pump(3)  # settled where the firmware put it: 5 m north of home in its EKF's frame
         moved = np.array(_last_truth(swarm.truth_log)["pos_ned_m"][0]) - start
+        settled = np.array(_last_truth(swarm.truth_log)["pos_ned_m"][0]) - swarm_start
         m.set_mode(5)  # LOITER
         pump(2)
         t_a = _last_truth(swarm.truth_log)["t_s"]
@@ -394,12 +397,14 @@ def test_real_arducopter_hovers_moves_and_loiters_over_our_physics(tmp_path):
         window = [t for t in _truth(swarm.truth_log) if t_a <= t["t_s"] <= t_a + 10.0]
         pos = np.array([t["pos_ned_m"][0] for t in window])
         err = np.linalg.norm(pos - pos[0], axis=1)
-        report = {"moved_m": moved.round(3).tolist(), "hold_max_m": round(float(err.max()), 3),
+        report = {"moved_m": moved.round(3).tolist(), "target_error_m": (settled - [5, 0, -5]).round(3).tolist(),
+                  "hold_max_m": round(float(err.max()), 3),
                   "hold_window_s": round(window[-1]["t_s"] - window[0]["t_s"], 2),
                   "stalls": swarm.backend_status()[-1]["stalls"]}
         print(json.dumps(report))
         assert report["hold_window_s"] >= 9.9 and err.max() < 0.3, report
         assert abs(moved[0] - 5.0) < 0.3 and abs(moved[1]) < 0.3, report
+        assert np.abs(settled - [5, 0, -5]).max() < 0.3, report
         bad = [t for t in texts if "EKF variance" in t or "failsafe" in t.lower() or "EKF primary changed" in t]
         assert not bad, bad
         if mavproxy is not None:  # a normal ArduCopter on SERIAL0
