@@ -246,6 +246,9 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
         self.control = [ControlCounters() for _ in range(cfg.n_vehicles)]
         # per vehicle: time_boot_ms of each LOCAL_POSITION_NED not yet answered -> (wall sent, t_sim)
         self.unanswered: list[OrderedDict] = [OrderedDict() for _ in range(cfg.n_vehicles)]
+        self.mode_changes: list[list] = []
+        """Mode changes commanded by a message since the last truth line: [vehicle, t_s, mode,
+        sender sysid, sender compid] (a ground station's take-over is one from another system)."""
         self.resolved: list[list] = []
         """Control steps resolved since the last truth line: [vehicle, t_s, latency_ms | None,
         waited_ms | None]; a skipped step's waited_ms is how long until a newer one was answered."""
@@ -316,8 +319,10 @@ class SimServer(LinksMixin, SensorsMixin, StatsMixin):
                                          "pos_ned_m": np.round(self.state.pos_ned_m[0], 4).tolist(),
                                          "vel_ned_m_s": np.round(self.state.vel_ned_m_s[0], 3).tolist(),
                                          "armed": [v.armed for v in self.vehicles],
-                                         "contacts": self.new_contacts, "control": self.resolved}) + "\n")
+                                         "contacts": self.new_contacts, "control": self.resolved,
+                                         **({"modes": self.mode_changes} if self.mode_changes else {})}) + "\n")
             self.resolved = []
+            self.mode_changes = []
 
     def _collisions(self) -> None:
         airborne = np.array([[v.airborne for v in self.vehicles]])

@@ -142,12 +142,15 @@ class LinksMixin:
         kin = self.kin(i)
         out: list[bytes] = []
         for m in good:
+            mode = v.mode
             try:
                 out += v.handle(m, self.t_sim_s, now, kin)
             except Exception as e:  # a malformed field must never take the simulator down
                 v.counters.bad_datagrams += 1
                 self.stats.extra["handler_errors"] = self.stats.extra.get("handler_errors", 0) + 1
                 self.stats.extra["last_handler_error"] = f"{m.get_type()}: {e!r}"
+            if v.mode != mode and self.truth:  # who changed the mode: the truth log's record of take-overs
+                self.mode_changes.append([i, round(self.t_sim_s, 3), v.mode, m.get_srcSystem(), m.get_srcComponent()])
         self.answered[i] = True
         replies = [b for b in out if _msg_id(b) in _REPLY_MSG_IDS]
         self._send_to(i, replies, addr)  # acknowledgements go back on the link the request came from

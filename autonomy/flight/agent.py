@@ -41,7 +41,7 @@ import numpy as np
 
 from comms.channel import complex_to_real, real_to_complex
 from comms.dataclass_config import dataclass_from_mapping
-from comms.radio.client import NeighbourState, RadioConfig, RadioLink, UavState, state_rate_for
+from comms.radio.client import NeighbourState, NeighbourStatus, RadioConfig, RadioLink, UavState, state_rate_for
 from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio.reassembly import ReceivedPayload
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne
@@ -96,6 +96,10 @@ class AgentStats:
     process_cpu_first_s: float | None = None
     process_cpu_last_s: float | None = None
     """The process's CPU time at the first and last control step (what flying cost it, all threads)."""
+    taken_over: dict | None = None
+    """A pilot took this vehicle over mid-flight: {'t_s', 'mode', 'custom_mode'} when it happened."""
+    piloted_neighbours: list = field(default_factory=list)
+    """UAV indices this agent heard were taken over by a pilot (flown round as obstacles since)."""
 
 
 class Agent(ControlStep, MissionPhases):
@@ -166,11 +170,21 @@ class Agent(ControlStep, MissionPhases):
         """Local z of the ground (the take-off point; on a take-over, home's z when known)."""
         self.in_control = False
         """True once this agent armed the vehicle or took it over: it must not leave it flying."""
+        self.piloted_uavs: set[int] = set()
+        """System ids of neighbours a pilot has taken over: out of the formation (the policy's
+        neighbours and its swarm size), avoided as obstacles (ControlStep._piloted_discs)."""
+        self.piloted = False
+        """A pilot has taken this vehicle over: no more setpoints from this agent."""
         self.radio: RadioLink | None = None
         self.log_file = None
         if cfg.log_dir:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
             self.log_file = open(Path(cfg.log_dir) / f"agent_{cfg.uav_index}.jsonl", "w")
+
+    @property
+    def formation_n(self) -> int:
+        """The swarm size the formation is flown for: N less the UAVs pilots have taken over."""
+        return max(1, self.cfg.n_uavs - len(self.piloted_uavs))
 
     # -- small pieces ----------------------------------------------------------------------
 
@@ -342,6 +356,12 @@ class Agent(ControlStep, MissionPhases):
                                                                    np.array(ev.state.vel_ned_m_s[:2]), t,
                                                                    float(ev.state.pos_ned_m[2]),
                                                                    clock.sent_at(ev.state.time_s, t))
+                    elif isinstance(ev, NeighbourStatus):
+                        if ev.piloted and ev.sysid != cfg.sysid and ev.sysid not in self.piloted_uavs:
+                            self.piloted_uavs.add(ev.sysid)
+                            self.stats.piloted_neighbours.append(ev.sysid - 1)
+                            self._event(t, f"UAV {ev.sysid - 1} was taken over by a pilot: flying round it as an "
+                                           f"obstacle, formation of {self.formation_n}", "WARN")
                     elif isinstance(ev, ReceivedPayload) and cfg.role == "follower":
                         self.follower_payload(ev, t)
                 n_pos = sum(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
@@ -364,10 +384,19 @@ class Agent(ControlStep, MissionPhases):
                     # ~30 Hz): the policy steps at the rate it was trained at; its velocity command
                     # integrates accel x POLICY_DT_S, 3x too fast if it stepped on every position
                     continue
-                if engaged and not ap.in_offboard_mode():
-                    self._event(t, f"mode changed by someone else (custom_mode {ap.custom_mode}): pilot has control, "
-                                   "agent stops commanding", "WARN")
-                    break
+                if engaged and not self.piloted and not ap.in_offboard_mode():
+                    # a take-over (a ground station or the RC changed the mode): the pilot has the
+                    # vehicle. The agent stops commanding it for good (it never lands or re-engages
+                    # it), and keeps broadcasting its state, flagged, so that the swarm flies round it
+                    self.piloted, self.in_control = True, False
+                    self.stats.taken_over = {"t_s": round(t, 3), "mode": ap.mode_name(), "custom_mode": ap.custom_mode}
+                    radio.protocol.set_piloted(True)
+                    self._event(t, f"taken over: the mode was changed to {ap.mode_name()} by someone else; the pilot "
+                                   "has control, the agent stops commanding and goes on broadcasting its state", "WARN")
+                if self.piloted:
+                    if cfg.role == "leader":
+                        self.leader_step(ap, radio, camera, t)  # its camera still sees for the swarm
+                    continue
                 engaged = engaged or ap.in_offboard_mode()
                 t_step = time.monotonic()
                 if cfg.role == "leader":

@@ -155,7 +155,7 @@ class ControlStep:
         obstacle list, the policy flying it and its planner query."""
         st = _Step(self, ap, t_s)
         st.pos, st.vel = ap.pos[:2], ap.vel[:2]
-        st.live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0]
+        st.live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0 and sid not in self.piloted_uavs]
         st.nb_pos = np.array([nb.pos_at(t_s) for nb in st.live]).reshape(-1, 2)
         st.nb_vel = np.array([nb.vel for nb in st.live]).reshape(-1, 2)
         st.ob_ne, st.ob_r, st.source = self.obstacles(ap, t_s)
@@ -170,6 +170,9 @@ class ControlStep:
         that the map lacks, as in training (formation_env's footprint source): outside the
         leader's footprint a follower is not blind."""
         ob_ne, ob_r = st.ob_ne, st.ob_r
+        pil_ne, pil_r = self._piloted_discs(st.t_s)
+        if len(pil_r):
+            ob_ne, ob_r = np.concatenate((ob_ne.reshape(-1, 2), pil_ne)), np.concatenate((ob_r, pil_r))
         if st.source == "map":
             loc_ne, loc_r = self._local_discs(st.ap)
             if len(loc_r):
@@ -183,6 +186,18 @@ class ControlStep:
         is always there."""
         loc_ne, loc_r = self._local_discs(st.ap)
         return np.concatenate((st.obs_ne, loc_ne)), np.concatenate((st.obs_r, loc_r))
+
+    PILOTED_DISC_M = 0.5
+    """Radius of the disc a piloted neighbour is avoided as: its body (sitl's 0.25 m) and the
+    shield's clearance of a moving object no longer in the formation."""
+
+    def _piloted_discs(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbours taken over by a pilot, heard within 2 s and still within 1.5 m of the
+        flight altitude, as obstacle discs at their dead-reckoned positions (once down, or
+        climbed away, they are out of the swarm's layer)."""
+        pts = [nb.pos_at(t_s) for sid, nb in self.neighbours.items()
+               if sid in self.piloted_uavs and t_s - nb.t_s <= 2.0 and abs(nb.down_m + self.cfg.altitude_m) <= 1.5]
+        return np.array(pts).reshape(-1, 2), np.full(len(pts), self.PILOTED_DISC_M)
 
     def _finish(self, st: "_Step", accel: np.ndarray, acted: int) -> dict:
         """The setpoint of the shielded acceleration, sent, and the step's record."""
@@ -424,5 +439,5 @@ def _observations(rows: list[tuple[int, _Step]]) -> list[np.ndarray]:
     ob_r, _ = _pad([st.obs_r for st in sts], k)
     obs = build_observation(np.array([st.pos for st in sts]), np.array([st.vel for st in sts]), nb_pos, nb_vel,
                             nb_valid, np.array([st.route_t for st in sts]), ob_ne, ob_r, ob_valid,
-                            np.array([st.agent.cfg.n_uavs for st in sts]), a.obs_cfg)
+                            np.array([st.agent.formation_n for st in sts]), a.obs_cfg)
     return list(obs)

@@ -440,8 +440,9 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "reached_target": mission.success_s is not None,
         **agent_figures(agent_summaries, cfg.n_uavs),
         "agents_per_process": max(len(g) for g in groups), "agent_processes": len(groups),
-        "lost_uavs": sorted({u for k in killed for u in k.get("uavs", [])}
-                            | set(crashed.get("uavs", []) if crashed else [])),
+        "lost_uavs": sorted(({u for k in killed for u in k.get("uavs", [])}
+                             | set(crashed.get("uavs", []) if crashed else [])) - set(mission.taken_over)),
+        "taken_over": [mission.taken_over[u] for u in sorted(mission.taken_over)],
         "shim": shim_last.get("totals", shim_last) if shim_last else None,
         "sitl": {k: sim_summary.get(k) for k in ("steps", "lockstep_stalls", "bad_datagrams", "camera_frames",
                                                  "ticks", "late_ticks", "telemetry_ticks", "late_telemetry_ticks",

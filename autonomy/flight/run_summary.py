@@ -36,20 +36,29 @@ class Mission:
     last_row: dict | None = None
     leader_ne_m: list = field(default_factory=list)
     """The leader's (UAV 0) airborne positions: its camera footprint history for the map metric."""
+    taken_over: dict = field(default_factory=dict)
+    """UAV -> {t_s, mode, by_sysid, by_compid}: vehicles whose mode another system (a ground
+    station, not the UAV's own companion) changed. They leave the mission: the formation,
+    centroid and separation are the others'; their contacts still count."""
 
     def feed(self, row: dict) -> None:
         if self.success_s is not None:
             return  # the mission ended at its success: rows read in the same chunk come after its end
         self.last_row = row
-        pos = np.asarray(row["pos_ned_m"])[:, :2]
-        airborne = np.asarray(row["pos_ned_m"])[:, 2] < -(self.altitude_m - 0.5)
+        for i, t_s, mode, sysid, compid in row.get("modes", []):
+            if sysid != i + 1 and i not in self.taken_over:  # not its own companion (system id i + 1)
+                self.taken_over[i] = {"uav": i, "t_s": t_s, "mode": mode, "by_sysid": sysid, "by_compid": compid}
+        pos_all = np.asarray(row["pos_ned_m"])
+        keep = np.array([i not in self.taken_over for i in range(len(pos_all))])
+        pos = pos_all[keep, :2]
+        airborne = pos_all[keep, 2] < -(self.altitude_m - 0.5)
         for i in row.get("contacts", []):
             self.collisions.append({"t_s": row["t_s"], "uav": i})
-        if not airborne.all():
+        if not airborne.all() or not len(pos):
             return
         if self.started_s is None:
             self.started_s = row["t_s"]
-        self.leader_ne_m.append(pos[0].copy())
+        self.leader_ne_m.append(pos_all[0, :2].copy())
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * 1e9
         self.min_separation_m = min(self.min_separation_m, float(d.min()))
         h, _ = formation_error(pos, self.spacing_m)
@@ -171,6 +180,8 @@ def format_summary(s: dict) -> str:
         f"(mean {f(s.get('missed_step_fraction_mean'), '', 3)}), {s.get('agent_processes', '-')} agent processes x "
         f"{s.get('agents_per_process', '-')} UAVs, {f(s.get('rss_mb_per_uav'), ' MB', 0)} unique memory per UAV"
         + (f", lost UAVs {s['lost_uavs']}" if s.get("lost_uavs") else ""),
+        *([f"taken over       " + ", ".join(f"UAV {t['uav']} at {f(t['t_s'], ' s', 1)} ({t['mode']}, by system "
+                                               f"{t['by_sysid']})" for t in s["taken_over"])] if s.get("taken_over") else []),
         f"run folder       {s['run_dir']}",
     ]
     return "\n".join(lines)

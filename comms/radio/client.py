@@ -46,6 +46,7 @@ __all__ = [
     "state_rate_for",
     "UavState",
     "NeighbourState",
+    "NeighbourStatus",
     "RadioStats",
     "RadioProtocol",
     "RadioLink",
@@ -104,6 +105,16 @@ class NeighbourState:
 
     sysid: int
     state: UavState
+    received_s: float
+
+
+@dataclass(frozen=True)
+class NeighbourStatus:
+    """A neighbour's radio heartbeat: whether a pilot has taken its vehicle over (its agent no
+    longer flies it in the formation: the heartbeat's MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)."""
+
+    sysid: int
+    piloted: bool
     received_s: float
 
 
@@ -166,6 +177,14 @@ class RadioProtocol:
         self._parser = new_parser()
         self._state_timer = _Timer(config.state_rate_hz)
         self._heartbeat_timer = _Timer(config.heartbeat_rate_hz)
+        self.piloted = False
+        """A pilot has this UAV (taken over from its agent): its heartbeats say so."""
+
+    def set_piloted(self, piloted: bool = True) -> None:
+        """Say in the heartbeats that a pilot has (or no longer has) this UAV; the next
+        :meth:`due_frames` sends a heartbeat at once."""
+        self.piloted = bool(piloted)
+        self._heartbeat_timer.next_s = None
 
     @staticmethod
     def _new_parser() -> mavlink2.MAVLink:
@@ -190,8 +209,9 @@ class RadioProtocol:
         return self._pack(mavlink2.MAVLink_local_position_ned_message(t_ms, n, e, d, vn, ve, vd))
 
     def encode_heartbeat(self) -> bytes:
+        base_mode = mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED if self.piloted else 0
         return self._pack(mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, base_mode, 0,
             mavlink2.MAV_STATE_ACTIVE, 3))
 
     def due_frames(self, now_s: float, own_state: UavState | None) -> list[bytes]:
@@ -205,7 +225,7 @@ class RadioProtocol:
 
     # ---- in ------------------------------------------------------------------------------
 
-    def receive(self, datagram: bytes, now_s: float) -> list[NeighbourState | ReceivedPayload]:
+    def receive(self, datagram: bytes, now_s: float) -> list[NeighbourState | NeighbourStatus | ReceivedPayload]:
         """Events in one datagram from the shim; bad frames are counted, never raised."""
         self.stats.datagrams_in += 1
         cfg, refused = self.config, self.stats.refused
@@ -218,7 +238,7 @@ class RadioProtocol:
         else:
             msgs, bad, _ = parse_datagram(self._parser, datagram)  # a frame never spans two datagrams
         self.stats.bad_frames += bad
-        events: list[NeighbourState | ReceivedPayload] = []
+        events: list[NeighbourState | NeighbourStatus | ReceivedPayload] = []
         for msg in msgs:
             sysid = msg.get_srcSystem()
             if sysid == self.sysid:
@@ -243,6 +263,9 @@ class RadioProtocol:
                 events.append(NeighbourState(sysid, UavState(msg.time_boot_ms / 1000.0, pos, vel), now_s))
             elif msgid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
                 self.stats.heartbeats_in += 1
+                if not cfg.n_uavs or 1 <= sysid <= cfg.n_uavs:
+                    events.append(NeighbourStatus(
+                        sysid, bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED), now_s))
             elif msgid == mavlink2.MAVLINK_MSG_ID_DATA_TRANSMISSION_HANDSHAKE:
                 self.stats.handshakes_in += 1  # fragments name their image; nothing to do
             else:
@@ -320,7 +343,7 @@ class RadioLink:
         if own_state is not None:
             self._own_state = own_state
         self._send_frames(self.protocol.due_frames(self._clock(), self._own_state))
-        events: list[NeighbourState | ReceivedPayload] = []
+        events: list[NeighbourState | NeighbourStatus | ReceivedPayload] = []
         if timeout_s > 0:
             select.select([self._sock], [], [], timeout_s)
         while True:
