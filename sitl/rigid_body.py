@@ -105,17 +105,24 @@ class QuadXParams:
     """Rotational air resistance (alpha = -k omega), per s."""
     ground_down_m: float = 0.0
     """NED z of the ground below each vehicle's start (its home altitude)."""
+    rotor_xy_m: tuple[float, ...] = ()
+    """Body (forward, right) positions of rotors 1..4, m, as 8 numbers (x1, y1, .. x4, y4);
+    empty: the symmetric X at ``arm_m`` and MOTOR_BEARING_DEG. A firmware whose mixer assumes
+    another geometry (PX4's CA_ROTORn_PX/PY) gets the rotors where it thinks they are. The
+    motor order and spin directions stay ArduPilot's quad-X (MOTOR_YAW_FACTOR)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
             vals = v if isinstance(v, tuple) else (v,)
-            if f.name != "ground_down_m" and not all(math.isfinite(x) and x >= 0 for x in vals):
+            if f.name not in ("ground_down_m", "rotor_xy_m") and not all(math.isfinite(x) and x >= 0 for x in vals):
                 raise ValueError(f"QuadXParams.{f.name} must be finite and >= 0, got {v!r}")
         if not (0 < self.hover_thrust < 1 and 0 <= self.thrust_expo < 1 and self.mass_kg > 0):
             raise ValueError("hover_thrust in (0, 1), thrust_expo in [0, 1), mass_kg > 0")
         if not (self.pwm_min < self.pwm_max and 0 <= self.spin_min < self.spin_max <= 1):
             raise ValueError("need pwm_min < pwm_max and 0 <= spin_min < spin_max <= 1")
+        if self.rotor_xy_m and (len(self.rotor_xy_m) != 8 or not all(math.isfinite(x) for x in self.rotor_xy_m)):
+            raise ValueError(f"rotor_xy_m: 8 finite numbers (x, y of rotors 1..4), got {self.rotor_xy_m!r}")
 
     @classmethod
     def from_parm(cls, path: str | Path = QUADX_PARM, **overrides) -> "QuadXParams":
@@ -145,6 +152,9 @@ class QuadXParams:
         return lo + c * (hi - lo)
 
     def motor_positions(self) -> np.ndarray:
+        if self.rotor_xy_m:
+            xy = np.asarray(self.rotor_xy_m, np.float64).reshape(4, 2)
+            return np.concatenate([xy, np.zeros((4, 1))], -1)  # [4, 3] body
         a = np.radians(MOTOR_BEARING_DEG)
         return np.stack([np.cos(a), np.sin(a), np.zeros(4)], -1) * self.arm_m  # [4, 3] body
 
