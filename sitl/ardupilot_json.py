@@ -45,7 +45,9 @@ from typing import Annotated
 import numpy as np
 from tyro.conf import arg
 
-from .dynamics import detect_collisions
+from comms.dataclass_config import text_flag
+
+from .dynamics import DEFAULT_AIRFRAME, detect_collisions
 from .rigid_body import QUADX_PARM, QuadXParams, RigidBodyState, initial_rigid_state, rigid_step_fast, yaw_of
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
@@ -111,6 +113,14 @@ def home_arg(home: tuple[float, float, float, float]) -> str:
     return "%.8f,%.8f,%.3f,%g" % home
 
 
+def _load_keys(path: str):
+    from comms.radio.signing import load_keyring
+    return load_keyring(path) if path else None
+
+
+_KEY = text_flag(_load_keys, lambda v: "", "FILE")
+
+
 @dataclass(frozen=True)
 class JsonBackendConfig:
     """The physics backend of N real ArduCopter SITL firmwares; every field is a flag."""
@@ -142,14 +152,24 @@ class JsonBackendConfig:
     sent as rng_1.. (set RNGFNDn_TYPE 100 in the firmware to use them)."""
     rangefinder_max_m: float = 10.0
     """Range reported when a ray hits nothing."""
-    body_radius_m: float = 0.35
-    """Rotor-tip radius for obstacle contact."""
+    body_radius_m: float = DEFAULT_AIRFRAME.body_radius_m
+    """Contact radius: sitl's airframe's (a contact means the same thing in the env, sitl and here;
+    the 0.35 m rotor tips would count as contacts passes the training env calls clear)."""
     collision_period_s: Annotated[float, arg(name="collision-period")] = 0.01
     """Simulated s between contact checks (obstacles, other vehicles, arena bounds)."""
     parm: str = str(QUADX_PARM)
     """The .parm file whose MOT_* values the motor model uses (the firmware's --defaults)."""
     status_s: float = 1.0
     """Wall s between status lines (JSON on stdout); 0: none."""
+    sensors_port0: Annotated[int, arg(name="sensors-port0")] = 0
+    """If > 0: the world's camera (vehicle camera_vehicle) and proximity sensors for the agents,
+    vehicle i's on UDP sensors_port0 + i (sitl.world_sensors); 0: none."""
+    camera_vehicle: int = 0
+    camera_hz: float = 2.0
+    proximity_hz: float = 10.0
+    proximity_range_m: Annotated[float, arg(name="proximity-range")] = 3.0
+    signing_key: Annotated[object, _KEY] = field(default=None, repr=False)
+    """Signing key or keyring FILE for the sensor links (vehicle i: its autopilot key)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_vehicles <= 64:
@@ -229,6 +249,14 @@ class JsonBackend:
             s.setblocking(False)
             self.sel.register(s, selectors.EVENT_READ, i)
             self.socks.append(s)
+        self.sensors = None
+        if cfg.sensors_port0 > 0:
+            from .world_sensors import WorldSensors
+            self.sensors = WorldSensors(self.world, self.scenario, n, port0=cfg.sensors_port0, host=cfg.host,
+                                        camera_vehicle=cfg.camera_vehicle, camera_hz=cfg.camera_hz,
+                                        proximity_hz=cfg.proximity_hz, proximity_range_m=cfg.proximity_range_m,
+                                        keys=cfg.signing_key, seed=cfg.seed)
+        self._sensors_next_s = 0.0
         # compile (or load from numba's cache) the physics step now, not on the first firmware packet
         rigid_step_fast(initial_rigid_state(self.starts[:1]), np.zeros((1, 4)), self.params, 0.0025)
         self.start_wall_s = time.monotonic()
@@ -260,6 +288,8 @@ class JsonBackend:
         if self.truth:
             self.truth.close()
             self.truth = None
+        if getattr(self, "sensors", None) is not None:
+            self.sensors.close()
 
     def _receive(self, i: int, now: float) -> None:
         s = self.socks[i]
@@ -359,6 +389,9 @@ class JsonBackend:
             except OSError:
                 pass
         self.pending[:] = False
+        if self.sensors is not None and self.t_s >= self._sensors_next_s - 1e-9:  # 100 Hz is plenty for 10 Hz sensors
+            self._sensors_next_s = self.t_s + 0.01
+            self.sensors.tick(self.t_s, s.pos_ned_m, yaw_of(s.quat), ~s.on_ground)
         if self.truth is not None and self.t_s >= self._truth_next_s - 1e-9:
             self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_hz
             self._write_truth(now)
@@ -410,7 +443,9 @@ class JsonBackend:
         return {"t_s": round(self.t_s, 3), "wall_s": round(wall, 3), "steps": st.steps, "packets": st.packets,
                 "connected": self.connected.tolist(), "stalls": st.stalls, "lost": st.lost, "resets": st.resets,
                 "bad_size": st.bad_size, "bad_magic": st.bad_magic, "duplicates": st.duplicates,
-                "contacts": st.contacts, "cpu_s": round(time.process_time(), 2)}
+                "contacts": st.contacts, "cpu_s": round(time.process_time(), 2),
+                **({"camera_frames": self.sensors.camera_frames, "proximity_frames": self.sensors.proximity_frames}
+                   if self.sensors is not None else {})}
 
     def poll(self, timeout_s: float) -> None:
         """Read what has arrived (waiting up to ``timeout_s``), then step if the barrier allows."""

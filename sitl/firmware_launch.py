@@ -217,12 +217,15 @@ def start_firmware_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty"
                          extra_parm: str | Path | None = None, speedup: float = 1.0, instance0: int | None = None,
                          serials: tuple[int, ...] = (0, 1, 2), origin: tuple[float, float, float] = CMAC,
                          yaw_deg: float = 0.0, backend_args: tuple[str, ...] = (),
-                         python: str = sys.executable) -> FirmwareSwarm:
+                         python: str = sys.executable, backend_key=None, firmware_args: tuple[str, ...] = ()
+                         ) -> FirmwareSwarm:
     """The backend and N firmwares, started (not yet ready: call :meth:`FirmwareSwarm.wait_ready`).
 
     ``serials``: the SERIAL ports each firmware opens, each to a fresh local UDP port
     (``FirmwareVehicle.serial_ports``). ``extra_parm``: a .parm loaded after ours (e.g. stream
-    rates or SYSID_MYGCS for the launcher). ``backend_args``: more ``sitl.ardupilot_json`` flags."""
+    rates or SYSID_MYGCS for the launcher). ``backend_args``: more ``sitl.ardupilot_json`` flags;
+    ``backend_key``: a key or keyring for its sensor links, handed over an inherited pipe (never on
+    the command line); ``firmware_args``: more arducopter flags."""
     if exe is None or copter_parm is None:
         found = find_ardupilot()
         if isinstance(found, str):
@@ -237,7 +240,16 @@ def start_firmware_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty"
     cmd = [python, "-m", "sitl.ardupilot_json", "--n", str(n), "--instance0", str(k0), "--scenario", scenario,
            "--seed", str(seed), "--truth-log", str(truth), "--yaw-deg", f"{yaw_deg:g}",
            "--origin", *(f"{x:.8f}" for x in origin), *backend_args]
-    backend = subprocess.Popen(cmd, cwd=ROOT, stdout=open(blog, "w"), stderr=subprocess.STDOUT)
+    fds: tuple[int, ...] = ()
+    if backend_key is not None:
+        from comms.radio.signing import key_pipe
+        fds = (key_pipe(backend_key),)
+        cmd += ["--signing-key", f"/dev/fd/{fds[0]}"]
+    try:
+        backend = subprocess.Popen(cmd, cwd=ROOT, stdout=open(blog, "w"), stderr=subprocess.STDOUT, pass_fds=fds)
+    finally:
+        for fd in fds:
+            os.close(fd)
     # the backend binds its ports before it prints the homes: start the firmwares after that
     end = time.monotonic() + 30
     while not (blog.exists() and '"homes"' in blog.read_text()):
@@ -256,7 +268,7 @@ def start_firmware_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty"
             sp = {s: ports[i * len(serials) + j] for j, s in enumerate(serials)}
             v = FirmwareVehicle(i, k0 + i, i + 1, homes[i], d, sp)
             fw = [str(exe), "--model", "JSON:127.0.0.1", "--speedup", f"{speedup:g}", "--defaults", defaults,
-                  "-I", str(k0 + i), "--sysid", str(i + 1), "--home", home_arg(homes[i]), "-w"]
+                  "-I", str(k0 + i), "--sysid", str(i + 1), "--home", home_arg(homes[i]), "-w", *firmware_args]
             for s, port in sp.items():
                 fw += [f"--serial{s}", f"udpclient:127.0.0.1:{port}"]
             v.proc = subprocess.Popen(fw, cwd=d, stdout=open(d / "firmware.log", "w"), stderr=subprocess.STDOUT)

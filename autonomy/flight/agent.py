@@ -175,16 +175,25 @@ class Agent(ControlStep, MissionPhases):
         neighbours and its swarm size), avoided as obstacles (ControlStep._piloted_discs)."""
         self.piloted = False
         """A pilot has taken this vehicle over: no more setpoints from this agent."""
+        self.t_now_s: float | None = None
+        """The autopilot time of the loop's latest tick."""
         self.radio: RadioLink | None = None
         self.log_file = None
         if cfg.log_dir:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
             self.log_file = open(Path(cfg.log_dir) / f"agent_{cfg.uav_index}.jsonl", "w")
 
+    NEIGHBOUR_GONE_S = 5.0
+    """A neighbour heard before and silent this long is gone (its agent or firmware died)."""
+
     @property
     def formation_n(self) -> int:
-        """The swarm size the formation is flown for: N less the UAVs pilots have taken over."""
-        return max(1, self.cfg.n_uavs - len(self.piloted_uavs))
+        """The swarm size the formation is flown for: N less the UAVs pilots have taken over and
+        the neighbours gone silent (heard once, not for NEIGHBOUR_GONE_S)."""
+        t = self.t_now_s
+        gone = sum(1 for sid, nb in self.neighbours.items()
+                   if sid not in self.piloted_uavs and t is not None and t - nb.t_s > self.NEIGHBOUR_GONE_S)
+        return max(1, self.cfg.n_uavs - len(self.piloted_uavs) - gone)
 
     # -- small pieces ----------------------------------------------------------------------
 
@@ -310,7 +319,10 @@ class Agent(ControlStep, MissionPhases):
             # in an agent host the agent runs in a thread: the host's handlers stop every agent
             signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
             signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
-        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud, signing_key=cfg.link_key("autopilot"))
+        ap = AutopilotLink(cfg.autopilot, sysid=cfg.sysid, baud=cfg.baud,
+                           signing_key=cfg.link_key("autopilot") if cfg.autopilot_signing else None,
+                           sensors=cfg.sensors, sensors_key=cfg.link_key("autopilot"),
+                           local_origin_ne_m=cfg.local_origin_ne_m)
         # the autopilot's warnings and EVENTs (PX4 gives some refusals only as EVENTs) go into the log
         ap.on_notice = lambda text, level: self._event(ap.t_boot_s, text, level)
         rate = cfg.state_rate_hz or state_rate_for(cfg.n_uavs, image_rate_hz=cfg.image_rate_hz)
@@ -345,7 +357,7 @@ class Agent(ControlStep, MissionPhases):
                 for m in msgs:
                     if camera is not None:
                         camera.feed(m)
-                t = ap.t_boot_s
+                t = self.t_now_s = ap.t_boot_s
                 own = UavState(t, tuple(map(float, ap.pos)), tuple(map(float, ap.vel)))
                 self.own_ne = ap.pos[:2].copy()
                 for ev in radio.poll(own_state=own):

@@ -129,7 +129,14 @@ def parse_event_frame(frame: bytes) -> AutopilotEvent | None:
 class AutopilotLink:
     """The companion computer's MAVLink connection to its flight controller."""
 
-    def __init__(self, conn: str, *, sysid: int, baud: int = 57600, signing_key: bytes | None = None) -> None:
+    def __init__(self, conn: str, *, sysid: int, baud: int = 57600, signing_key: bytes | None = None,
+                 sensors: str = "", sensors_key: bytes | None = None,
+                 local_origin_ne_m: tuple[float, float] = (0.0, 0.0)) -> None:
+        """``sensors``: a second MAVLink link to the world's sensors (``swarm-launch --firmware``:
+        camera frames and proximity, sitl.world_sensors), signed with ``sensors_key``; its
+        messages come out of :meth:`recv` with the autopilot's. ``local_origin_ne_m``: where the
+        autopilot's local origin lies in the swarm's frame (a real firmware's EKF origin is its
+        own home): positions in are shifted by it, position setpoints out shifted back."""
         if signing_key and mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
             # mavutil starts in MAVLink 1 (which cannot be signed) and swaps its parser for a new,
             # unsigned one when the first MAVLink 2 frame arrives: pick MAVLink 2 from the start
@@ -145,6 +152,18 @@ class AutopilotLink:
         self.verifier = Verifier(signing_key) if signing_key else None
         if signing_key:
             sign_outgoing(self.m.mav, signing_key, LINK_AUTOPILOT)
+        self.origin = np.array([float(local_origin_ne_m[0]), float(local_origin_ne_m[1]), 0.0])
+        self.sensors = None
+        self.sensors_verifier = Verifier(sensors_key) if sensors_key else None
+        if sensors:
+            try:
+                self.sensors = mavutil.mavlink_connection(sensors, source_system=sysid,
+                                                          source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                                          autoreconnect=False)
+            except Exception as e:
+                raise AgentError(f"cannot open sensors connection {sensors!r}: {e}") from None
+            if sensors_key:
+                sign_outgoing(self.sensors.mav, sensors_key, LINK_AUTOPILOT)
         self.refused: dict[str, int] = {}
         self.target = sysid
         self.flavour: str | None = None
@@ -204,8 +223,11 @@ class AutopilotLink:
 
     def heartbeat(self) -> None:
         self.m.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+        if self.sensors is not None:  # the world's sensors answer whoever speaks to them
+            self.sensors.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                            M.MAV_STATE_ACTIVE)
 
-    def _accept(self, msg) -> bool:
+    def _accept(self, msg, verifier: "Verifier | None | bool" = True) -> bool:
         """Whether ``msg`` is the autopilot's and may be acted on: from its system, correctly
         signed (on a signed link), fields finite and bounded; refusals counted. EVENTs (PX4's
         refusals) go to :meth:`_event_frame` once accepted, and are not returned."""
@@ -214,7 +236,8 @@ class AutopilotLink:
             return False
         if msg.get_type() == "BAD_DATA" or msg.get_srcSystem() != self.target:
             return False
-        reason = self.verifier.check(msg) if self.verifier is not None else None
+        verifier = self.verifier if verifier is True else verifier
+        reason = verifier.check(msg) if verifier is not None else None
         if reason is None and not autopilot_message_ok(msg):
             reason = "bad_field"
         if reason is not None:
@@ -250,6 +273,10 @@ class AutopilotLink:
                 break
             if time.monotonic() >= end:
                 break
+        if self.sensors is not None:  # what the world's sensors sent meanwhile (camera, proximity)
+            while (more := self.sensors.recv_match(blocking=False)) is not None:
+                if self._accept(more, self.sensors_verifier):
+                    out.append(more)
         return out
 
     def _event_frame(self, msg) -> None:
@@ -284,7 +311,7 @@ class AutopilotLink:
             self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
             self.custom_mode = msg.custom_mode
         elif t == "LOCAL_POSITION_NED":
-            self.pos = np.array([msg.x, msg.y, msg.z])
+            self.pos = np.array([msg.x, msg.y, msg.z]) + self.origin
             self.vel = np.array([msg.vx, msg.vy, msg.vz])
             self.t_boot_s = msg.time_boot_ms / 1000.0
         elif t == "ATTITUDE":
@@ -341,6 +368,7 @@ class AutopilotLink:
             pass  # an autopilot that ignores it keeps its default rates; we adapt to them
 
     def setpoint(self, mask: int, *, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0)) -> None:
+        pos = np.asarray(pos, np.float64) - self.origin  # back into the autopilot's own local frame
         self.m.mav.set_position_target_local_ned_send(int(self.t_boot_s * 1000) & 0xFFFFFFFF, self.target, 1,
                                                       M.MAV_FRAME_LOCAL_NED, mask, *map(float, pos), *map(float, vel),
                                                       *map(float, acc), 0.0, 0.0)
@@ -379,3 +407,5 @@ class AutopilotLink:
 
     def close(self) -> None:
         self.m.close()
+        if self.sensors is not None:
+            self.sensors.close()

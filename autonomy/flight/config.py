@@ -67,6 +67,7 @@ def _key_file(path: str) -> Keyring | None:
 
 
 _RADIO = text_flag(_host_port, lambda v: "%s:%d" % v, "HOST:PORT")
+_ORIGIN = text_flag(lambda t: _numbers(t, 2, "--local-origin", "NORTH,EAST in metres"), lambda v: "%g,%g" % v, "N,E")
 _TARGET = text_flag(lambda t: _numbers(t, 2, "--target", "NORTH,EAST in metres"), lambda v: "%g,%g" % v, "N,E")
 _FENCE = text_flag(lambda t: _numbers(t, 4, "--geofence", "n_min,n_max,e_min,e_max in metres") if t else None,
                    lambda v: "" if v is None else ",".join("%g" % x for x in v), "N0,N1,E0,E1")
@@ -87,6 +88,16 @@ class AgentConfig:
     """pymavlink connection: udpout:HOST:PORT (SITL), udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0."""
     baud: int = 57600
     """Serial baud rate."""
+    sensors: str = ""
+    """pymavlink connection to the world's sensors (camera frames, proximity) when the autopilot is
+    real firmware (swarm-launch --firmware: sitl.world_sensors); empty: they come over the
+    autopilot link (sitl), or from --camera."""
+    local_origin_ne_m: Annotated[tuple[float, float], arg(name="local-origin"), _ORIGIN] = (0.0, 0.0)
+    """Where the autopilot's local NED origin lies in the swarm's frame (a real firmware's EKF
+    origin is its own home): its positions are shifted by it, position setpoints shifted back."""
+    autopilot_signing: bool = True
+    """Sign the autopilot link (with a key given); --no-autopilot-signing for a firmware that was
+    not given the key (stock ArduCopter SITL), the radio and the sensor link stay signed."""
     radio: Annotated[tuple[str, int], _RADIO] = ("127.0.0.1", 14600)
     """The swarm radio shim, HOST:PORT."""
     scheme: Literal[SCHEMES] = "semantic"

@@ -124,6 +124,15 @@ class LaunchConfig:
     (robustness experiments; a killed child is not reported as a crash). With several UAVs per
     process, agentN kills the process that flies UAV N, and with it the others it flies; shim
     and sitl kill those."""
+    firmware: Literal["none", "ardupilot"] = "none"
+    """'none': sitl's vehicles (its emulation of ArduPilot or PX4, --flavour). 'ardupilot': N real
+    ArduCopter SITL processes (--firmware-path, else $SWARM_ARDUPILOT_SITL and $SWARM_ARDUPILOT_PARM)
+    over our world as their physics (sitl.ardupilot_json), the agents in companion mode on each
+    one's SERIAL2, camera and proximity from the world (sitl.world_sensors). Runs in real time
+    (the firmware paces itself); --kill fwN@S kills UAV N's firmware."""
+    firmware_path: Annotated[str, arg(metavar="ARDUCOPTER")] = ""
+    """The arducopter SITL binary for --firmware ardupilot (copter.parm beside it, or
+    $SWARM_ARDUPILOT_PARM)."""
     agents_per_process: Annotated[int, arg(metavar="K")] = 0
     """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: in lockstep
     ceil(N / cores) UAVs per process (fastest), in real time 1 up to N = 8, else max(cores, N / 8)
@@ -135,6 +144,12 @@ class LaunchConfig:
             raise ValueError(f"scheme must be 'semantic', 'digital' or 'none' (DecAF), got {self.scheme!r}")
         if self.channel not in ("awgn", "rayleigh"):
             raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
+        if self.firmware not in ("none", "ardupilot"):
+            raise ValueError(f"firmware must be 'none' or 'ardupilot', got {self.firmware!r}")
+        if self.firmware != "none" and self.flavour != self.firmware:
+            object.__setattr__(self, "flavour", self.firmware)  # the firmware decides what the vehicles are
+        if self.firmware != "none" and self.agents_per_process not in (0, 1):
+            raise ValueError("--firmware runs one agent per UAV (each on its own firmware's SERIAL2)")
         lo, hi = policy_n_range(self.policy)
         if not lo <= self.n_uavs <= hi:
             raise ValueError(f"n_uavs must be in {lo}..{hi} (the range the policy {self.policy} was trained for), "
@@ -143,19 +158,23 @@ class LaunchConfig:
             raise ValueError(f"agents_per_process must be >= 0 (0: automatic), got {self.agents_per_process}")
         for f in self.faults:
             name, _, at = f.partition("@")
-            valid = name in ("sitl", "shim") or (name.startswith("agent") and name[5:].isdigit()
-                                                 and int(name[5:]) < self.n_uavs)
+            valid = (name in ("sitl", "shim") and self.firmware == "none") or name == "shim" or any(
+                name.startswith(p) and name[len(p):].isdigit() and int(name[len(p):]) < self.n_uavs
+                for p in ("agent",) + (("fw",) if self.firmware != "none" else ()))
             try:
                 float(at)
             except ValueError:
                 valid = False
             if not valid:
                 raise ValueError(f"fault {f!r}: expected NAME@SECONDS with NAME agent0..agent{self.n_uavs - 1}, "
-                                 "shim or sitl")
+                                 + ("fw0..fw{}, shim".format(self.n_uavs - 1) if self.firmware != "none"
+                                    else "shim or sitl"))
 
     @property
     def uav_groups(self) -> list[list[int]]:
         """The UAV indices of each agent process, in order (UAV 0, the leader, in the first)."""
+        if self.firmware != "none":
+            return [[i] for i in range(self.n_uavs)]
         k = self.agents_per_process or default_agents_per_process(
             self.n_uavs, clock=self.clock, agent_faults=any(n.startswith("agent") for n, _ in self.fault_plan))
         return [list(range(i, min(i + k, self.n_uavs))) for i in range(0, self.n_uavs, k)]
@@ -247,6 +266,49 @@ def process_keys(key: bytes | None, mode: str, n_uavs: int):
     return keys
 
 
+SWARM_COMPANION_PARM = Path(__file__).resolve().parents[2] / "sitl" / "params" / "swarm_companion.parm"
+"""ArduCopter settings a companion-flown swarm needs (each line says why), after copter.parm."""
+
+
+def _start_firmware(cfg: LaunchConfig, run: Path, keys, progress: bool):
+    """N real ArduCopter SITL firmwares over our world (sitl.firmware_launch), their EKFs ready;
+    the world's sensors for the agents on a block of UDP ports. Stops them all if it fails."""
+    import os
+
+    from sitl.firmware_launch import start_firmware_swarm
+    from sitl.ports import free_port_block
+    from sitl.world import start_positions
+
+    exe = parm = None
+    if cfg.firmware_path:
+        exe = Path(cfg.firmware_path)
+        parm = Path(os.environ.get("SWARM_ARDUPILOT_PARM", exe.parent / "copter.parm"))
+        if not exe.is_file() or not parm.is_file():
+            raise RuntimeError(f"--firmware-path {exe}: need the arducopter binary and copter.parm beside it "
+                               "(or $SWARM_ARDUPILOT_PARM)")
+    s0 = free_port_block(cfg.n_uavs)
+    try:
+        fw = start_firmware_swarm(run / "firmware", cfg.n_uavs, scenario=cfg.scenario, seed=cfg.seed, exe=exe,
+                                  copter_parm=parm, extra_parm=SWARM_COMPANION_PARM,
+                                  backend_args=("--sensors-port0", str(s0)), backend_key=keys)
+    except FileNotFoundError as e:
+        raise RuntimeError(f"--firmware ardupilot: {e}") from None
+    fw.sensors_port0 = s0
+    fw.starts_ne_m = start_positions(scenario_by_name(cfg.scenario), cfg.n_uavs)
+    if progress:
+        print(f"swarm-launch: {cfg.n_uavs} real ArduCopter firmwares booting over our world "
+              f"(their EKFs use GPS after ~40 s; run folder {run / 'firmware'})", flush=True)
+    try:
+        fw.ready_wall_s = fw.wait_ready(timeout_s=cfg.startup_timeout_s)
+    except TimeoutError as e:
+        fw.close()
+        raise RuntimeError(str(e)) from None
+    except BaseException:
+        fw.close()
+        raise
+    return fw
+
+
 def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     py = sys.executable
     run = Path(cfg.out_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}_{cfg.scenario}_n{cfg.n_uavs}_{cfg.scheme}")
@@ -279,6 +341,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         logger.text("run/events", f"run started: N={cfg.n_uavs} {cfg.scenario} seed {cfg.seed}, scheme {cfg.scheme}; "
                                   "the swarm takes off, the mission clock starts once every UAV is at altitude")
     kids = Children(run / "logs")
+    firmware, firmware_exit = None, None  # --firmware: the FirmwareSwarm (sitl.firmware_launch)
     truth = run / "truth.jsonl"
     reason, crashed = "timeout", None
     killed: list[dict] = []
@@ -297,23 +360,32 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         if not first or "listening on" not in first:
             raise RuntimeError(f"the radio shim did not start: {first!r} {kids.tail('shim')}")
         shim_addr = first.strip().rsplit(" ", 1)[-1]
-        sim_first = kids.start("sitl", [py, "-m", "sitl", "-n", str(cfg.n_uavs), "--scenario", cfg.scenario, "--seed",
-                                        str(cfg.seed), "--flavour", cfg.flavour, "--clock", cfg.clock, "--base-port",
-                                        str(cfg.base_port), "--truth-log", str(truth), "--summary",
-                                        str(run / "sitl_summary.json"), "--quiet",
-                                        # a short estimator start-up: the agents wait for it, the mission need not
-                                        "--estimator-delay", str(ESTIMATOR_DELAY_S)]
-                               + (["--sysid-enforce"] if cfg.flavour == "ardupilot" else []),
-                               capture_first_line=True, key=keys("sitl"))
-        if not sim_first or not sim_first.startswith("sitl:"):
-            raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
+        if cfg.firmware != "none":
+            firmware = _start_firmware(cfg, run, keys("sitl"), progress)
+            truth = firmware.truth_log
+        else:
+            sim_first = kids.start("sitl", [py, "-m", "sitl", "-n", str(cfg.n_uavs), "--scenario", cfg.scenario, "--seed",
+                                            str(cfg.seed), "--flavour", cfg.flavour, "--clock", cfg.clock, "--base-port",
+                                            str(cfg.base_port), "--truth-log", str(truth), "--summary",
+                                            str(run / "sitl_summary.json"), "--quiet",
+                                            # a short estimator start-up: the agents wait for it, the mission need not
+                                            "--estimator-delay", str(ESTIMATOR_DELAY_S)]
+                                   + (["--sysid-enforce"] if cfg.flavour == "ardupilot" else []),
+                                   capture_first_line=True, key=keys("sitl"))
+            if not sim_first or not sim_first.startswith("sitl:"):
+                raise RuntimeError(f"the simulator did not start: {sim_first!r} {kids.tail('sitl')}")
         time.sleep(0.3)
         for uavs in groups:
             if len(uavs) == 1:
                 i = uavs[0]
                 name = f"agent{i}"
-                cmd = [py, "-m", "autonomy.flight.cli", "--role", "leader" if i == 0 else "follower", "--uav", str(i),
-                       "--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
+                cmd = [py, "-m", "autonomy.flight.cli", "--role", "leader" if i == 0 else "follower", "--uav", str(i)]
+                if firmware is not None:  # companion mode on SERIAL2, the world's sensors on their own link
+                    v = firmware.vehicles[i]
+                    cmd += ["--autopilot", v.link(2), "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
+                            "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
+                else:
+                    cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:
                     cmd += ["--rrd", str(run / "rrd" / f"agent{i}.rrd")]
             else:
@@ -375,6 +447,14 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
             for name, at in list(pending_faults):
                 if mission.started_s is not None and t_sim - mission.started_s >= at:
                     pending_faults.remove((name, at))
+                    if name.startswith("fw"):  # a firmware dies: its UAV is lost, and its agent with it
+                        u = int(name[2:])
+                        firmware.vehicles[u].proc.kill()
+                        firmware.vehicles[u].proc.wait()
+                        mission.leave(u, t_sim, "lost")
+                        name = f"agent{u}"
+                        print(f"swarm-launch: fault injected: killed UAV {u}'s firmware at t_sim {t_sim:.1f} s",
+                              flush=True)
                     # agentN: the process that flies UAV N (with several per process, all of them)
                     proc = proc_of[int(name[5:])] if name.startswith("agent") else name
                     if proc in {k["process"] for k in killed}:
@@ -410,6 +490,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         agents = [n for n in kids.procs if n.startswith(("agent", "host"))]
         kids.stop(agents)
         kids.stop([n for n in kids.procs if n not in agents])
+        if firmware is not None:
+            firmware_exit = firmware.close()
         if logger is not None:
             logger.text("run/events", f"run ended: {reason}", level="INFO" if reason == "success" else "WARN")
             logger.close()
@@ -453,6 +535,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "faults_injected": killed,
         "sitl_vehicles": [{k: v.get(k) for k in ("sysid", "mode", "armed", "failsafe_brake", "failsafe_land", "collided")}
                           for v in sim_summary.get("vehicles", [])],
+        "firmware": None if firmware is None else {"kind": cfg.firmware, "exit": firmware_exit,
+                                                   "ready_wall_s": firmware.ready_wall_s},
         "run_dir": str(run), "recording_id": rec_id,
         "scheme": cfg.scheme, "n_uavs": cfg.n_uavs, "scenario": cfg.scenario, "seed": cfg.seed,
         "channel": cfg.channel, "snr_db": cfg.snr_db,

@@ -41,6 +41,16 @@ class Mission:
     station, not the UAV's own companion) changed. They leave the mission: the formation,
     centroid and separation are the others'; their contacts still count."""
 
+    lost: dict = field(default_factory=dict)
+    """UAV -> {uav, t_s}: vehicles lost with their firmware (swarm-launch --kill fwN@S): out of
+    the mission like the taken-over ones."""
+
+    def leave(self, uav: int, t_s: float, why: str) -> None:
+        """UAV ``uav`` leaves the formation at ``t_s``: 'lost' (its firmware died)."""
+        if why != "lost":
+            raise ValueError(f"a UAV leaves the mission 'lost' (take-overs come from the truth log), not {why!r}")
+        self.lost.setdefault(uav, {"uav": uav, "t_s": round(t_s, 2)})
+
     def feed(self, row: dict) -> None:
         if self.success_s is not None:
             return  # the mission ended at its success: rows read in the same chunk come after its end
@@ -49,7 +59,7 @@ class Mission:
             if sysid != i + 1 and i not in self.taken_over:  # not its own companion (system id i + 1)
                 self.taken_over[i] = {"uav": i, "t_s": t_s, "mode": mode, "by_sysid": sysid, "by_compid": compid}
         pos_all = np.asarray(row["pos_ned_m"])
-        keep = np.array([i not in self.taken_over for i in range(len(pos_all))])
+        keep = np.array([i not in self.taken_over and i not in self.lost for i in range(len(pos_all))])
         pos = pos_all[keep, :2]
         airborne = pos_all[keep, 2] < -(self.altitude_m - 0.5)
         for i in row.get("contacts", []):

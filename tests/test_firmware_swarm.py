@@ -1,0 +1,61 @@
+"""``swarm-launch --firmware ardupilot``: the default mission flown by N = 4 real ArduCopter SITL
+firmwares over our world (sitl.ardupilot_json as their physics, sitl.world_sensors as the
+leader's camera and everyone's proximity, the agents in companion mode on SERIAL2).
+
+Needs the stock build in ../shared/autopilots (tests/autopilots.py finds it; skipped with the
+reason when absent). Each run boots four EKFs (~40 s) and flies in real time (~100 s wall).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl.firmware_launch import find_ardupilot
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _arducopter_procs() -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "arducopter"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "--model JSON" in line]
+
+
+@pytest.fixture(scope="module")
+def arducopter():
+    found = find_ardupilot()
+    if isinstance(found, str):
+        pytest.skip(found)
+    return found
+
+
+def _launch(tmp_path: Path, *extra: str) -> tuple[dict, str]:
+    before = set(_arducopter_procs())
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--firmware", "ardupilot", "-n", "4",
+                        "--no-rerun", "--out", str(run), *extra], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert set(_arducopter_procs()) <= before, "a firmware process outlived the run"
+    return json.loads((run / "summary.json").read_text()), r.stdout + r.stderr
+
+
+@pytest.mark.timeout(700)
+def test_default_mission_on_four_real_arducopters(tmp_path, arducopter):
+    s, out = _launch(tmp_path)
+    assert s["success"], out[-3000:]
+    assert s["collisions"] == 0 and s["min_separation_m"] > 0.2
+    assert s["map_recall_min"] == 1.0  # the world's camera reached the leader, the broadcast every follower
+    assert s["firmware"]["kind"] == "ardupilot" and all(t < 120 for t in s["firmware"]["ready_wall_s"])
+    assert s["missed_step_fraction"] is not None and s["missed_step_fraction"] <= 0.05
+
+
+@pytest.mark.timeout(700)
+def test_a_killed_firmware_is_reported_lost_and_the_others_fly_on(tmp_path, arducopter):
+    s, out = _launch(tmp_path, "--kill", "fw2@8")
+    assert s["lost_uavs"] == [2], out[-3000:]
+    assert s["crashed"] is None
+    assert s["success"], out[-3000:]  # the other three reach the target in formation
+    assert s["collisions"] == 0
