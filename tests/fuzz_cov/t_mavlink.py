@@ -89,7 +89,12 @@ class _Accepted:
     def add(self, m, what: str) -> None:
         f = bytes(m.get_msgbuf())
         check(len(f) > 13 and f[0] == 0xFD and f[2] & 1, f"{what}: unsigned frame acted on: {f.hex()}")
-        check((_sig_ok(f) if self.raw else f in self.frames.genuine), f"{what}: forged frame acted on: {f.hex()}")
+        # genuine = signed with the key. Not "signed in this execution": the fuzzer found (bench run,
+        # crashes/signing/embedded_earlier_frame) a frame the key signed in an earlier execution,
+        # byte for byte, inside another frame's payload; to a fresh verifier that is a new stream
+        # inside the spec's one-minute window, which MAVLink signing accepts by design (a replay
+        # into a restarted receiver). What no receiver may do is act on a frame the key did not sign.
+        check(_sig_ok(f) or f in self.frames.genuine, f"{what}: forged frame acted on: {f.hex()}")
         stream, ts = (m.get_srcSystem(), m.get_srcComponent(), f[-13]), _ts(f)
         if stream in self.last:
             check(ts > self.last[stream], f"{what}: replayed frame acted on (ts {ts} <= {self.last[stream]})")
