@@ -52,7 +52,8 @@ def find_px4(cache: str | Path | None = None) -> Path | str:
     if env:
         src = Path(env)
     else:
-        shared = next((d / "shared" / "autopilots" for d in ROOT.parents if (d / "shared" / "autopilots").is_dir()), None)
+        shared = next((d / "shared" / "autopilots" for d in ROOT.parents
+                       if (d / "shared" / "autopilots").is_dir()), None)
         src = (shared or Path("/nonexistent")) / "px4-sitl.tar.gz"
     if src.is_dir() and (src / "bin" / "px4").is_file():
         return src
@@ -286,8 +287,9 @@ def start_px4_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty", see
             d = run_dir / f"px4_{i}"
             d.mkdir(exist_ok=True)
             v = Px4Vehicle(i, k, k + 1, homes[i], d, px4_ports(k))
-            v.proc = subprocess.Popen([str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(d), str(px4_dir / "etc")],
-                                      cwd=d, env=env, stdout=open(d / "firmware.log", "w"), stderr=subprocess.STDOUT,
+            cmd = [str(px4_dir / "bin" / "px4"), "-d", "-i", str(k), "-w", str(d), str(px4_dir / "etc")]
+            v.proc = subprocess.Popen(cmd, cwd=d, env=env, stdout=open(d / "firmware.log", "w"),
+                                      stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL)
             vehicles.append(v)
         end = time.monotonic() + 3.0  # a PX4 left running holds its instance: the new one says so and exits

@@ -19,8 +19,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl.dynamics import GRAVITY_M_S2
 from sitl.px4_backend import (ACCEL_BITS, BARO_BITS, GYRO_BITS, MAG_BITS, PX4_IRIS, Px4Backend, Px4BackendConfig,
                               earth_field_ned, hil_gps_msg, hil_sensor_msg, isa_pressure_hpa)
-from sitl.px4_launch import px4_ports, start_px4_swarm
-from sitl.rigid_body import initial_rigid_state, motor_forces, rigid_step, thrust_fraction
+from sitl.px4_launch import start_px4_swarm
+from sitl.rigid_body import initial_rigid_state, motor_forces, quat_to_dcm, rigid_step, thrust_fraction
 
 # ---- the messages -------------------------------------------------------------------------------
 
@@ -67,12 +67,10 @@ def test_earth_field_and_its_body_rotation():
     f = earth_field_ned(-35.363261, 149.16523)  # Canberra: ~0.58 gauss, pointing up (south), 12.8 deg east
     assert np.linalg.norm(f) == pytest.approx(0.58, abs=0.02)
     assert f[2] < 0 and math.degrees(math.atan2(f[1], f[0])) == pytest.approx(12.8, abs=0.5)
-    b = Px4Backend.__new__(Px4Backend)  # the rotation the backend applies: body = R^T ned
-    q = initial_rigid_state(np.zeros((1, 3)), math.pi / 2).quat  # facing east
-    from sitl.rigid_body import quat_to_dcm
+    # the rotation the backend applies (body = R^T ned), facing east: north is on the left (-y)
+    q = initial_rigid_state(np.zeros((1, 3)), math.pi / 2).quat
     body = np.einsum("nji,j->ni", quat_to_dcm(q), f)[0]
-    assert body == pytest.approx([f[1], -f[0], f[2]], abs=1e-9)  # the north component is on the left (-y)
-    del b
+    assert body == pytest.approx([f[1], -f[0], f[2]], abs=1e-9)
 
 
 def test_iris_model_hovers_at_half_throttle_with_px4s_rotor_layout():
@@ -272,11 +270,10 @@ _POS_ONLY = 0b110111111000  # SET_POSITION_TARGET_LOCAL_NED: position (and yaw) 
 def test_real_px4_takes_off_holds_moves_and_lands_over_our_physics(tmp_path, px4_dir):
     from pymavlink import mavutil
 
-    busy = [px4_ports(0)["sim_tcp"]]
     try:
         swarm = start_px4_swarm(tmp_path / "run", 1, px4_dir=px4_dir)
-    except RuntimeError as e:
-        pytest.skip(f"PX4 instance 0 not free here ({e}); ports {busy}")
+    except RuntimeError as e:  # its ports held (a PX4 of another run): not this backend's failure
+        pytest.skip(f"PX4 instance 0 not free here: {e}")
     texts: list[str] = []
     report: dict = {}
     t_start = time.monotonic()
@@ -315,7 +312,8 @@ def test_real_px4_takes_off_holds_moves_and_lands_over_our_physics(tmp_path, px4
                 break
         assert m.motors_armed(), texts[-10:]
         t_arm = time.monotonic()
-        assert pump(40, lambda: _last_truth(swarm.truth_log)["pos_ned_m"][0][2] < -4.7), (texts[-10:], _last_truth(swarm.truth_log))
+        climbed = pump(40, lambda: _last_truth(swarm.truth_log)["pos_ned_m"][0][2] < -4.7)
+        assert climbed, (texts[-10:], _last_truth(swarm.truth_log))
         report["takeoff_s"] = round(time.monotonic() - t_arm, 1)
         pump(4)  # settle
         t_a = _last_truth(swarm.truth_log)["t_s"]
@@ -323,8 +321,8 @@ def test_real_px4_takes_off_holds_moves_and_lands_over_our_physics(tmp_path, px4
         window = [t for t in _truth(swarm.truth_log) if t_a <= t["t_s"] <= t_a + 10.0]
         pos = np.array([t["pos_ned_m"][0] for t in window])
         err = np.linalg.norm(pos - pos.mean(0), axis=1)
-        report.update(hold_max_m=round(float(err.max()), 3), hold_window_s=round(window[-1]["t_s"] - window[0]["t_s"], 2),
-                      hold_alt_m=round(float(-pos[:, 2].mean()), 2))
+        report.update(hold_max_m=round(float(err.max()), 3), hold_alt_m=round(float(-pos[:, 2].mean()), 2),
+                      hold_window_s=round(window[-1]["t_s"] - window[0]["t_s"], 2))
         start = pos.mean(0)
         sp[0] += 5.0  # 5 m north
 
