@@ -47,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--schemes", nargs="+", default=["semantic", "none"])
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--flavours", nargs="+", default=["ardupilot"])
+    p.add_argument("--firmware", choices=("none", "ardupilot"), default="none",
+                   help="fly real firmware (swarm-launch --firmware; real time, ~40 s of EKF boot per flight): "
+                        "the flavour column then reads e.g. ardupilot-firmware")
     p.add_argument("--shield", nargs="+", choices=("on", "off"), default=["on", "off"])
     p.add_argument("--timeout", type=float, default=90.0, help="simulated seconds per mission")
     p.add_argument("--out", default="runs/flight_matrix")
@@ -71,14 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     cells = list(itertools.product(a.schemes, a.scenes, a.shield, a.flavours, a.seeds))
     t0 = time.monotonic()
     for k, (scheme, scene, shield, flavour, seed) in enumerate(cells):
-        name = f"{scheme}_{scene}_shield{shield}_{flavour}_s{seed}"
+        name = f"{scheme}_{scene}_shield{shield}_{a.firmware + '-fw' if a.firmware != 'none' else flavour}_s{seed}"
         cmd = [sys.executable, "-m", "autonomy.flight.launcher", "-n", str(a.n), "--scenario", scene, "--seed", str(seed),
                "--scheme", scheme, "--flavour", flavour, "--timeout", str(a.timeout), "--no-rerun",
-               "--out", str(out / name)] + (["--no-shield"] if shield == "off" else [])
+               "--out", str(out / name)] + (["--no-shield"] if shield == "off" else []) \
+            + (["--firmware", a.firmware] if a.firmware != "none" else [])
         r = subprocess.run(cmd, capture_output=True, text=True)
         f = out / name / "summary.json"
         s = json.loads(f.read_text()) if f.exists() else {"result": f"no summary (exit {r.returncode})"}
-        row = {"scheme": scheme, "scene": scene, "shield": shield, "flavour": flavour, "seed": seed,
+        row = {"scheme": scheme, "scene": scene, "shield": shield,
+               "flavour": f"{a.firmware}-firmware" if a.firmware != "none" else flavour, "seed": seed,
                "exit": r.returncode, "result": s.get("result"), "success": bool(s.get("success")),
                "reached": bool(s.get("reached_target")), "contacts": s.get("collisions"),
                "time_s": s.get("time_to_target_s"), "min_sep_m": s.get("min_separation_m"),

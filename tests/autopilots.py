@@ -34,16 +34,9 @@ def _shared() -> Path | None:
 
 
 def ardupilot_sitl() -> tuple[Path, Path] | str:
-    """(arducopter, copter.parm), or why not."""
-    env = os.environ.get("SWARM_ARDUPILOT_SITL")
-    exe = Path(env) if env else ((_shared() or Path("/nonexistent")) / "arducopter")
-    parm = Path(os.environ.get("SWARM_ARDUPILOT_PARM", exe.parent / "copter.parm"))
-    if not exe.is_file():
-        return ("no ArduCopter SITL: set SWARM_ARDUPILOT_SITL to an arducopter binary (copter.parm beside it) "
-                "or put shared/autopilots/ beside the repository")
-    if not parm.is_file():
-        return f"ArduCopter SITL {exe} has no copter.parm beside it (or set SWARM_ARDUPILOT_PARM)"
-    return exe, parm
+    """(arducopter, copter.parm), or why not (the launcher's own lookup: sitl.firmware_launch)."""
+    from sitl.firmware_launch import find_ardupilot
+    return find_ardupilot()
 
 
 def px4_sitl(cache: Path) -> Path | str:

@@ -33,6 +33,12 @@ def arducopter():
     return found
 
 
+def _autopilot_warnings(run: Path) -> list[str]:
+    """The firmwares' warnings the agents logged (STATUSTEXT of severity warning or worse)."""
+    return [line for f in (run / "logs").glob("agent*.log") for line in f.read_text().splitlines()
+            if "autopilot says" in line]
+
+
 def _launch(tmp_path: Path, *extra: str) -> tuple[dict, str]:
     before = set(_arducopter_procs())
     run = tmp_path / "run"
@@ -50,6 +56,8 @@ def test_default_mission_on_four_real_arducopters(tmp_path, arducopter):
     assert s["map_recall_min"] == 1.0  # the world's camera reached the leader, the broadcast every follower
     assert s["firmware"]["kind"] == "ardupilot" and all(t < 120 for t in s["firmware"]["ready_wall_s"])
     assert s["missed_step_fraction"] is not None and s["missed_step_fraction"] <= 0.05
+    warnings = _autopilot_warnings(Path(s["run_dir"]))
+    assert not [w for w in warnings if "EKF" in w or "ailsafe" in w], warnings  # no EKF variance, no failsafe
 
 
 @pytest.mark.timeout(700)
