@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import selectors
 import signal
 import socket
@@ -55,13 +54,12 @@ from typing import Annotated
 import numpy as np
 from tyro.conf import arg
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from .ardupilot_json import CMAC, EARTH_RADIUS_M, vehicle_homes  # noqa: E402
-from .dynamics import GRAVITY_M_S2, detect_collisions  # noqa: E402
-from .rigid_body import QuadXParams, RigidBodyState, initial_rigid_state, quat_to_dcm, rigid_step_fast  # noqa: E402
-from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions  # noqa: E402
+from .ardupilot_json import CMAC, EARTH_RADIUS_M, vehicle_homes
+from .dynamics import detect_collisions
+from .rigid_body import QuadXParams, RigidBodyState, initial_rigid_state, quat_to_dcm, rigid_step_fast
+from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
 
 __all__ = ["Px4BackendConfig", "Px4Backend", "PX4_IRIS", "px4_sim_port", "earth_field_ned", "isa_pressure_hpa",
            "hil_sensor_msg", "hil_gps_msg", "ACCEL_BITS", "GYRO_BITS", "MAG_BITS", "BARO_BITS", "main"]
