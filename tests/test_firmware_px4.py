@@ -350,3 +350,27 @@ def test_real_px4_takes_off_holds_moves_and_lands_over_our_physics(tmp_path, px4
         procs = swarm.procs + [swarm.backend]
         swarm.close()
     assert all(p.poll() is not None for p in procs)
+
+
+@pytest.mark.slow
+def test_real_px4_that_dies_does_not_stall_the_other(tmp_path, px4_dir):
+    try:
+        swarm = start_px4_swarm(tmp_path / "run", 2, px4_dir=px4_dir)
+    except RuntimeError as e:
+        pytest.skip(f"PX4 instances 0..1 not free here: {e}")
+    try:
+        swarm.wait_ready(90)
+        swarm.vehicles[1].proc.kill()  # no goodbye: its TCP connection just closes
+        swarm.vehicles[1].proc.wait()
+        t0 = _last_truth(swarm.truth_log)
+        time.sleep(6.0)
+        t1 = _last_truth(swarm.truth_log)
+        st = swarm.backend_status()[-1]
+        rtf = (t1["t_s"] - t0["t_s"]) / (t1["wall_s"] - t0["wall_s"])
+        print(json.dumps({"rtf_after_loss": round(rtf, 3), "status": st}))
+        assert 1 in st["lost"] and st["connected"] == [True, False] and st["lockstep"][0]
+        assert rtf > 0.9 and swarm.alive()[0]
+    finally:
+        procs = swarm.procs + [swarm.backend]
+        swarm.close()
+    assert all(p.poll() is not None for p in procs)
