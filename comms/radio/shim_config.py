@@ -44,6 +44,13 @@ class ShimConfig:
     """The only system id whose payload traffic (handshake, ENCAPSULATED_DATA) goes on air."""
     max_endpoints: int = 64
     """Endpoints at most; newcomers beyond are refused until a silent one times out."""
+    max_pending_frames: int = 65536
+    """Deliveries (frame copies, one per receiver) the shim holds for latency at most; beyond,
+    overload evicts the stalest state first (``stale_state_overload``), then other non-payload
+    frames, and drops a payload frame only when nothing else is left. 64 endpoints at 64 kbit/s
+    with 0.1 s latency need ~10 000."""
+    max_pending_bytes: int = 8 << 20
+    """Bytes of pending deliveries at most (same eviction order); 8 MiB."""
     max_clock_step_s: float = 1.0
     """Largest step one state broadcast may move its sender's clock (sim clock mode)."""
     channel: ChannelConfig = field(default_factory=ChannelConfig)
@@ -65,6 +72,9 @@ class ShimConfig:
             raise ValueError("n_uavs must be in 0..250 and leader_sysid in 1..250")
         if not 2 <= self.max_endpoints <= 4096:
             raise ValueError("max_endpoints must be in 2..4096")
+        if not (isinstance(self.max_pending_frames, int) and self.max_pending_frames >= 64
+                and isinstance(self.max_pending_bytes, int) and self.max_pending_bytes >= 1 << 14):
+            raise ValueError("max_pending_frames must be an integer >= 64 and max_pending_bytes >= 16384")
         if not self.max_clock_step_s > 0:
             raise ValueError("max_clock_step_s must be > 0")
 

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from typing import Any, Mapping
 
 import numpy as np
@@ -70,6 +70,10 @@ _MSG_ENCAPSULATED_DATA = mavlink2.MAVLINK_MSG_ID_ENCAPSULATED_DATA
 _MSG_HANDSHAKE = mavlink2.MAVLINK_MSG_ID_DATA_TRANSMISSION_HANDSHAKE
 _MAX_POSITION_M = 1.0e5
 _MAX_SPEED_M_S = 1.0e3
+_STATE, _OTHER, _PAYLOAD = 0, 1, 2
+"""Kinds of pending delivery: overload evicts states first (the stalest), then other frames
+(heartbeats), never a payload frame (handshake, header or data fragment) while either is left."""
+_KIND_NAMES = ("stale_state_overload", "overload", "payload_overload")
 
 
 class ShimCore:
@@ -100,9 +104,19 @@ class ShimCore:
         self._retired_links: list[tuple[int, int, _LinkStats]] = []
         self._out_links: dict[Addr, list[_Link]] = {}
         self._shared_queue = TxQueue(config.bandwidth)
-        self._heap: list[tuple[float, int, Addr, bytes]] = []
+        self._heap: list[list] = []
+        """Pending deliveries due later: entries ``[due_s, counter, dst_addr, frame, kind, link]``
+        (``frame`` None once delivered or evicted); ``_outbox`` holds those due now."""
         self._heap_counter = 0
-        self._outbox: dict[Addr, list[bytes]] = defaultdict(list)
+        self._outbox: dict[Addr, list[list]] = defaultdict(list)
+        self._pending_frames = 0
+        self._pending_bytes = 0
+        self._outbox_entries = 0
+        self._evictable: list[deque] = [deque(), deque()]
+        """Pending entries of kind STATE and OTHER in the order they were queued (oldest left),
+        dead ones removed lazily: overload evicts from the left of the first, then the second."""
+        self._evictable_live = [0, 0]
+        self.dropped_overload: Counter = Counter()
         self._held: dict[tuple[Addr, int], _HeldImage] = {}
         self._last_expiry_s = -math.inf
         self.sim_time_s = 0.0
@@ -188,7 +202,9 @@ class ShimCore:
             except PayloadError as err:
                 ep.dropped[err.reason] += 1
                 return ep
-        self._transmit(ep, frame, len(frame), now_s)
+        kind = (_STATE if msgid == _MSG_LOCAL_POSITION_NED
+                else _PAYLOAD if msgid in (_MSG_ENCAPSULATED_DATA, _MSG_HANDSHAKE) else _OTHER)
+        self._transmit(ep, frame, len(frame), now_s, kind)
         return ep
 
     def _register(self, addr: Addr, sysid: int, now_s: float) -> _Endpoint | None:
@@ -293,7 +309,7 @@ class ShimCore:
                 elif held.header != frag.header:
                     ep.dropped["header_conflict"] += 1
                     return
-            self._transmit(ep, frame, len(frame), now_s)  # headers cross unchanged
+            self._transmit(ep, frame, len(frame), now_s, _PAYLOAD)  # headers cross unchanged
         else:
             if held is None:
                 held = self._held[key] = _HeldImage(first_s=now_s)
@@ -346,7 +362,7 @@ class ShimCore:
                 ep.packer.seq, ep.packer.srcComponent = seq, compid
                 frames[dst_addr] = encapsulated_frame(
                     ep.packer, seqnr, build_data_fragment(h.image_id, index, body))
-            self._transmit(ep, frames, held.frame_bytes[index], now_s)
+            self._transmit(ep, frames, held.frame_bytes[index], now_s, _PAYLOAD)
 
     def _channel_per_receiver(self, ep: _Endpoint, h: PayloadHeader,
                               codes: np.ndarray) -> dict[Addr, np.ndarray]:
@@ -394,7 +410,7 @@ class ShimCore:
         return ep.in_air_bytes + air_bytes <= pool / max(others, 1) and others_bytes + air_bytes <= pool
 
     def _transmit(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
-                  now_s: float) -> None:
+                  now_s: float, kind: int = _OTHER) -> None:
         queue = ep.queue or self._shared_queue
         links = self._out_links.get(ep.addr, [])
         shared_air = ep.queue is None and self.config.bandwidth.rate_bps > 0
@@ -423,13 +439,87 @@ class ShimCore:
             if data is None:  # a receiver that joined between hold and release
                 continue
             t = link.latency.delivery_s(sent_s)
+            if not self._make_room(len(data), kind):
+                self._count_overload(link, kind)  # only payload behind payload, or a full queue of it
+                continue
             link.stats.packets += 1
             link.stats.bytes += len(data)
+            self._heap_counter += 1
+            entry = [t, self._heap_counter, link.dst.addr, data, kind, link]
+            self._pending_frames += 1
+            self._pending_bytes += len(data)
+            if kind != _PAYLOAD:
+                self._evictable[kind].append(entry)
+                self._evictable_live[kind] += 1
             if t <= now_s:
-                self._outbox[link.dst.addr].append(data)
+                self._outbox[link.dst.addr].append(entry)
+                self._outbox_entries += 1
             else:
-                self._heap_counter += 1
-                heapq.heappush(self._heap, (t, self._heap_counter, link.dst.addr, data))
+                heapq.heappush(self._heap, entry)
+        if len(self._heap) + self._outbox_entries > 2 * self._pending_frames + 4096:
+            self._compact()
+
+    def _compact(self) -> None:
+        """Forget evicted entries (the heap keeps them until their due time otherwise), so that
+        memory follows the live pending deliveries, not the traffic offered."""
+        self._heap = [e for e in self._heap if e[3] is not None]
+        heapq.heapify(self._heap)
+        for addr in list(self._outbox):
+            self._outbox[addr] = [e for e in self._outbox[addr] if e[3] is not None]
+        self._outbox_entries = sum(map(len, self._outbox.values()))
+        for k in (_STATE, _OTHER):
+            self._evictable[k] = deque(e for e in self._evictable[k] if e[3] is not None)
+
+    # ---- bounded pending deliveries ------------------------------------------------------
+
+    def _make_room(self, size: int, kind: int) -> bool:
+        """Evict pending deliveries until one more frame of ``size`` bytes fits both caps
+        (``max_pending_frames``, ``max_pending_bytes``): the stalest state first, then the
+        oldest other non-payload frame; False when only payload is left to evict (then the
+        new frame is dropped, never an older payload fragment or state of the other kind)."""
+        cfg = self.config
+        while (self._pending_frames + 1 > cfg.max_pending_frames
+               or self._pending_bytes + size > cfg.max_pending_bytes):
+            if not self._evict_one():
+                return False
+        return True
+
+    def _evict_one(self) -> bool:
+        for k in (_STATE, _OTHER):
+            q = self._evictable[k]
+            while q:
+                entry = q.popleft()
+                if entry[3] is None:
+                    continue  # delivered already
+                self._pending_frames -= 1
+                self._pending_bytes -= len(entry[3])
+                self._evictable_live[k] -= 1
+                entry[3] = None  # the heap / outbox skips it
+                self._count_overload(entry[5], k)
+                return True
+        return False
+
+    def _count_overload(self, link: _Link, kind: int) -> None:
+        name = _KIND_NAMES[kind]
+        link.src.dropped[name] += 1
+        link.stats.drops_overload += 1
+        self.dropped_overload[name] += 1
+
+    def _delivered(self, entry: list) -> bytes | None:
+        """Take an entry's frame for sending (None if it was evicted); keeps the counts."""
+        data = entry[3]
+        if data is None:
+            return None
+        entry[3] = None
+        self._pending_frames -= 1
+        self._pending_bytes -= len(data)
+        kind = entry[4]
+        if kind != _PAYLOAD:
+            self._evictable_live[kind] -= 1
+            q = self._evictable[kind]
+            if len(q) > 2 * self._evictable_live[kind] + 1024:  # drop delivered entries in bulk
+                self._evictable[kind] = deque(e for e in q if e[3] is not None)
+        return data
 
     # ---- egress --------------------------------------------------------------------------
 
@@ -447,16 +537,19 @@ class ShimCore:
             self._release(key, now_s)
         heap, outbox = self._heap, self._outbox
         while heap and heap[0][0] <= now_s:
-            _, _, addr, data = heapq.heappop(heap)
-            outbox[addr].append(data)
+            entry = heapq.heappop(heap)
+            if entry[3] is not None:  # evicted under overload: gone
+                outbox[entry[2]].append(entry)
+                self._outbox_entries += 1
         if now_s - self._last_expiry_s >= 1.0:
             self._expire(now_s)
         if not outbox:
             return []
         out = []
         limit = self.config.max_datagram_bytes
-        for addr, frames in outbox.items():
-            if addr not in self._endpoints:
+        for addr, entries in outbox.items():
+            frames = [f for f in map(self._delivered, entries) if f is not None]
+            if addr not in self._endpoints or not frames:
                 continue
             signer = self._egress_signers.get(addr)
             if signer is not None:  # per-vehicle keys: the receiver's own key, in delivery order
@@ -471,6 +564,7 @@ class ShimCore:
             if buf:
                 out.append((addr, b"".join(buf)))
         outbox.clear()
+        self._outbox_entries = 0
         return out
 
     def _expire(self, now_s: float) -> None:
@@ -499,4 +593,5 @@ class ShimCore:
                 "ingest_errors": self.ingest_errors,
                 "air_bytes": self._shared_queue.sent_bytes + sum(
                     ep.queue.sent_bytes for ep in self._endpoints.values() if ep.queue),
-                "held_images": len(self._held), "queued_deliveries": len(self._heap)}
+                "held_images": len(self._held), "queued_deliveries": self._pending_frames,
+                "pending_bytes": self._pending_bytes, "dropped_overload": dict(self.dropped_overload)}

@@ -28,6 +28,8 @@ class _LinkStats:
     bytes: int = 0
     drops_loss: int = 0
     drops_queue: int = 0
+    drops_overload: int = 0
+    """Deliveries dropped because the shim's pending-delivery queue was full (ShimConfig caps)."""
     images_noised: int = 0
     snr_db_sum: float = 0.0
     snr_db_last: float = math.nan
@@ -37,7 +39,8 @@ class _LinkStats:
     def as_dict(self) -> dict:
         n = self.images_noised
         return {"packets": self.packets, "bytes": self.bytes, "drops_loss": self.drops_loss,
-                "drops_queue": self.drops_queue, "images_noised": n,
+                "drops_queue": self.drops_queue, "drops_overload": self.drops_overload,
+                "images_noised": n,
                 "snr_db_mean": self.snr_db_sum / n if n else None,
                 "snr_db_last": None if math.isnan(self.snr_db_last) else self.snr_db_last,
                 "snr_fallbacks": self.snr_fallbacks,
