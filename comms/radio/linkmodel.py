@@ -31,6 +31,7 @@ __all__ = [
     "LossConfig",
     "LatencyConfig",
     "BandwidthConfig",
+    "SpaceConfig",
     "LossModel",
     "LatencyModel",
     "TxQueue",
@@ -181,12 +182,40 @@ class BandwidthConfig:
     """'shared': one air for all (a broadcast occupies it once, every sender waits its turn);
     'per_sender': each radio has its own rate (FDMA-like)."""
     frame_overhead_bytes: int = 0
-    """Extra bytes on air per MAVLink frame (radio framing, FEC); 0 counts MAVLink only."""
+    """Extra bytes on air per radio frame (radio framing, FEC); 0 counts MAVLink only."""
+    max_frame_bytes: int = 0
+    """Largest radio frame payload: a longer MAVLink frame takes ceil(len / max) radio frames,
+    each with ``frame_overhead_bytes`` (ESP-NOW: 250). 0: one radio frame per MAVLink frame."""
 
     def __post_init__(self) -> None:
         _one_of("bandwidth.medium", self.medium, MEDIA)
-        if not (self.rate_bps >= 0 and self.queue_limit_bytes >= 0 and self.frame_overhead_bytes >= 0):
-            raise ValueError("bandwidth: rate_bps, queue_limit_bytes, frame_overhead_bytes >= 0")
+        if not (self.rate_bps >= 0 and self.queue_limit_bytes >= 0 and self.frame_overhead_bytes >= 0
+                and self.max_frame_bytes >= 0):
+            raise ValueError("bandwidth: rate_bps, queue_limit_bytes, frame_overhead_bytes, "
+                             "max_frame_bytes >= 0")
+
+    def air_bytes(self, frame_bytes: int) -> int:
+        """Bytes one MAVLink frame of ``frame_bytes`` occupies on air, radio framing included."""
+        frames = -(-frame_bytes // self.max_frame_bytes) if self.max_frame_bytes else 1
+        return frame_bytes + self.frame_overhead_bytes * max(frames, 1)
+
+
+@dataclass(frozen=True)
+class SpaceConfig:
+    """Where a frame is heard and whose air it occupies (comms/RADIO.md, *Space*)."""
+
+    range_m: float = 0.0
+    """A frame is heard only within this distance of its sender (positions from the state
+    broadcasts) and occupies the air only there; 0 = everyone hears everyone (one air)."""
+    relay_hops: int = 0
+    """Followers re-broadcast each leader payload frame they receive, once, up to this many
+    hops from the leader, so that it reaches followers out of the leader's range; 0 = no relay."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.range_m) and self.range_m >= 0):
+            raise ValueError(f"space.range_m must be >= 0 (0 = unlimited), got {self.range_m}")
+        if not (isinstance(self.relay_hops, int) and 0 <= self.relay_hops <= 8):
+            raise ValueError(f"space.relay_hops must be an integer in 0..8, got {self.relay_hops!r}")
 
 
 class _Uniforms:
@@ -265,7 +294,7 @@ class TxQueue:
 
     def admit(self, now_s: float, frame_bytes: int) -> float | None:
         """Time the packet has left the air (end of its transmission), or None if tail-dropped."""
-        size = frame_bytes + self.config.frame_overhead_bytes
+        size = self.config.air_bytes(frame_bytes)
         if self.config.rate_bps <= 0:
             self.sent_bytes += size
             return now_s

@@ -34,7 +34,7 @@ def format_stats(stats: dict, elapsed_s: float) -> str:
     """A compact human-readable table of :meth:`ShimCore.stats`."""
     lines = [f"[comms-shim {elapsed_s:8.1f} s] endpoints {len(stats['endpoints'])}  "
              f"air {stats['air_bytes']} B  garbage {stats['garbage_unknown_source']}  "
-             f"queued {stats['queued_deliveries']}"]
+             f"queued {stats['queued_deliveries']}  utilisation {stats.get('air_utilisation')}"]
     for ep in sorted(stats["endpoints"], key=lambda e: e["sysid"]):
         dropped = " ".join(f"{k}={v}" for k, v in sorted(ep["dropped"].items())) or "-"
         lines.append(f"  sys {ep['sysid']:3d} in: {ep['frames']} frames {ep['bytes']} B  "
@@ -96,8 +96,14 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
     next_stats = start + config.stats_interval_s if config.stats_interval_s else math.inf
     send_errors = 0
 
+    def utilisation(st: dict, elapsed_s: float) -> float | None:
+        """Air bytes sent over what the rate cap could carry in the time (None without a cap)."""
+        rate = config.bandwidth.rate_bps
+        return round(8.0 * st["air_bytes"] / (rate * elapsed_s), 4) if rate > 0 and elapsed_s > 0 else None
+
     def report(now: float) -> None:
         snap = core.stats() | {"elapsed_s": now - start, "send_errors": send_errors}
+        snap["air_utilisation"] = utilisation(snap, now - start)
         print(format_stats(snap, now - start), file=sys.stderr, flush=True)
         if stats_file:
             stats_file.write(json.dumps(snap) + "\n")
@@ -137,6 +143,7 @@ def serve(config: ShimConfig, *, host: str = "127.0.0.1", port: int = DEFAULT_PO
                 next_stats = max(next_stats + config.stats_interval_s, clock() + config.stats_interval_s)
     finally:
         final = core.stats() | {"elapsed_s": clock() - start, "send_errors": send_errors}
+        final["air_utilisation"] = utilisation(final, final["elapsed_s"])
         if config.stats_interval_s:
             report(clock())
         if stats_file:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from comms.radio.linkmodel import (BandwidthConfig, ChannelConfig, LatencyConfig, LossConfig, SnrConfig,
-                                   config_from_mapping)
+                                   SpaceConfig, config_from_mapping)
 
 __all__ = ["DEFAULT_PORT", "MAX_UDP_BYTES", "ShimConfig", "load_config"]
 
@@ -24,7 +24,7 @@ MAX_UDP_BYTES = 65507
 @dataclass(frozen=True)
 class ShimConfig:
     """One shim run. Sub-tables ``[channel]``, ``[snr]``, ``[loss]``, ``[latency]``,
-    ``[bandwidth]`` in the config file; see :mod:`comms.radio.linkmodel` for their keys."""
+    ``[bandwidth]``, ``[space]`` in the config file; see :mod:`comms.radio.linkmodel` for their keys."""
 
     seed: int = 0
     image_hold_s: float = 0.25
@@ -58,6 +58,7 @@ class ShimConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     latency: LatencyConfig = field(default_factory=LatencyConfig)
     bandwidth: BandwidthConfig = field(default_factory=BandwidthConfig)
+    space: SpaceConfig = field(default_factory=SpaceConfig)
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:

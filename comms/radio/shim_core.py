@@ -416,7 +416,7 @@ class ShimCore:
         shared_air = ep.queue is None and self.config.bandwidth.rate_bps > 0
         if shared_air and not self._fair_share_ok(ep, air_bytes, now_s):
             cfg = self.config.bandwidth
-            full = queue.backlog_bytes(now_s) + air_bytes + cfg.frame_overhead_bytes > cfg.queue_limit_bytes
+            full = queue.backlog_bytes(now_s) + cfg.air_bytes(air_bytes) > cfg.queue_limit_bytes
             ep.dropped["queue_full" if full else "air_share"] += 1
             for link in links:
                 link.stats.drops_queue += 1
@@ -581,6 +581,9 @@ class ShimCore:
         link (``packets``/``bytes`` scheduled for delivery after loss, drops, SNR applied)."""
         links = [{"src": l.src.sysid, "dst": l.dst.sysid, **l.stats.as_dict()}
                  for l in self._links.values()]
+        for l in links:  # per-link delivery: copies scheduled over copies offered to the link
+            offered = l["packets"] + l["drops_loss"] + l["drops_queue"] + l["drops_overload"]
+            l["delivery"] = round(l["packets"] / offered, 4) if offered else None
         links += [{"src": s, "dst": d, "retired": True, **st.as_dict()}
                   for s, d, st in self._retired_links]
         endpoints = [{"sysid": ep.sysid, "addr": f"{ep.addr[0]}:{ep.addr[1]}",
