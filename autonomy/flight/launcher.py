@@ -41,6 +41,7 @@ import numpy as np
 from tyro.conf import UseAppendAction, arg
 
 from comms.dataclass_config import cli_from_dataclass
+from comms.radio.profiles import choose_profile, get_profile, shim_overrides
 from comms.radio.signing import KeyError_, Keyring, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name
@@ -107,7 +108,10 @@ class LaunchConfig:
     log_observations: Annotated[bool, arg(name="log-obs")] = False
     """Agents log each step's policy observation vector too (debugging a policy in flight)."""
     extra_shim: Annotated[tuple[str, ...], arg(name="shim-set", metavar="KEY=VALUE"), UseAppendAction] = ()
-    """Extra shim config KEY=VALUE (repeatable)."""
+    """Extra shim config KEY=VALUE (repeatable; applied after --radio-profile's)."""
+    radio_profile: Annotated[str, arg(metavar="NAME")] = ""
+    """The radio the shim plays (comms.radio.profiles: sik, espnow, wifi-mesh); empty: the smallest
+    that carries the swarm (comms.radio.profiles.choose_profile), said at start and in the summary."""
     signing_key_file: Annotated[str, arg(name="signing-key", metavar="FILE")] = ""
     """Sign every link with the key in this file (64 hex digits or 32 bytes) instead of a fresh
     one per run, so that a ground station holding it can take over."""
@@ -154,6 +158,8 @@ class LaunchConfig:
         if not lo <= self.n_uavs <= hi:
             raise ValueError(f"n_uavs must be in {lo}..{hi} (the range the policy {self.policy} was trained for), "
                              f"got {self.n_uavs}")
+        if self.radio_profile:
+            get_profile(self.radio_profile)  # ValueError naming the known ones
         if self.agents_per_process < 0:
             raise ValueError(f"agents_per_process must be >= 0 (0: automatic), got {self.agents_per_process}")
         for f in self.faults:
@@ -350,10 +356,17 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
     """UAV index -> the name of the process that flies it."""
     uavs_of: dict[str, list[int]] = {}
     t_wall0 = time.monotonic()
+    profile, profile_why = None, None
     try:
         shim_cmd = [py, "-m", "comms.radio.shim", "--port", str(cfg.shim_port), "--seed", str(cfg.seed),
                     "--set", f"channel.kind={cfg.channel}", "--set", f"snr.snr_db={cfg.snr_db}",
                     "--stats-jsonl", str(run / "shim_stats.jsonl"), "--clock", "sim", "--n-uavs", str(cfg.n_uavs)]
+        profile, profile_why = ((get_profile(cfg.radio_profile), f"radio profile {cfg.radio_profile} (--radio-profile)")
+                                if cfg.radio_profile else choose_profile(cfg.n_uavs))
+        if progress:
+            print(f"swarm-launch: {profile_why}", flush=True)
+        for k, v in shim_overrides(profile).items():
+            shim_cmd += ["--set", f"{k}={json.dumps(v)}"]
         for kv in cfg.extra_shim:
             shim_cmd += ["--set", kv]
         first = kids.start("shim", shim_cmd, capture_first_line=True, key=keys("shim"))
@@ -540,6 +553,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
         "run_dir": str(run), "recording_id": rec_id,
         "scheme": cfg.scheme, "n_uavs": cfg.n_uavs, "scenario": cfg.scenario, "seed": cfg.seed,
         "channel": cfg.channel, "snr_db": cfg.snr_db,
+        "radio_profile": profile.name if profile else None, "radio_profile_reason": profile_why,
     }
     (run / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
