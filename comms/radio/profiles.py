@@ -139,6 +139,9 @@ class WifiMeshProfile(RadioProfile):
 
 SIK, ESPNOW, WIFI_MESH = SikProfile(), EspNowProfile(), WifiMeshProfile()
 
+RELAY_HOPS = 3
+"""Relays of the leader's payload on profiles with a range (comms/RADIO.md, *Space*)."""
+
 PROFILES: dict[str, RadioProfile] = {p.name: p for p in (SIK, ESPNOW, WIFI_MESH)}
 """Known profiles, smallest usable rate first (the order :func:`choose_profile` tries them in)."""
 
@@ -161,6 +164,8 @@ def shim_overrides(profile: RadioProfile) -> dict[str, object]:
         "latency.latency_s": profile.latency_s, "latency.jitter_s": profile.jitter_s,
         "space.range_m": profile.range_m,
     }
+    if profile.range_m > 0:  # measured (bench/bench_radio_space.py): relays also repair lost frames
+        out["space.relay_hops"] = RELAY_HOPS
     if profile.loss_rate > 0:
         out["loss.kind"], out["loss.loss_rate"] = "bernoulli", profile.loss_rate
     return out

@@ -112,6 +112,7 @@ class ShimCore:
         self._pending_frames = 0
         self._pending_bytes = 0
         self._outbox_entries = 0
+        self._space_air_bytes = 0
         self._evictable: list[deque] = [deque(), deque()]
         """Pending entries of kind STATE and OTHER in the order they were queued (oldest left),
         dead ones removed lazily: overload evicts from the left of the first, then the second."""
@@ -390,13 +391,14 @@ class ShimCore:
 
     # ---- the air -------------------------------------------------------------------------
 
-    def _fair_share_ok(self, ep: _Endpoint, air_bytes: int, now_s: float) -> bool:
+    def _fair_share_ok(self, ep: _Endpoint, air_bytes: int, now_s: float,
+                       among: list[_Endpoint] | None = None) -> bool:
         """Whether ``ep`` may queue another frame on the shared air (module docstring): the
         leader may hold half the queue, the other live senders share the other half equally;
         a sender alone on the air may use the whole queue."""
         limit = self.config.bandwidth.queue_limit_bytes
         leader_live, others, others_bytes = False, 0, 0
-        for e in self._endpoints.values():
+        for e in self._endpoints.values() if among is None else among:
             while e.in_air and e.in_air[0][0] <= now_s:
                 e.in_air_bytes -= e.in_air.popleft()[1]
             if e.sysid == self.config.leader_sysid:
@@ -411,6 +413,9 @@ class ShimCore:
 
     def _transmit(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
                   now_s: float, kind: int = _OTHER) -> None:
+        if self.config.space.range_m > 0 and ep.queue is None:
+            self._transmit_space(ep, frames, air_bytes, now_s, kind)
+            return
         queue = ep.queue or self._shared_queue
         links = self._out_links.get(ep.addr, [])
         shared_air = ep.queue is None and self.config.bandwidth.rate_bps > 0
@@ -438,26 +443,163 @@ class ShimCore:
             data = shared if shared is not None else frames.get(link.dst.addr)
             if data is None:  # a receiver that joined between hold and release
                 continue
-            t = link.latency.delivery_s(sent_s)
-            if not self._make_room(len(data), kind):
-                self._count_overload(link, kind)  # only payload behind payload, or a full queue of it
-                continue
-            link.stats.packets += 1
-            link.stats.bytes += len(data)
-            self._heap_counter += 1
-            entry = [t, self._heap_counter, link.dst.addr, data, kind, link]
-            self._pending_frames += 1
-            self._pending_bytes += len(data)
-            if kind != _PAYLOAD:
-                self._evictable[kind].append(entry)
-                self._evictable_live[kind] += 1
-            if t <= now_s:
-                self._outbox[link.dst.addr].append(entry)
-                self._outbox_entries += 1
-            else:
-                heapq.heappush(self._heap, entry)
+            self._schedule(link, data, link.latency.delivery_s(sent_s), now_s, kind)
         if len(self._heap) + self._outbox_entries > 2 * self._pending_frames + 4096:
             self._compact()
+
+    def _schedule(self, link: _Link, data: bytes, t: float, now_s: float, kind: int) -> list | None:
+        """Queue one delivery of ``data`` over ``link`` at ``t``; the entry, or None if overload
+        refused it (counted)."""
+        if not self._make_room(len(data), kind):
+            self._count_overload(link, kind)  # only payload behind payload, or a full queue of it
+            return None
+        link.stats.packets += 1
+        link.stats.bytes += len(data)
+        self._heap_counter += 1
+        entry = [t, self._heap_counter, link.dst.addr, data, kind, link]
+        self._pending_frames += 1
+        self._pending_bytes += len(data)
+        if kind != _PAYLOAD:
+            self._evictable[kind].append(entry)
+            self._evictable_live[kind] += 1
+        if t <= now_s:
+            self._outbox[link.dst.addr].append(entry)
+            self._outbox_entries += 1
+        else:
+            heapq.heappush(self._heap, entry)
+        return entry
+
+    # ---- space: range-limited reception, spatial reuse, relay ----------------------------
+
+    def _in_range(self, a: _Endpoint, b: _Endpoint) -> bool:
+        """Whether b hears a (and a's frames occupy the air at b); unknown positions: yes."""
+        if a.pos_ned_m is None or b.pos_ned_m is None:
+            return True
+        return math.dist(a.pos_ned_m, b.pos_ned_m) <= self.config.space.range_m
+
+    def _air_slot(self, ep: _Endpoint, near: list[_Endpoint], air_bytes: int,
+                  not_before_s: float, now_s: float) -> tuple[float, float] | None:
+        """Carrier sense: ``ep`` sends when the air at its place is free; the frame occupies the air
+        of every endpoint in range until it ends. (start, end), or None when ``ep``'s buffer is full."""
+        cfg = self.config.bandwidth
+        size = cfg.air_bytes(air_bytes)
+        start = max(not_before_s, ep.air_busy_until_s)
+        if cfg.rate_bps > 0:
+            if (start - now_s) * cfg.rate_bps / 8.0 + size > cfg.queue_limit_bytes + 1e-9:
+                return None
+            end = start + size * 8.0 / cfg.rate_bps
+        else:
+            end = start
+        self._space_air_bytes += size
+        for e in near:
+            e.air_busy_until_s = max(e.air_busy_until_s, end)
+            e.air_busy_s += end - start
+        ep.air_busy_until_s = max(ep.air_busy_until_s, end)
+        ep.air_busy_s += end - start
+        return start, end
+
+    def _hear(self, link: _Link, radio: _Link, frames: bytes | Mapping[Addr, bytes], start: float,
+              end: float, now_s: float, kind: int) -> bool:
+        """One receiver (``radio.dst``) hears a frame sent over ``radio`` in [start, end): lost when
+        it overlaps another frame at that receiver from a sender ``radio.src`` could not hear (a
+        hidden terminal: both copies are lost), or to the link's loss; else delivered after the
+        link's latency. ``link`` is the (original sender, receiver) link that counts it and whose
+        frame this receiver gets (the two differ for relayed copies)."""
+        dst = radio.dst
+        if start < dst.rx_until_s and end > dst.rx_start_s and dst.rx_from != radio.src.sysid:
+            link.stats.drops_collision += 1
+            other = dst.rx_entry
+            if other is not None and other[3] is not None:  # the frame it collided with is lost too
+                self._pending_frames -= 1
+                self._pending_bytes -= len(other[3])
+                if other[4] != _PAYLOAD:
+                    self._evictable_live[other[4]] -= 1
+                other[3] = None
+                other[5].stats.packets -= 1
+                other[5].stats.drops_collision += 1
+            dst.rx_entry = None
+            dst.rx_start_s, dst.rx_until_s = min(dst.rx_start_s, start), max(dst.rx_until_s, end)
+            return False
+        dst.rx_start_s, dst.rx_until_s, dst.rx_from, dst.rx_entry = start, end, radio.src.sysid, None
+        if radio.loss.lost():
+            link.stats.drops_loss += 1
+            return False
+        data = frames if isinstance(frames, bytes) else frames.get(dst.addr)
+        if data is None:
+            return False
+        dst.rx_entry = self._schedule(link, data, radio.latency.delivery_s(end), now_s, kind)
+        return dst.rx_entry is not None
+
+    def _transmit_space(self, ep: _Endpoint, frames: bytes | Mapping[Addr, bytes], air_bytes: int,
+                        now_s: float, kind: int) -> None:
+        """The air with space in it (``space.range_m`` > 0, comms/RADIO.md): heard only in range,
+        air occupied only there, and the leader's payload relayed to those out of its range."""
+        links = self._out_links.get(ep.addr, [])
+        near = [l.dst for l in links if self._in_range(ep, l.dst)]
+        if self.config.bandwidth.rate_bps > 0 and not self._fair_share_ok(ep, air_bytes, now_s, among=near + [ep]):
+            ep.dropped["air_share"] += 1
+            for link in links:
+                link.stats.drops_queue += 1
+            return
+        slot = self._air_slot(ep, near, air_bytes, now_s, now_s)
+        if slot is None:
+            ep.dropped["queue_full"] += 1
+            for link in links:
+                link.stats.drops_queue += 1
+            return
+        start, end = slot
+        if self.config.bandwidth.rate_bps > 0:
+            ep.in_air.append((end, air_bytes))
+            ep.in_air_bytes += air_bytes
+        near_set = {e.addr for e in near}
+        heard: dict[Addr, float] = {}
+        for link in links:
+            if link.dst.addr not in near_set:
+                link.stats.out_of_range += 1
+            elif self._hear(link, link, frames, start, end, now_s, kind):
+                heard[link.dst.addr] = end
+        if kind == _PAYLOAD and ep.sysid == self.config.leader_sysid and self.config.space.relay_hops > 0:
+            self._relay(ep, links, frames, air_bytes, heard, now_s)
+        if len(self._heap) + self._outbox_entries > 2 * self._pending_frames + 4096:
+            self._compact()
+
+    def _relay(self, leader: _Endpoint, links: list[_Link], frames: bytes | Mapping[Addr, bytes],
+               air_bytes: int, heard: dict[Addr, float], now_s: float) -> None:
+        """Followers re-broadcast one leader payload frame so that it reaches those that did not hear
+        it (out of range, lost, collided): greedily, the follower that heard it and is in range of
+        most of the rest sends it once, up to ``space.relay_hops`` relays from the leader. Every
+        UAV knows its neighbours' positions from their states, so each can run the same rule."""
+        by_addr = {l.dst.addr: l for l in links}
+        hops = {a: 1 for a in heard}
+        missing = [l.dst for l in links if l.dst.addr not in heard]
+        sent: set[Addr] = set()
+        while missing:
+            best, cover = None, []
+            for a, h in hops.items():
+                if a in sent or h > self.config.space.relay_hops or a not in self._endpoints:
+                    continue
+                relay = self._endpoints[a]
+                c = [m for m in missing if self._in_range(relay, m)]
+                if len(c) > len(cover):
+                    best, cover = relay, c
+            if best is None:
+                break
+            sent.add(best.addr)
+            near = [l.dst for l in self._out_links.get(best.addr, []) if self._in_range(best, l.dst)]
+            slot = self._air_slot(best, near, air_bytes, heard[best.addr], now_s)
+            if slot is None:
+                best.dropped["relay_queue_full"] += 1
+                continue
+            best.relayed += 1
+            for m in cover:
+                radio = self._links.get((best.addr, m.addr))
+                link = by_addr[m.addr]
+                if radio is not None and self._hear(link, radio, frames, *slot, now_s, _PAYLOAD):
+                    link.stats.relayed += 1
+                    heard[m.addr], hops[m.addr] = slot[1], hops[best.addr] + 1
+            missing = [m for m in missing if m.addr not in heard]
+        for m in missing:
+            by_addr[m.addr].stats.unreached += 1
 
     def _compact(self) -> None:
         """Forget evicted entries (the heap keeps them until their due time otherwise), so that
@@ -582,19 +724,21 @@ class ShimCore:
         links = [{"src": l.src.sysid, "dst": l.dst.sysid, **l.stats.as_dict()}
                  for l in self._links.values()]
         for l in links:  # per-link delivery: copies scheduled over copies offered to the link
-            offered = l["packets"] + l["drops_loss"] + l["drops_queue"] + l["drops_overload"]
+            offered = (l["packets"] + l["drops_loss"] + l["drops_queue"] + l["drops_overload"]
+                       + l["drops_collision"] + l["out_of_range"] - l["relayed"])
             l["delivery"] = round(l["packets"] / offered, 4) if offered else None
         links += [{"src": s, "dst": d, "retired": True, **st.as_dict()}
                   for s, d, st in self._retired_links]
         endpoints = [{"sysid": ep.sysid, "addr": f"{ep.addr[0]}:{ep.addr[1]}",
                       "datagrams": ep.datagrams, "frames": ep.frames, "bytes": ep.bytes,
-                      "dropped": dict(ep.dropped)} for ep in self._endpoints.values()]
+                      "dropped": dict(ep.dropped), "relayed": ep.relayed,
+                      "air_busy_s": round(ep.air_busy_s, 4)} for ep in self._endpoints.values()]
         return {"endpoints": endpoints, "links": links, "signing": self._verifier is not None, "per_vehicle_keys": self._per_vehicle,
                 "signing_counters": self._verifier.counters() if self._verifier else None,
                 "garbage_unknown_source": self.garbage_unknown_source,
                 "garbage_reasons": dict(self.garbage_reasons),
                 "ingest_errors": self.ingest_errors,
-                "air_bytes": self._shared_queue.sent_bytes + sum(
+                "air_bytes": self._shared_queue.sent_bytes + self._space_air_bytes + sum(
                     ep.queue.sent_bytes for ep in self._endpoints.values() if ep.queue),
                 "held_images": len(self._held), "queued_deliveries": self._pending_frames,
                 "pending_bytes": self._pending_bytes, "dropped_overload": dict(self.dropped_overload)}

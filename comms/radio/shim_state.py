@@ -30,6 +30,14 @@ class _LinkStats:
     drops_queue: int = 0
     drops_overload: int = 0
     """Deliveries dropped because the shim's pending-delivery queue was full (ShimConfig caps)."""
+    drops_collision: int = 0
+    """Space: lost to an overlapping frame from a sender the link's sender could not hear."""
+    out_of_range: int = 0
+    """Space: frames the receiver was beyond the sender's range for."""
+    relayed: int = 0
+    """Space: leader payload frames that reached this receiver through a follower's relay."""
+    unreached: int = 0
+    """Space: leader payload frames that reached this receiver neither directly nor relayed."""
     images_noised: int = 0
     snr_db_sum: float = 0.0
     snr_db_last: float = math.nan
@@ -40,6 +48,8 @@ class _LinkStats:
         n = self.images_noised
         return {"packets": self.packets, "bytes": self.bytes, "drops_loss": self.drops_loss,
                 "drops_queue": self.drops_queue, "drops_overload": self.drops_overload,
+                "drops_collision": self.drops_collision, "out_of_range": self.out_of_range,
+                "relayed": self.relayed, "unreached": self.unreached,
                 "images_noised": n,
                 "snr_db_mean": self.snr_db_sum / n if n else None,
                 "snr_db_last": None if math.isnan(self.snr_db_last) else self.snr_db_last,
@@ -66,6 +76,18 @@ class _Endpoint:
     in_air: deque = field(default_factory=deque)
     """(end of transmission, bytes) of its frames still in the shared queue (fair share)."""
     in_air_bytes: int = 0
+    # space (ShimConfig.space.range_m > 0): the air at this endpoint's place
+    air_busy_until_s: float = -math.inf
+    """Until when the air here is taken by frames this endpoint sends or hears (carrier sense)."""
+    air_busy_s: float = 0.0
+    """Seconds of air time heard or sent here (overlaps counted twice): its local utilisation."""
+    rx_start_s: float = -math.inf
+    rx_until_s: float = -math.inf
+    rx_from: int = 0
+    rx_entry: list | None = None
+    """The last frame it receives: its interval, sender and pending delivery (for collisions)."""
+    relayed: int = 0
+    """Leader payload frames this endpoint relayed."""
 
 
 @dataclass
