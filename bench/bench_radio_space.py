@@ -92,6 +92,9 @@ def run(n: int, profile_name: str, range_m: float | None, relay_hops: int, secon
     state_links = [l["delivery"] for l in st["links"] if l["src"] != 1 and l["delivery"] is not None]
     leader_links = [l["delivery"] for l in st["links"] if l["src"] == 1 and l["delivery"] is not None]
     space = range_m if range_m is not None else profile.range_m
+    tried = [(l["packets"], l["packets"] + l["drops_loss"] + l["drops_collision"] + l["drops_queue"]
+              + l["drops_overload"]) for l in st["links"] if l["src"] != 1]
+    in_range = sum(a for a, _ in tried) / max(sum(b for _, b in tried), 1)
     return {
         "n": n, "profile": profile.name, "range_m": space, "relay_hops": relay_hops, "state_rate_hz": rate_hz,
         "budget_utilisation": budget.utilisation, "images": len(sent_at),
@@ -101,6 +104,7 @@ def run(n: int, profile_name: str, range_m: float | None, relay_hops: int, secon
         "local_utilisation_mean": float(busy.mean()) if space else None,
         "local_utilisation_max": float(busy.max()) if space else None,
         "state_link_delivery_mean": float(np.mean(state_links)) if state_links else None,
+        "state_delivery_in_range": in_range,
         "leader_link_delivery_mean": float(np.mean(leader_links)) if leader_links else None,
         "relayed_frames": sum(e["relayed"] for e in st["endpoints"]),
         "collisions": sum(l["drops_collision"] for l in st["links"]),
@@ -120,7 +124,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     print("N   profile    range_m relay  state_Hz budget%  payload<=1s  p95_s  air%glob  local%mean/max  "
-          "state_deliv  leader_deliv  relayed  collis  overload  wall_s")
+          "state_deliv(in range)  leader_deliv  relayed  collis  overload  wall_s")
     for n in args.n:
         name = args.profile or choose_profile(n)[0].name
         for r in args.range:
@@ -132,7 +136,8 @@ def main() -> None:
                 print(f"{n:<3d} {x['profile']:<10s} {x['range_m']:7.1f} {h:5d} {x['state_rate_hz']:8.0f} "
                       f"{100 * x['budget_utilisation']:7.0f}  {100 * x['payload_within_1s']:10.1f}%  {p95}  "
                       f"{100 * x['air_utilisation_global']:8.1f}  {loc}     "
-                      f"{x['state_link_delivery_mean']:.3f}        {x['leader_link_delivery_mean']:.3f}    "
+                      f"{x['state_link_delivery_mean']:.3f} ({x['state_delivery_in_range']:.3f})        "
+                      f"{x['leader_link_delivery_mean']:.3f}    "
                       f"{x['relayed_frames']:6d}  {x['collisions']:6d}  {x['overload_drops']:8d}  "
                       f"{x['wall_s']:6.1f}", flush=True)
 
