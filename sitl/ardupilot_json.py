@@ -45,11 +45,10 @@ from typing import Annotated
 import numpy as np
 from tyro.conf import arg
 
-from comms.dataclass_config import text_flag
-
 from .dynamics import DEFAULT_AIRFRAME, detect_collisions
 from .rigid_body import QUADX_PARM, QuadXParams, RigidBodyState, initial_rigid_state, rigid_step_fast, yaw_of
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
+from .world_sensors import WorldSensors, WorldSensorsConfig
 
 __all__ = ["JsonBackendConfig", "JsonBackend", "parse_servo_packet", "sensor_json", "json_port",
            "SERVO_MAGIC_16", "SERVO_MAGIC_32", "EARTH_RADIUS_M", "vehicle_homes", "home_arg", "main"]
@@ -113,16 +112,8 @@ def home_arg(home: tuple[float, float, float, float]) -> str:
     return "%.8f,%.8f,%.3f,%g" % home
 
 
-def _load_keys(path: str):
-    from comms.radio.signing import load_keyring
-    return load_keyring(path) if path else None
-
-
-_KEY = text_flag(_load_keys, lambda v: "", "FILE")
-
-
 @dataclass(frozen=True)
-class JsonBackendConfig:
+class JsonBackendConfig(WorldSensorsConfig):
     """The physics backend of N real ArduCopter SITL firmwares; every field is a flag."""
 
     n_vehicles: Annotated[int, arg(name="n", aliases=("-n",))] = 1
@@ -161,15 +152,6 @@ class JsonBackendConfig:
     """The .parm file whose MOT_* values the motor model uses (the firmware's --defaults)."""
     status_s: float = 1.0
     """Wall s between status lines (JSON on stdout); 0: none."""
-    sensors_port0: Annotated[int, arg(name="sensors-port0")] = 0
-    """If > 0: the world's camera (vehicle camera_vehicle) and proximity sensors for the agents,
-    vehicle i's on UDP sensors_port0 + i (sitl.world_sensors); 0: none."""
-    camera_vehicle: int = 0
-    camera_hz: float = 2.0
-    proximity_hz: float = 10.0
-    proximity_range_m: Annotated[float, arg(name="proximity-range")] = 3.0
-    signing_key: Annotated[object, _KEY] = field(default=None, repr=False)
-    """Signing key or keyring FILE for the sensor links (vehicle i: its autopilot key)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_vehicles <= 64:
@@ -249,13 +231,7 @@ class JsonBackend:
             s.setblocking(False)
             self.sel.register(s, selectors.EVENT_READ, i)
             self.socks.append(s)
-        self.sensors = None
-        if cfg.sensors_port0 > 0:
-            from .world_sensors import WorldSensors
-            self.sensors = WorldSensors(self.world, self.scenario, n, port0=cfg.sensors_port0, host=cfg.host,
-                                        camera_vehicle=cfg.camera_vehicle, camera_hz=cfg.camera_hz,
-                                        proximity_hz=cfg.proximity_hz, proximity_range_m=cfg.proximity_range_m,
-                                        keys=cfg.signing_key, seed=cfg.seed)
+        self.sensors = WorldSensors.from_config(cfg, self.world, self.scenario, n, host=cfg.host, seed=cfg.seed)
         self._sensors_next_s = 0.0
         # compile (or load from numba's cache) the physics step now, not on the first firmware packet
         rigid_step_fast(initial_rigid_state(self.starts[:1]), np.zeros((1, 4)), self.params, 0.0025)

@@ -117,6 +117,11 @@ class FirmwareVehicle:
 
 @dataclass
 class FirmwareSwarm:
+    """A backend and its firmware processes (sitl.px4_launch.Px4Swarm is the PX4 one)."""
+
+    STATUS_PREFIX = "{"
+    """Lines of the backend's log that are status records."""
+
     run_dir: Path
     instance0: int
     vehicles: list[FirmwareVehicle]
@@ -143,7 +148,7 @@ class FirmwareSwarm:
         out = []
         if self.backend_log.exists():
             for line in self.backend_log.read_text().splitlines():
-                if line.startswith("{"):
+                if line.startswith(self.STATUS_PREFIX):
                     try:
                         out.append(json.loads(line))
                     except json.JSONDecodeError:
@@ -204,6 +209,30 @@ class FirmwareSwarm:
         return {"firmware": fw, "backend": _reap(self.backend, timeout_s)}
 
 
+def start_backend(cmd: list[str], log: Path, ready_marker: str, *, key=None, what: str = "backend",
+                  timeout_s: float = 30.0) -> subprocess.Popen:
+    """Start a firmware backend (``cmd``, its output to ``log``), with ``key`` (a key or keyring
+    for its sensor links) on an inherited pipe, never on the command line; return once ``log``
+    shows ``ready_marker`` (its ports are bound), else kill it and raise RuntimeError."""
+    fds: tuple[int, ...] = ()
+    if key is not None:
+        from comms.radio.signing import key_pipe
+        fds = (key_pipe(key),)
+        cmd = [*cmd, "--signing-key", f"/dev/fd/{fds[0]}"]
+    try:
+        backend = subprocess.Popen(cmd, cwd=ROOT, stdout=open(log, "w"), stderr=subprocess.STDOUT, pass_fds=fds)
+    finally:
+        for fd in fds:
+            os.close(fd)
+    end = time.monotonic() + timeout_s
+    while not (log.exists() and ready_marker in log.read_text()):
+        if backend.poll() is not None or time.monotonic() > end:
+            backend.kill() if backend.poll() is None else None
+            raise RuntimeError(f"the {what} did not start (rc {backend.poll()}): {log.read_text()[-2000:]}")
+        time.sleep(0.05)
+    return backend
+
+
 def _reap(p: subprocess.Popen, timeout_s: float) -> int:
     try:
         return p.wait(timeout=timeout_s)
@@ -240,24 +269,10 @@ def start_firmware_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty"
     cmd = [python, "-m", "sitl.ardupilot_json", "--n", str(n), "--instance0", str(k0), "--scenario", scenario,
            "--seed", str(seed), "--truth-log", str(truth), "--yaw-deg", f"{yaw_deg:g}",
            "--origin", *(f"{x:.8f}" for x in origin), *backend_args]
-    fds: tuple[int, ...] = ()
-    if backend_key is not None:
-        from comms.radio.signing import key_pipe
-        fds = (key_pipe(backend_key),)
-        cmd += ["--signing-key", f"/dev/fd/{fds[0]}"]
-    try:
-        backend = subprocess.Popen(cmd, cwd=ROOT, stdout=open(blog, "w"), stderr=subprocess.STDOUT, pass_fds=fds)
-    finally:
-        for fd in fds:
-            os.close(fd)
     # the backend binds its ports before it prints the homes: start the firmwares after that
-    end = time.monotonic() + 30
-    while not (blog.exists() and '"homes"' in blog.read_text()):
-        if backend.poll() is not None or time.monotonic() > end:
-            backend.kill() if backend.poll() is None else None
-            raise RuntimeError(f"the JSON backend did not start (rc {backend.poll()}): {blog.read_text()[-2000:]}")
-        time.sleep(0.05)
-    defaults = ",".join(str(p) for p in (copter_parm, QUADX_PARM, extra_parm) if p)
+    backend = start_backend(cmd, blog, '"homes"', key=backend_key, what="JSON backend")
+    # absolute: each firmware runs in its own folder (a relative path there is a PANIC at boot)
+    defaults = ",".join(str(Path(p).resolve()) for p in (copter_parm, QUADX_PARM, extra_parm) if p)
     vehicles = []
     ports = _free_udp_ports(n * len(serials))
     swarm = FirmwareSwarm(run_dir, k0, vehicles, backend, truth, blog)

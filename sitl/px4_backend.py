@@ -57,9 +57,10 @@ from tyro.conf import arg
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .ardupilot_json import CMAC, EARTH_RADIUS_M, vehicle_homes
-from .dynamics import detect_collisions
-from .rigid_body import QuadXParams, RigidBodyState, initial_rigid_state, quat_to_dcm, rigid_step_fast
+from .dynamics import DEFAULT_AIRFRAME, detect_collisions
+from .rigid_body import QuadXParams, RigidBodyState, initial_rigid_state, quat_to_dcm, rigid_step_fast, yaw_of
 from .world import ScenarioConfig, generate_worlds, scenario_by_name, start_positions
+from .world_sensors import WorldSensors, WorldSensorsConfig
 
 __all__ = ["Px4BackendConfig", "Px4Backend", "PX4_IRIS", "px4_sim_port", "earth_field_ned", "isa_pressure_hpa",
            "hil_sensor_msg", "hil_gps_msg", "ACCEL_BITS", "GYRO_BITS", "MAG_BITS", "BARO_BITS", "main"]
@@ -137,7 +138,7 @@ def hil_gps_msg(time_usec: int, lat_deg: float, lon_deg: float, alt_m: float, ve
 
 
 @dataclass(frozen=True)
-class Px4BackendConfig:
+class Px4BackendConfig(WorldSensorsConfig):
     """The physics backend of N real PX4 SITL firmwares; every field is a flag."""
 
     n_vehicles: Annotated[int, arg(name="n", aliases=("-n",))] = 1
@@ -171,7 +172,8 @@ class Px4BackendConfig:
     truth_log: str = ""
     """If set, a JSON-lines file of ground truth (world-frame positions)."""
     truth_hz: float = 50.0
-    body_radius_m: float = 0.35
+    body_radius_m: float = DEFAULT_AIRFRAME.body_radius_m
+    """Contact radius: sitl's airframe's, so a contact means the same in the env, sitl and here."""
     collision_period_s: Annotated[float, arg(name="collision-period")] = 0.01
     status_s: float = 1.0
     """Wall s between status lines (JSON on stdout); 0: none."""
@@ -251,6 +253,8 @@ class Px4Backend:
         self._since_collisions = math.inf
         self._truth_next_s = 0.0
         self.truth = open(cfg.truth_log, "w", buffering=1) if cfg.truth_log else None
+        self.sensors = WorldSensors.from_config(cfg, self.world, self.scenario, n, host=cfg.host, seed=cfg.seed)
+        self._sensors_next_s = 0.0
         self.rng = np.random.default_rng([cfg.seed, 0x9E3779B9])
         self.field_ned = earth_field_ned(cfg.origin[0], cfg.origin[1])
         self.gps_every = max(1, int(round(cfg.imu_rate_hz / cfg.gps_rate_hz)))
@@ -313,6 +317,8 @@ class Px4Backend:
         if self.truth:
             self.truth.close()
             self.truth = None
+        if getattr(self, "sensors", None) is not None:
+            self.sensors.close()
 
     def _log(self, text: str) -> None:
         print(json.dumps({"event": text, "t_s": round(self.t_s, 4)}), flush=True)
@@ -455,6 +461,10 @@ class Px4Backend:
             self._since_collisions = 0.0
             self._collisions()
         self._send_sensors()
+        if self.sensors is not None and self.t_s >= self._sensors_next_s - 1e-9:  # the agents' camera, proximity
+            self._sensors_next_s = self.t_s + 0.01
+            st = self.state
+            self.sensors.tick(self.t_s, st.pos_ned_m, yaw_of(st.quat), ~st.on_ground)
         if self.truth is not None and self.t_s >= self._truth_next_s - 1e-9:
             self._truth_next_s = self.t_s + 1.0 / self.cfg.truth_hz
             self._write_truth(now)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .ardupilot_json import CMAC, vehicle_homes
+from .firmware_launch import FirmwareSwarm, start_backend
 from .px4_backend import px4_sim_port
 from .world import scenario_by_name
 
@@ -46,9 +47,10 @@ MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
 _PX4_ENV_DROP = ("PX4_SIMULATOR", "PX4_SIM_HOSTNAME", "PX4_SIM_HOST_ADDR", "PX4_SYS_AUTOSTART", "PX4_SIM_SPEED_FACTOR")
 
 
-def find_px4(cache: str | Path | None = None) -> Path | str:
-    """A folder with bin/px4 and etc/ (the tarball extracted into ``cache``), or why not."""
-    env = os.environ.get("SWARM_PX4_SITL")
+def find_px4(cache: str | Path | None = None, source: str | Path | None = None) -> Path | str:
+    """A folder with bin/px4 and etc/ (the tarball extracted into ``cache``), or why not.
+    ``source``: the folder or tarball (else $SWARM_PX4_SITL, else shared/autopilots)."""
+    env = str(source) if source else os.environ.get("SWARM_PX4_SITL")
     if env:
         src = Path(env)
     else:
@@ -128,39 +130,10 @@ class Px4Vehicle:
 
 
 @dataclass
-class Px4Swarm:
-    run_dir: Path
-    instance0: int
-    vehicles: list[Px4Vehicle]
-    backend: subprocess.Popen
-    truth_log: Path
-    backend_log: Path
-    ready_wall_s: list[float] = field(default_factory=list)
+class Px4Swarm(FirmwareSwarm):
+    """The PX4 backend and its PX4 processes (lifecycle, status and close as FirmwareSwarm's)."""
 
-    def __enter__(self) -> "Px4Swarm":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    @property
-    def procs(self) -> list[subprocess.Popen]:
-        return [v.proc for v in self.vehicles if v.proc is not None]
-
-    def alive(self) -> list[bool]:
-        return [v.proc is not None and v.proc.poll() is None for v in self.vehicles]
-
-    def backend_status(self) -> list[dict]:
-        """The backend's status lines so far."""
-        out = []
-        if self.backend_log.exists():
-            for line in self.backend_log.read_text().splitlines():
-                if line.startswith('{"t_s"'):
-                    try:
-                        out.append(json.loads(line))
-                    except json.JSONDecodeError:
-                        pass
-        return out
+    STATUS_PREFIX = '{"t_s"'
 
     def wait_ready(self, timeout_s: float = 120.0) -> list[float]:
         """Wait until every PX4 has a home and a global position and passes its pre-arm checks
@@ -219,35 +192,18 @@ class Px4Swarm:
         self.ready_wall_s = [ready[i] for i in range(n)]
         return self.ready_wall_s
 
-    def close(self, timeout_s: float = 10.0) -> dict[str, int | list[int | None]]:
-        """SIGINT to every PX4 and the backend, kill what is left after ``timeout_s``; their exit statuses."""
-        procs = self.procs
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        fw = [_reap(p, timeout_s) for p in procs]
-        if self.backend.poll() is None:
-            self.backend.send_signal(signal.SIGINT)
-        return {"firmware": fw, "backend": _reap(self.backend, timeout_s)}
-
-
-def _reap(p: subprocess.Popen, timeout_s: float) -> int:
-    try:
-        return p.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        return p.wait()
-
 
 def start_px4_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty", seed: int = 0,
                     px4_dir: str | Path | None = None, instance0: int = 0, speed: float = 1.0,
                     origin: tuple[float, float, float] = CMAC, yaw_deg: float = 0.0,
-                    backend_args: tuple[str, ...] = (), python: str = sys.executable) -> Px4Swarm:
+                    backend_args: tuple[str, ...] = (), python: str = sys.executable,
+                    backend_key=None) -> Px4Swarm:
     """The backend and N PX4s, started (not yet ready: call :meth:`Px4Swarm.wait_ready`).
 
     Vehicle i is PX4 instance ``instance0 + i`` (sysid instance + 1, so i + 1 with the default 0);
     its ports are checked free first. ``speed``: simulated s per wall s (PX4_SIM_SPEED_FACTOR too,
-    which scales PX4's link-loss timeouts). ``backend_args``: more ``sitl.px4_backend`` flags."""
+    which scales PX4's link-loss timeouts). ``backend_args``: more ``sitl.px4_backend`` flags;
+    ``backend_key``: a key or keyring for its sensor links (an inherited pipe)."""
     if px4_dir is None:
         found = find_px4()
         if isinstance(found, str):
@@ -268,13 +224,7 @@ def start_px4_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty", see
     cmd = [python, "-m", "sitl.px4_backend", "--n", str(n), "--instance0", str(instance0), "--scenario", scenario,
            "--seed", str(seed), "--truth-log", str(truth), "--yaw-deg", f"{yaw_deg:g}", "--speed", f"{speed:g}",
            "--origin", *(f"{x:.8f}" for x in origin), *backend_args]
-    backend = subprocess.Popen(cmd, cwd=ROOT, stdout=open(blog, "w"), stderr=subprocess.STDOUT)
-    end = time.monotonic() + 30
-    while not (blog.exists() and '"ports"' in blog.read_text()):  # listening before the firmwares start
-        if backend.poll() is not None or time.monotonic() > end:
-            backend.kill() if backend.poll() is None else None
-            raise RuntimeError(f"the PX4 backend did not start (rc {backend.poll()}): {blog.read_text()[-2000:]}")
-        time.sleep(0.05)
+    backend = start_backend(cmd, blog, '"ports"', key=backend_key, what="PX4 backend")  # listening first
     env = {k: v for k, v in os.environ.items() if k not in _PX4_ENV_DROP}
     env["PX4_SIM_MODEL"] = "none_iris"
     if speed != 1.0:

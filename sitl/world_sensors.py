@@ -19,19 +19,50 @@ the world's NED frame: the agent maps its autopilot's local frame onto it (``--l
 from __future__ import annotations
 
 import socket
+from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+from tyro.conf import arg
 from pymavlink.dialects.v20 import common as mavlink
 
+from comms.dataclass_config import text_flag
 from comms.radio.datagram import new_parser, parse_datagram
 from comms.radio.signing import LINK_AUTOPILOT, FrameSigner, Keyring, Verifier, as_keyring, verified_messages
 
 from .camera import CameraModel, CameraPose, png_with_pose, render_camera
 from .server_sensors import ENCAPSULATED_DATA_BYTES, PROXIMITY_SECTOR_DEG, proximity_ranges_near
 
-__all__ = ["WorldSensors"]
+__all__ = ["WorldSensors", "WorldSensorsConfig"]
 
 _CAMERA_COMPID = mavlink.MAV_COMP_ID_CAMERA
+
+
+def _load_keys(path: str):
+    from comms.radio.signing import load_keyring
+    return load_keyring(path) if path else None
+
+
+_KEY = text_flag(_load_keys, lambda v: "", "FILE")
+
+
+@dataclass(frozen=True)
+class WorldSensorsConfig:
+    """The world's sensors of a firmware backend (sitl.ardupilot_json, sitl.px4_backend): flags."""
+
+    sensors_port0: Annotated[int, arg(name="sensors-port0")] = 0
+    """If > 0: the world's camera (vehicle camera_vehicle) and proximity sensors for the agents,
+    vehicle i's on UDP sensors_port0 + i (sitl.world_sensors); 0: none."""
+    camera_vehicle: int = 0
+    """The vehicle whose nadir camera the world renders (the leader)."""
+    camera_hz: float = 2.0
+    """Camera frames per simulated s."""
+    proximity_hz: float = 10.0
+    """OBSTACLE_DISTANCE messages per simulated s, per airborne vehicle."""
+    proximity_range_m: Annotated[float, arg(name="proximity-range")] = 3.0
+    """Range of the 360-degree proximity sensor."""
+    signing_key: Annotated[object, _KEY] = field(default=None, repr=False)
+    """Signing key or keyring FILE for the sensor links (vehicle i: its autopilot key)."""
 
 
 class WorldSensors:
@@ -69,6 +100,15 @@ class WorldSensors:
         self.camera_frames = 0
         self.proximity_frames = 0
         self.refused = 0
+
+    @classmethod
+    def from_config(cls, cfg: WorldSensorsConfig, world, scenario, n: int, *, host: str, seed: int):
+        """The sensors a backend's config asks for, or None (``sensors_port0`` 0)."""
+        if cfg.sensors_port0 <= 0:
+            return None
+        return cls(world, scenario, n, port0=cfg.sensors_port0, host=host, camera_vehicle=cfg.camera_vehicle,
+                   camera_hz=cfg.camera_hz, proximity_hz=cfg.proximity_hz, proximity_range_m=cfg.proximity_range_m,
+                   keys=cfg.signing_key, seed=seed)
 
     def close(self) -> None:
         for s in self.socks:
