@@ -45,6 +45,7 @@ from comms.radio.client import NeighbourState, NeighbourStatus, RadioConfig, Rad
 from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio.reassembly import ReceivedPayload
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne
+from sitl.dynamics import DEFAULT_AIRFRAME
 
 from .autopilot import AutopilotLink
 from .camera import FolderCamera, MavlinkCamera, VideoCamera, make_camera
@@ -151,7 +152,10 @@ class Agent(ControlStep, MissionPhases):
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
         self.map = ObstacleMap()
-        self.shield = ShieldConfig(enabled=cfg.shield)
+        # a slower vehicle brakes later: the closing speed it may keep shrinks in proportion
+        ref = DEFAULT_AIRFRAME.tau_s
+        self.shield = ShieldConfig(enabled=cfg.shield, closing_gain_per_s=ShieldConfig.closing_gain_per_s
+                                   * min(1.0, ref / cfg.vehicle_response_s))
         self.cam_model = CameraModel()
         self.neighbours: dict[int, _Neighbour] = {}
         self._sender_clocks: dict[int, _SenderClock] = {}

@@ -41,7 +41,7 @@ import numpy as np
 from tyro.conf import UseAppendAction, arg
 
 from comms.dataclass_config import cli_from_dataclass
-from comms.radio.profiles import choose_profile, get_profile, shim_overrides
+from comms.radio.profiles import choose_profile, get_profile, profile_state_rate, shim_overrides
 from comms.radio.signing import KeyError_, Keyring, load_key, new_key
 from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name
@@ -128,15 +128,18 @@ class LaunchConfig:
     (robustness experiments; a killed child is not reported as a crash). With several UAVs per
     process, agentN kills the process that flies UAV N, and with it the others it flies; shim
     and sitl kill those."""
-    firmware: Literal["none", "ardupilot"] = "none"
+    firmware: Literal["none", "ardupilot", "px4"] = "none"
     """'none': sitl's vehicles (its emulation of ArduPilot or PX4, --flavour). 'ardupilot': N real
     ArduCopter SITL processes (--firmware-path, else $SWARM_ARDUPILOT_SITL and $SWARM_ARDUPILOT_PARM)
     over our world as their physics (sitl.ardupilot_json), the agents in companion mode on each
-    one's SERIAL2, camera and proximity from the world (sitl.world_sensors). Runs in real time
-    (the firmware paces itself); --kill fwN@S kills UAV N's firmware."""
-    firmware_path: Annotated[str, arg(metavar="ARDUCOPTER")] = ""
-    """The arducopter SITL binary for --firmware ardupilot (copter.parm beside it, or
-    $SWARM_ARDUPILOT_PARM)."""
+    one's SERIAL2. 'px4': N real PX4 SITL processes (none_iris, simulator_mavlink; --firmware-path
+    a PX4 folder with bin/px4 and etc/, else $SWARM_PX4_SITL) over our world (sitl.px4_backend),
+    the agents on each one's onboard link; N <= 10. Either way camera and proximity come from
+    the world (sitl.world_sensors); real time (the firmware paces itself); --kill fwN@S kills
+    UAV N's firmware."""
+    firmware_path: Annotated[str, arg(metavar="PATH")] = ""
+    """--firmware ardupilot: the arducopter SITL binary (copter.parm beside it, or
+    $SWARM_ARDUPILOT_PARM); px4: the PX4 folder (bin/px4, etc/) or its px4-sitl.tar.gz."""
     agents_per_process: Annotated[int, arg(metavar="K")] = 0
     """UAVs per agent process (an agent host, autonomy.flight.host, when > 1); 0: in lockstep
     ceil(N / cores) UAVs per process (fastest), in real time 1 up to N = 8, else max(cores, N / 8)
@@ -148,8 +151,10 @@ class LaunchConfig:
             raise ValueError(f"scheme must be 'semantic', 'digital' or 'none' (DecAF), got {self.scheme!r}")
         if self.channel not in ("awgn", "rayleigh"):
             raise ValueError(f"channel must be 'awgn' or 'rayleigh', got {self.channel!r}")
-        if self.firmware not in ("none", "ardupilot"):
-            raise ValueError(f"firmware must be 'none' or 'ardupilot', got {self.firmware!r}")
+        if self.firmware not in ("none", "ardupilot", "px4"):
+            raise ValueError(f"firmware must be 'none', 'ardupilot' or 'px4', got {self.firmware!r}")
+        if self.firmware == "px4" and self.n_uavs > 10:
+            raise ValueError("--firmware px4 flies at most 10 UAVs (PX4 instances above 9 share one offboard port)")
         if self.firmware != "none" and self.flavour != self.firmware:
             object.__setattr__(self, "flavour", self.firmware)  # the firmware decides what the vehicles are
         if self.firmware != "none" and self.agents_per_process not in (0, 1):
@@ -272,8 +277,18 @@ def process_keys(key: bytes | None, mode: str, n_uavs: int):
     return keys
 
 
-SWARM_COMPANION_PARM = Path(__file__).resolve().parents[2] / "sitl" / "params" / "swarm_companion.parm"
-"""ArduCopter settings a companion-flown swarm needs (each line says why), after copter.parm."""
+FIRMWARE_RESPONSE_S = {"ardupilot": 0.74}
+"""Each real firmware's horizontal velocity response over our physics (s to 63 % of a 1 m/s step
+in GUIDED, measured: docs/firmware.md); the agents' shield scales its closing gain by it."""
+
+
+def _px4_dir(path: str, run: Path) -> Path:
+    """A PX4 SITL folder (bin/px4, etc/), or its tarball unpacked (into the usual cache)."""
+    from sitl.px4_launch import find_px4
+    found = find_px4(source=path)
+    if isinstance(found, str):
+        raise RuntimeError(f"--firmware-path {path}: {found}")
+    return found
 
 
 def _start_firmware(cfg: LaunchConfig, run: Path, keys, progress: bool):
@@ -285,25 +300,33 @@ def _start_firmware(cfg: LaunchConfig, run: Path, keys, progress: bool):
     from sitl.ports import free_port_block
     from sitl.world import start_positions
 
-    exe = parm = None
-    if cfg.firmware_path:
-        exe = Path(cfg.firmware_path)
-        parm = Path(os.environ.get("SWARM_ARDUPILOT_PARM", exe.parent / "copter.parm"))
-        if not exe.is_file() or not parm.is_file():
-            raise RuntimeError(f"--firmware-path {exe}: need the arducopter binary and copter.parm beside it "
-                               "(or $SWARM_ARDUPILOT_PARM)")
     s0 = free_port_block(cfg.n_uavs)
+    sensors = ("--sensors-port0", str(s0))
     try:
-        fw = start_firmware_swarm(run / "firmware", cfg.n_uavs, scenario=cfg.scenario, seed=cfg.seed, exe=exe,
-                                  copter_parm=parm, extra_parm=SWARM_COMPANION_PARM,
-                                  backend_args=("--sensors-port0", str(s0)), backend_key=keys)
-    except FileNotFoundError as e:
-        raise RuntimeError(f"--firmware ardupilot: {e}") from None
+        if cfg.firmware == "px4":
+            from sitl.px4_launch import start_px4_swarm
+            fw = start_px4_swarm(run / "firmware", cfg.n_uavs, scenario=cfg.scenario, seed=cfg.seed,
+                                 px4_dir=_px4_dir(cfg.firmware_path, run) if cfg.firmware_path else None,
+                                 backend_args=sensors, backend_key=keys)
+        else:
+            exe = parm = None
+            if cfg.firmware_path:
+                exe = Path(cfg.firmware_path)
+                parm = Path(os.environ.get("SWARM_ARDUPILOT_PARM", exe.parent / "copter.parm"))
+                if not exe.is_file() or not parm.is_file():
+                    raise RuntimeError(f"--firmware-path {exe}: need the arducopter binary and copter.parm beside "
+                                       "it (or $SWARM_ARDUPILOT_PARM)")
+            fw = start_firmware_swarm(run / "firmware", cfg.n_uavs, scenario=cfg.scenario, seed=cfg.seed, exe=exe,
+                                      copter_parm=parm, backend_args=sensors,
+                                      backend_key=keys)
+    except (FileNotFoundError, ValueError) as e:
+        raise RuntimeError(f"--firmware {cfg.firmware}: {e}") from None
     fw.sensors_port0 = s0
     fw.starts_ne_m = start_positions(scenario_by_name(cfg.scenario), cfg.n_uavs)
     if progress:
-        print(f"swarm-launch: {cfg.n_uavs} real ArduCopter firmwares booting over our world "
-              f"(their EKFs use GPS after ~40 s; run folder {run / 'firmware'})", flush=True)
+        what = ("PX4", "~6 s") if cfg.firmware == "px4" else ("ArduCopter", "~40 s")
+        print(f"swarm-launch: {cfg.n_uavs} real {what[0]} firmwares booting over our world "
+              f"(their estimators are ready after {what[1]}; run folder {run / 'firmware'})", flush=True)
     try:
         fw.ready_wall_s = fw.wait_ready(timeout_s=cfg.startup_timeout_s)
     except TimeoutError as e:
@@ -395,8 +418,11 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                 cmd = [py, "-m", "autonomy.flight.cli", "--role", "leader" if i == 0 else "follower", "--uav", str(i)]
                 if firmware is not None:  # companion mode on SERIAL2, the world's sensors on their own link
                     v = firmware.vehicles[i]
-                    cmd += ["--autopilot", v.link(2), "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
+                    link = v.companion_link() if cfg.firmware == "px4" else v.link(2)
+                    cmd += ["--autopilot", link, "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
                             "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
+                    if cfg.firmware in FIRMWARE_RESPONSE_S:
+                        cmd += ["--vehicle-response", str(FIRMWARE_RESPONSE_S[cfg.firmware])]
                 else:
                     cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:
@@ -415,6 +441,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     "--receiver", cfg.channel, "--log-dir", str(run / "agents")]
             if cfg.rerun:
                 cmd += ["--recording-id", rec_id]
+            if profile.name != "sik":  # the agents' own automatic rate is the 57.6 kbit/s SiK budget's
+                cmd += ["--state-rate", "%g" % profile_state_rate(profile, cfg.n_uavs)[0]]
             if not cfg.shield:
                 cmd += ["--no-shield"]
             if cfg.log_observations:
