@@ -79,3 +79,47 @@ def test_payload_header_refuses_more_fragments_than_u16():
         PayloadHeader(image_id=1, capture_time_us=0, pose=LeaderPose(0, 0, 0, 0),
                       footprint=Footprint(((0, 0), (0, 1), (1, 1), (1, 0))), scheme=0,
                       symbol_count=1 << 24, bits_per_symbol=16, scale=1.0)
+
+
+def test_camera_refuses_a_png_chunk_longer_than_the_frame():
+    """A 970-byte frame whose tEXt chunk declares 4 278 190 165 bytes: OpenCV's PNG reader
+    allocated the declared length (4.1 GB peak RSS, the bench run's OOM); the camera now drops
+    it before cv2 sees it, and still decodes a genuine frame."""
+    import numpy as np
+    from pymavlink.dialects.v20 import common as M
+
+    from autonomy.flight.camera import MavlinkCamera, _png_too_large
+    from sitl.camera import CameraPose, png_with_pose
+    from tests.fuzz_cov.t_files import _fix_png_crcs
+    data = (CRASH_DIR / "png_pose" / "chunk_length_4gb").read_bytes()
+    bad = _fix_png_crcs(data[1:])
+    good = png_with_pose(np.zeros((64, 64, 3), np.uint8), CameraPose(1.0, 2.0, -5.0, 0.0), 3.0)
+    assert _png_too_large(bad) and not _png_too_large(good)
+    for png, frames, dropped in ((bad, 0, 1), (good, 1, 0)):
+        cam = MavlinkCamera()
+        parts = [png[i:i + 253] for i in range(0, len(png), 253)]
+        cam.feed(M.MAVLink_data_transmission_handshake_message(0, len(png), 0, 0, len(parts), 253, 0))
+        for k, part in enumerate(parts):
+            cam.feed(M.MAVLink_encapsulated_data_message(k, part.ljust(253, b"\0")))
+        assert (cam.frames, cam.dropped) == (frames, dropped)
+
+
+def test_reassembly_refuses_a_header_announcing_an_oversize_image():
+    """One header announcing 2^23-2^24 symbols made delivery allocate ~100-200 MB (the bench run's OOM,
+    2.1 GB over a libFuzzer run): refused and counted, an ordinary image still delivered."""
+    import numpy as np
+
+    from comms.radio.framing import build_header_fragment, fragment_payload
+    from comms.radio.payload import Footprint, LeaderPose, Payload, PayloadHeader, Scheme
+    from comms.radio.reassembly import Reassembler
+    pose, fp = LeaderPose(1.0, 2.0, -5.0, 0.0), Footprint(((0.0, 0.0),) * 4)
+
+    def header(n, image_id):
+        return PayloadHeader(image_id=image_id, scheme=Scheme.SEMANTIC, capture_time_us=0, pose=pose, footprint=fp,
+                             symbol_count=n, bits_per_symbol=8, scale=1.0)
+    ra = Reassembler()
+    assert ra.push(1, build_header_fragment(header(1 << 23, 7)), 0.0) == []
+    assert ra.stats.dropped["oversize_header"] == 1
+    p = Payload(header(1024, 8), np.arange(1024, dtype=np.uint16) % 256)
+    out = [ev for f in fragment_payload(p) for ev in ra.push(1, f, 0.1)]
+    assert len(out) == 1 and out[0].received_mask.all()

@@ -70,11 +70,26 @@ MAX_FRAME_PIXELS = 4096 * 4096
 
 
 def _png_too_large(data: bytes) -> bool:
-    """A PNG whose header declares more than :data:`MAX_FRAME_PIXELS`: cv2 would allocate it
-    before reading the data (a few hundred bytes on the link could ask for gigabytes)."""
-    if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
-        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        return w * h > MAX_FRAME_PIXELS
+    """A PNG that asks cv2 to allocate more than it holds: a header declaring more than
+    :data:`MAX_FRAME_PIXELS`, or any chunk declaring more bytes than the buffer has left (OpenCV's
+    PNG reader allocates a chunk's declared length before reading it: a 970-byte frame whose
+    tEXt chunk declared 4 278 190 165 bytes took 4.1 GB; found by tests/fuzz_cov). Anything that
+    is not a PNG is left to cv2 (it refuses it)."""
+    if len(data) < 8 or data[:8] != b"\x89PNG\r\n\x1a\n":
+        return False
+    i = 8
+    while i + 8 <= len(data):
+        n = int.from_bytes(data[i:i + 4], "big")
+        kind = data[i + 4:i + 8]
+        if n > len(data) - i - 12:
+            return True
+        if kind == b"IHDR" and n >= 8:
+            w, h = int.from_bytes(data[i + 8:i + 12], "big"), int.from_bytes(data[i + 12:i + 16], "big")
+            if w * h > MAX_FRAME_PIXELS:
+                return True
+        if kind == b"IEND":
+            break
+        i += 12 + n
     return False
 
 

@@ -46,12 +46,17 @@ class ReassemblyConfig:
     """Delivered image ids remembered per sender, to recognise late duplicates as stale."""
     max_fragments_before_header: int = 256
     """Data fragments held for an image whose header has not arrived yet (memory bound)."""
+    max_symbol_count: int = 1 << 16
+    """Largest image a header may announce (real values). An image is assembled into arrays of
+    its announced size (codes, mask and values, ~12 bytes a symbol): the format's own limit
+    (2^24) let one forged header cost ~200 MB at delivery (found by tests/fuzz_cov). Ours send
+    1024 (2304 at the paper's 1152 channel uses); 65536 leaves 28x room."""
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         for name in ("max_images_in_flight", "restart_gap", "recent_window",
-                     "max_fragments_before_header"):
+                     "max_fragments_before_header", "max_symbol_count"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -135,6 +140,9 @@ class Reassembler:
             frag = parse_fragment(data)
         except PayloadError as err:
             self.stats.dropped[err.reason] += 1
+            return []
+        if isinstance(frag, HeaderFragment) and frag.header.symbol_count > self.config.max_symbol_count:
+            self.stats.dropped["oversize_header"] += 1  # bounded memory: never assembled
             return []
         src = self._sources.setdefault(source_sysid, _Source())
         out: list[ReceivedPayload] = []
