@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--schemes", nargs="+", default=["semantic", "none"])
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--flavours", nargs="+", default=["ardupilot"])
-    p.add_argument("--firmware", choices=("none", "ardupilot"), default="none",
+    p.add_argument("--firmware", choices=("none", "ardupilot", "px4"), default="none",
                    help="fly real firmware (swarm-launch --firmware; real time, ~40 s of EKF boot per flight): "
                         "the flavour column then reads e.g. ardupilot-firmware")
     p.add_argument("--shield", nargs="+", choices=("on", "off"), default=["on", "off"])
@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                "--out", str(out / name)] + (["--no-shield"] if shield == "off" else []) \
             + (["--firmware", a.firmware] if a.firmware != "none" else [])
         r = subprocess.run(cmd, capture_output=True, text=True)
+        (out / name).mkdir(parents=True, exist_ok=True)
+        (out / name / "launcher.out").write_text(r.stdout + r.stderr)  # why a cell had no summary
         f = out / name / "summary.json"
         s = json.loads(f.read_text()) if f.exists() else {"result": f"no summary (exit {r.returncode})"}
         row = {"scheme": scheme, "scene": scene, "shield": shield,

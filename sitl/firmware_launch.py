@@ -260,7 +260,7 @@ def start_firmware_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty"
         if isinstance(found, str):
             raise FileNotFoundError(found)
         exe, copter_parm = exe or found[0], copter_parm or found[1]
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()  # the processes run in their own folders (and the backend in ROOT)
     run_dir.mkdir(parents=True, exist_ok=True)
     k0 = free_instances(n) if instance0 is None else instance0
     homes = vehicle_homes(scenario_by_name(scenario), n, origin, yaw_deg)

@@ -213,10 +213,14 @@ def start_px4_swarm(run_dir: str | Path, n: int, *, scenario: str = "empty", see
     if not 1 <= n <= 10 or instance0 + n > 10:
         raise ValueError("PX4 instances 0..9 only (above 9 every instance shares offboard port 14549)")
     busy = _instances_free(instance0, n)
+    end = time.monotonic() + 20.0  # a backend or PX4 of the previous run may still be closing its sockets
+    while busy and time.monotonic() < end:
+        time.sleep(0.5)
+        busy = _instances_free(instance0, n)
     if busy:
         raise RuntimeError(f"PX4 instances {instance0}..{instance0 + n - 1}: ports held ({', '.join(busy)}): "
                            "a PX4 or simulator left running? choose another instance0")
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()  # the processes run in their own folders (and the backend in ROOT)
     run_dir.mkdir(parents=True, exist_ok=True)
     homes = vehicle_homes(scenario_by_name(scenario), n, origin, yaw_deg)
     truth = run_dir / "truth.jsonl"

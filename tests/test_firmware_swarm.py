@@ -1,4 +1,4 @@
-"""``swarm-launch --firmware ardupilot``: the default mission flown by N = 4 real ArduCopter SITL
+"""``swarm-launch --firmware ardupilot|px4``: the default mission flown by N = 4 real ArduCopter (or PX4) SITL
 firmwares over our world (sitl.ardupilot_json as their physics, sitl.world_sensors as the
 leader's camera and everyone's proximity, the agents in companion mode on SERIAL2).
 
@@ -39,12 +39,19 @@ def _autopilot_warnings(run: Path) -> list[str]:
             if "autopilot says" in line]
 
 
-def _launch(tmp_path: Path, *extra: str) -> tuple[dict, str]:
-    before = set(_arducopter_procs())
+def _px4_procs() -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "bin/px4"], capture_output=True, text=True).stdout
+    return out.splitlines()
+
+
+def _launch(tmp_path: Path, *extra: str, firmware: str = "ardupilot") -> tuple[dict, str]:
+    procs = _px4_procs if firmware == "px4" else _arducopter_procs
+    before = set(procs())
     run = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--firmware", "ardupilot", "-n", "4",
+    r = subprocess.run([sys.executable, "-m", "autonomy.flight.launcher", "--firmware", firmware, "-n", "4",
                         "--no-rerun", "--out", str(run), *extra], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert set(_arducopter_procs()) <= before, "a firmware process outlived the run"
+    assert set(procs()) <= before, "a firmware process outlived the run"
+    assert (run / "summary.json").exists(), r.stdout[-3000:] + r.stderr[-3000:]
     return json.loads((run / "summary.json").read_text()), r.stdout + r.stderr
 
 
@@ -67,3 +74,15 @@ def test_a_killed_firmware_is_reported_lost_and_the_others_fly_on(tmp_path, ardu
     assert s["crashed"] is None
     assert s["success"], out[-3000:]  # the other three reach the target in formation
     assert s["collisions"] == 0
+
+
+@pytest.mark.timeout(600)
+def test_default_mission_on_four_real_px4s(tmp_path):
+    from sitl.px4_launch import find_px4
+    found = find_px4()
+    if isinstance(found, str):
+        pytest.skip(found)
+    s, out = _launch(tmp_path, firmware="px4")
+    assert s["success"], out[-3000:]
+    assert s["collisions"] == 0 and s["map_recall_min"] == 1.0
+    assert s["firmware"]["kind"] == "px4"
