@@ -6,7 +6,10 @@ TARGET_LOCAL_NED, velocity only, as the agents send them) and prints, from the w
 log, the time to 63 % of each step and its peak: what the agents' shield is told
 (``swarm-launch --firmware ardupilot`` passes ``--vehicle-response``). sitl's airframe: 0.25 s.
 
-    .venv/bin/python bench/bench_firmware_step.py [--parm EXTRA.parm] [--out DIR]
+    .venv/bin/python bench/bench_firmware_step.py [--parm EXTRA.parm] [--out DIR] [--quick]
+
+``--quick``: 2 s steps (the smoke test; the EKF's ~40 s boot stays). Without the firmware it
+says why and exits 0.
 """
 
 from __future__ import annotations
@@ -27,14 +30,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench/bench_firmware_step.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--parm", help="a .parm loaded after copter.parm and quadx_json.parm (a tuning to try)")
     ap.add_argument("--out", help="run folder (default: a fresh temporary one)")
+    ap.add_argument("--step-s", type=float, default=4.0, help="seconds of each velocity step")
+    ap.add_argument("--quick", action="store_true", help="2 s steps (smoke test)")
     a = ap.parse_args(argv)
+    if a.quick:
+        a.step_s = 2.0
     from pymavlink import mavutil
 
     from sitl.firmware_launch import find_ardupilot, start_firmware_swarm
     found = find_ardupilot()
     if isinstance(found, str):
-        print(f"bench_firmware_step: {found}", file=sys.stderr)
-        return 2
+        print(json.dumps({"skipped": found}))
+        return 0
     run = Path(a.out or tempfile.mkdtemp(prefix="fw_step_"))
     sw = start_firmware_swarm(run, 1, scenario="empty", extra_parm=a.parm)
     marks = []
@@ -53,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(12)
         for vn in (0.0, 1.0, -1.0, 0.0):
             marks.append((time.monotonic(), vn))
-            end = time.monotonic() + 4
+            end = time.monotonic() + a.step_s
             while time.monotonic() < end:
                 m.mav.set_position_target_local_ned_send(0, 1, 1, 1, VEL_ONLY, 0, 0, 0, vn, 0, 0, 0, 0, 0, 0, 0)
                 time.sleep(0.1)
@@ -62,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [json.loads(line) for line in open(run / "truth.jsonl")]
     w = [(r["wall_s"], r["vel_ned_m_s"][0][0]) for r in rows]
     out = []
-    for (ta, va), (tb, _) in zip(marks[1:], marks[2:] + [(marks[-1][0] + 4, None)]):
+    for (ta, va), (tb, _) in zip(marks[1:], marks[2:] + [(marks[-1][0] + a.step_s, None)]):
         seg = [(t, v) for t, v in w if ta <= t < tb]
         if not seg:
             continue
