@@ -45,7 +45,6 @@ from comms.radio.client import NeighbourState, NeighbourStatus, RadioConfig, Rad
 from comms.radio.payload import Footprint, LeaderPose, Payload, Scheme
 from comms.radio.reassembly import ReceivedPayload
 from sitl.camera import CameraModel, CameraPose, footprint_corners_ne
-from sitl.dynamics import DEFAULT_AIRFRAME
 
 from .autopilot import AutopilotLink
 from .camera import FolderCamera, MavlinkCamera, VideoCamera, make_camera
@@ -59,12 +58,6 @@ from .safety import ShieldConfig
 __all__ = ["Agent", "AgentStats", "missed_steps",
            # the agent's parts, importable from here too
            "AgentConfig", "AgentError", "AutopilotLink", "MavlinkCamera", "FolderCamera", "VideoCamera", "NullHooks"]
-
-
-SHIELD_LAG_SPEED_M_S = 0.4
-"""Closing speed (m/s) at which a vehicle slower than sitl's enters its shield's margins: real
-ArduCopter (0.74 s response) grazed obstacles at 0.098 m and UAVs at 0.18 m with the tuned 0.15 m
-margins and a scaled gain; 0.4 m/s x 0.49 s adds 0.2 m."""
 
 
 @dataclass
@@ -158,16 +151,7 @@ class Agent(ControlStep, MissionPhases):
         if self.codec is not None:
             self.receiver = self.codec.config.receiver_index(cfg.receiver)
         self.map = ObstacleMap()
-        # a slower vehicle brakes later: the closing speed it may keep shrinks in proportion, and
-        # the gaps it keeps grow by what it travels in the extra lag at a shield-bounded closing
-        # speed (SHIELD_LAG_SPEED_M_S); sitl's own airframe (0.25 s) keeps the tuned values
-        ref = DEFAULT_AIRFRAME.tau_s
-        lag = max(0.0, cfg.vehicle_response_s - ref)
-        base = ShieldConfig()
-        self.shield = ShieldConfig(enabled=cfg.shield,
-                                   closing_gain_per_s=base.closing_gain_per_s * min(1.0, ref / cfg.vehicle_response_s),
-                                   obstacle_margin_m=base.obstacle_margin_m + SHIELD_LAG_SPEED_M_S * lag,
-                                   neighbour_margin_m=base.neighbour_margin_m + SHIELD_LAG_SPEED_M_S * lag)
+        self.shield = ShieldConfig(enabled=cfg.shield)
         self.cam_model = CameraModel()
         self.neighbours: dict[int, _Neighbour] = {}
         self._sender_clocks: dict[int, _SenderClock] = {}

@@ -139,10 +139,6 @@ class AgentConfig:
     """n_min,n_max,e_min,e_max (m): walls the shield keeps the vehicle inside; empty: no fence."""
     shield: bool = True
     """Collision shield between the policy and the autopilot (autonomy.flight.safety); --no-shield: the policy alone."""
-    vehicle_response_s: Annotated[float, arg(name="vehicle-response")] = 0.25
-    """The autopilot's horizontal velocity response (s to 63 % of a step): sitl's airframe 0.25 s.
-    The shield allows closing speeds in proportion (a vehicle 3x slower to brake gets a third of
-    the closing gain); real ArduCopter over our physics measured 0.74 s (docs/firmware.md)."""
     min_obstacle_radius_m: float = 0.3
     """Detections smaller than this are not obstacles (the smallest scenario obstacle is 0.45 m;
     UAV shadows are 0.18 m)."""
@@ -199,8 +195,6 @@ class AgentConfig:
         g = self.geofence_ne_m
         if g is not None and (len(g) != 4 or not (g[0] < g[1] and g[2] < g[3])):
             raise ValueError(f"geofence must be n_min,n_max,e_min,e_max with min < max, got {g}")
-        if not 0.01 <= self.vehicle_response_s <= 10.0:
-            raise ValueError(f"vehicle_response_s must be in 0.01..10 s, got {self.vehicle_response_s}")
         if (self.role == "leader") != (self.uav_index == 0):
             raise ValueError("the leader is uav_index 0 and every follower has uav_index >= 1")
 

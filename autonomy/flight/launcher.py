@@ -277,9 +277,6 @@ def process_keys(key: bytes | None, mode: str, n_uavs: int):
     return keys
 
 
-FIRMWARE_RESPONSE_S = {"ardupilot": 0.74}
-"""Each real firmware's horizontal velocity response over our physics (s to 63 % of a 1 m/s step
-in GUIDED, measured: docs/firmware.md); the agents' shield scales its closing gain by it."""
 
 
 def _px4_dir(path: str, run: Path) -> Path:
@@ -421,8 +418,6 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     link = v.companion_link() if cfg.firmware == "px4" else v.link(2)
                     cmd += ["--autopilot", link, "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
                             "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
-                    if cfg.firmware in FIRMWARE_RESPONSE_S:
-                        cmd += ["--vehicle-response", str(FIRMWARE_RESPONSE_S[cfg.firmware])]
                 else:
                     cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:
