@@ -122,7 +122,10 @@ def main() -> None:
     ap.add_argument("--relay", type=int, nargs="+", default=[0, 3], help="space.relay_hops values")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="N = 16, 2 s, relay 3 only (the bench smoke test)")
     args = ap.parse_args()
+    if args.quick:
+        args.n, args.seconds, args.relay = [16], 2.0, [3]
     print("N   profile    range_m relay  state_Hz budget%  payload<=1s  p95_s  air%glob  local%mean/max  "
           "state_deliv(in range)  leader_deliv  relayed  collis  overload  wall_s")
     for n in args.n:

@@ -5,6 +5,7 @@ sitl in both flavours; fault injection (a follower or the leader killed mid-run)
 """
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -99,7 +100,8 @@ def test_leader_killed_followers_fall_back_to_local_sensing(tmp_path):
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
     """Agents as separate processes against sitl as a real autopilot would be; the pilot
-    takes vehicle 2 over by a mode change and its agent stops commanding."""
+    takes vehicle 2 over by a mode change: its agent stops commanding (it stays up, broadcasting
+    its state flagged piloted, so the swarm flies round it) and, stopped, does not land it."""
     n = 4
     sim, base = start_sitl(n, "--flavour", flavour, "--clock", "realtime")
     shim = subprocess.Popen([sys.executable, "-m", "comms.radio.shim", "--port", "0"], stdout=subprocess.PIPE, text=True)
@@ -123,12 +125,23 @@ def test_companion_mode_against_sitl_and_pilot_takeover(tmp_path, flavour):
         # the pilot takes over: LOITER / HOLD
         hold = (1, 5) if flavour == "ardupilot" else (1, 4, 3)
         assert g.command(M.MAV_CMD_DO_SET_MODE, *hold).result == 0
-        assert agents[1].wait(timeout=30) == 0
-        assert "pilot has control" in (tmp_path / "agent1.out").read_text()
+        end = time.monotonic() + 30
+        while "pilot has control" not in (tmp_path / "agent1.out").read_text() and time.monotonic() < end:
+            g.pump(0.5)
+        assert "taken over" in (tmp_path / "agent1.out").read_text()
+        g.pump(3.0)
         hb = g.wait("HEARTBEAT")
         assert hb.custom_mode != offboard  # the agent did not fight the pilot
         for i in (0, 2, 3):
             assert agents[i].poll() is None  # the rest fly on
+        end = time.monotonic() + 15
+        while time.monotonic() < end and "UAV 1 was taken over" not in (tmp_path / "agent2.out").read_text():
+            g.pump(0.5)
+        assert "UAV 1 was taken over" in (tmp_path / "agent2.out").read_text()  # the swarm heard it
+        agents[1].send_signal(signal.SIGINT)
+        assert agents[1].wait(timeout=30) == 0
+        assert "commanding LAND" not in (tmp_path / "agent1.out").read_text()  # the pilot's vehicle, not the agent's
+        assert g.wait("HEARTBEAT").custom_mode != offboard
         g.close()
     finally:
         for p in agents:

@@ -189,11 +189,14 @@ class Agent(ControlStep, MissionPhases):
     @property
     def formation_n(self) -> int:
         """The swarm size the formation is flown for: N less the UAVs pilots have taken over and
-        the neighbours gone silent (heard once, not for NEIGHBOUR_GONE_S)."""
+        the neighbours gone silent (heard once, not for NEIGHBOUR_GONE_S), within the policy's
+        trained range."""
         t = self.t_now_s
         gone = sum(1 for sid, nb in self.neighbours.items()
                    if sid not in self.piloted_uavs and t is not None and t - nb.t_s > self.NEIGHBOUR_GONE_S)
-        return max(1, self.cfg.n_uavs - len(self.piloted_uavs) - gone)
+        # never below the policy's trained range (its size input, not the Hausdorff template): N = 4
+        # less one flies as 4 with a neighbour missing, which the policy refuses to be told
+        return max(self.policy.cfg.n_uavs_min, self.cfg.n_uavs - len(self.piloted_uavs) - gone)
 
     # -- small pieces ----------------------------------------------------------------------
 

@@ -63,7 +63,8 @@ class Mission:
         pos = pos_all[keep, :2]
         airborne = pos_all[keep, 2] < -(self.altitude_m - 0.5)
         for i in row.get("contacts", []):
-            self.collisions.append({"t_s": row["t_s"], "uav": i})
+            if i not in self.lost:  # a UAV whose firmware died falls where it was: not the swarm's contact
+                self.collisions.append({"t_s": row["t_s"], "uav": i})
         if not airborne.all() or not len(pos):
             return
         if self.started_s is None:
