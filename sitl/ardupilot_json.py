@@ -33,13 +33,11 @@ from __future__ import annotations
 import json
 import math
 import selectors
-import signal
 import socket
 import struct
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -463,30 +461,14 @@ class JsonBackendCli:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from comms.dataclass_config import cli_from_dataclass
-    a = cli_from_dataclass(JsonBackendCli, argv, prog="python -m sitl.ardupilot_json", description=(
+    from .backend_cli import serve
+    def first(b) -> dict:  # the line the launcher waits for
+        return {"homes": b.home_args(), "ports": b.ports, "starts_ned_m": b.starts.tolist()}
+    return serve(JsonBackendCli, JsonBackend, first, argv,
+                 prog="python -m sitl.ardupilot_json", description=(
         "Physics backend of real ArduCopter SITL over ArduPilot's JSON interface: vehicle i answers firmware "
         "instance instance0+i (arducopter -I instance0+i --model JSON:127.0.0.1) on UDP 9002+10(instance0+i). "
         "Prints each vehicle's --home, then a JSON status line per second."))
-    try:
-        backend = JsonBackend(a.backend)
-    except (OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    stopping = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
-    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
-    print(json.dumps({"homes": backend.home_args(), "ports": backend.ports,
-                      "starts_ned_m": backend.starts.tolist()}), flush=True)
-    try:
-        backend.run(duration_s=a.duration, stop=lambda: bool(stopping))
-    finally:
-        summary = {"summary": backend.status()}
-        backend.close()
-        print(json.dumps(summary), flush=True)
-        if a.summary:
-            Path(a.summary).write_text(json.dumps(summary["summary"], indent=1))
-    return 0
 
 
 if __name__ == "__main__":

@@ -43,12 +43,10 @@ from __future__ import annotations
 import json
 import math
 import selectors
-import signal
 import socket
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -594,30 +592,14 @@ class Px4BackendCli:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from comms.dataclass_config import cli_from_dataclass
-    a = cli_from_dataclass(Px4BackendCli, argv, prog="python -m sitl.px4_backend", description=(
+    from .backend_cli import serve
+    def first(b) -> dict:  # the line the launcher waits for
+        return {"ports": b.ports, "homes": b.homes(), "starts_ned_m": b.starts.tolist()}
+    return serve(Px4BackendCli, Px4Backend, first, argv,
+                 prog="python -m sitl.px4_backend", description=(
         "Physics backend of real PX4 SITL (simulator_mavlink): vehicle i listens on TCP 4560+instance0+i, where "
         "PX4_SIM_MODEL=none_iris px4 -i instance0+i connects. Prints the ports and starts, then a JSON status line "
         "per second."))
-    try:
-        backend = Px4Backend(a.backend)
-    except (OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    stopping = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
-    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
-    print(json.dumps({"ports": backend.ports, "homes": backend.homes(), "starts_ned_m": backend.starts.tolist()}),
-          flush=True)
-    try:
-        backend.run(duration_s=a.duration, stop=lambda: bool(stopping))
-    finally:
-        summary = {"summary": backend.status()}
-        backend.close()
-        print(json.dumps(summary), flush=True)
-        if a.summary:
-            Path(a.summary).write_text(json.dumps(summary["summary"], indent=1))
-    return 0
 
 
 if __name__ == "__main__":
