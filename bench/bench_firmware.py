@@ -29,21 +29,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sitl.firmware_launch import find_ardupilot, start_firmware_swarm  # noqa: E402
 
 
-def _last_truth(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    with open(path, "rb") as f:
-        f.seek(0, 2)
-        f.seek(max(0, f.tell() - 8000))
-        lines = [t for t in f.read().decode(errors="replace").splitlines() if t.endswith("}")]
-    return json.loads(lines[-1]) if lines else None
-
-
-def _cpu(p: psutil.Process) -> float:
-    t = p.cpu_times()
-    return t.user + t.system
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=4)
@@ -75,14 +60,13 @@ def main(argv: list[str] | None = None) -> int:
                 ready = None
             else:
                 ready = swarm.wait_ready(a.ready_timeout)
-            procs = [psutil.Process(p.pid) for p in swarm.procs]
-            backend = psutil.Process(swarm.backend.pid)
-            c0 = [_cpu(p) for p in procs] + [_cpu(backend)]
-            tr0, w0 = _last_truth(swarm.truth_log), time.monotonic()
+            procs = swarm.procs
+            c0 = swarm.cpu_s
+            tr0, w0 = swarm.last_truth(), time.monotonic()
             load0 = psutil.getloadavg()[0]
             time.sleep(a.seconds)
-            c1 = [_cpu(p) for p in procs] + [_cpu(backend)]
-            tr1, w1 = _last_truth(swarm.truth_log), time.monotonic()
+            c1 = swarm.cpu_s
+            tr1, w1 = swarm.last_truth(), time.monotonic()
             status = swarm.backend_status()[-1]
             # the truth lines carry the backend's monotonic clock: the same clock as ours
             rtf = (tr1["t_s"] - tr0["t_s"]) / (tr1["wall_s"] - tr0["wall_s"])

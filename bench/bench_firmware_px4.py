@@ -28,21 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sitl.px4_launch import find_px4, start_px4_swarm  # noqa: E402
 
 
-def _last_truth(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    with open(path, "rb") as f:
-        f.seek(0, 2)
-        f.seek(max(0, f.tell() - 8000))
-        lines = [t for t in f.read().decode(errors="replace").splitlines() if t.endswith("}")]
-    return json.loads(lines[-1]) if lines else None
-
-
-def _cpu(p: psutil.Process) -> float:
-    t = p.cpu_times()
-    return t.user + t.system
-
-
 class _Offboard:
     """Each vehicle's companion link streaming a 5 m position hold (OFFBOARD, armed)."""
 
@@ -72,7 +57,7 @@ class _Offboard:
                     m.mav.command_long_send(v.sysid, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
                     m.mav.command_long_send(v.sysid, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             self.pump(1.0)
-            t = _last_truth(self.swarm.truth_log)
+            t = self.swarm.last_truth()
             if t and all(z < -4.7 for _n, _e, z in t["pos_ned_m"]):
                 return True
         return False
@@ -108,17 +93,16 @@ def main(argv: list[str] | None = None) -> int:
                 off = _Offboard(swarm)
                 flying = off.take_off()
                 off.pump(5.0)  # settle at 5 m before measuring
-            procs = [psutil.Process(p.pid) for p in swarm.procs]
-            backend = psutil.Process(swarm.backend.pid)
-            c0 = [_cpu(p) for p in procs] + [_cpu(backend)]
-            tr0, w0 = _last_truth(swarm.truth_log), time.monotonic()
+            procs = swarm.procs
+            c0 = swarm.cpu_s
+            tr0, w0 = swarm.last_truth(), time.monotonic()
             load0 = psutil.getloadavg()[0]
             if off is not None:
                 off.pump(a.seconds)
             else:
                 time.sleep(a.seconds)
-            c1 = [_cpu(p) for p in procs] + [_cpu(backend)]
-            tr1, w1 = _last_truth(swarm.truth_log), time.monotonic()
+            c1 = swarm.cpu_s
+            tr1, w1 = swarm.last_truth(), time.monotonic()
             status = swarm.backend_status()[-1]
             rtf = (tr1["t_s"] - tr0["t_s"]) / (tr1["wall_s"] - tr0["wall_s"])
             cpu = [(b - a_) / (w1 - w0) for a_, b in zip(c0, c1)]

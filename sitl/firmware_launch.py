@@ -143,6 +143,22 @@ class FirmwareSwarm:
     def alive(self) -> list[bool]:
         return [v.proc is not None and v.proc.poll() is None for v in self.vehicles]
 
+    def last_truth(self) -> dict | None:
+        """The truth log's newest row (read from its tail), or None before the first."""
+        if not self.truth_log.exists():
+            return None
+        with open(self.truth_log, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 8000))
+            lines = [t for t in f.read().decode(errors="replace").splitlines() if t.endswith("}")]
+        return json.loads(lines[-1]) if lines else None
+
+    @property
+    def cpu_s(self) -> list[float]:
+        """CPU seconds (user + system) of each firmware process, then the backend's."""
+        import psutil
+        return [sum(psutil.Process(p.pid).cpu_times()[:2]) for p in self.procs + [self.backend]]
+
     def backend_status(self) -> list[dict]:
         """The backend's status lines so far."""
         out = []
