@@ -143,6 +143,22 @@ class FirmwareSwarm:
     def alive(self) -> list[bool]:
         return [v.proc is not None and v.proc.poll() is None for v in self.vehicles]
 
+    def serve(self, ready_timeout_s: float, links) -> int:
+        """Wait for the estimators, print the links (``links(vehicle)`` -> dict), serve until
+        Ctrl-C or SIGTERM, close everything and print the exit statuses (the modules' CLIs)."""
+        stop = []
+        signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+        try:
+            print(json.dumps({"ready_wall_s": self.wait_ready(ready_timeout_s),
+                              "links": [links(v) for v in self.vehicles]}), flush=True)
+            while not stop:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            print(json.dumps({"closed": self.close()}), flush=True)
+        return 0
+
     def last_truth(self) -> dict | None:
         """The truth log's newest row (read from its tail), or None before the first."""
         if not self.truth_log.exists():
@@ -321,18 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=150.0)
     a = ap.parse_args(argv)
     swarm = start_firmware_swarm(a.run_dir, a.n, scenario=a.scenario, speedup=a.speedup)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    try:
-        print(json.dumps({"ready_wall_s": swarm.wait_ready(a.ready_timeout),
-                          "links": [{s: v.link(s) for s in v.serial_ports} for v in swarm.vehicles]}), flush=True)
-        while not stop:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        print(json.dumps({"closed": swarm.close()}), flush=True)
-    return 0
+    return swarm.serve(a.ready_timeout, lambda v: {s: v.link(s) for s in v.serial_ports})
 
 
 if __name__ == "__main__":

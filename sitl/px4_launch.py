@@ -24,9 +24,7 @@ extracted once into ``SWARM_PX4_CACHE`` (default ``~/.cache/semanticbc-swarm``)/
 
 from __future__ import annotations
 
-import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -273,19 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=120.0)
     a = ap.parse_args(argv)
     swarm = start_px4_swarm(a.run_dir, a.n, scenario=a.scenario, seed=a.seed, instance0=a.instance0)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    try:
-        print(json.dumps({"ready_wall_s": swarm.wait_ready(a.ready_timeout),
-                          "links": [{"onboard": v.companion_link(), "gcs": v.gcs_link()} for v in swarm.vehicles]}),
-              flush=True)
-        while not stop:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        print(json.dumps({"closed": swarm.close()}), flush=True)
-    return 0
+    return swarm.serve(a.ready_timeout, lambda v: {"onboard": v.companion_link(), "gcs": v.gcs_link()})
 
 
 if __name__ == "__main__":
