@@ -199,9 +199,10 @@ def test_launcher_ctrl_c_stops_every_child(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "autonomy.flight.launcher", "-n", "4", "--out", str(out), "--base-port",
                           str(base), "--no-rerun"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and not list((out / "agents").glob("agent_*.jsonl")):
-        time.sleep(0.5)
-    time.sleep(2.0)
+    # every child up (agent logs open), then Ctrl-C at once, long before any mission could end
+    # (waiting 2 s more let a fast lockstep run reach its target first under CI's load)
+    while time.monotonic() < deadline and len(list((out / "agents").glob("agent_*.jsonl"))) < 4:
+        time.sleep(0.2)
     p.send_signal(signal.SIGINT)
     p.wait(timeout=60)
     time.sleep(0.5)
