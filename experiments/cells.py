@@ -17,7 +17,7 @@ import numpy as np
 
 __all__ = ["CELL_VERSION", "cell_models", "run_cell", "sha256_file"]
 
-CELL_VERSION = {"codec": 1, "codec_pair": 1, "digital": 1, "perception": 2, "formation": 2, "flight": 1, "curve": 1}
+CELL_VERSION = {"codec": 2, "codec_pair": 2, "digital": 1, "perception": 2, "formation": 2, "flight": 1, "curve": 1}
 
 _FLIGHT_POLICY = {"none": "models/policy_decaf.pt"}
 
@@ -60,6 +60,12 @@ def _ci95(x: np.ndarray) -> list[float]:
     return [float(np.mean(x)) - h, float(np.mean(x)) + h]
 
 
+def _link_args(p: dict) -> dict:
+    """'ideal' (issue 3's path: float symbols quantised once, then the channel) or 'radio'
+    (comms.codec.link: the shim requantises after the channel; fragments lost at ``fragment_loss``)."""
+    return {"link": p.get("link", "ideal"), "fragment_loss": float(p.get("fragment_loss", 0.0))}
+
+
 def _codec(p: dict) -> dict:
     from comms.codec.evaluate import psnr_db, render_eval_images, semantic_transmit, ssim
     from comms.codec.semantic import load_codec
@@ -68,7 +74,8 @@ def _codec(p: dict) -> dict:
     codec = load_codec(p["codec"])
     images = render_eval_images(codec.config, int(p["images"]), views=render_views, seed=int(p["seed"]))
     rng = np.random.default_rng([int(p["seed"]), int(round(float(p["snr_db"]) * 100)) + 10_000])
-    out = semantic_transmit(codec, images, channel=p["channel"], snr_db=float(p["snr_db"]), rng=rng)
+    out = semantic_transmit(codec, images, channel=p["channel"], snr_db=float(p["snr_db"]), rng=rng,
+                            **_link_args(p))
     ps, ss = psnr_db(images, out), ssim(images, out)
     return {"psnr_db": float(ps.mean()), "psnr_ci95": _ci95(ps), "ssim": float(ss.mean()), "ssim_ci95": _ci95(ss),
             "images": len(images), "channel_uses": int(codec.config.n_real // 2)}
@@ -91,7 +98,7 @@ def _codec_pair(p: dict) -> dict:
     for path, codec in codecs.items():
         rng = np.random.default_rng([int(p["seed"]), int(round(float(p["snr_db"]) * 100)) + 30_000])
         psnr[path] = psnr_db(images, semantic_transmit(codec, images, channel=p["channel"],
-                                                       snr_db=float(p["snr_db"]), rng=rng))
+                                                       snr_db=float(p["snr_db"]), rng=rng, **_link_args(p)))
     a = np.mean([psnr[m] for m in p["a"]], axis=0)
     b = np.mean([psnr[m] for m in p["b"]], axis=0)
     d = a - b

@@ -37,8 +37,10 @@ REQUIRED = "<required>"
 
 KINDS: dict[str, dict[str, object]] = {
     # kind -> its parameters and their defaults
-    "codec": {"codec": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004},
-    "codec_pair": {"a": REQUIRED, "b": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004},
+    "codec": {"codec": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004,
+              "link": "ideal", "fragment_loss": 0.0},
+    "codec_pair": {"a": REQUIRED, "b": REQUIRED, "channel": "awgn", "snr_db": 10.0, "images": 256, "seed": 4004,
+                   "link": "ideal", "fragment_loss": 0.0},
     "curve": {"model": REQUIRED, "metric": REQUIRED},
     "digital": {"scheme": "ldpc23_16qam", "channel_uses": 1152, "channel": "awgn", "snr_db": 10.0, "images": 256,
                 "seed": 4004},

@@ -54,7 +54,9 @@ def test_shipped_codec_holds_its_quality_floor(path, mean_image_scores):
     train = man["config"]["train"]
     floors = man["metrics"]["quality_floor_psnr_db"]
     images = render_eval_images(codec.config, train["eval_images"], views=render_views, scenario_names=train["scenario_names"])
-    rows = evaluate_semantic(codec, images, snrs_db=train["eval_snrs_db"], seed=EVAL_SEED)
+    # a codec trained through the radio link (issue 29) is held to its floor on that link
+    rows = evaluate_semantic(codec, images, snrs_db=train["eval_snrs_db"], seed=EVAL_SEED,
+                             link=train.get("link", "ideal"))
     got = {f"{r['receiver']}@{r['snr_db']:g}": r["psnr_db"] for r in rows}
     assert set(got) == set(floors)
     low = {k: (round(got[k], 2), floors[k]) for k in floors if got[k] < floors[k]}

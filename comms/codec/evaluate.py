@@ -95,10 +95,12 @@ def render_eval_images(cfg: CodecConfig, n: int, *, views: ViewSource, seed: int
 
 def semantic_transmit(codec: SemanticCodec, images: np.ndarray, *, channel: str, snr_db: float,
                       rng: np.random.Generator, receiver: int | str | None = None,
-                      csi: bool = True) -> np.ndarray:
+                      csi: bool = True, link: str = "ideal", fragment_loss: float = 0.0) -> np.ndarray:
     """The flying path for a batch: encode, quantise for transport, channel per image, decode.
 
-    ``receiver`` defaults to the first decoder trained for ``channel``.
+    ``receiver`` defaults to the first decoder trained for ``channel``. ``link='radio'`` is the
+    link as the radio carries it (``comms.codec.link.radio_link_np``: the shim requantises
+    after the channel, and each data fragment is lost with probability ``fragment_loss``).
     """
     cfg = codec.config
     if receiver is None:
@@ -106,6 +108,14 @@ def semantic_transmit(codec: SemanticCodec, images: np.ndarray, *, channel: str,
         if not matches:
             raise ValueError(f"codec has no decoder for channel {channel!r}")
         receiver = matches[0]
+    if link == "radio":
+        from .link import radio_link_np
+
+        rx, mask = radio_link_np(codec.encode(images), kind=channel, snr_db=snr_db, csi=csi,
+                                 bits=cfg.bits_per_value, scale=cfg.quant_scale, fragment_loss=fragment_loss, rng=rng)
+        return codec.decode(rx, receiver=receiver, erasure_mask=mask)
+    if link != "ideal" or fragment_loss:
+        raise ValueError(f"link must be 'ideal' or 'radio' (fragment_loss needs 'radio'), got {link!r}")
     sym = codec.dequantize_payload(codec.quantize_payload(codec.encode(images)))
     rx = np.empty_like(sym)
     for i in range(sym.shape[0]):
@@ -116,7 +126,7 @@ def semantic_transmit(codec: SemanticCodec, images: np.ndarray, *, channel: str,
 
 
 def evaluate_semantic(codec: SemanticCodec, images: np.ndarray, *, snrs_db: Sequence[float],
-                      seed: int = EVAL_SEED) -> list[dict]:
+                      seed: int = EVAL_SEED, link: str = "ideal", fragment_loss: float = 0.0) -> list[dict]:
     """PSNR and SSIM of every receiver at every SNR (its own channel), seeded, no warnings
     for SNRs outside training ranges (the sweep asks for them on purpose)."""
     rows = []
@@ -126,7 +136,7 @@ def evaluate_semantic(codec: SemanticCodec, images: np.ndarray, *, snrs_db: Sequ
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SnrRangeWarning)
                 out = semantic_transmit(codec, images, channel=r.channel, snr_db=float(snr), rng=rng,
-                                        receiver=ri, csi=r.csi)
+                                        receiver=ri, csi=r.csi, link=link, fragment_loss=fragment_loss)
             rows.append({"receiver": r.name, "channel": r.channel, "snr_db": float(snr),
                          "psnr_db": float(np.mean(psnr_db(images, out))),
                          "ssim": float(np.mean(ssim(images, out)))})

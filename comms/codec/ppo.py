@@ -80,6 +80,22 @@ def _channel(tx: torch.Tensor, recv, gen: torch.Generator) -> torch.Tensor:
     return apply_channel_torch(tx, kind=recv.channel, snr_db=snr, generator=gen, csi=recv.csi)
 
 
+def _link(tx: torch.Tensor, recv, gen: torch.Generator, cc: CodecConfig | None = None, link: str = "ideal",
+          fragment_loss_max: float = 0.0, ste: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One receiver's link: 'ideal' is ``_channel`` (no mask); 'radio' draws the per-image SNR,
+    then the per-image fragment-loss rate U[0, fragment_loss_max], then runs
+    ``comms.codec.link.radio_link_torch``. Returns (received values, erasure mask or None)."""
+    if link == "ideal":
+        return _channel(tx, recv, gen), None
+    from .link import radio_link_torch
+
+    u = torch.rand(tx.shape[0], generator=gen)
+    snr = recv.snr_min_db + (recv.snr_max_db - recv.snr_min_db) * u
+    loss = fragment_loss_max * torch.rand(tx.shape[0], generator=gen)
+    return radio_link_torch(tx, kind=recv.channel, snr_db=snr, csi=recv.csi, bits=cc.bits_per_value,
+                            scale=cc.quant_scale, fragment_loss=loss, gen=gen, ste=ste)
+
+
 def _exploration_noise(shape: torch.Size, antithetic: bool, gen: torch.Generator) -> torch.Tensor:
     """Standard normal noise [S*B, D]; antithetic: the second half mirrors the first."""
     if not antithetic:
@@ -89,18 +105,25 @@ def _exploration_noise(shape: torch.Size, antithetic: bool, gen: torch.Generator
 
 
 def _rollout_reward(tx: torch.Tensor, x: torch.Tensor, cc: CodecConfig, decs, antithetic: bool,
-                    gen: torch.Generator) -> torch.Tensor:
+                    gen: torch.Generator, link: str = "ideal", fragment_loss_max: float = 0.0) -> torch.Tensor:
     """Mean PSNR reward over the receivers [S*B]; with antithetic pairs both halves see the
-    same SNR draw, fade and noise (the generator is rewound between halves)."""
+    same SNR draw, fade, noise and fragment losses (the generator is rewound between halves).
+    The link is run exactly (no gradient: the reward is all PPO gets)."""
     rewards = []
+
+    def send(t):
+        return _link(t, r, gen, cc, link, fragment_loss_max, ste=False)
+
     for r, d in zip(cc.receivers, decs):
         if antithetic:
             h = tx.shape[0] // 2
             state = gen.get_state()
-            y1 = _channel(tx[:h], r, gen)
+            y1, m1 = send(tx[:h])
             gen.set_state(state)
-            y = torch.cat([y1, _channel(tx[h:], r, gen)])
+            y2, m2 = send(tx[h:])
+            y = torch.cat([y1, y2])
+            m = None if m1 is None else torch.cat([m1, m2])
         else:
-            y = _channel(tx, r, gen)
-        rewards.append(psnr_reward_db(d(y), x))
+            y, m = send(tx)
+        rewards.append(psnr_reward_db(d(y, m), x))
     return torch.stack(rewards).mean(0)

@@ -41,6 +41,11 @@ __all__ = [
     "CodecConfig",
     "Encoder",
     "Decoder",
+    "AdaptiveDecoder",
+    "build_encoder",
+    "build_decoder",
+    "grow_state_dicts",
+    "estimate_snr_db",
     "SemanticCodec",
     "SnrRangeWarning",
     "load_codec",
@@ -49,6 +54,7 @@ __all__ = [
 ]
 
 CODEC_KINDS = ("codec_ppo", "codec_mse")
+ARCHS = ("plain", "adaptive")
 _DOWNSAMPLE = 8  # three stride-2 convs
 
 
@@ -114,6 +120,13 @@ class CodecConfig:
     learn_std: bool = True
     """Learn one log-std (state-independent) so PPO can shrink its exploration."""
     receivers: tuple[ReceiverConfig, ...] = field(default_factory=_default_receivers)
+    arch: str = "plain"
+    """'plain' (the issue-3 networks above) or 'adaptive' (issue 29): the decoder is told the
+    SNR it receives at, estimated blind from the received symbols' power, and the erasure
+    mask, and modulates its features with them (FiLM, as ADJSCC's attention modules);
+    residual blocks add decoder capacity at 16x16 and 32x32. The encoder is the plain one:
+    the leader broadcasts one payload to followers at different SNRs and hears nothing back
+    from them, so it has no SNR to adapt to."""
 
     # derived
     channel_uses: int = field(init=False)
@@ -132,6 +145,8 @@ class CodecConfig:
             raise ValueError(f"receiver names must be unique, got {[r.name for r in recv]}")
         object.__setattr__(self, "receivers", recv)
         object.__setattr__(self, "conv_channels", tuple(int(c) for c in self.conv_channels))
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         if len(self.conv_channels) != 3 or min(self.conv_channels) < 1:
             raise ValueError(f"conv_channels needs three positive widths, got {self.conv_channels}")
         if not 1 <= self.bits_per_value <= 16:
@@ -235,9 +250,135 @@ class Decoder(nn.Module):
             nn.ConvTranspose2d(c1, 3, 4, stride=2, padding=1), nn.Sigmoid(),
         )
 
-    def forward(self, y: torch.Tensor) -> torch.Tensor:
+    def forward(self, y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``mask`` (erased values, 1 = lost) is ignored: this decoder only sees the zeros."""
         z = y.reshape(y.shape[0], self.latent_channels, *self.grid)
         return self.body(self.linear(z))
+
+
+SNR_EST_RANGE_DB = (-10.0, 30.0)
+
+
+def estimate_snr_db(y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Blind per-image SNR (dB) of received real symbols [B, 2k]: the sent symbols have unit
+    power per complex use, so the received power over the values not erased is 1 + N0
+    (after zero-forcing, 1 + N0/|h|^2: the effective SNR, what the decoder needs). Clamped to
+    ``SNR_EST_RANGE_DB``. No gradient flows through it."""
+    with torch.no_grad():
+        keep = torch.ones_like(y) if mask is None else 1.0 - mask.to(y.dtype)
+        n = keep.sum(-1).clamp_min(2.0) / 2.0
+        p = (y * y * keep).sum(-1) / n
+        n0 = (p - 1.0).clamp_min(10 ** (-SNR_EST_RANGE_DB[1] / 10))
+        return (-10.0 * torch.log10(n0)).clamp(*SNR_EST_RANGE_DB)
+
+
+class _ResBlock(nn.Module):
+    """x + conv(relu(conv(x))) (inner width ``c_mid``), the second conv zero-initialised:
+    starts as the identity."""
+
+    def __init__(self, c: int, c_mid: int | None = None):
+        super().__init__()
+        c_mid = c_mid or c
+        self.conv1 = nn.Conv2d(c, c_mid, 3, padding=1)
+        self.conv2 = nn.Conv2d(c_mid, c, 3, padding=1)
+        nn.init.zeros_(self.conv2.weight)
+        nn.init.zeros_(self.conv2.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(torch.relu(self.conv1(x)))
+
+
+class _Film(nn.Module):
+    """Per-channel scale and shift from the condition embedding; starts as the identity."""
+
+    def __init__(self, c_embed: int, c: int):
+        super().__init__()
+        self.linear = nn.Linear(c_embed, 2 * c)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def forward(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        g, b = self.linear(e)[:, :, None, None].chunk(2, dim=1)
+        return x * (1.0 + g) + b
+
+
+class AdaptiveDecoder(nn.Module):
+    """Received symbols [B, 2k] + erasure mask -> image, its features modulated (FiLM) by the
+    estimated SNR and the erased fraction. The mask enters as a second latent map."""
+
+    EMBED = 32
+
+    def __init__(self, cfg: CodecConfig):
+        super().__init__()
+        c1, c2, c3 = cfg.conv_channels
+        self.grid = (cfg.image_height_px // _DOWNSAMPLE, cfg.image_width_px // _DOWNSAMPLE)
+        self.latent_channels = L = cfg.latent_channels
+        self.embed = nn.Sequential(nn.Linear(2, self.EMBED), nn.ReLU())
+        self.linear = _PerPositionLinear(2 * L, c3)
+        self.conv = nn.Conv2d(c3, c3, 3, padding=1)
+        self.up1 = nn.ConvTranspose2d(c3, c2, 4, stride=2, padding=1)
+        self.res16 = _ResBlock(c2, c2 // 2)
+        self.up2 = nn.ConvTranspose2d(c2, c1, 4, stride=2, padding=1)
+        self.res32 = _ResBlock(c1)
+        self.out = nn.ConvTranspose2d(c1, 3, 4, stride=2, padding=1)
+        self.films = nn.ModuleList([_Film(self.EMBED, c) for c in (c3, c3, c2, c1)])
+
+    def forward(self, y: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        b = y.shape[0]
+        m = torch.zeros_like(y) if mask is None else mask.to(y.dtype)
+        y = y * (1.0 - m)
+        cond = torch.stack([estimate_snr_db(y, m) / 10.0, m.mean(-1)], dim=-1)
+        e = self.embed(cond)
+        f = self.films
+        z = torch.cat([y, m], dim=1).reshape(b, 2 * self.latent_channels, *self.grid)
+        h = torch.relu(f[0](self.linear(z), e))
+        h = torch.relu(f[1](self.conv(h), e))
+        h = self.res16(torch.relu(f[2](self.up1(h), e)))
+        h = self.res32(torch.relu(f[3](self.up2(h), e)))
+        return torch.sigmoid(self.out(h))
+
+
+def build_encoder(cfg: CodecConfig) -> Encoder:
+    """Both archs share the encoder (see ``CodecConfig.arch``)."""
+    return Encoder(cfg)
+
+
+def build_decoder(cfg: CodecConfig) -> nn.Module:
+    return AdaptiveDecoder(cfg) if cfg.arch == "adaptive" else Decoder(cfg)
+
+
+def grow_state_dicts(src: "SemanticCodec", cfg: CodecConfig, encoder: nn.Module,
+                     decoders: Sequence[nn.Module]) -> None:
+    """Start ``encoder``/``decoders`` (of ``cfg``, adaptive) from a plain codec ``src`` so that
+    they compute what ``src`` computes: the added residual blocks and FiLM layers start as the
+    identity, the mask's input weights at zero. When ``cfg`` sends more latent channels than
+    ``src``, the extra ones start at small random weights in the encoder and zero in the
+    decoders (only the power normalisation changes: fine-tuning adapts to it)."""
+    if src.config.arch != "plain" or cfg.arch != "adaptive":
+        raise ValueError("grow_state_dicts grows a plain codec into an adaptive one")
+    if src.config.conv_channels != cfg.conv_channels or len(src.decoders) != len(decoders):
+        raise ValueError("grow_state_dicts needs the same conv widths and receivers")
+    L0, L = src.config.latent_channels, cfg.latent_channels
+    if L < L0:
+        raise ValueError(f"cannot shrink {L0} latent channels to {L}")
+    with torch.no_grad():
+        es = src.encoder.state_dict()
+        own = encoder.state_dict()
+        for k, v in es.items():
+            if k.startswith("linear."):
+                own[k][:L0] = v
+                own[k][L0:] *= 0.1
+            else:
+                own[k] = v
+        encoder.load_state_dict(own)
+        for d0, d in zip(src.decoders, decoders):
+            s0, own = d0.state_dict(), d.state_dict()
+            own["linear.linear.weight"].zero_()
+            own["linear.linear.weight"][:, :L0] = s0["linear.linear.weight"]
+            own["linear.linear.bias"] = s0["linear.linear.bias"]
+            for new, old in (("conv", "body.1"), ("up1", "body.3"), ("up2", "body.5"), ("out", "body.7")):
+                own[f"{new}.weight"], own[f"{new}.bias"] = s0[f"{old}.weight"], s0[f"{old}.bias"]
+            d.load_state_dict(own)
 
 
 def images_to_tensor(images: np.ndarray | torch.Tensor, cfg: CodecConfig) -> torch.Tensor:
@@ -281,8 +422,8 @@ class SemanticCodec:
     def __init__(self, cfg: CodecConfig, encoder: Encoder | None = None,
                  decoders: Sequence[Decoder] | None = None, manifest: dict | None = None):
         self.config = cfg
-        self.encoder = (encoder or Encoder(cfg)).eval()
-        self.decoders = [d.eval() for d in (decoders or [Decoder(cfg) for _ in cfg.receivers])]
+        self.encoder = (encoder or build_encoder(cfg)).eval()
+        self.decoders = [d.eval() for d in (decoders or [build_decoder(cfg) for _ in cfg.receivers])]
         if len(self.decoders) != len(cfg.receivers):
             raise ValueError(f"{len(self.decoders)} decoders for {len(cfg.receivers)} receivers")
         self.manifest = manifest or {}
@@ -328,6 +469,7 @@ class SemanticCodec:
         given, is checked against the receiver's training range (warning only).
         """
         idx = self.config.receiver_index(receiver)
+        mask = None
         if erasure_mask is not None:
             s = symbols.detach().cpu().numpy() if isinstance(symbols, torch.Tensor) else np.array(symbols, dtype=np.float32)
             s = s.reshape(-1, self.config.n_real) if s.ndim == 1 else s
@@ -336,10 +478,11 @@ class SemanticCodec:
                 raise ValueError(f"erasure_mask must have the symbols' shape {s.shape}, got {np.shape(erasure_mask)}")
             s = np.where(m, 0.0, s).astype(np.float32)  # NaN in erased slots is allowed
             symbols = s
+            mask = torch.from_numpy(m.astype(np.float32))
         s = self.check_symbols(symbols)
         if snr_db is not None:
             self.check_snr(float(snr_db), idx)
-        out = self.decoders[idx](torch.from_numpy(s))
+        out = self.decoders[idx](torch.from_numpy(s), mask)
         return out.numpy().transpose(0, 2, 3, 1) if as_float else tensor_to_images(out)
 
     # -- transport -------------------------------------------------------------------
@@ -392,7 +535,7 @@ def load_codec(path: str | Path, *, kind: str | None = None,
 
     state, manifest = load_weights(path, kind=kind, config_check=check)
     cfg = built["cfg"]
-    enc, decs = Encoder(cfg), [Decoder(cfg) for _ in cfg.receivers]
+    enc, decs = build_encoder(cfg), [build_decoder(cfg) for _ in cfg.receivers]
     try:
         enc.load_state_dict(state["encoder"])
         for r, d in zip(cfg.receivers, decs):

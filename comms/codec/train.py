@@ -50,8 +50,8 @@ from tqdm import tqdm
 
 from ..channel import normalize_power_torch
 from .evaluate import EVAL_SEED, ViewSource, evaluate_semantic, render_eval_images
-from .ppo import ValueNet, _channel, _exploration_noise, _rollout_reward, ppo_loss
-from .semantic import CodecConfig, Decoder, Encoder, SemanticCodec
+from .ppo import ValueNet, _exploration_noise, _link, _rollout_reward, ppo_loss
+from .semantic import CodecConfig, SemanticCodec, build_decoder, build_encoder, grow_state_dicts
 from .train_config import RunConfig, TrainConfig, load_run_config
 from .weights import save_weights
 
@@ -125,8 +125,8 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
 
     gen = torch.Generator().manual_seed(tc.seed)
     torch.manual_seed(tc.seed)  # only module init draws from the global generator, seeded here
-    enc = Encoder(cc)
-    decs = nn.ModuleList([Decoder(cc) for _ in cc.receivers])
+    enc = build_encoder(cc)
+    decs = nn.ModuleList([build_decoder(cc) for _ in cc.receivers])
     modules: dict[str, nn.Module] = {"encoder": enc, "decoders": decs}
     optims: dict[str, torch.optim.Optimizer] = {"decoders": torch.optim.Adam(decs.parameters(), lr=tc.decoder_lr)}
     if tc.algo == "ppo":
@@ -142,12 +142,18 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
         from .semantic import load_codec
 
         start = load_codec(tc.init_from)
-        if start.config != cc:
+        if start.config.arch == "plain" and cc.arch == "adaptive":
+            # grown: the adaptive codec starts computing exactly what the plain one does
+            grow_state_dicts(start, cc, enc, decs)
+            how = "grown (comms.codec.semantic.grow_state_dicts) from"
+        elif start.config != cc:
             raise ValueError(f"init_from {tc.init_from} has a different codec config; use a codec of the same shape")
-        enc.load_state_dict(start.encoder.state_dict())
-        for d, d0 in zip(decs, start.decoders):
-            d.load_state_dict(d0.state_dict())
-        init_note = f"initialised from {tc.init_from} (sha256 {start.manifest['sha256'][:16]})"
+        else:
+            enc.load_state_dict(start.encoder.state_dict())
+            for d, d0 in zip(decs, start.decoders):
+                d.load_state_dict(d0.state_dict())
+            how = "initialised from"
+        init_note = f"{how} {tc.init_from} (sha256 {start.manifest['sha256'][:16]})"
     start_round, history = 0, []
     ckpt_path = run_dir / "checkpoint.pt"
     if resume and ckpt_path.exists():
@@ -161,13 +167,34 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
             o.load_state_dict(ck["optims"][k])
         gen.set_state(ck["gen"])
         start_round, history = int(ck["round"]), json.loads(ck["history"])
+    scheds = {}
+    if tc.lr_decay == "cosine":
+        # every learning rate decays to 10 % over the rounds (a pure function of the round, so
+        # --resume continues it exactly)
+        def factor(rnd: int) -> float:
+            return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(rnd, tc.rounds) / tc.rounds))
+
+        base_lr = {k: [g["lr"] for g in o.param_groups] for k, o in optims.items()}
+
+        def set_lr(rnd: int) -> None:
+            for k, o in optims.items():
+                for g, lr0 in zip(o.param_groups, base_lr[k]):
+                    g["lr"] = lr0 * factor(rnd)
+        scheds["set"] = set_lr
+
+    def recon_loss(out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.mse_loss(out, x)
+
+    def link(tx: torch.Tensor, recv, ste: bool = False):
+        return _link(tx, recv, gen, cc, tc.link, tc.fragment_loss_max, ste=ste)
+
     pool = ImagePool(tc, cc, views)
     pool.rebuild(start_round)
     eval_images = render_eval_images(cc, tc.eval_images, views=views, scenario_names=tc.scenario_names)
 
     def evaluate(step: int) -> dict:
         codec = SemanticCodec(cc, enc, list(decs))
-        rows = evaluate_semantic(codec, eval_images, snrs_db=tc.eval_snrs_db, seed=EVAL_SEED)
+        rows = evaluate_semantic(codec, eval_images, snrs_db=tc.eval_snrs_db, seed=EVAL_SEED, link=tc.link)
         enc.train(), [d.train() for d in decs]
         entry = {"round": step, "psnr_db": {f"{r['receiver']}@{r['snr_db']:g}": round(r["psnr_db"], 3) for r in rows},
                  "std": float(enc.log_std.detach().exp())}
@@ -182,6 +209,8 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
     stats: dict = {}
     for rnd in bar:
         pool.refresh(rnd)
+        if scheds:
+            scheds["set"](rnd)
         if tc.algo == "ppo":
             # 1. decoders: local supervised updates on detached policy samples
             for _ in range(tc.local_updates):
@@ -189,7 +218,7 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
                 with torch.no_grad():
                     dist = enc.distribution(x)
                     tx = normalize_power_torch(dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=gen))
-                loss = sum(nn.functional.mse_loss(d(_channel(tx, r, gen)), x) for r, d in zip(cc.receivers, decs))
+                loss = sum(recon_loss(d(*link(tx, r)), x) for r, d in zip(cc.receivers, decs))
                 optims["decoders"].zero_grad()
                 loss.backward()
                 optims["decoders"].step()
@@ -205,7 +234,8 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
                 mean, std = dist.mean.repeat(s_rep, 1), dist.stddev.repeat(s_rep, 1)
                 action = mean + std * _exploration_noise(mean.shape, tc.antithetic, gen)
                 old_logprob = torch.distributions.Normal(mean, std).log_prob(action).sum(-1)
-                reward = _rollout_reward(normalize_power_torch(action), x_rep, cc, decs, tc.antithetic, gen)
+                reward = _rollout_reward(normalize_power_torch(action), x_rep, cc, decs, tc.antithetic, gen,
+                                         tc.link, tc.fragment_loss_max)
                 adv = reward - modules["value"](x).repeat(s_rep)
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             for _ in range(tc.ppo_epochs):
@@ -222,10 +252,10 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
                 optims["encoder"].step(), optims["value"].step()
             stats.update(reward_db=reward.mean().item(), kl=st["approx_kl"], clip=st["clipfrac"])
         else:
-            # end to end through the differentiable channel
+            # end to end through the differentiable channel (radio link: straight-through quantisers)
             x = pool.batch(tc.batch_size, gen)
             tx = enc(x)
-            loss = sum(nn.functional.mse_loss(d(_channel(tx, r, gen)), x) for r, d in zip(cc.receivers, decs))
+            loss = sum(recon_loss(d(*link(tx, r, ste=True)), x) for r, d in zip(cc.receivers, decs))
             optims["encoder"].zero_grad(), optims["decoders"].zero_grad()
             loss.backward()
             optims["encoder"].step(), optims["decoders"].step()
@@ -245,7 +275,7 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
             x = pool.batch(tc.batch_size, gen)
             with torch.no_grad():
                 tx = enc(x)
-            loss = sum(nn.functional.mse_loss(d(_channel(tx, r, gen)), x) for r, d in zip(cc.receivers, decs))
+            loss = sum(recon_loss(d(*link(tx, r)), x) for r, d in zip(cc.receivers, decs))
             optims["decoders"].zero_grad()
             loss.backward()
             optims["decoders"].step()
@@ -259,7 +289,7 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
                 for prm in m.parameters():
                     prm.copy_(prm.to(dt).float())
     codec = SemanticCodec(cc, enc, list(decs))
-    rows = evaluate_semantic(codec, eval_images, snrs_db=tc.eval_snrs_db, seed=EVAL_SEED)
+    rows = evaluate_semantic(codec, eval_images, snrs_db=tc.eval_snrs_db, seed=EVAL_SEED, link=tc.link)
     metrics = {
         "eval": rows,
         "quality_floor_psnr_db": {f"{r['receiver']}@{r['snr_db']:g}": round(r["psnr_db"] - tc.floor_margin_db, 2)
@@ -276,7 +306,9 @@ def train(run: RunConfig, *, views: ViewSource, resume: bool = False, command: s
                         f"{tc.pool_refresh} fresh per round, chunk r seeded np.random.default_rng([seed, 1, r]), "
                         f"initial fill default_rng([seed, 0]); nothing downloaded; {init_note}"),
         "eval_recipe": (f"{tc.eval_images} views from render_eval_images (seed {EVAL_SEED}), symbols quantised to "
-                        f"{cc.bits_per_value} bits, channel seed {EVAL_SEED}, deterministic encoder mean"),
+                        f"{cc.bits_per_value} bits" + (", requantised after the channel as the shim does, no "
+                                                       "fragment loss" if tc.link == "radio" else "") +
+                        f", channel seed {EVAL_SEED}, deterministic encoder mean"),
         "n_parameters": codec.n_parameters,
         "payload_bytes": cc.payload_bytes,
         "channel_uses": cc.channel_uses,

@@ -80,6 +80,14 @@ class TrainConfig:
     """Halves the shipped file; the quality test checks that quality holds."""
     floor_margin_db: float = 0.5
     """The manifest's quality floor = final eval PSNR minus this margin."""
+    link: str = "ideal"
+    """'ideal': float symbols through the differentiable channel (issue 3); 'radio': the link
+    as the radio sends it (``comms.codec.link``: leader and shim quantisers, straight-through
+    for MSE, and fragment erasures), issue 29."""
+    fragment_loss_max: float = 0.0
+    """'radio' link: each training image's fragment-loss probability is drawn U[0, this]."""
+    lr_decay: str = "none"
+    """'none' or 'cosine' (every learning rate decays to 10 % of its value over the rounds)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -90,6 +98,16 @@ class TrainConfig:
                      "pool_size", "pool_refresh", "eval_every", "eval_images", "ckpt_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        from .link import LINKS
+
+        if self.link not in LINKS:
+            raise ValueError(f"link must be one of {LINKS}, got {self.link!r}")
+        if not 0.0 <= self.fragment_loss_max < 1.0:
+            raise ValueError(f"fragment_loss_max must be in [0, 1), got {self.fragment_loss_max}")
+        if self.fragment_loss_max > 0 and self.link != "radio":
+            raise ValueError("fragment_loss_max needs link = 'radio'")
+        if self.lr_decay not in ("none", "cosine"):
+            raise ValueError(f"lr_decay must be 'none' or 'cosine', got {self.lr_decay!r}")
         if self.target_kl < 0:
             raise ValueError("target_kl must be >= 0 (0 disables)")
         if self.finetune_updates < 0:
