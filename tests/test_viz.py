@@ -83,18 +83,15 @@ def _blueprint_rules(bp) -> dict[str, list]:
     return out
 
 
-@pytest.mark.parametrize("n", [2, 4, 8])
-def test_blueprint_matches_what_the_loggers_write(tmp_path, n):
-    """Every rule of the run's blueprint matches an entity the launcher's and agents' loggers
-    really write (read back from the .rrd files), and the world shows every UAV's map."""
+def logged_entities(tmp_path, n) -> list[str]:
+    """The entity paths the launcher's and ``n`` agents' loggers really write for a short run
+    (read back from the .rrd files written into ``tmp_path``)."""
     from types import SimpleNamespace
 
     from rerun.chunk import RrdReader
 
     from sitl.camera import CameraModel, CameraPose
     from viz.agent_hooks import RerunAgentHooks
-    from viz.rerun_log import blueprint
-    from viz.web_check import filters_matching_nothing, view_entities
 
     rec = str(uuid.uuid4())
     launcher = RunLogger(recording_id=rec, process="launcher", path=tmp_path / "launcher.rrd", n_uavs=n,
@@ -125,7 +122,19 @@ def test_blueprint_matches_what_the_loggers_write(tmp_path, n):
         hooks.obstacle_map(agent, 1.0, [track])
         hooks.event(agent, 1.0, "swarm assembled")
         hooks.close()
-    ents = sorted({c.entity_path for f in tmp_path.glob("*.rrd") for c in RrdReader(f).stream()})
+    return sorted({c.entity_path for f in tmp_path.glob("*.rrd") for c in RrdReader(f).stream()})
+
+
+@pytest.mark.parametrize("n", [2, 4, 8])
+def test_blueprint_matches_what_the_loggers_write(tmp_path, n):
+    """Every rule of the run's blueprint matches an entity the launcher's and agents' loggers
+    really write (read back from the .rrd files), and the world shows every UAV's map."""
+    from rerun.chunk import RrdReader
+
+    from viz.rerun_log import blueprint
+    from viz.web_check import filters_matching_nothing, view_entities
+
+    ents = logged_entities(tmp_path, n)
     rules = _blueprint_rules(blueprint(n))
     assert {name: bad for name, r in rules.items() if (bad := filters_matching_nothing(r, ents))} == {}
     world = view_entities(rules["world: truth + every UAV's map"], ents)

@@ -29,7 +29,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-__all__ = ["APPLICATION_ID", "MAP_LIFT_M", "RunLogger", "blueprint", "covariance_ellipse", "uav_colour"]
+__all__ = ["APPLICATION_ID", "GROUP_SIZE", "MAP_LIFT_M", "RunLogger", "blueprint", "covariance_ellipse", "map_subset",
+           "uav_colour", "uav_groups"]
 
 APPLICATION_ID = "semanticbc_swarm"
 MAP_LIFT_M = 0.08
@@ -66,30 +67,108 @@ def world_contents(map_uavs: Iterable[int]) -> list[str]:
     return ["+ /world/**"] + [f"+ /uav/{i}/obstacle_map/**" for i in map_uavs]
 
 
-def blueprint(n_uavs: int, *, arena_north_m=None, arena_east_m=None) -> rrb.Blueprint:
+GROUP_SIZE = 8
+"""Above this many UAVs the blueprint groups per-UAV views by this many (tabs "UAVs 0-7", ...)
+and the world's first view draws a subset of the maps; up to it the layout is flat."""
+DEFAULT_MAP_SUBSET = 4
+"""How many UAVs' maps (evenly spaced ids from the leader on) the first world view draws above
+``GROUP_SIZE`` UAVs."""
+
+
+def map_subset(n_uavs: int, k: int = DEFAULT_MAP_SUBSET) -> list[int]:
+    """The UAVs whose maps the first world view draws: every UAV up to ``GROUP_SIZE``, else ``k``
+    evenly spaced ids from the leader on (N = 64: 0, 16, 32, 48)."""
+    if n_uavs <= GROUP_SIZE:
+        return list(range(n_uavs))
+    return sorted({(j * n_uavs) // k for j in range(k)})
+
+
+def uav_groups(n_uavs: int, size: int = GROUP_SIZE) -> list[range]:
+    """Consecutive ids in groups of ``size`` (the last one shorter)."""
+    return [range(a, min(a + size, n_uavs)) for a in range(0, n_uavs, size)]
+
+
+def _ids(ids) -> str:
+    """'0, 16, 32, 48', or '8-15' for a run of consecutive ids."""
+    ids = list(ids)
+    if len(ids) > 2 and ids == list(range(ids[0], ids[-1] + 1)):
+        return f"{ids[0]}-{ids[-1]}"
+    return ", ".join(map(str, ids))
+
+
+def _events_tabs(uavs) -> rrb.Tabs:
+    everything = ["+ /run/events"] + [f"+ /uav/{i}/events" for i in uavs]
+    return rrb.Tabs(rrb.TextLogView(name=f"events: the run + UAVs {_ids(uavs)}", origin="/", contents=everything),
+                    rrb.TextLogView(name="events: warnings and errors only", origin="/", contents=everything,
+                                    rows=rrb.archetypes.TextLogRows(filter_by_log_level=["WARN", "ERROR", "CRITICAL"])),
+                    name="events")
+
+
+def _comms_views(uavs, suffix: str = "") -> list:
+    """Comms by unit for these UAVs (explicit series: the leader's payloads are 'sent_by_leader')."""
+    uavs = list(uavs)
+    pay = [f"+ /comms/payloads/{'sent_by_leader' if i == 0 else f'received_uav{i}'}" for i in uavs]
+    return [rrb.TimeSeriesView(name=f"radio bytes out{suffix}", origin="/comms/radio_bytes_out",
+                               contents=[f"+ /comms/radio_bytes_out/uav{i}" for i in uavs]),
+            rrb.TimeSeriesView(name=f"payloads (count){suffix}", origin="/comms/payloads", contents=pay),
+            rrb.TimeSeriesView(name=f"erased symbols (count){suffix}", origin="/comms/symbols_erased",
+                               contents=[f"+ /comms/symbols_erased/uav{i}" for i in uavs])]
+
+
+def _policy_view(i: int) -> rrb.Vertical:
+    return rrb.Vertical(rrb.TimeSeriesView(name=f"{uav_name(i)}: acceleration parts (m/s²)", origin=f"/policy/{i}/accel"),
+                        rrb.TimeSeriesView(name=f"{uav_name(i)}: inputs (count)", origin=f"/policy/{i}/inputs"),
+                        name=f"policy {uav_name(i)}", row_shares=[2, 1])
+
+
+def _image_view(i: int) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(name=f"{uav_name(i)} {'detections' if i == 0 else 'decoded'}", origin=f"/uav/{i}/decoded")
+
+
+def blueprint(n_uavs: int, *, arena_north_m=None, arena_east_m=None, maps_shown: Iterable[int] | None = None) -> rrb.Blueprint:
     """The layout of a run, every path explicit for its N.
 
-    Left: the world in 3-D (truth, every UAV's obstacle map; one tab per UAV's map alone),
+    Left: the world in 3-D (truth, the UAVs' obstacle maps; one tab per UAV's map alone),
     formation & safety, events. Right: the leader's camera, every decoded image with its
     detections, comms by unit, policy parts per UAV.
+
+    Up to ``GROUP_SIZE`` UAVs every per-UAV view is a sibling tab and the first world view
+    draws every map. Above it (large swarms, N = 64) no container holds more than about 16
+    children: the first world view draws the truth and the maps of ``maps_shown`` (default
+    :func:`map_subset`: 0, 16, 32, 48 at N = 64, its name says which); per-UAV views come in
+    groups of ``GROUP_SIZE`` ("UAVs 8-15": that group's maps together, then each alone; the
+    group's decoded images in a grid; its policy tabs); comms show the subset, then each group;
+    events gain a warnings-and-errors tab. Every UAV's paths stay in some view.
     """
     uavs = range(n_uavs)
     eye = _eye(arena_north_m, arena_east_m) if arena_north_m is not None and arena_east_m is not None else None
-    worlds = [rrb.Spatial3DView(name="world: truth + every UAV's map", origin="/",
-                                contents=world_contents(uavs), eye_controls=eye)]
-    worlds += [rrb.Spatial3DView(name=f"world: {uav_name(i)}'s map", origin="/",
-                                 contents=world_contents([i]), eye_controls=eye) for i in uavs]
-    images = [rrb.Spatial2DView(name=f"{uav_name(i)} {'detections' if i == 0 else 'decoded'}",
-                                origin=f"/uav/{i}/decoded") for i in uavs]
-    comms = [rrb.TimeSeriesView(name="radio bytes out", origin="/comms/radio_bytes_out"),
-             rrb.TimeSeriesView(name="payloads (count)", origin="/comms/payloads"),
-             rrb.TimeSeriesView(name="erased symbols (count)", origin="/comms/symbols_erased")]
-    policy = [rrb.Vertical(rrb.TimeSeriesView(name=f"{uav_name(i)}: acceleration parts (m/s²)",
-                                              origin=f"/policy/{i}/accel"),
-                           rrb.TimeSeriesView(name=f"{uav_name(i)}: inputs (count)", origin=f"/policy/{i}/inputs"),
-                           name=f"policy {uav_name(i)}", row_shares=[2, 1]) for i in uavs]
-    events = rrb.TextLogView(name="events", origin="/",
-                             contents=["+ /run/events"] + [f"+ /uav/{i}/events" for i in uavs])
+    alone = [rrb.Spatial3DView(name=f"world: {uav_name(i)}'s map", origin="/", contents=world_contents([i]),
+                               eye_controls=eye) for i in uavs]
+    if n_uavs <= GROUP_SIZE and maps_shown is None:
+        worlds = [rrb.Spatial3DView(name="world: truth + every UAV's map", origin="/",
+                                    contents=world_contents(uavs), eye_controls=eye)] + alone
+        images = [_image_view(i) for i in uavs]
+        images = images[1:] + images[:1]
+        comms = [rrb.TimeSeriesView(name="radio bytes out", origin="/comms/radio_bytes_out"),
+                 rrb.TimeSeriesView(name="payloads (count)", origin="/comms/payloads"),
+                 rrb.TimeSeriesView(name="erased symbols (count)", origin="/comms/symbols_erased")]
+        policy = [_policy_view(i) for i in uavs]
+        events = rrb.TextLogView(name="events", origin="/",
+                                 contents=["+ /run/events"] + [f"+ /uav/{i}/events" for i in uavs])
+    else:
+        shown = sorted(set(map_subset(n_uavs) if maps_shown is None else maps_shown))
+        groups = uav_groups(n_uavs)
+        worlds = [rrb.Spatial3DView(name=f"world: truth + maps of UAVs {_ids(shown)}", origin="/",
+                                    contents=world_contents(shown), eye_controls=eye)]
+        worlds += [rrb.Tabs(rrb.Spatial3DView(name=f"world: maps of UAVs {_ids(g)}", origin="/",
+                                              contents=world_contents(g), eye_controls=eye),
+                            *[alone[i] for i in g], name=f"maps, UAVs {_ids(g)}") for g in groups]
+        images = [rrb.Grid(*[_image_view(i) for i in g], name=f"decoded, UAVs {_ids(g)}") for g in groups]
+        comms = _comms_views(shown, f": UAVs {_ids(shown)}")
+        comms += [rrb.Horizontal(*_comms_views(g, f": UAVs {_ids(g)}"), name=f"comms, UAVs {_ids(g)}")
+                  for g in groups]
+        policy = [rrb.Tabs(*[_policy_view(i) for i in g], name=f"policy, UAVs {_ids(g)}") for g in groups]
+        events = _events_tabs(uavs)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -99,7 +178,7 @@ def blueprint(n_uavs: int, *, arena_north_m=None, arena_east_m=None) -> rrb.Blue
                 row_shares=[3, 1.3]),
             rrb.Vertical(
                 rrb.Horizontal(rrb.Spatial2DView(name="leader camera", origin="/leader/camera"),
-                               rrb.Tabs(*images[1:], images[0], name="decoded images")),
+                               rrb.Tabs(*images, name="decoded images")),
                 rrb.Tabs(*comms, name="comms"),
                 rrb.Tabs(*policy, name="policy"),
                 row_shares=[1.3, 1, 1.2]),
