@@ -138,17 +138,54 @@ def test_loader_refuses_corrupt_and_mismatched_files(tmp_path):
         load_detector(p)
 
 
+_TINY = ["--set", "epochs=1", "--set", "train_views=48", "--set", "val_views=16", "--set", "floor_views=8",
+         "--set", "batch_size=16", "--set", "edge_views=0", "--set", "codec_paths=[]"]
+
+
 def test_trainer_cli_smoke(tmp_path):
     out = tmp_path / "det.pt"
-    rc = main(["--set", "epochs=1", "--set", "train_views=48", "--set", "val_views=16", "--set", "floor_views=8",
-               "--set", "batch_size=16", "--set", f"cache_dir={json.dumps(str(tmp_path))}", "--out", str(out)])
+    rc = main([*_TINY, "--set", f"cache_dir={json.dumps(str(tmp_path))}", "--out", str(out)])
     assert rc == 0
     man = json.loads(manifest_path(out).read_text())
     assert man["kind"] == "detector" and man["command"].startswith("detector-train")
     assert set(man["metrics"]["quality_floor"]) >= {"precision", "recall", "seed", "views"}
     assert load_detector(out).n_parameters == man["metrics"]["n_parameters"]
+    assert man["reproducibility"]["torch_threads"] == 1 and man["reproducibility"]["torch_deterministic_algorithms"]
+    assert set(man["data_recipe"]["views_sha256"]) == {"train", "validation"}
+    assert not torch.are_deterministic_algorithms_enabled()  # the trainer restores the global flag
     with pytest.raises(SystemExit):
         main(["--set", "epochz=1", "--out", str(out)])
+
+
+def test_trainer_is_bit_reproducible(tmp_path):
+    """Two runs of one recipe (the second from the views cache the first wrote) give the same
+    file byte for byte; another seed does not (so the comparison can fail)."""
+    import hashlib
+
+    def run(name, *extra):
+        out = tmp_path / name / "detector.pt"  # same file name: torch.save names the archive after it
+        assert main([*_TINY, *extra,
+                     "--set", f"cache_dir={json.dumps(str(tmp_path / 'cache'))}", "--out", str(out)]) == 0
+        return hashlib.sha256(out.read_bytes()).hexdigest(), json.loads(manifest_path(out).read_text())
+
+    (a, ma), (b, mb) = run("a"), run("b")
+    assert a == b and ma["sha256"] == a
+    assert ma["data_recipe"]["views_sha256"] == mb["data_recipe"]["views_sha256"]
+    c, _ = run("c", "--set", "seed=1")
+    assert c != a
+
+
+def test_views_cache_from_an_older_renderer_is_rendered_again(tmp_path):
+    from autonomy.perception.train_data import _write_views, render_views
+    from sitl.camera import CameraModel
+
+    cam = CameraModel()
+    fresh, circ, _ = render_views(cam, 4, 5, None)
+    _write_views(tmp_path / "views_seed5_n4.npz", 255 - fresh, circ)  # what another renderer drew
+    got, got_circ, _ = render_views(cam, 4, 5, tmp_path)
+    np.testing.assert_array_equal(got, fresh)
+    again, _, _ = render_views(cam, 4, 5, tmp_path)  # the cache was rewritten with today's renders
+    np.testing.assert_array_equal(again, fresh)
 
 
 def test_config_file_is_the_shipped_defaults():
@@ -198,13 +235,17 @@ def test_trainer_cli_smoke_through_codec(tmp_path):
     assert "validation_codec_mse_rayleigh_0dB" in man["metrics"]
 
 
-def test_codec_config_file_loads():
+def test_shipped_recipe_trains_on_the_shipped_codecs_from_random_init():
     from pathlib import Path
 
     from autonomy.perception.train import load_config
 
-    _, t = load_config(Path(__file__).resolve().parents[1] / "autonomy" / "configs" / "detector_codec.toml")
-    assert t.codec_paths and t.init_from and t.epochs < TrainConfig().epochs
+    root = Path(__file__).resolve().parents[1]
+    _, t = load_config(root / "autonomy" / "configs" / "detector.toml")
+    assert not t.init_from and t.threads == 1 and t.edge_views > 0
+    assert t.codec_paths and all((root / p).is_file() for p in t.codec_paths)
+    _, base = load_config(root / "autonomy" / "configs" / "detector_synthetic.toml")
+    assert not base.codec_paths and not base.edge_views and base.out == "models/detector_synthetic.pt"
 
 
 def test_codec_paths_must_be_a_list():

@@ -34,7 +34,7 @@ from comms.codec.weights import save_weights
 from sitl.camera import CameraModel
 
 from .detector import DETECTOR_KIND, Detector, DetectorConfig, DetectorNet, decode_grid
-from .train_data import CodecChannel, _degraded_copy, degrade, dihedral, render_edge_views, render_views
+from .train_data import CodecChannel, _degraded_copy, degrade, dihedral, render_edge_views, render_views, views_sha256
 from .train_targets import build_targets, detection_loss, evaluate_detections
 
 __all__ = [
@@ -62,7 +62,7 @@ class TrainConfig:
     """Rendered training views (~5 ms each; cached). 16 k x 8 dihedral copies is plenty for ~0.1 M parameters."""
     train_seed: int = 1001
     """Seed of the training renders (disjoint from the validation and test seeds)."""
-    edge_views: int = 0
+    edge_views: int = 4000
     """Extra training views anywhere over the arena, its darkened outside included (the
     sitl views stay on the start-target track, and codec reconstructions of the arena
     edge made false obstacles along it in flight)."""
@@ -74,16 +74,16 @@ class TrainConfig:
     floor_seed: int = 777
     floor_margin: float = 0.03
     """Floor = measured - margin: room for float differences across machines, not for regressions."""
-    epochs: int = 12
+    epochs: int = 10
     batch_size: int = 64
     lr: float = 3e-3
     """AdamW peak learning rate (one-cycle: warm-up then cosine)."""
     weight_decay: float = 1e-4
-    clean_fraction: float = 0.35
+    clean_fraction: float = 0.3
     """Share of training images left clean; the rest are degraded (or reconstructed by the codec)."""
-    codec_fraction: float = 0.5
+    codec_fraction: float = 0.7
     """With a codec: share of the degraded images that are real codec reconstructions instead."""
-    codec_paths: tuple[str, ...] = ()
+    codec_paths: tuple[str, ...] = ("models/codec_ppo.pt", "models/codec_mse.pt")
     """Shipped codecs (``models/codec_ppo.pt``, ...) to reconstruct through, one drawn per
     image; empty = synthetic degradations only."""
     snr_db: tuple[float, float] = (-5.0, 20.0)
@@ -96,7 +96,8 @@ class TrainConfig:
     cache_dir: str = "runs/det_cache"
     out: str = "models/detector.pt"
     threads: int = 1
-    """torch threads; the CPUs are shared, so one."""
+    """torch threads; the CPUs are shared, so one. Part of the recipe: another count sums the
+    convolutions' partial products in another order, and the weights differ in the last bits."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "snr_db", tuple(float(s) for s in self.snr_db))
@@ -209,18 +210,42 @@ def _batch(images, circles, idx, tcfg, rng, codecs, tgen):
 
 
 def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -> dict:
-    """Train, pick the score threshold, measure, and write ``tcfg.out`` + manifest. Returns the manifest."""
+    """Train, pick the score threshold, measure, and write ``tcfg.out`` + manifest. Returns the manifest.
+
+    Bit-reproducible on one machine and software stack: every draw is seeded (network init,
+    batch order, augmentation, degradations, channel noise), torch runs ``tcfg.threads``
+    threads with deterministic algorithms only, OpenCV one thread, and the views cache is
+    checked against a fresh render. The manifest records the stack and the sha256 of the
+    training and validation views, so a rerun that differs can tell data from arithmetic.
+    """
+    import cv2
+
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    cv_threads = cv2.getNumThreads()
     torch.set_num_threads(tcfg.threads)
+    torch.use_deterministic_algorithms(True)
+    cv2.setNumThreads(1)
+    try:
+        return _train(dcfg, tcfg, command=command, log=log)
+    finally:
+        torch.use_deterministic_algorithms(was_deterministic)
+        cv2.setNumThreads(cv_threads)
+
+
+def _train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log) -> dict:
     t0 = time.time()
     cam = CameraModel()
     if cam.width_px != dcfg.image_size_px or cam.height_px != dcfg.image_size_px:
         raise ValueError(f"detector input {dcfg.image_size_px} px differs from the camera's "
                          f"{cam.width_px}x{cam.height_px}; set [detector] image_size_px")
     tr_img, tr_circ, _ = render_views(cam, tcfg.train_views, tcfg.train_seed, tcfg.cache_dir)
+    data_sha = {"train": views_sha256(tr_img, tr_circ)}
     if tcfg.edge_views:
         ed_img, ed_circ, _ = render_edge_views(cam, tcfg.edge_views, tcfg.edge_seed, tcfg.cache_dir)
+        data_sha["arena_edge"] = views_sha256(ed_img, ed_circ)
         tr_img, tr_circ = np.concatenate((tr_img, ed_img)), tr_circ + ed_circ
     va_img, va_circ, _ = render_views(cam, tcfg.val_views, tcfg.val_seed, tcfg.cache_dir)
+    data_sha["validation"] = views_sha256(va_img, va_circ)
     log(f"data: {len(tr_img)} train / {len(va_img)} val views ready after {time.time() - t0:.0f} s")
     codecs = [CodecChannel(p) for p in tcfg.codec_paths]
 
@@ -345,11 +370,20 @@ def train(dcfg: DetectorConfig, tcfg: TrainConfig, *, command: str, log=print) -
         "init_from": (None if not tcfg.init_from else {
             "path": tcfg.init_from, "sha256": json.loads(Path(tcfg.init_from).with_name(
                 Path(tcfg.init_from).stem + ".manifest.json").read_text()).get("sha256")}),
+        "views_sha256": data_sha,
     }
+    import cv2
+
+    repro = {"torch_threads": tcfg.threads, "torch_deterministic_algorithms": True, "opencv_threads": 1,
+             "torch": torch.__version__, "numpy": np.__version__, "opencv": cv2.__version__,
+             "python": sys.version.split()[0],
+             "note": "bit-identical weights need the same stack and thread count; the views' sha256 "
+                     "(data_recipe.views_sha256) separates a data change from an arithmetic one"}
     return save_weights(tcfg.out, kind=DETECTOR_KIND, config={"detector": dcfg.to_dict()},
                         state_dicts=det.state_dicts(), metrics=metrics,
                         extra_manifest={"seed": tcfg.seed, "command": command, "data_recipe": recipe,
-                                        "train_config": tcfg.to_dict(), "train_history": history})
+                                        "train_config": tcfg.to_dict(), "train_history": history,
+                                        "reproducibility": repro})
 
 
 def load_detector_net(path: str, dcfg: DetectorConfig) -> DetectorNet:

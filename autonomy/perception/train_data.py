@@ -14,7 +14,7 @@ import torch
 
 from sitl.camera import CameraModel, sample_training_views
 
-__all__ = ["render_views", "render_edge_views", "dihedral", "degrade", "CodecChannel"]
+__all__ = ["render_views", "render_edge_views", "views_sha256", "dihedral", "degrade", "CodecChannel"]
 
 
 def _views_cache(cam: CameraModel, cache_dir: str | Path | None, name: str) -> Path | None:
@@ -26,6 +26,33 @@ def _read_views(cache: Path, n: int) -> tuple[np.ndarray, list[np.ndarray], list
     with np.load(cache, allow_pickle=True) as z:
         images, circles = z["images"], list(z["circles"])
     return images, [np.asarray(c, np.float64).reshape(-1, 3) for c in circles], [{} for _ in range(n)]
+
+
+_CHECK_VIEWS = 2
+"""Views re-rendered to check a cache against today's renderer (the renders draw one view after
+another from one seeded generator, so the first k of n are the n = k renders)."""
+
+
+def _cache_is_current(cached: tuple[np.ndarray, list[np.ndarray], list[dict]], fresh: tuple) -> bool:
+    """Whether a cache's first views equal a fresh render of them: the cache is keyed by seed and
+    count only, so after a change to the renderer it would silently train on old images."""
+    images, circles, _ = cached
+    f_images, f_circles, _ = fresh
+    k = len(f_images)
+    return (len(images) >= k and np.array_equal(images[:k], f_images)
+            and all(np.array_equal(np.asarray(a, np.float64).reshape(-1, 3), np.asarray(b, np.float64).reshape(-1, 3))
+                    for a, b in zip(circles[:k], f_circles)))
+
+
+def views_sha256(images: np.ndarray, circles: list[np.ndarray]) -> str:
+    """sha256 of a set of views (uint8 images and float64 circles): the manifest records it so a
+    rerun that does not reproduce the weights can tell whether the data already differed."""
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(images, np.uint8).tobytes())
+    for c in circles:
+        h.update(np.ascontiguousarray(np.asarray(c, np.float64).reshape(-1, 3)).tobytes())
+    return h.hexdigest()
 
 
 def _write_views(cache: Path, images: np.ndarray, circles: list[np.ndarray]) -> None:
@@ -42,11 +69,14 @@ def render_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path | No
 
     Returns images uint8 [n, H, W, 3], per-image in-view circles [k, 3] (u, v, r) in pixels,
     and the per-image meta (pose etc.; empty dicts when read from the cache, which stores
-    only what training needs). Cached as ``views_seed{seed}_n{n}.npz`` for the default camera.
+    only what training needs). Cached as ``views_seed{seed}_n{n}.npz`` for the default camera;
+    a cache whose first views differ from a fresh render (the renderer changed) is re-rendered.
     """
     cache = _views_cache(cam, cache_dir, f"views_seed{seed}_n{n}.npz")
     if cache is not None and cache.exists():
-        return _read_views(cache, n)
+        cached = _read_views(cache, n)
+        if _cache_is_current(cached, render_views(cam, min(_CHECK_VIEWS, n), seed, None)):
+            return cached
     images, meta = sample_training_views(cam, n, np.random.default_rng(seed))
     circles = [m["circles_px"] for m in meta]
     if cache is not None:
@@ -66,7 +96,9 @@ def render_edge_views(cam: CameraModel, n: int, seed: int, cache_dir: str | Path
 
     cache = _views_cache(cam, cache_dir, f"edge_seed{seed}_n{n}.npz")
     if cache is not None and cache.exists():
-        return _read_views(cache, n)
+        cached = _read_views(cache, n)
+        if _cache_is_current(cached, render_edge_views(cam, min(_CHECK_VIEWS, n), seed, None, margin_m)):
+            return cached
     rng = np.random.default_rng(seed)
     names = ("sparse", "dense", "corridor", "empty")
     images = np.empty((n, cam.height_px, cam.width_px, 3), np.uint8)
