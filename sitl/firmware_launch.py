@@ -36,10 +36,14 @@ from pathlib import Path
 
 from .ardupilot_json import CMAC, home_arg, json_port, vehicle_homes
 from .rigid_body import QUADX_PARM
+
+COMPANION_PARM = QUADX_PARM.parent / "companion_accel.parm"
+"""GUIDED as the agents' acceleration setpoints need it (GUID_OPTIONS bit 5, PSC_JERK_NE): what
+``swarm-launch --firmware ardupilot`` loads after copter.parm and quadx_json.parm."""
 from .world import scenario_by_name
 
 __all__ = ["FirmwareVehicle", "FirmwareSwarm", "find_ardupilot", "start_firmware_swarm", "free_instances",
-           "EKF_READY_FLAGS"]
+           "EKF_READY_FLAGS", "COMPANION_PARM"]
 
 ROOT = Path(__file__).resolve().parents[1]
 EKF_READY_FLAGS = 2 | 16  # EKF_STATUS_REPORT: horizontal velocity and absolute horizontal position

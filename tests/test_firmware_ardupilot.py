@@ -419,3 +419,48 @@ def test_real_arducopter_hovers_moves_and_loiters_over_our_physics(tmp_path):
         procs = swarm.procs + [swarm.backend]
         swarm.close()
     assert all(p.poll() is not None for p in procs)
+
+
+@pytest.mark.slow
+def test_companion_parm_makes_guided_pass_accelerations_through_and_the_agent_checks_it(tmp_path):
+    """sitl/params/companion_accel.parm's names are this firmware's (a misspelt name in a defaults
+    file is dropped without a word), and the agent's start-up check tells stock GUIDED (GUID_OPTIONS
+    0: our acceleration setpoints would be integrated into a second velocity loop) from ours."""
+    found = aps.ardupilot_sitl()
+    if isinstance(found, str):
+        pytest.skip(found)
+    from autonomy.flight.autopilot import AutopilotLink
+    from autonomy.flight.mission import MissionPhases
+    from sitl.firmware_launch import COMPANION_PARM
+
+    class Probe(MissionPhases):
+        def __init__(self) -> None:
+            self.events: list[tuple[str, str]] = []
+
+        def _event(self, t_s: float, text: str, level: str = "INFO") -> None:
+            self.events.append((level, text))
+
+    exe, parm = found
+    seen = {}
+    for name, extra in (("stock", None), ("companion", COMPANION_PARM)):
+        swarm = start_firmware_swarm(tmp_path / name, 1, exe=exe, copter_parm=parm, extra_parm=extra)
+        try:
+            ap = AutopilotLink(swarm.vehicles[0].link(2), sysid=1)
+            end = time.monotonic() + 60
+            while ap.flavour is None and time.monotonic() < end:
+                ap.recv(0.2)
+                ap.heartbeat()
+            assert ap.flavour == "ardupilot"
+            probe = Probe()
+            assert ap.get_param("GUID_OPTIONS") is not None  # what _wait_ready asks for, answered
+            probe._check_guided_accel(ap)
+            seen[name] = (ap.get_param("GUID_OPTIONS"), ap.get_param("PSC_JERK_NE"), probe.events)
+            ap.close()
+        finally:
+            swarm.close()
+    opts, jerk, events = seen["stock"]
+    assert opts == 0 and jerk == 5.0, seen
+    assert [lvl for lvl, text in events] == ["WARN"] and "GUID_OPTIONS is 0" in events[0][1], events
+    opts, jerk, events = seen["companion"]
+    assert int(opts) & 32 and jerk == 20.0, seen
+    assert events == [], events

@@ -34,9 +34,10 @@ def arducopter():
 
 
 def _autopilot_warnings(run: Path) -> list[str]:
-    """The firmwares' warnings the agents logged (STATUSTEXT of severity warning or worse)."""
+    """The firmwares' warnings the agents logged (STATUSTEXT of severity warning or worse), and
+    the agents' own word on the autopilot's GUIDED settings."""
     return [line for f in (run / "logs").glob("agent*.log") for line in f.read_text().splitlines()
-            if "autopilot says" in line]
+            if "autopilot says" in line or "GUID_OPTIONS" in line]
 
 
 def _px4_procs() -> list[str]:
@@ -57,18 +58,17 @@ def _launch(tmp_path: Path, *extra: str, firmware: str = "ardupilot") -> tuple[d
 
 @pytest.mark.timeout(700)
 def test_default_mission_on_four_real_arducopters(tmp_path, arducopter):
-    """The mission reaches the target with every follower's map complete and no EKF or failsafe
-    warning. Contact-free success is not asserted: real ArduCopter's velocity response over our
-    physics is 3x slower than the airframe the policy was trained on, and 5 of 8 seeds grazed an
-    obstacle or a neighbour (docs/firmware.md; bench/flight_matrix.py --firmware ardupilot)."""
+    """The mission succeeds without a contact, every follower's map complete, and no EKF or
+    failsafe warning; GUIDED passes the accelerations through (sitl/params/companion_accel.parm:
+    no GUID_OPTIONS warning) and the shield looks ahead by the firmware's lag (docs/firmware.md;
+    bench/flight_matrix.py --firmware ardupilot flies 10 seeds)."""
     s, out = _launch(tmp_path)
-    assert s["reached_target"], out[-3000:]
-    assert s["min_separation_m"] > 0.1  # grazes, never a collision course
+    assert s["success"] and s["collisions"] == 0, out[-3000:]
     assert s["map_recall_min"] == 1.0  # the world's camera reached the leader, the broadcast every follower
     assert s["firmware"]["kind"] == "ardupilot" and all(t < 120 for t in s["firmware"]["ready_wall_s"])
     assert s["missed_step_fraction"] is not None and s["missed_step_fraction"] <= 0.05
     warnings = _autopilot_warnings(Path(s["run_dir"]))
-    assert not [w for w in warnings if "EKF" in w or "ailsafe" in w], warnings  # no EKF variance, no failsafe
+    assert not [w for w in warnings if "EKF" in w or "ailsafe" in w or "GUID_OPTIONS" in w], warnings
 
 
 @pytest.fixture(scope="module")

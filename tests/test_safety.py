@@ -1,8 +1,11 @@
 """The collision shield, flown on the sitl dynamics against an adversarial command."""
 
+from collections import deque
+
 import numpy as np
 import pytest
 
+from autonomy.flight.control import lag_prediction
 from autonomy.flight.safety import ShieldConfig, shield_acceleration
 from sitl.dynamics import MODE_ACCEL, Airframe, hold_command, initial_state, step
 
@@ -25,6 +28,63 @@ def _fly(cmd_fn, pos0, vel0, obstacle, radius, *, neighbour=None, steps=100, cfg
         if neighbour is not None:
             gaps[-1] = min(gaps[-1], np.linalg.norm(s.pos_ned_m[0, 0, :2] - neighbour))
     return np.array(gaps)
+
+
+def _fly_lagged(cmd_fn, pos0, vel0, obstacle, radius, *, lag_s, aware, steps=100, cfg=ShieldConfig()):
+    """_fly on a vehicle that makes each acceleration ``lag_s`` after it was sent (a real
+    autopilot's attitude loop and jerk limit; ArduCopter ~0.25 s); ``aware``: the shield judges
+    from :func:`lag_prediction`, as an agent with --actuator-lag does. Gaps at every physics step."""
+    af = Airframe()
+    s = initial_state(np.array([[[pos0[0], pos0[1], -5.0]]]))
+    s.vel_ned_m_s[0, 0, :2] = vel0
+    c = hold_command(s, MODE_ACCEL)
+    sent, pipe, applied, t, gaps = deque(maxlen=10), [], np.zeros(2), 0.0, []
+    for _ in range(steps):
+        p, v = s.pos_ned_m[0, 0, :2].copy(), s.vel_ned_m_s[0, 0, :2].copy()
+        pp, vv = lag_prediction(p, v, sent, lag_s) if aware else (p, v)
+        a, _ = shield_acceleration(cmd_fn(p, v), pp, vv, neighbour_ne=np.zeros((0, 2)), neighbour_vel_ne=np.zeros((0, 2)),
+                                   obstacle_ne=np.array([obstacle]), obstacle_radius_m=np.array([radius]), cfg=cfg)
+        sent.append(a)
+        pipe.append((t + lag_s, a))
+        for _ in range(5):
+            while pipe and pipe[0][0] <= t + 1e-9:
+                applied = pipe.pop(0)[1]
+            c.accel_ned_m_s2[0, 0, :2] = applied
+            s = step(s, c, af, 0.02)
+            t += 0.02
+            gaps.append(np.linalg.norm(s.pos_ned_m[0, 0, :2] - obstacle) - radius)
+    return np.array(gaps)
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.0])
+@pytest.mark.parametrize("adversary", ["towards", "swerve"])
+def test_a_lagging_vehicle_is_kept_off_the_disc_by_the_look_ahead(speed, adversary):
+    """0.4 s of actuator lag: the shield that judges from the present lets full thrust at the disc
+    (or a hard swerve into one beside the track) touch it; judged from the state the commands in
+    the pipe lead to, the vehicle keeps its margin."""
+    if adversary == "towards":
+        cmd, obstacle = (lambda p, v: 2.0 * (np.array([3.0, 0.0]) - p) / np.linalg.norm(np.array([3.0, 0.0]) - p)), (3.0, 0.0)
+    else:
+        cmd, obstacle = (lambda p, v: np.array([0.0, 2.0])), (1.0, 1.2)
+    blind = _fly_lagged(cmd, (0.0, 0.0), (speed, 0.0), obstacle, 0.6, lag_s=0.4, aware=False)
+    ahead = _fly_lagged(cmd, (0.0, 0.0), (speed, 0.0), obstacle, 0.6, lag_s=0.4, aware=True)
+    assert blind.min() < 0.16  # the body (0.1 m) and then some: the lag eats the margin
+    assert ahead.min() > 0.3, (blind.min(), ahead.min())
+
+
+def test_lag_prediction_integrates_the_commands_in_the_pipe():
+    p, v = lag_prediction(np.zeros(2), np.array([1.0, 0.0]), [np.array([0.0, 2.0])] * 5, 0.25)
+    np.testing.assert_allclose(p, [0.25, 0.0625])
+    np.testing.assert_allclose(v, [1.0, 0.5])
+    # only the newest command, sent one period ago, acts yet: for the last 0.15 s of a 0.25 s lag
+    p, v = lag_prediction(np.zeros(2), np.zeros(2), [np.array([1.0, 0.0])], 0.25)
+    np.testing.assert_allclose(v, [0.1, 0.0])
+    np.testing.assert_allclose(p, [0.005, 0.0])
+    # a corrective command just sent does not hide the two before it still to come: -1 for 0.15 s,
+    # then +2 for 0.1 s (the newest alone held for the lag would say +0.5 m/s)
+    p, v = lag_prediction(np.zeros(2), np.zeros(2), [np.array([0.0, -1.0]), np.array([0.0, -1.0]), np.array([0.0, 2.0])], 0.25)
+    np.testing.assert_allclose(v, [0.0, 0.05], atol=1e-12)
+    np.testing.assert_allclose(lag_prediction(np.ones(2), np.ones(2), [], 0.0)[0], np.ones(2))
 
 
 @pytest.mark.parametrize("speed", [0.3, 0.7, 1.0])

@@ -34,6 +34,7 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -162,6 +163,9 @@ class Agent(ControlStep, MissionPhases):
         self.image_id = 0
         self.next_image_s = 0.0
         self.vel_cmd = np.zeros(2)
+        self.accel_sent: deque[np.ndarray] = deque(maxlen=10)
+        """The horizontal accelerations of the last setpoints sent, oldest first (the shield's
+        look-ahead over the autopilot's lag, --actuator-lag)."""
         self.stop_requested = False
         self.stepper = None
         """In an agent host: the host's batcher of control steps (``stepper((agent, link, t_s))``

@@ -192,7 +192,7 @@ class AutopilotLink:
         self.home_seen = False
         self.home_z: float | None = None
         self.params: dict[str, float] = {}
-        """PARAM_VALUEs heard (the autopilot's answer to a PARAM_SET)."""
+        """PARAM_VALUEs heard (the autopilot's answers to PARAM_SET and PARAM_REQUEST_READ)."""
 
     def request_streams(self) -> None:
         """Ask for every wanted message now and keep asking (from :meth:`recv`) for any that
@@ -360,6 +360,23 @@ class AutopilotLink:
                 if name in self.params and abs(self.params[name] - value) <= 1e-3 * max(1.0, abs(value)):
                     return True
         return False
+
+    def request_param(self, name: str) -> None:
+        """PARAM_REQUEST_READ by name, not waited for: the answer lands in :attr:`params`."""
+        self.m.mav.param_request_read_send(self.target, 1, name.encode(), -1)
+
+    def get_param(self, name: str, *, timeout_s: float = 1.0, retries: int = 1) -> float | None:
+        """PARAM_REQUEST_READ by name: the value, or None where the autopilot did not answer
+        (it has no such parameter, or speaks no parameter protocol)."""
+        self.params.pop(name, None)
+        for _ in range(retries + 1):
+            self.request_param(name)
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                self.recv(0.05)
+                if name in self.params:
+                    return self.params[name]
+        return None
 
     def set_interval(self, msg_id: int, hz: float) -> None:
         try:

@@ -32,6 +32,9 @@ would read a used z as a position setpoint in all three axes, so it gets ACCEL_O
 POLICY_DT_S = 0.1
 ALT_KP, ALT_KD, ALT_ACCEL_MAX = 1.0, 1.6, 1.5
 """Altitude loop of the acceleration setpoints: az = KP * z error - KD * vz (m/s^2), clipped."""
+ARDUPILOT_ACTUATOR_LAG_S = 0.25
+"""Real ArduCopter over our physics with sitl/params/companion_accel.parm: its velocity follows the
+acceleration setpoints best 0.25-0.3 s behind them (flown, N = 4 sparse; docs/firmware.md)."""
 ALT_KV = 1.0
 """Altitude loop of the velocity setpoints: vz = KV * z error (1/s), clipped to 0.5 m/s."""
 VEL_ONLY = 0x0DC7
@@ -133,6 +136,11 @@ class AgentConfig:
     keeps flying on local sensing (the behaviour before session 7)."""
     setpoint: Literal[SETPOINTS] = "accel"
     """'accel' (the policy's own action; SITL default) or 'velocity' (integrated; gentler on real autopilots)."""
+    actuator_lag_s: Annotated[float, arg(name="actuator-lag")] = 0.0
+    """s from an acceleration setpoint to the vehicle making it. The shield judges its contacts from
+    the state predicted that far ahead (the commands still in the pipe acting meanwhile), as the
+    policy's training env, where the thrust is the command at once, has it. 0: sitl's airframe;
+    swarm-launch --firmware ardupilot passes ARDUPILOT_ACTUATOR_LAG_S (docs/firmware.md)."""
     sensing_radius_m: float = 1.5
     """Local sensing range (obstacle surface distance), m."""
     geofence_ne_m: Annotated[tuple[float, float, float, float] | None, arg(name="geofence"), _FENCE] = None
@@ -183,6 +191,8 @@ class AgentConfig:
             raise ValueError(f"role must be one of {ROLES}, got {self.role!r}")
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if not 0.0 <= self.actuator_lag_s <= 1.0:
+            raise ValueError(f"actuator_lag_s must be in [0, 1] s, got {self.actuator_lag_s}")
         if self.setpoint not in SETPOINTS:
             raise ValueError(f"setpoint must be one of {SETPOINTS}, got {self.setpoint!r}")
         if not 0 <= self.uav_index < self.n_uavs <= 250:

@@ -207,6 +207,7 @@ class ControlStep:
         z_target = self.ground_z - self.cfg.altitude_m  # local NED: the estimator's origin need not be the ground
         z_err = z_target - float(ap.pos[2])  # > 0 means too high
         z_px4 = z_target + float(np.clip(PX4_ALT_LEAD * z_err, -PX4_ALT_LEAD_MAX_M, PX4_ALT_LEAD_MAX_M))
+        self.accel_sent.append(np.asarray(accel, np.float64)[:2].copy())
         if self.cfg.setpoint == "accel":
             # an acceleration-only setpoint leaves nothing holding altitude on PX4 (it crept
             # 1 m in a minute there): the vertical component is our own altitude loop
@@ -407,6 +408,31 @@ def control_batch(items: list[tuple]) -> list:
     return out
 
 
+def lag_prediction(pos: np.ndarray, vel: np.ndarray, sent, lag_s: float,
+                   period_s: float = POLICY_DT_S) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity ``lag_s`` ahead of a vehicle that makes each acceleration setpoint
+    ``lag_s`` after it was sent and holds it one ``period_s``. ``sent``: the setpoints sent, oldest
+    first, the newest one period ago. The command k periods old acts over
+    [max(0, lag - k P), lag - (k - 1) P) from now; time no command in ``sent`` covers (the start
+    of a flight) is flown at the velocity of the moment."""
+    p, v = np.array(pos, np.float64), np.array(vel, np.float64)
+    cmds = list(sent)
+    t = 0.0
+    for k in range(len(cmds), 0, -1):  # oldest first
+        lo, hi = max(0.0, lag_s - k * period_s), lag_s - (k - 1) * period_s
+        if hi <= lo:
+            continue
+        if lo > t:  # no command of ours acts yet
+            p = p + v * (lo - t)
+        a, dt = cmds[-k], hi - lo
+        p = p + v * dt + 0.5 * a * dt * dt
+        v = v + a * dt
+        t = hi
+    if t < lag_s:
+        p = p + v * (lag_s - t)
+    return p, v
+
+
 def _shield(rows: list[tuple[int, _Step]], cfg) -> list[tuple[np.ndarray, int]]:
     """``shield_accelerations`` over the rows at once: (shielded acceleration, contacts that
     changed it) per row; each row's is what ``shield_acceleration`` gives it alone."""
@@ -418,8 +444,16 @@ def _shield(rows: list[tuple[int, _Step]], cfg) -> list[tuple[np.ndarray, int]]:
     nb_vel, _ = _pad([st.nb_vel for st in sts], m, (2,))
     ob_ne, ob_valid = _pad([d[0] for d in discs], k, (2,))
     ob_r, _ = _pad([d[1] for d in discs], k)
-    accel, acted = shield_accelerations(np.array([st.parts[2] for st in sts]), np.array([st.pos for st in sts]),
-                                        np.array([st.vel for st in sts]), neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
+    pos, vel = np.array([st.pos for st in sts]), np.array([st.vel for st in sts])
+    lag = np.array([st.agent.cfg.actuator_lag_s for st in sts])
+    if lag.any():
+        # an autopilot that makes the acceleration `lag` s late: judge from where the commands
+        # already sent take the vehicle by then, the neighbours reckoned on as far
+        for j, st in enumerate(sts):
+            pos[j], vel[j] = lag_prediction(pos[j], vel[j], st.agent.accel_sent, lag[j])
+        nb_pos = nb_pos + nb_vel * lag[:, None, None]
+    accel, acted = shield_accelerations(np.array([st.parts[2] for st in sts]), pos,
+                                        vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
                                         neighbour_valid=nb_valid, obstacle_ne=ob_ne, obstacle_radius_m=ob_r,
                                         obstacle_valid=ob_valid, fence_ne_m=[st.agent.cfg.geofence_ne_m for st in sts],
                                         cfg=cfg)

@@ -47,7 +47,7 @@ from sitl.camera import CameraModel
 from sitl.world import generate_worlds, scenario_by_name
 
 from .children import Children
-from .config import resolve_model_path
+from .config import ARDUPILOT_ACTUATOR_LAG_S, resolve_model_path
 from .run_summary import Mission, agent_figures, covered_obstacles, format_summary, map_error, read_agent_summaries
 from ..policy.env_config import EnvConfig
 from ..policy.formation_geometry import template_ne_m
@@ -279,6 +279,16 @@ def process_keys(key: bytes | None, mode: str, n_uavs: int):
 
 
 
+def _companion_parm() -> Path | None:
+    """The GUIDED settings the agents' acceleration setpoints need on ArduCopter
+    (sitl/params/companion_accel.parm); $SWARM_ARDUPILOT_EXTRA_PARM names another file, empty: none."""
+    env = os.environ.get("SWARM_ARDUPILOT_EXTRA_PARM")
+    if env is not None:
+        return Path(env) if env else None
+    from sitl.firmware_launch import COMPANION_PARM
+    return COMPANION_PARM
+
+
 def _px4_dir(path: str, run: Path) -> Path:
     """A PX4 SITL folder (bin/px4, etc/), or its tarball unpacked (into the usual cache)."""
     from sitl.px4_launch import find_px4
@@ -314,7 +324,7 @@ def _start_firmware(cfg: LaunchConfig, run: Path, keys, progress: bool):
                     raise RuntimeError(f"--firmware-path {exe}: need the arducopter binary and copter.parm beside "
                                        "it (or $SWARM_ARDUPILOT_PARM)")
             fw = start_firmware_swarm(run / "firmware", cfg.n_uavs, scenario=cfg.scenario, seed=cfg.seed, exe=exe,
-                                      copter_parm=parm, backend_args=sensors,
+                                      copter_parm=parm, backend_args=sensors, extra_parm=_companion_parm(),
                                       backend_key=keys)
     except (FileNotFoundError, ValueError) as e:
         raise RuntimeError(f"--firmware {cfg.firmware}: {e}") from None
@@ -418,6 +428,8 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     link = v.companion_link() if cfg.firmware == "px4" else v.link(2)
                     cmd += ["--autopilot", link, "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
                             "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
+                    if cfg.firmware == "ardupilot":  # the shield looks ahead by the firmware's lag
+                        cmd += ["--actuator-lag", str(ARDUPILOT_ACTUATOR_LAG_S)]
                 else:
                     cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:

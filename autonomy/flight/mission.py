@@ -57,6 +57,8 @@ class MissionPhases:
         generous timeout and a progress line every 10 s saying what is still awaited."""
         t0 = time.monotonic()
         end, next_note = t0 + self.cfg.ready_timeout_s, t0 + 10.0
+        if ap.flavour == "ardupilot" and self.cfg.setpoint == "accel":
+            ap.request_param("GUID_OPTIONS")  # answered while we wait: _check_guided_accel reads it
         while True:
             msgs = ap.recv(0.2)
             if self.stop_requested:
@@ -76,6 +78,22 @@ class MissionPhases:
             if msgs:
                 ap.heartbeat()  # in lockstep SITL, answers the step so that simulated time moves on
 
+    GUIDED_NO_VEL_STAB = 1 << 5
+    """ArduCopter GUID_OPTIONS bit 5, DoNotStabilizeVelocityXY (sitl/params/companion_accel.parm)."""
+
+    def _check_guided_accel(self, ap: AutopilotLink) -> None:
+        """Warn where an ArduCopter would integrate the acceleration setpoints into its own velocity
+        loop (GUID_OPTIONS without bit 5): the vehicle then answers ~0.4 s late and overshoots, which the
+        policy was not trained for. Changing a real autopilot's parameters is its operator's call: this
+        only reads them (asked for in :meth:`_wait_ready`, so nothing waits here). No answer (sitl,
+        which flies accelerations as given) says nothing."""
+        opts = ap.params.get("GUID_OPTIONS")
+        if opts is not None and not int(opts) & self.GUIDED_NO_VEL_STAB:
+            self._event(ap.t_boot_s, f"GUID_OPTIONS is {int(opts)}: without bit 5 (32, DoNotStabilizeVelocityXY) "
+                                     "GUIDED integrates our acceleration setpoints into a second velocity loop and "
+                                     "answers late; load sitl/params/companion_accel.parm or fly --setpoint velocity",
+                        "WARN")
+
     def _climbing(self, ap: AutopilotLink, z0: float) -> bool:
         return ap.landed_state in (M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_IN_AIR) or (
             ap.pos is not None and ap.pos[2] < z0 - 0.3)
@@ -89,6 +107,8 @@ class MissionPhases:
             # PX4 climbs to MIS_TAKEOFF_ALT above home (NAV_TAKEOFF's altitude is AMSL): set it
             # before arming and wait for its echo, so that the take-off never reads the old value
             alt_ok = ap.set_param("MIS_TAKEOFF_ALT", self.cfg.altitude_m)
+        if ap.flavour == "ardupilot" and self.cfg.setpoint == "accel":
+            self._check_guided_accel(ap)
         if ap.flavour == "ardupilot" and ap.command(M.MAV_CMD_DO_SET_MODE, 1, 4) != 0:
             raise AgentError("autopilot refused GUIDED mode")
         if ap.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
