@@ -38,7 +38,7 @@ from .ardupilot_json import CMAC, home_arg, json_port, vehicle_homes
 from .rigid_body import QUADX_PARM
 
 COMPANION_PARM = QUADX_PARM.parent / "companion_accel.parm"
-"""GUIDED as the agents' acceleration setpoints need it (GUID_OPTIONS bit 5, PSC_JERK_NE): what
+"""GUIDED as the agents' acceleration setpoints need it (GUID_OPTIONS bit 5, ATC_INPUT_TC): what
 ``swarm-launch --firmware ardupilot`` loads after copter.parm and quadx_json.parm."""
 from .world import scenario_by_name
 

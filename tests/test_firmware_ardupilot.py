@@ -441,6 +441,9 @@ def test_companion_parm_makes_guided_pass_accelerations_through_and_the_agent_ch
             self.events.append((level, text))
 
     exe, parm = found
+    wanted = {name: float(value) for name, value in (line.split("#")[0].split() for line in
+              COMPANION_PARM.read_text().splitlines() if line.split("#")[0].strip())}
+    assert "GUID_OPTIONS" in wanted
     seen = {}
     for name, extra in (("stock", None), ("companion", COMPANION_PARM)):
         swarm = start_firmware_swarm(tmp_path / name, 1, exe=exe, copter_parm=parm, extra_parm=extra)
@@ -454,13 +457,14 @@ def test_companion_parm_makes_guided_pass_accelerations_through_and_the_agent_ch
             probe = Probe()
             assert ap.get_param("GUID_OPTIONS") is not None  # what _wait_ready asks for, answered
             probe._check_guided_accel(ap)
-            seen[name] = (ap.get_param("GUID_OPTIONS"), ap.get_param("PSC_JERK_NE"), probe.events)
+            seen[name] = ({k: ap.get_param(k) for k in wanted}, probe.events)
             ap.close()
         finally:
             swarm.close()
-    opts, jerk, events = seen["stock"]
-    assert opts == 0 and jerk == 5.0, seen
+    values, events = seen["stock"]
+    assert values["GUID_OPTIONS"] == 0, seen
     assert [lvl for lvl, text in events] == ["WARN"] and "GUID_OPTIONS is 0" in events[0][1], events
-    opts, jerk, events = seen["companion"]
-    assert int(opts) & 32 and jerk == 20.0, seen
+    values, events = seen["companion"]
+    for k, want in wanted.items():  # every line took: the firmware has the name and holds the value
+        assert values[k] is not None and abs(values[k] - want) <= 1e-4 * max(1.0, abs(want)), (k, values[k], want)
     assert events == [], events
