@@ -152,3 +152,21 @@ def test_bad_link_settings_fail_loudly():
         TrainConfig(fragment_loss_max=0.1)
     with pytest.raises(ValueError, match="arch must be"):
         CodecConfig(arch="big")
+
+
+def test_shipped_adaptive_codec_shrugs_off_a_lost_fragment():
+    """Quality: the shipped SNR-adaptive MSE codec, trained with fragment erasures and told the
+    mask, loses under 0.8 dB when a whole data fragment (244 of 1024 values) is lost, and at
+    least 0.3 dB less than the plain codec it was grown from. Measured (32 held-out views, no
+    channel noise): adaptive 31.21 -> 30.65 dB, plain 31.17 -> 30.00 dB."""
+    from comms.codec.evaluate import psnr_db, render_eval_images
+
+    new, old = load_codec("models/codec_mse_adaptive_s1.pt"), load_codec("models/codec_mse_eq_s1.pt")
+    images = render_eval_images(new.config, 32, views=render_views)
+    drop = {}
+    for name, c in (("new", new), ("old", old)):
+        s = c.encode(images)
+        m = np.zeros(s.shape, bool)
+        m[:, 244:488] = True
+        drop[name] = float(np.mean(psnr_db(images, c.decode(s)))) - float(np.mean(psnr_db(images, c.decode(s, erasure_mask=m))))
+    assert drop["new"] < 0.8 and drop["old"] - drop["new"] > 0.3, drop
