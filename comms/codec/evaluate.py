@@ -152,7 +152,7 @@ def fallback_image(cfg: CodecConfig, n: int = 256, seed: int = EVAL_SEED + 1, *,
 def sweep(codecs: dict[str, SemanticCodec], *, views: ViewSource, n_images: int, snrs_db: Sequence[float],
           channels: Sequence[str] = ("awgn", "rayleigh"), digital: bool = True,
           schemes: Sequence[str] | None = None, digital_uses: Sequence[int] | None = None,
-          progress: bool = True) -> list[dict]:
+          progress: bool = True, link: str = "ideal") -> list[dict]:
     """Rows of the evaluation table for every codec (named) and, per bandwidth ratio present
     (or per entry of ``digital_uses``), every digital scheme with the same channel uses."""
     from tqdm import tqdm
@@ -189,8 +189,8 @@ def sweep(codecs: dict[str, SemanticCodec], *, views: ViewSource, n_images: int,
                 codec = codecs[what]
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", SnrRangeWarning)
-                    out = semantic_transmit(codec, images, channel=ch, snr_db=float(snr), rng=rng)
-                row = {**base, "scheme": what, "family": codec.manifest.get("kind", "codec"),
+                    out = semantic_transmit(codec, images, channel=ch, snr_db=float(snr), rng=rng, link=link)
+                row = {**base, "scheme": what, "link": link, "family": codec.manifest.get("kind", "codec"),
                        "payload_bytes": float(codec.config.payload_bytes), "n_fallback": 0}
             else:
                 from .digital import digital_transmit
@@ -285,6 +285,8 @@ def main(argv: list[str] | None = None, *, views: ViewSource) -> int:
                    help="results.json files of earlier runs whose rows join this table and its plots")
     p.add_argument("--out", default="docs/eval", help="directory for results.json and results.csv")
     p.add_argument("--img-dir", default="docs/img", help="directory for the PNG plots")
+    p.add_argument("--link", choices=("ideal", "radio"), default="ideal",
+                   help="semantic path: 'radio' adds the shim's requantisation after the channel (comms.codec.link)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -298,7 +300,7 @@ def main(argv: list[str] | None = None, *, views: ViewSource) -> int:
     snrs = [float(s) for s in np.round(np.arange(args.snr_min, args.snr_max + 1e-9, args.snr_step), 3)]
     t0 = time.time()
     rows = sweep(codecs, views=views, n_images=args.images, snrs_db=snrs, channels=args.channels, digital=not args.no_digital,
-                 schemes=args.schemes, digital_uses=args.digital_uses, progress=not args.no_progress)
+                 schemes=args.schemes, digital_uses=args.digital_uses, progress=not args.no_progress, link=args.link)
     for m in args.merge:
         rows += json.loads(Path(m).read_text())
     write_table(rows, Path(args.out))
