@@ -5,7 +5,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from autonomy.perception.detector import DEFAULT_DETECTOR_PATH, load_detector
@@ -30,9 +29,8 @@ def test_shipped_detector_budgets_and_manifest():
 def test_the_map_noise_the_detector_reports_matches_a_measurement():
     """``pixel_error_std`` (the obstacle map's measurement noise: codec reconstructions at
     10 dB, the worse channel and codec) is what the detector does on a fresh seeded set,
-    neither optimistic nor a loose upper bound. Measured on the floor set (200 views, seed
-    777): centre std 0.458 / 0.543 px (codec_ppo AWGN / Rayleigh), 0.464 / 0.518 (codec_mse);
-    radius 0.272 / 0.286, 0.297 / 0.323; reported (0.535, 0.329)."""
+    neither optimistic nor a loose upper bound (measured on the floor set, 200 views, seed 777,
+    both codecs and channels)."""
     from autonomy.perception.train_data import CodecChannel
 
     torch.set_num_threads(1)
@@ -73,8 +71,8 @@ def test_shipped_detector_meets_its_floor_through_the_codecs_it_was_tuned_on():
     for entry in floor.get("codecs", []):
         codec = CodecChannel(ROOT / entry["path"])
         assert codec.manifest["sha256"] == entry["sha256"], (
-            f"{entry['path']} changed since the detector was tuned on it; re-run "
-            "`detector-train --config autonomy/configs/detector_codec.toml`")
+            f"{entry['path']} changed since the detector was trained on it; re-run "
+            "`detector-train --config autonomy/configs/detector.toml`")
         rec = codec.reconstruct(images, channel=entry["channel"], snr_db=np.full(len(images), entry["snr_db"]),
                                 generator=torch.Generator().manual_seed(entry["generator_seed"]))
         m = evaluate_detections(det.detect_batch(rec), circles, det.config.image_size_px)
@@ -106,10 +104,10 @@ def _clean_raw_metrics(views: int, seed: int = 3003) -> dict:
     return raw_metrics(load_detector(DEFAULT_DETECTOR_PATH), cam, images, meta)
 
 
-@pytest.mark.xfail(strict=True, reason="stale figures: measured clean errors are ~1.45x the recorded ones "
-                   "(centre std 0.163 px vs the manifest's 0.111; position std 0.025 m vs the table's 0.0175); "
-                   "re-measure (detector manifest, perception-eval) and drop this mark")
 def test_recorded_clean_errors_match_a_remeasurement():
+    """The clean errors the detector's manifest (validation, seed 2002) and perception_error.json
+    (seed 3003) record are what today's code measures on fresh seeded views (issue 29: they
+    were ~1.45x off before the retrain)."""
     det = load_detector(DEFAULT_DETECTOR_PATH)
     floor = det.manifest["metrics"]["quality_floor"]
     images, circles, _ = render_views(CameraModel(), floor["views"], floor["seed"], None)
@@ -122,11 +120,31 @@ def test_recorded_clean_errors_match_a_remeasurement():
     assert 0.8 * got <= clean["position_error_std_m"] <= 1.25 * got, (clean["position_error_std_m"], got)
 
 
+def test_shipped_detector_is_the_shipped_recipe():
+    """The weights come from one command from random init, and its recipe is the config file's
+    (so `detector-train --config autonomy/configs/detector.toml` rebuilds them)."""
+    from autonomy.perception.train import TrainConfig, load_config
+
+    man = load_detector(DEFAULT_DETECTOR_PATH).manifest
+    assert man["command"] == "detector-train --config autonomy/configs/detector.toml"
+    _, t = load_config(ROOT / "autonomy" / "configs" / "detector.toml")
+    assert TrainConfig.from_dict(man["train_config"]) == t and not t.init_from
+    assert man["reproducibility"]["torch_threads"] == t.threads == 1
+    for c in man["data_recipe"]["codecs"]:  # the codecs it was trained on are the shipped ones
+        assert json.loads(manifest_path(ROOT / c["path"]).read_text())["sha256"] == c["sha256"], c["path"]
+
+
 def test_perception_eval_cli_smoke(tmp_path):
+    """The command that writes models/perception_error.json writes the same file twice."""
     from autonomy.perception.evaluate import main
 
     out = tmp_path / "pe.json"
     assert main(["--views", "12", "--map-flights", "1", "--img-dir", str(tmp_path / "img"), "--out-json", str(out)]) == 0
+    again = tmp_path / "pe2.json"
+    assert main(["--views", "12", "--map-flights", "1", "--img-dir", "", "--out-json", str(again)]) == 0
+    a, b = json.loads(out.read_text()), json.loads(again.read_text())
+    assert {k: v for k, v in a.items() if k not in ("command", "figures")} == \
+        {k: v for k, v in b.items() if k not in ("command", "figures")}
     data = json.loads(out.read_text())
     assert [r["condition"]["name"] for r in data["raw"]] == ["clean", "degraded"]
     assert data["map"]["clean"]["flights"] == 1 and data["map"]["clean"]["frames"] > 10
