@@ -103,11 +103,14 @@ def test_camera_frames_reach_the_leader_link():
                 parts[m.seqnr] = bytes(m.data)
         hs2 = g.wait("DATA_TRANSMISSION_HANDSHAKE", timeout_s=5)
         frame = {}
-        for m in g.pump(0.5):
-            if m.get_type() == "ENCAPSULATED_DATA":
+        for m in g.pump(3.0):
+            if m.get_type() == "DATA_TRANSMISSION_HANDSHAKE":  # the next frame began before this one
+                hs2, frame = m, {}                             # was whole (a part lost): take that one
+            elif m.get_type() == "ENCAPSULATED_DATA":
                 frame.setdefault(m.seqnr, bytes(m.data))
             if len(frame) == hs2.packets:
                 break
+        assert len(frame) == hs2.packets, (len(frame), hs2.packets)
         png = b"".join(frame[k] for k in range(hs2.packets))[: hs2.size]
         img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (64, 64, 3)
