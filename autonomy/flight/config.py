@@ -141,6 +141,10 @@ class AgentConfig:
     the state predicted that far ahead (the commands still in the pipe acting meanwhile), as the
     policy's training env, where the thrust is the command at once, has it. 0: sitl's airframe;
     swarm-launch --firmware ardupilot passes ARDUPILOT_ACTUATOR_LAG_S (docs/firmware.md)."""
+    lag_scope: Literal["shield", "all"] = "shield"
+    """What --actuator-lag looks ahead for: 'shield' (the shield alone: what the firmware figures
+    in docs/firmware.md flew) or 'all' (a Smith predictor: the policy's observation, the route and
+    the shield, from the state predicted that far ahead)."""
     sensing_radius_m: float = 1.5
     """Local sensing range (obstacle surface distance), m."""
     geofence_ne_m: Annotated[tuple[float, float, float, float] | None, arg(name="geofence"), _FENCE] = None

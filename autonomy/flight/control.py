@@ -158,6 +158,12 @@ class ControlStep:
         st.live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0 and sid not in self.piloted_uavs]
         st.nb_pos = np.array([nb.pos_at(t_s) for nb in st.live]).reshape(-1, 2)
         st.nb_vel = np.array([nb.vel for nb in st.live]).reshape(-1, 2)
+        lag = self.cfg.actuator_lag_s
+        if lag > 0 and self.cfg.lag_scope == "all":
+            # a Smith predictor: the policy, planner and shield see the swarm as it will be when
+            # this step's command takes effect (training's vehicle makes it at once)
+            st.pos, st.vel = lag_prediction(st.pos, st.vel, self.accel_sent, lag)
+            st.nb_pos = st.nb_pos + st.nb_vel * lag
         st.ob_ne, st.ob_r, st.source = self.obstacles(ap, t_s)
         st.policy, planner = self.flying_policy(t_s)
         # planned on the broadcast map (or local discs)
@@ -445,7 +451,7 @@ def _shield(rows: list[tuple[int, _Step]], cfg) -> list[tuple[np.ndarray, int]]:
     ob_ne, ob_valid = _pad([d[0] for d in discs], k, (2,))
     ob_r, _ = _pad([d[1] for d in discs], k)
     pos, vel = np.array([st.pos for st in sts]), np.array([st.vel for st in sts])
-    lag = np.array([st.agent.cfg.actuator_lag_s for st in sts])
+    lag = np.array([st.agent.cfg.actuator_lag_s if st.agent.cfg.lag_scope == "shield" else 0.0 for st in sts])
     if lag.any():
         # an autopilot that makes the acceleration `lag` s late: judge from where the commands
         # already sent take the vehicle by then, the neighbours reckoned on as far

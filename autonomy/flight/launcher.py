@@ -137,6 +137,9 @@ class LaunchConfig:
     the agents on each one's onboard link; N <= 10. Either way camera and proximity come from
     the world (sitl.world_sensors); real time (the firmware paces itself); --kill fwN@S kills
     UAV N's firmware."""
+    lag_scope: Literal["shield", "all"] = "shield"
+    """--firmware ardupilot: what the agents' look-ahead over the firmware's lag serves (swarm-agent
+    --lag-scope): 'shield' alone, or 'all' (the policy's observation and route too)."""
     firmware_path: Annotated[str, arg(metavar="PATH")] = ""
     """--firmware ardupilot: the arducopter SITL binary (copter.parm beside it, or
     $SWARM_ARDUPILOT_PARM); px4: the PX4 folder (bin/px4, etc/) or its px4-sitl.tar.gz."""
@@ -429,7 +432,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     cmd += ["--autopilot", link, "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
                             "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
                     if cfg.firmware == "ardupilot":  # the shield looks ahead by the firmware's lag
-                        cmd += ["--actuator-lag", str(ARDUPILOT_ACTUATOR_LAG_S)]
+                        cmd += ["--actuator-lag", str(ARDUPILOT_ACTUATOR_LAG_S), "--lag-scope", cfg.lag_scope]
                 else:
                     cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
                 if cfg.rerun:
