@@ -141,10 +141,11 @@ class AgentConfig:
     the state predicted that far ahead (the commands still in the pipe acting meanwhile), as the
     policy's training env, where the thrust is the command at once, has it. 0: sitl's airframe;
     swarm-launch --firmware ardupilot passes ARDUPILOT_ACTUATOR_LAG_S (docs/firmware.md)."""
-    lag_scope: Literal["shield", "all"] = "shield"
-    """What --actuator-lag looks ahead for: 'shield' (the shield alone: what the firmware figures
-    in docs/firmware.md flew) or 'all' (a Smith predictor: the policy's observation, the route and
-    the shield, from the state predicted that far ahead)."""
+    lag_scope: Literal["all", "shield"] = "all"
+    """What --actuator-lag looks ahead for: 'all' (a Smith predictor: the policy's observation, the
+    route and the shield, from the state predicted that far ahead) or 'shield' (the shield alone).
+    On 8 ArduCopters on the wall scene 'all' flew 4/5 seeds without a contact, 'shield' 0/3
+    (docs/firmware.md)."""
     sensing_radius_m: float = 1.5
     """Local sensing range (obstacle surface distance), m."""
     geofence_ne_m: Annotated[tuple[float, float, float, float] | None, arg(name="geofence"), _FENCE] = None

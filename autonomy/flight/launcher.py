@@ -137,9 +137,9 @@ class LaunchConfig:
     the agents on each one's onboard link; N <= 10. Either way camera and proximity come from
     the world (sitl.world_sensors); real time (the firmware paces itself); --kill fwN@S kills
     UAV N's firmware."""
-    lag_scope: Literal["shield", "all"] = "shield"
+    lag_scope: Literal["all", "shield"] = "all"
     """--firmware ardupilot: what the agents' look-ahead over the firmware's lag serves (swarm-agent
-    --lag-scope): 'shield' alone, or 'all' (the policy's observation and route too)."""
+    --lag-scope): 'all' (the policy's observation, route and shield) or the 'shield' alone."""
     firmware_path: Annotated[str, arg(metavar="PATH")] = ""
     """--firmware ardupilot: the arducopter SITL binary (copter.parm beside it, or
     $SWARM_ARDUPILOT_PARM); px4: the PX4 folder (bin/px4, etc/) or its px4-sitl.tar.gz."""
