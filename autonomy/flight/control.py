@@ -158,18 +158,26 @@ class ControlStep:
         st.live = [nb for sid, nb in self.neighbours.items() if t_s - nb.t_s <= 1.0 and sid not in self.piloted_uavs]
         st.nb_pos = np.array([nb.pos_at(t_s) for nb in st.live]).reshape(-1, 2)
         st.nb_vel = np.array([nb.vel for nb in st.live]).reshape(-1, 2)
-        lag = self.cfg.actuator_lag_s
-        if lag > 0 and self.cfg.lag_scope == "all":
+        if self.cfg.lag_scope == "all":
             # a Smith predictor: the policy, planner and shield see the swarm as it will be when
             # this step's command takes effect (training's vehicle makes it at once)
-            st.pos, st.vel = lag_prediction(st.pos, st.vel, self.accel_sent, lag)
-            st.nb_pos = st.nb_pos + st.nb_vel * lag
+            st.pos, st.vel, st.nb_pos = self._ahead(st.pos, st.vel, st.nb_pos, st.nb_vel)
         st.ob_ne, st.ob_r, st.source = self.obstacles(ap, t_s)
         st.policy, planner = self.flying_policy(t_s)
         # planned on the broadcast map (or local discs)
         st.route_q = self._route_query(st.pos, st.ob_ne, st.ob_r, st.nb_pos, planner)
         st.route_t = np.asarray(self.cfg.target_ne_m, np.float64)
         return st
+
+    def _ahead(self, pos, vel, nb_pos, nb_vel):
+        """(position, velocity, neighbour positions) --actuator-lag ahead: this UAV on the
+        commands still in the pipe (:func:`lag_prediction`), the neighbours dead-reckoned; as
+        they are without a lag."""
+        lag = self.cfg.actuator_lag_s
+        if lag <= 0:
+            return pos, vel, nb_pos
+        pos, vel = lag_prediction(pos, vel, self.accel_sent, lag)
+        return pos, vel, nb_pos + nb_vel * lag
 
     def _observation_discs(self, st: "_Step") -> tuple[np.ndarray, np.ndarray]:
         """The obstacle rows of the observation: on the map, plus the proximity sensor's discs
@@ -446,20 +454,16 @@ def _shield(rows: list[tuple[int, _Step]], cfg) -> list[tuple[np.ndarray, int]]:
     discs = [st.agent._shield_discs(st) for st in sts]
     m = max(len(st.nb_pos) for st in sts)
     k = max(len(r) for _, r in discs)
-    nb_pos, nb_valid = _pad([st.nb_pos for st in sts], m, (2,))
+    # --lag-scope shield: the shield alone judges from the state the commands in the pipe lead
+    # to (with 'all' the step's state is that already)
+    ahead = [st.agent._ahead(st.pos, st.vel, st.nb_pos, st.nb_vel) if st.agent.cfg.lag_scope == "shield"
+             else (st.pos, st.vel, st.nb_pos) for st in sts]
+    nb_pos, nb_valid = _pad([a[2] for a in ahead], m, (2,))
     nb_vel, _ = _pad([st.nb_vel for st in sts], m, (2,))
     ob_ne, ob_valid = _pad([d[0] for d in discs], k, (2,))
     ob_r, _ = _pad([d[1] for d in discs], k)
-    pos, vel = np.array([st.pos for st in sts]), np.array([st.vel for st in sts])
-    lag = np.array([st.agent.cfg.actuator_lag_s if st.agent.cfg.lag_scope == "shield" else 0.0 for st in sts])
-    if lag.any():
-        # an autopilot that makes the acceleration `lag` s late: judge from where the commands
-        # already sent take the vehicle by then, the neighbours reckoned on as far
-        for j, st in enumerate(sts):
-            pos[j], vel[j] = lag_prediction(pos[j], vel[j], st.agent.accel_sent, lag[j])
-        nb_pos = nb_pos + nb_vel * lag[:, None, None]
-    accel, acted = shield_accelerations(np.array([st.parts[2] for st in sts]), pos,
-                                        vel, neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
+    accel, acted = shield_accelerations(np.array([st.parts[2] for st in sts]), np.array([a[0] for a in ahead]),
+                                        np.array([a[1] for a in ahead]), neighbour_ne=nb_pos, neighbour_vel_ne=nb_vel,
                                         neighbour_valid=nb_valid, obstacle_ne=ob_ne, obstacle_radius_m=ob_r,
                                         obstacle_valid=ob_valid, fence_ne_m=[st.agent.cfg.geofence_ne_m for st in sts],
                                         cfg=cfg)

@@ -431,7 +431,7 @@ def launch(cfg: LaunchConfig, *, progress: bool = True) -> dict:
                     link = v.companion_link() if cfg.firmware == "px4" else v.link(2)
                     cmd += ["--autopilot", link, "--sensors", f"udpout:127.0.0.1:{firmware.sensors_port0 + i}",
                             "--local-origin=%g,%g" % tuple(firmware.starts_ne_m[i]), "--no-autopilot-signing"]
-                    if cfg.firmware == "ardupilot":  # the shield looks ahead by the firmware's lag
+                    if cfg.firmware == "ardupilot":  # the agents look ahead by the firmware's lag
                         cmd += ["--actuator-lag", str(ARDUPILOT_ACTUATOR_LAG_S), "--lag-scope", cfg.lag_scope]
                 else:
                     cmd += ["--autopilot", f"udpout:127.0.0.1:{cfg.base_port + i}"]
